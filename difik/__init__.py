@@ -1,0 +1,44 @@
+"""difik: differentiable kinematics, numerical and learned IK for robot arms, in PyTorch.
+
+The conventions (shapes, Jacobian frame, units) are documented once, in :mod:`difik.robot`.
+"""
+
+from . import errors, reference
+from .errors import (
+    AmbiguousEndEffectorError,
+    CheckpointError,
+    DifikError,
+    InputTypeError,
+    InvalidArgumentError,
+    InvalidTargetError,
+    RobotFileNotFoundError,
+    ShapeError,
+    UnknownLinkError,
+    UnknownRobotError,
+    UnsupportedJointError,
+    URDFParseError,
+)
+from .robot import Robot, load
+from .urdf import known_names as known_robots
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AmbiguousEndEffectorError",
+    "CheckpointError",
+    "DifikError",
+    "InputTypeError",
+    "InvalidArgumentError",
+    "InvalidTargetError",
+    "Robot",
+    "RobotFileNotFoundError",
+    "ShapeError",
+    "URDFParseError",
+    "UnknownLinkError",
+    "UnknownRobotError",
+    "UnsupportedJointError",
+    "errors",
+    "known_robots",
+    "load",
+    "reference",
+]

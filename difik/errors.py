@@ -1,0 +1,107 @@
+"""difik's exceptions.
+
+Every error raised for bad user input is one of these. Each subclasses the built-in exception a
+caller would expect (``ValueError``, ``KeyError``, ``FileNotFoundError``, ``TypeError``), so
+``except ValueError`` keeps working, and keeps the offending data as fields.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+
+class DifikError(Exception):
+    """Base class of every difik exception."""
+
+
+class UnknownRobotError(DifikError, KeyError):
+    """A robot name that is neither bundled, nor from example-robot-data, nor a file."""
+
+    def __init__(self, name: str, known: Sequence[str]):
+        self.name = name
+        self.known = tuple(known)
+        super().__init__(
+            f"unknown robot {name!r}: not a file path, not URDF text, and not one of the known "
+            f"robots: {', '.join(self.known)}"
+        )
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.args[0]
+
+
+class RobotFileNotFoundError(DifikError, FileNotFoundError):
+    """A URDF path that does not exist."""
+
+    def __init__(self, path: str):
+        self.path = path
+        super().__init__(f"URDF file not found: {path}")
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+class URDFParseError(DifikError, ValueError):
+    """URDF text that could not be parsed."""
+
+
+class UnsupportedJointError(DifikError, ValueError):
+    """A joint type on the chain that difik does not support (floating, planar)."""
+
+    def __init__(self, joint: str, joint_type: str):
+        self.joint = joint
+        self.joint_type = joint_type
+        super().__init__(
+            f"joint {joint!r} has type {joint_type!r}; difik supports revolute, continuous, "
+            "prismatic and fixed joints on the chain"
+        )
+
+
+class UnknownLinkError(DifikError, KeyError):
+    """An end-effector or base link that is not in the robot (or not on a valid chain)."""
+
+    def __init__(self, link: str, candidates: Sequence[str], what: str = "link"):
+        self.link = link
+        self.candidates = tuple(candidates)
+        super().__init__(
+            f"unknown {what} {link!r}; choose one of: {', '.join(self.candidates)}"
+        )
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+class AmbiguousEndEffectorError(DifikError, ValueError):
+    """``ee=None`` on a tree with several leaves."""
+
+    def __init__(self, candidates: Sequence[str]):
+        self.candidates = tuple(candidates)
+        super().__init__(
+            "the robot has several leaf links, so the end effector is ambiguous; pass ee= one of: "
+            + ", ".join(self.candidates)
+        )
+
+
+class ShapeError(DifikError, ValueError):
+    """An input tensor with the wrong shape."""
+
+    def __init__(self, name: str, got: tuple, expected: str):
+        self.name = name
+        self.got = tuple(got)
+        self.expected = expected
+        super().__init__(f"{name} has shape {self.got}; expected {expected}")
+
+
+class InputTypeError(DifikError, TypeError):
+    """An input that is not numeric (or not convertible to a tensor)."""
+
+
+class InvalidArgumentError(DifikError, ValueError):
+    """An argument outside its valid range (e.g. ``sample(n)`` with n < 1)."""
+
+
+class InvalidTargetError(DifikError, ValueError):
+    """An IK target that is not finite or whose rotation is not orthonormal."""
+
+
+class CheckpointError(DifikError, ValueError):
+    """A checkpoint file that is corrupt or belongs to another robot."""

@@ -1,0 +1,1 @@
+"""Inverse kinematics: batched numerical IK and the CasADi/IPOPT baseline."""

@@ -1,0 +1,157 @@
+"""The batched forward-kinematics and Jacobian kernel.
+
+It works on the folded chain of :mod:`difik.urdf`::
+
+    T_base_ee(q) = P[0] Z_1(q_1) P[1] Z_2(q_2) ... Z_n(q_n) P[n]
+
+with each joint moving along or about its local z axis. Two implementations of the same
+arithmetic serve different batch sizes, because eager PyTorch pays a few microseconds per
+operation while a batched 4x4 matmul on the CPU is slow per element:
+
+- *small batches* build every joint's transform in one shot, ``G_i = A_i + f_i B_i + g_i C_i``
+  (``f, g = cos q, sin q`` for revolute joints and ``q, 0`` for prismatic ones, with the constant
+  offset ``P[i-1]`` already folded into ``A, B, C``), then chain ``n`` small matmuls: ~15 ops.
+- *large batches* keep the pose as a structure of arrays, columns x rows x batch ``(4, 3, B)``:
+  the constant offset is one large GEMM ``P^T @ T`` and the joint rotation is four multiply-adds on
+  contiguous columns, so every op streams over long contiguous vectors.
+
+The Jacobian comes out of the same pass: after joint i, column 2 of the pose is the joint axis
+``z_i`` in the base frame and column 3 its origin ``p_i``, so (geometric Jacobian, rows [v; w], at
+the end-effector origin, base-aligned) ``J_i = [z_i x (p_ee - p_i); z_i]`` for a revolute joint and
+``[z_i; 0]`` for a prismatic one. Everything is plain autograd-able torch (double backward too).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .urdf import ChainSpec
+
+#: Batches at least this large use the structure-of-arrays path.
+SOA_MIN_BATCH = 256
+
+
+class Kernel:
+    """The chain's constants in one dtype and device, and the FK/Jacobian functions over them."""
+
+    def __init__(self, spec: ChainSpec, dtype: torch.dtype, device: torch.device):
+        n = spec.dof
+        self.dof = n
+        P = torch.as_tensor(spec.P, dtype=torch.float64)  # fold in float64, then cast
+        rev = torch.as_tensor(spec.is_revolute)
+        self.all_revolute = bool(rev.all())
+        self.any_revolute = bool(rev.any())
+        Pi = P[:n]
+        # Revolute: Z(q) = diag(0,0,1,1) + cos q diag(1,1,0,0) + sin q S, S = e1 e0^T - e0 e1^T.
+        # Prismatic: Z(q) = I + q E_23.
+        Dz = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=torch.float64))
+        Dxy = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
+        S = torch.zeros(4, 4, dtype=torch.float64)
+        S[1, 0], S[0, 1] = 1.0, -1.0
+        E23 = torch.zeros(4, 4, dtype=torch.float64)
+        E23[2, 3] = 1.0
+        r = rev[:, None, None]
+        A = torch.where(r, Pi @ Dz, Pi)
+        B = torch.where(r, Pi @ Dxy, Pi @ E23)
+        C = torch.where(r, Pi @ S, torch.zeros_like(Pi))
+        kw = dict(dtype=dtype, device=device)
+        self.A, self.B, self.C = A.to(**kw), B.to(**kw), C.to(**kw)
+        self.P_last = P[n].to(**kw)
+        self.Pt = P.transpose(1, 2).contiguous().to(**kw)  # (n+1, 4, 4): P^T for the SoA GEMM
+        self.rev = rev.to(device)
+        self.rev_list = [bool(v) for v in rev]
+        self.link_index = torch.as_tensor(spec.link_index, device=device)
+        self.link_offset = torch.as_tensor(spec.link_offset, **kw)
+
+    # ---------------------------------------------------------------- small batches
+
+    def _joint_transforms(self, q):
+        """(B, n) -> (B, n, 4, 4): G_i = P[i-1] Z_i(q_i)."""
+        if self.all_revolute:
+            f, g = torch.cos(q), torch.sin(q)
+        elif not self.any_revolute:
+            f, g = q, torch.zeros_like(q)
+        else:
+            f = torch.where(self.rev, torch.cos(q), q)
+            g = torch.where(self.rev, torch.sin(q), torch.zeros_like(q))
+        G = torch.addcmul(self.A, f[..., None, None], self.B)
+        return torch.addcmul(G, g[..., None, None], self.C)
+
+    def _prefixes(self, q):
+        """List of the n poses T_{0,i} (B, 4, 4) after each joint."""
+        G = self._joint_transforms(q)
+        Ts = [G[:, 0]]
+        for i in range(1, self.dof):
+            Ts.append(torch.matmul(Ts[-1], G[:, i]))
+        return Ts
+
+    def _small(self, q, want_jac: bool):
+        Ts = self._prefixes(q)
+        T = torch.matmul(Ts[-1], self.P_last)
+        if not want_jac:
+            return T, None
+        Tp = torch.stack(Ts, 1)  # (B, n, 4, 4)
+        z = Tp[..., :3, 2]
+        p = Tp[..., :3, 3]
+        return T, self._jac_from(z, p, T[:, None, :3, 3], dim=-1).transpose(-1, -2)
+
+    def _jac_from(self, z, p, p_ee, dim):
+        """[v; w] stacked along ``dim`` from joint axes z and origins p (same layout)."""
+        v = torch.linalg.cross(z, p_ee - p, dim=dim)
+        if self.all_revolute:
+            return torch.cat([v, z], dim)
+        shape = [1] * z.dim()
+        shape[0 if dim == 1 else 1] = self.dof  # the joint axis of the layout
+        rev = self.rev.view(shape)
+        v = torch.where(rev, v, z)
+        w = torch.where(rev, z, torch.zeros_like(z))
+        return torch.cat([v, w], dim)
+
+    # ---------------------------------------------------------------- large batches
+
+    def _soa(self, q, want_jac: bool):
+        Bn = q.shape[0]
+        qt = q.t()
+        c, s = torch.cos(qt), torch.sin(qt)  # (n, B); unused rows for prismatic joints
+        T = None  # (4 columns, 3 rows, B)
+        zs, ps = [], []
+        for i in range(self.dof):
+            if T is None:
+                M = self.Pt[0, :, :3].unsqueeze(-1).expand(4, 3, Bn)
+            else:
+                M = torch.matmul(self.Pt[i], T.reshape(4, -1)).view(4, 3, Bn)
+            if self.rev_list[i]:
+                ci, si = c[i], s[i]
+                col0 = M[0] * ci + M[1] * si
+                col1 = M[1] * ci - M[0] * si
+                T = torch.stack([col0, col1, M[2], M[3]], 0)
+            else:
+                T = torch.stack([M[0], M[1], M[2], torch.addcmul(M[3], M[2], qt[i])], 0)
+            if want_jac:
+                zs.append(T[2])
+                ps.append(T[3])
+        Te = torch.matmul(self.Pt[self.dof], T.reshape(4, -1)).view(4, 3, Bn)
+        top = Te.permute(2, 1, 0)  # (B, 3, 4)
+        bottom = self.P_last[3].expand(Bn, 1, 4)  # (0, 0, 0, 1)
+        T_out = torch.cat([top, bottom], 1)
+        if not want_jac:
+            return T_out, None
+        z = torch.stack(zs, 0)  # (n, 3, B)
+        p = torch.stack(ps, 0)
+        J = self._jac_from(z, p, Te[3].unsqueeze(0), dim=1)  # (n, 6, B)
+        return T_out, J.permute(2, 1, 0).contiguous()
+
+    # ---------------------------------------------------------------- public
+
+    def fk_and_jacobian(self, q, want_jac: bool = True):
+        """q (B, n) -> T (B, 4, 4), J (B, 6, n) or None."""
+        if q.shape[0] >= SOA_MIN_BATCH:
+            return self._soa(q, want_jac)
+        return self._small(q, want_jac)
+
+    def link_poses(self, q):
+        """q (B, n) -> (B, n_links, 4, 4): the pose of every link on the chain."""
+        Bn = q.shape[0]
+        eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(Bn, 4, 4)
+        Tp = torch.stack([eye] + self._prefixes(q), 1)  # (B, n+1, 4, 4)
+        return torch.matmul(Tp[:, self.link_index], self.link_offset)

@@ -1,0 +1,1 @@
+"""Neural FK and IK models trained against the kinematic chain."""

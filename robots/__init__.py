@@ -1,0 +1,1 @@
+"""difik's bundled URDFs (installed as the ``difik.robots`` package data)."""
