@@ -1,0 +1,115 @@
+"""Kinematics speed: difik vs pytorch-kinematics vs a Pinocchio loop, side by side.
+
+    python benchmarks/kinematics.py [--robot panda] [--batches 1 1000 100000] [--threads N]
+
+Prints configurations per second for FK and the Jacobian, float32 and float64, and difik's speed-up
+over each peer measured in the same run. The Pinocchio loop is float64 (its only precision) and is
+timed on at most 20k configurations per batch (its rate does not depend on the batch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+import difik
+from difik.reference import Reference
+from difik.urdf import quiet
+
+
+def rate(fn, n_items: int, min_time: float = 0.5, max_reps: int = 2000) -> float:
+    """Items per second of ``fn()``, best of repeated timings after a warm-up."""
+    fn()
+    reps, best = 0, float("inf")
+    t_end = time.perf_counter() + min_time
+    while reps < max_reps and (reps < 3 or time.perf_counter() < t_end):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+        reps += 1
+    return n_items / best
+
+
+def pk_chain(robot, dtype):
+    import pytorch_kinematics as pk
+
+    with quiet():
+        chain = pk.build_serial_chain_from_urdf(robot.urdf.encode(), robot.ee, robot.base)
+    return chain.to(dtype=dtype)
+
+
+def pinocchio_rates(robot, n: int) -> tuple[float, float]:
+    import pinocchio as pin
+
+    ref = Reference(robot)
+    qs = [ref.q_pin(q) for q in robot.sample(n, torch.Generator().manual_seed(0)).numpy()]
+    m, d, fid = ref.model, ref.data, ref.ee_id
+
+    def fk():
+        for q in qs:
+            pin.framesForwardKinematics(m, d, q)
+            d.oMf[fid]
+
+    def jac():
+        for q in qs:
+            pin.computeFrameJacobian(m, d, q, fid, pin.LOCAL_WORLD_ALIGNED)
+
+    return rate(fk, n, min_time=0.3, max_reps=5), rate(jac, n, min_time=0.3, max_reps=5)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robot", default="panda")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 1000, 100000])
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    base = difik.load(args.robot)
+    print(f"# {args.robot} ({base.dof} dof, {base.base} -> {base.ee}); {os.cpu_count()} CPU cores, "
+          f"torch {torch.__version__} with {torch.get_num_threads()} threads")
+    pin_fk, pin_jac = pinocchio_rates(base, 20000)
+    rows = []
+    for dtype in (torch.float32, torch.float64):
+        robot = base.to(dtype=dtype)
+        chain = pk_chain(base, dtype)
+        for B in args.batches:
+            q = robot.sample(B, torch.Generator().manual_seed(1))
+            with torch.no_grad():
+                d_fk = rate(lambda: robot.fk(q), B)
+                d_jac = rate(lambda: robot.jacobian(q), B)
+                d_both = rate(lambda: robot.fk_and_jacobian(q), B)
+                p_fk = rate(lambda: chain.forward_kinematics(q).get_matrix(), B)
+                p_jac = rate(lambda: chain.jacobian(q), B)
+            rows.append((str(dtype).replace("torch.", ""), B, d_fk, p_fk, d_jac, p_jac, d_both))
+    print()
+    print("| dtype | batch | difik FK /s | pk FK /s | FK vs pk | FK vs Pinocchio | difik J /s "
+          "| pk J /s | J vs pk | J vs Pinocchio | difik FK+J /s | batch-1 call [us]: difik FK / pk FK |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    for dt, B, d_fk, p_fk, d_jac, p_jac, d_both in rows:
+        call = f"{1e6 / d_fk:.0f} / {1e6 / p_fk:.0f}" if B == 1 else ""
+        print(f"| {dt} | {B} | {d_fk:.3g} | {p_fk:.3g} | {d_fk / p_fk:.1f}x | {d_fk / pin_fk:.1f}x "
+              f"| {d_jac:.3g} | {p_jac:.3g} | {d_jac / p_jac:.1f}x | {d_jac / pin_jac:.1f}x "
+              f"| {d_both:.3g} | {call} |")
+    print(f"\nPinocchio loop from Python (float64): FK {pin_fk:.3g}/s, Jacobian {pin_jac:.3g}/s")
+
+    # Accuracy of each against Pinocchio, float64, on 1000 configurations
+    robot = base.to(dtype=torch.float64)
+    q = robot.sample(1000, torch.Generator().manual_seed(2))
+    T_ref, J_ref = Reference(robot).fk_and_jacobian(q)
+    T, J = robot.fk_and_jacobian(q)
+    chain = pk_chain(base, torch.float64)
+    Tp = chain.forward_kinematics(q).get_matrix().numpy()
+    Jp = chain.jacobian(q).numpy()
+    print("\nmax abs error against Pinocchio, float64, 1000 configurations:")
+    print(f"  difik:              FK {np.abs(T.numpy() - T_ref).max():.1e}   "
+          f"J {np.abs(J.numpy() - J_ref).max():.1e}")
+    print(f"  pytorch-kinematics: FK {np.abs(Tp - T_ref).max():.1e}   J {np.abs(Jp - J_ref).max():.1e}")
+
+
+if __name__ == "__main__":
+    main()

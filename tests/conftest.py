@@ -1,0 +1,28 @@
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import difik  # noqa: E402
+
+#: The example-robot-data arms difik.load names, and the bundled robots.
+ERD_ROBOTS = ["panda", "ur3", "ur5", "ur10", "kinova", "xarm7", "z1", "so100", "so101",
+              "talos_left_arm", "tiago", "baxter_left"]
+BUNDLED = ["planar_2r", "planar_3r", "planar_3link", "spatial_5r"]
+ALL_ROBOTS = ERD_ROBOTS + BUNDLED
+
+
+@pytest.fixture(scope="session")
+def robots():
+    cache = {}
+
+    def get(name, dtype=torch.float64):
+        key = (name, dtype)
+        if key not in cache:
+            cache[key] = difik.load(name, dtype=dtype)
+        return cache[key]
+
+    return get
