@@ -10,7 +10,8 @@ operation while a batched 4x4 matmul on the CPU is slow per element:
 
 - *small batches* build every joint's transform in one shot, ``G_i = A_i + f_i B_i + g_i C_i``
   (``f, g = cos q, sin q`` for revolute joints and ``q, 0`` for prismatic ones, with the constant
-  offset ``P[i-1]`` already folded into ``A, B, C``), then chain ``n`` small matmuls: ~15 ops.
+  offset ``P[i-1]`` already folded into ``A, B, C``), then multiply them in a log-depth tree (FK)
+  or prefix scan (FK + Jacobian): about a dozen ops in all, whatever the dof.
 - *large batches* keep the pose as a structure of arrays, columns x rows x batch ``(4, 3, B)``:
   the constant offset is one large GEMM ``P^T @ T`` and the joint rotation is four multiply-adds on
   contiguous columns, so every op streams over long contiguous vectors.
@@ -56,6 +57,10 @@ class Kernel:
         C = torch.where(r, Pi @ S, torch.zeros_like(Pi))
         kw = dict(dtype=dtype, device=device)
         self.A, self.B, self.C = A.to(**kw), B.to(**kw), C.to(**kw)
+        # The same with the end-effector offset P[n] folded into the last joint (FK only).
+        last = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+        last[-1] = P[n]
+        self.A_f, self.B_f, self.C_f = ((M @ last).to(**kw) for M in (A, B, C))
         self.P_last = P[n].to(**kw)
         self.Pt = P.transpose(1, 2).contiguous().to(**kw)  # (n+1, 4, 4): P^T for the SoA GEMM
         self.rev = rev.to(device)
@@ -65,8 +70,9 @@ class Kernel:
 
     # ---------------------------------------------------------------- small batches
 
-    def _joint_transforms(self, q):
-        """(B, n) -> (B, n, 4, 4): G_i = P[i-1] Z_i(q_i)."""
+    def _joint_transforms(self, q, fold_last: bool = False):
+        """(B, n) -> (B, n, 4, 4): G_i = P[i-1] Z_i(q_i) (times P[n] for the last joint if
+        ``fold_last``)."""
         if self.all_revolute:
             f, g = torch.cos(q), torch.sin(q)
         elif not self.any_revolute:
@@ -74,30 +80,46 @@ class Kernel:
         else:
             f = torch.where(self.rev, torch.cos(q), q)
             g = torch.where(self.rev, torch.sin(q), torch.zeros_like(q))
-        G = torch.addcmul(self.A, f[..., None, None], self.B)
-        return torch.addcmul(G, g[..., None, None], self.C)
+        A, B, C = (self.A_f, self.B_f, self.C_f) if fold_last else (self.A, self.B, self.C)
+        G = torch.addcmul(A, f[..., None, None], B)
+        return torch.addcmul(G, g[..., None, None], C)
 
     def _prefixes(self, q):
-        """List of the n poses T_{0,i} (B, 4, 4) after each joint."""
-        G = self._joint_transforms(q)
-        Ts = [G[:, 0]]
-        for i in range(1, self.dof):
-            Ts.append(torch.matmul(Ts[-1], G[:, i]))
-        return Ts
+        """(B, n) -> (B, n, 4, 4): the poses T_{0,i} after each joint.
+
+        A parallel prefix product (Hillis-Steele): ceil(log2 n) batched matmuls instead of n - 1,
+        which is what small batches pay for (per-op overhead, not arithmetic)."""
+        X = self._joint_transforms(q)
+        d = 1
+        while d < self.dof:
+            X = torch.cat([X[:, :d], torch.matmul(X[:, :-d], X[:, d:])], 1)
+            d *= 2
+        return X
 
     def _small(self, q, want_jac: bool):
-        Ts = self._prefixes(q)
-        T = torch.matmul(Ts[-1], self.P_last)
         if not want_jac:
-            return T, None
-        Tp = torch.stack(Ts, 1)  # (B, n, 4, 4)
+            # A tree of pairwise products over the joints, with P[n] folded into the last joint.
+            X = self._joint_transforms(q, fold_last=True)
+            while X.shape[1] > 1:
+                m = X.shape[1]
+                pairs = torch.matmul(X[:, 0:m - 1:2], X[:, 1:m:2])
+                X = torch.cat([pairs, X[:, m - 1:]], 1) if m % 2 else pairs
+            return X[:, 0], None
+        Tp = self._prefixes(q)  # (B, n, 4, 4)
+        T = torch.matmul(Tp[:, -1], self.P_last)
         z = Tp[..., :3, 2]
         p = Tp[..., :3, 3]
         return T, self._jac_from(z, p, T[:, None, :3, 3], dim=-1).transpose(-1, -2)
 
     def _jac_from(self, z, p, p_ee, dim):
         """[v; w] stacked along ``dim`` from joint axes z and origins p (same layout)."""
-        v = torch.linalg.cross(z, p_ee - p, dim=dim)
+        d = p_ee - p
+        if dim == -1:  # small batches: one op
+            v = torch.linalg.cross(z, d, dim=-1)
+        else:  # (n, 3, B) layout: torch.linalg.cross over a strided dim is slow, write it out
+            zx, zy, zz = z.unbind(dim)
+            dx, dy, dz = d.unbind(dim)
+            v = torch.stack([zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx], dim)
         if self.all_revolute:
             return torch.cat([v, z], dim)
         shape = [1] * z.dim()
@@ -111,7 +133,7 @@ class Kernel:
 
     def _soa(self, q, want_jac: bool):
         Bn = q.shape[0]
-        qt = q.t()
+        qt = q.t().contiguous()
         c, s = torch.cos(qt), torch.sin(qt)  # (n, B); unused rows for prismatic joints
         T = None  # (4 columns, 3 rows, B)
         zs, ps = [], []
@@ -141,17 +163,60 @@ class Kernel:
         J = self._jac_from(z, p, Te[3].unsqueeze(0), dim=1)  # (n, 6, B)
         return T_out, J.permute(2, 1, 0).contiguous()
 
+    def _soa_inplace(self, q, want_jac: bool):
+        """The structure-of-arrays pass without autograd: in place, into one prefix buffer."""
+        Bn, n = q.shape[0], self.dof
+        qt = q.t().contiguous()
+        c, s = torch.cos(qt), torch.sin(qt)
+        X = torch.empty(n, 4, 3, Bn, dtype=q.dtype, device=q.device)  # pose after each joint
+        tmp = torch.empty(3, Bn, dtype=q.dtype, device=q.device)
+        for i in range(n):
+            Xi = X[i]
+            if i == 0:
+                Xi.copy_(self.Pt[0, :, :3].unsqueeze(-1).expand(4, 3, Bn))
+            else:
+                torch.matmul(self.Pt[i], X[i - 1].view(4, -1), out=Xi.view(4, -1))
+            if self.rev_list[i]:
+                torch.mul(Xi[0], c[i], out=tmp)
+                tmp.addcmul_(Xi[1], s[i])
+                Xi[1].mul_(c[i]).addcmul_(Xi[0], s[i], value=-1.0)
+                Xi[0].copy_(tmp)
+            else:
+                Xi[3].addcmul_(Xi[2], qt[i])
+        Te = torch.matmul(self.Pt[n], X[n - 1].view(4, -1)).view(4, 3, Bn)
+        T_out = torch.empty(Bn, 4, 4, dtype=q.dtype, device=q.device)
+        T_out[:, :3].copy_(Te.permute(2, 1, 0))
+        T_out[:, 3] = self.P_last[3]
+        if not want_jac:
+            return T_out, None
+        # J_i = [z_i x (p_ee - p_i); z_i], written row by row into a (n, 6, B) buffer: every op
+        # streams over contiguous (n, B) rows (torch.linalg.cross on these views is ~10x slower).
+        z = X[:, 2]  # (n, 3, B)
+        d = Te[3].unsqueeze(0) - X[:, 3]
+        J = torch.empty(n, 6, Bn, dtype=q.dtype, device=q.device)
+        for r, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+            torch.mul(z[:, a], d[:, b], out=J[:, r])
+            J[:, r].addcmul_(z[:, b], d[:, a], value=-1.0)
+        J[:, 3:].copy_(z)
+        if not self.all_revolute:
+            pri = [i for i, rev in enumerate(self.rev_list) if not rev]
+            J[pri, :3] = z[pri]
+            J[pri, 3:] = 0.0
+        return T_out, J.permute(2, 1, 0).contiguous()
+
     # ---------------------------------------------------------------- public
 
     def fk_and_jacobian(self, q, want_jac: bool = True):
         """q (B, n) -> T (B, 4, 4), J (B, 6, n) or None."""
         if q.shape[0] >= SOA_MIN_BATCH:
-            return self._soa(q, want_jac)
+            if torch.is_grad_enabled() and q.requires_grad:
+                return self._soa(q, want_jac)
+            return self._soa_inplace(q, want_jac)
         return self._small(q, want_jac)
 
     def link_poses(self, q):
         """q (B, n) -> (B, n_links, 4, 4): the pose of every link on the chain."""
         Bn = q.shape[0]
         eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(Bn, 4, 4)
-        Tp = torch.stack([eye] + self._prefixes(q), 1)  # (B, n+1, 4, 4)
+        Tp = torch.cat([eye[:, None], self._prefixes(q)], 1)  # (B, n+1, 4, 4)
         return torch.matmul(Tp[:, self.link_index], self.link_offset)
