@@ -162,12 +162,32 @@ def parse_urdf(text: str):
         with quiet():
             model = URDF.from_xml_string(data)
     except Exception as exc:  # lxml / xml_reflection raise many different types
-        raise URDFParseError(f"could not parse the URDF: {exc}") from exc
+        # The parser is strict about elements kinematics never reads (a <texture> without a
+        # filename, a <transmission> without a type): retry without them before giving up.
+        try:
+            with quiet():
+                model = URDF.from_xml_string(_strip_non_kinematic(data))
+        except Exception:
+            raise URDFParseError(f"could not parse the URDF: {exc}") from exc
     if not model.links:
         raise URDFParseError("could not parse the URDF: it has no <link> elements")
     if not model.joints and len(model.links) <= 1:
         raise URDFParseError("the URDF has no joints, so it has no kinematic chain")
     return model
+
+
+NON_KINEMATIC = ("visual", "collision", "inertial", "material", "transmission", "gazebo")
+
+
+def _strip_non_kinematic(text: str) -> str:
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(text)
+    for parent in root.iter():
+        for child in list(parent):
+            if isinstance(child.tag, str) and child.tag in NON_KINEMATIC:
+                parent.remove(child)
+    return ET.tostring(root, encoding="unicode")
 
 
 # --------------------------------------------------------------------------------------------
