@@ -1,0 +1,55 @@
+"""The ``difik`` command.
+
+    difik robots                 list the robots difik.load knows, with dof, base and end effector
+    difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
+    difik fk ROBOT Q1 Q2 ...     the end-effector pose at one configuration [rad, m]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import torch
+
+
+def main(argv=None) -> int:
+    import difik
+
+    ap = argparse.ArgumentParser(prog="difik", description="difik: differentiable kinematics")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("robots", help="list the known robots")
+    c = sub.add_parser("check", help="compare FK and Jacobian with Pinocchio")
+    c.add_argument("robot", help="a known name, a URDF path or URDF text")
+    c.add_argument("--ee", default=None)
+    c.add_argument("--base", default=None)
+    c.add_argument("--n", type=int, default=1000)
+    f = sub.add_parser("fk", help="end-effector pose at one configuration")
+    f.add_argument("robot")
+    f.add_argument("q", type=float, nargs="+")
+    f.add_argument("--ee", default=None)
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "robots":
+            for name in difik.known_robots():
+                r = difik.load(name)
+                print(f"{name:16s} dof={r.dof:<2d} {r.base} -> {r.ee}")
+            return 0
+        if args.cmd == "check":
+            robot = difik.load(args.robot, ee=args.ee, base=args.base)
+            err = difik.reference.compare(robot, robot.sample(args.n, torch.Generator().manual_seed(0)))
+            print(f"{robot}\nmax |difik - Pinocchio| over {args.n} configurations (float64): "
+                  f"position {err['fk_pos']:.1e} m, rotation {err['fk_rot']:.1e}, "
+                  f"Jacobian {err['jacobian']:.1e}")
+            return 0 if max(err.values()) < 1e-12 else 1
+        robot = difik.load(args.robot, ee=args.ee)
+        T = robot.fk(torch.tensor(args.q, dtype=torch.float64))
+        print(T.numpy())
+        return 0
+    except difik.DifikError as exc:
+        print(f"difik: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
