@@ -235,7 +235,7 @@ def z_to_axis(axis: np.ndarray) -> np.ndarray:
     return Q
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ChainSpec:
     """The serial chain from ``base`` to ``ee``, in float64 (numpy), independent of torch.
 

@@ -1,0 +1,621 @@
+"""CasADi/IPOPT inverse kinematics with hard joint limits: the optimal baseline.
+
+The kinematics are difik's own symbolic chain (:mod:`difik.casadi_kinematics`, float64 constants
+from the URDF, checked against Pinocchio). Every NLP has the joints ``q (dof,)`` as variables, the
+joint limits as hard bounds, exact first and second derivatives from CasADi (IPOPT's default
+``hessian_approximation = exact``), and the target (and ``q_ref``) as parameters ``p``, so each NLP
+is built once per robot and target kind (:func:`build_casadi_ik`, cached) and reused for every
+target.
+
+Two problems, chosen by whether ``q_ref`` is given:
+
+*Pose error* (no ``q_ref``)::
+
+    min_q  |p(q) - p_t|^2 + w^2 / 2 |R(q) - R_t|_F^2      s.t.  lower <= q <= upper
+
+For rotations ``1/2 |R - R_t|_F^2 = 3 - trace(R_t^T R) = 2 (1 - cos theta) ~ theta^2`` (``theta``
+the rotation angle), so the cost is ``~ |dp|^2 + (w theta)^2``: ``w = rot_weight`` [m/rad] trades one
+radian for ``w`` meters. It is evaluated as a sum of squares, not as ``3 - trace``, which cancels to
+rounding noise (it goes negative, ~-1e-16) once the angle is below ~1e-8 rad. Position targets use
+``|p(q) - p_t|^2`` alone. Starts are tried in order (``q0`` first when given, then random
+configurations inside the limits from a fixed-seed generator) and the first answer that meets the
+tolerances is returned; otherwise the lowest-cost answer over all starts. A start that already
+meets the tolerances is not handed to IPOPT (whose barrier would move it along the solution set of a
+redundant arm) but only refined, and kept (status ``"Start_Meets_Tolerances"``).
+
+Every IPOPT answer is finished by a few Gauss-Newton steps on the same residual ``r(q)`` (cost
+``|r|^2``; minimum-norm least-squares steps with CasADi's exact Jacobian, projected into the bounds,
+kept only when the cost drops). The reason: on a redundant arm the solutions form a manifold, and
+along it the barrier term ``-mu sum log(gap)`` has gradient and curvature both ``~ mu``, so IPOPT's
+Newton step along the manifold stays ``O(gap)`` as ``mu -> 0`` and it wanders at ~1e-9 m instead
+of converging (measured on Panda: 22-70% of solves hit ``max_iter`` at ``tol`` 1e-10..1e-12). IPOPT
+therefore stops at its "acceptable" level (``acceptable_tol`` 1e-6, 3 iterates) and one or two
+Gauss-Newton steps take the error from there to ~1e-16 (quadratic convergence on a zero residual).
+
+*Closest to q_ref* (the optimal baseline proper)::
+
+    min_q  1/2 |q - q_ref|^2     s.t.  p(q) = p_t,  vee(R_t^T R - R^T R_t) / 2 = 0,
+                                       trace(R_t^T R) >= 1,  lower <= q <= upper
+
+The target is a *hard* equality constraint: position (3) and ``sin(theta) * axis`` (3, independent,
+so the constraints are regular wherever the Jacobian has full rank); ``trace >= 1``
+(``theta <= 90 deg``) rules out the spurious ``theta = pi`` root of the sine. Position targets keep
+the position equalities only. Started from a far-away point this NLP often ends in IPOPT's
+restoration phase ("Infeasible_Problem_Detected"), so each start goes through three solves:
+(1) the pose-error problem above; if that reached the target, (2) the penalty problem
+``1/2 |q - q_ref|^2 + penalty/2 * pose cost`` (bounds only, a robust descent towards ``q_ref``;
+a moderate ``penalty`` also lets it cross to other solution branches), projected back onto the
+target by Gauss-Newton; then (3) the constrained problem from there. The answer is the
+configuration closest to ``q_ref`` among every point of (1)-(3) that meets the tolerances, over the
+first ``q_ref_candidates`` starts that reached the target (``q0``, then ``q_ref`` projected into the
+limits, then the random starts of the pose-error mode). Every candidate is first moved to its
+copy nearest ``q_ref``: FK is 2 pi-periodic in each revolute angle, so a joint whose range spans
+more than a turn (UR5: +-2 pi) moves by the multiple of 2 pi closest to ``q_ref`` that stays
+inside its limits, which changes no pose. Since the pose-error answers of those starts
+are candidates themselves, the result is never farther from ``q_ref`` than the pose-error mode's
+answer for the same ``q0`` and ``seed`` (given ``q_ref_candidates >= 2``). This is a local method
+over several starts, not a certificate of global optimality: more ``q_ref_candidates`` get closer
+(measured on 50 Panda targets, mean distance 3.63 / 3.50 / 3.46 rad with 2 / 4 / 8 candidates at
+``penalty`` 1e5). With fewer joints than equalities (a pose target for a 5-joint arm) step (3) is
+skipped.
+
+Joint limits and continuous joints: bounded joints are hard bounds with IPOPT's
+``bound_relax_factor = 0`` (IPOPT otherwise relaxes bounds by 1e-8 relative) and the answer is
+clipped into ``[lower, upper]`` anyway, so the returned ``q`` is exactly inside the limits.
+Continuous joints are *free* (unbounded) during the solve, which avoids an artificial wall at
++-pi, and the answer is wrapped to [-pi, pi) (:meth:`difik.Robot.clamp`). Joint-space distances
+to ``q_ref`` use the wrapped angle difference on continuous joints (:func:`joint_distance`).
+
+``success``, ``pos_err`` and ``rot_err`` are recomputed from the returned ``q`` by
+:func:`difik.ik.result.evaluate`; IPOPT's ``return_status`` of the solve that produced each answer
+is kept in ``IKResult.status``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from ..casadi_kinematics import import_casadi, symbolic_kinematics
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError
+from ..geometry import as_target
+from .result import IKResult, evaluate
+
+
+@dataclass(frozen=True)
+class CasadiOptions:
+    """Options of :func:`solve_casadi`. The defaults reach 1e-6 m / 1e-5 rad on 6-7 joint arms.
+
+    Attributes:
+        pos_tol: position tolerance [m] of ``success`` and of the early exit over starts.
+        rot_tol: rotation tolerance [rad] (ignored for position targets).
+        n_starts: starts per target: ``q0`` (when given) plus random ones inside the limits
+            (with ``q_ref``, the projected ``q_ref`` is one more, after ``q0``). Without ``q_ref``
+            the first start that meets the tolerances ends the search: most targets use 1 or 2
+            (one IPOPT solve succeeds from ~60% of random starts on Panda and UR5), a hard one
+            may need 20+, and an unreachable one pays for all.
+        q_ref_candidates: with ``q_ref``: how many starts that reach the target are refined
+            towards ``q_ref`` (more: closer to the global optimum, slower).
+        seed: seed of the random starts (results are reproducible).
+        rot_weight: ``w`` [m/rad] of the pose cost ``|dp|^2 + w^2 / 2 |R - R_t|_F^2``.
+        penalty: weight [rad^2/m^2] of the pose cost against ``1/2 |q - q_ref|^2`` in the q_ref
+            step (2). Moderate values let that step cross to other solution branches (30 was the
+            best of 3 ... 1e5 tried on Panda and UR5); large ones keep it on the start's branch.
+        tol: IPOPT ``tol`` of the pose-error problem.
+        acceptable_tol, acceptable_iter: IPOPT's "acceptable" stop of the pose-error problem:
+            after ``acceptable_iter`` iterates below ``acceptable_tol`` IPOPT returns (the
+            Gauss-Newton refinement then finishes the last digits).
+        refine_iterations: Gauss-Newton steps on the pose residual after every solve (0: none).
+        ref_tol: IPOPT ``tol`` of the q_ref problems (2) and (3).
+        constr_viol_tol: IPOPT ``constr_viol_tol`` of the constrained q_ref problem [m, -].
+        max_iter: IPOPT ``max_iter`` per solve.
+        verbose: IPOPT's console output (print_level 5) instead of silence.
+        ipopt: extra IPOPT options as ``(("name", value), ...)`` (a dict is accepted; names get
+            the ``ipopt.`` prefix), applied to every NLP after the ones above.
+    """
+
+    pos_tol: float = 1e-6
+    rot_tol: float = 1e-5
+    n_starts: int = 32
+    q_ref_candidates: int = 4
+    seed: int = 0
+    rot_weight: float = 0.3
+    penalty: float = 30.0
+    tol: float = 1e-12
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 3
+    refine_iterations: int = 3
+    ref_tol: float = 1e-9
+    constr_viol_tol: float = 1e-11
+    max_iter: int = 300
+    verbose: bool = False
+    ipopt: tuple = ()
+
+    def __post_init__(self):
+        for name in ("pos_tol", "rot_tol", "rot_weight", "penalty", "tol", "acceptable_tol",
+                     "ref_tol", "constr_viol_tol"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v > 0):
+                raise InvalidArgumentError(f"CasadiOptions.{name} must be a finite number > 0, "
+                                           f"got {v!r}")
+        for name, least in (("n_starts", 1), ("q_ref_candidates", 1), ("max_iter", 1),
+                            ("seed", 0), ("acceptable_iter", 0), ("refine_iterations", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise InvalidArgumentError(f"CasadiOptions.{name} must be an integer >= {least}, "
+                                           f"got {v!r}")
+        extra = self.ipopt
+        if isinstance(extra, dict):
+            extra = tuple(sorted(extra.items()))
+        try:
+            extra = tuple((str(k), v) for k, v in extra)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError("CasadiOptions.ipopt must be a dict or (name, value) "
+                                       f"pairs, got {self.ipopt!r}") from exc
+        object.__setattr__(self, "ipopt", extra)
+
+    def _nlp_key(self) -> tuple:
+        """The fields baked into the NLPs (the cache key); the rest are per-call."""
+        per_call = {"pos_tol", "rot_tol", "n_starts", "q_ref_candidates", "seed",
+                    "refine_iterations"}
+        return tuple((f.name, getattr(self, f.name)) for f in fields(self)
+                     if f.name not in per_call)
+
+
+# ------------------------------------------------------------------------------------------------
+# The NLPs of one robot and target kind
+# ------------------------------------------------------------------------------------------------
+
+
+class CasadiIK:
+    """The IPOPT problems of one chain and target kind, built once and reused for every target.
+
+    Attributes:
+        kind: ``"pose"`` or ``"position"``.
+        dof: number of joints.
+        lbx, ubx: ``(dof,)`` variable bounds: the joint limits, ``-inf/inf`` on continuous joints.
+        continuous, revolute: ``(dof,)`` bool (revolute includes continuous).
+        kinematics: the :class:`difik.casadi_kinematics.SymbolicKinematics` it is built on.
+        can_constrain: whether the constrained q_ref problem is posed (dof >= its equalities).
+
+    ``solve_error``, ``solve_penalty`` and ``solve_constrained`` each run one IPOPT solve from
+    ``x0 (dof,)`` for the parameter vector of :meth:`params` and return ``(q, status, iters)``.
+    The q_ref problems are built on first use.
+    """
+
+    def __init__(self, spec, kind: str, options: CasadiOptions):
+        ca = import_casadi()
+        if kind not in ("pose", "position"):
+            raise InvalidArgumentError(f"kind must be 'pose' or 'position', got {kind!r}")
+        self._ca = ca
+        self.kind = kind
+        self.dof = spec.dof
+        self.options = options
+        self.continuous = np.asarray(spec.is_continuous, dtype=bool)
+        self.revolute = np.asarray(spec.is_revolute, dtype=bool)  # continuous included
+        self.lbx = np.where(self.continuous, -np.inf, np.asarray(spec.lower, dtype=np.float64))
+        self.ubx = np.where(self.continuous, np.inf, np.asarray(spec.upper, dtype=np.float64))
+        self.kinematics = sk = symbolic_kinematics(spec)
+        q = sk.q
+        self._p_t = ca.SX.sym("p_target", 3)
+        if kind == "pose":
+            self._R_t = ca.reshape(ca.SX.sym("R_target", 9), 3, 3)  # column-major
+            self._p = ca.vertcat(self._p_t, ca.vec(self._R_t))
+            self._trace = ca.sum1(ca.sum2(self._R_t * sk.R))  # trace(R_t^T R)
+            # 1/2 |R - R_t|_F^2 = 3 - trace(R_t^T R) for rotations, but as a sum of squares it
+            # has no cancellation: 3 - trace loses everything below ~1e-16 absolute, i.e. angles
+            # below ~1e-8 rad, and IPOPT's line search then stalls on rounding noise.
+            self._cost = (ca.sumsqr(sk.p - self._p_t)
+                          + 0.5 * options.rot_weight ** 2 * ca.sumsqr(sk.R - self._R_t))
+        else:
+            self._p = self._p_t
+            self._cost = ca.sumsqr(sk.p - self._p_t)
+        # The residual r(q) with cost = |r|^2, and its Jacobian, for the Gauss-Newton refinement.
+        if kind == "pose":
+            r = ca.vertcat(sk.p - self._p_t,
+                           math.sqrt(0.5) * options.rot_weight * ca.vec(sk.R - self._R_t))
+        else:
+            r = sk.p - self._p_t
+        self._residual = ca.Function("difik_ik_residual", [q, self._p], [r, ca.jacobian(r, q)])
+        self._q_ref = ca.SX.sym("q_ref", self.dof)
+        n_eq = 6 if kind == "pose" else 3
+        self.can_constrain = self.dof >= n_eq
+        self._error = ca.nlpsol("difik_ik_error", "ipopt", {"x": q, "p": self._p, "f": self._cost},
+                                self._ipopt(options.tol, early_acceptable=True))
+        self._penalty = None
+        self._constrained = None
+        self._lbg = self._ubg = None
+
+    def _ipopt(self, tol: float, constr_viol_tol: float | None = None,
+               early_acceptable: bool = False) -> dict:
+        o = self.options
+        opts = {
+            "print_time": bool(o.verbose),
+            "error_on_fail": False,
+            "ipopt.print_level": 5 if o.verbose else 0,
+            "ipopt.tol": float(tol),
+            "ipopt.max_iter": int(o.max_iter),
+            "ipopt.mu_strategy": "adaptive",
+            # Bounds are exact: no relaxation (the default 1e-8 lets q leave the limits).
+            "ipopt.bound_relax_factor": 0.0,
+        }
+        if early_acceptable:
+            # On a redundant chain the barrier keeps IPOPT moving along the solution manifold
+            # near the end (module docstring); stop on "acceptable" early, refine() finishes.
+            opts["ipopt.acceptable_tol"] = float(o.acceptable_tol)
+            opts["ipopt.acceptable_iter"] = int(o.acceptable_iter)
+        if not o.verbose:
+            opts["ipopt.sb"] = "yes"  # no banner
+        if constr_viol_tol is not None:
+            opts["ipopt.constr_viol_tol"] = float(constr_viol_tol)
+        for k, v in o.ipopt:
+            opts[k if k.startswith("ipopt.") else f"ipopt.{k}"] = v
+        return opts
+
+    def _build_q_ref(self):
+        ca, sk, o = self._ca, self.kinematics, self.options
+        dist = 0.5 * ca.sumsqr(sk.q - self._q_ref)
+        p_ref = ca.vertcat(self._p, self._q_ref)
+        self._penalty = ca.nlpsol("difik_ik_penalty", "ipopt",
+                                  {"x": sk.q, "p": p_ref, "f": dist + 0.5 * o.penalty * self._cost},
+                                  self._ipopt(o.ref_tol))
+        if not self.can_constrain:
+            return
+        if self.kind == "pose":
+            E = ca.mtimes(self._R_t.T, sk.R)
+            vee = 0.5 * ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+            g = ca.vertcat(sk.p - self._p_t, vee, self._trace)
+            self._lbg = np.r_[np.zeros(6), 1.0]
+            self._ubg = np.r_[np.zeros(6), np.inf]
+        else:
+            g = sk.p - self._p_t
+            self._lbg = self._ubg = np.zeros(3)
+        self._constrained = ca.nlpsol("difik_ik_q_ref", "ipopt",
+                                      {"x": sk.q, "p": p_ref, "f": dist, "g": g},
+                                      self._ipopt(o.ref_tol, o.constr_viol_tol))
+
+    def params(self, target_row: np.ndarray) -> np.ndarray:
+        """The parameter vector of one target: ``(4, 4)`` pose or ``(3,)`` position, float64."""
+        if self.kind == "pose":
+            return np.concatenate([target_row[:3, 3], target_row[:3, :3].reshape(-1, order="F")])
+        return np.asarray(target_row, dtype=np.float64).reshape(3)
+
+    def _run(self, solver, x0, p, **kw):
+        sol = solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, **kw)
+        stats = solver.stats()
+        q = np.asarray(sol["x"], dtype=np.float64).reshape(-1)
+        return q, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", 0))
+
+    def solve_error(self, x0, p, refine_iterations: int = 0):
+        """Pose-error (or position-error) minimisation from ``x0``, then ``refine_iterations``
+        Gauss-Newton steps (:meth:`refine`)."""
+        q, status, iters = self._run(self._error, x0, p)
+        if refine_iterations and np.all(np.isfinite(q)):
+            q = self.refine(q, p, refine_iterations)[0]
+        return q, status, iters
+
+    def refine(self, q, p, iterations: int = 3):
+        """Gauss-Newton steps on the residual (minimum-norm least squares, projected into the
+        bounds), each kept only if it lowers the cost: ``q (dof,) -> (q, cost)``."""
+        r, J = self._residual(q, p)
+        r, J = np.asarray(r).reshape(-1), np.asarray(J)
+        cost = float(r @ r)
+        for _ in range(iterations):
+            if not cost > 0.0:
+                break
+            dq = np.linalg.lstsq(J, -r, rcond=None)[0]
+            q_new = np.clip(q + dq, self.lbx, self.ubx)
+            r_new, J_new = self._residual(q_new, p)
+            r_new = np.asarray(r_new).reshape(-1)
+            cost_new = float(r_new @ r_new)
+            if not cost_new < cost:
+                break
+            q, r, J, cost = q_new, r_new, np.asarray(J_new), cost_new
+        return q, cost
+
+    def solve_penalty(self, x0, p, q_ref):
+        """``1/2 |q - q_ref|^2 + penalty/2 * cost`` from ``x0`` (bounds only)."""
+        if self._penalty is None:
+            self._build_q_ref()
+        return self._run(self._penalty, x0, np.r_[p, q_ref])
+
+    def solve_constrained(self, x0, p, q_ref):
+        """``min 1/2 |q - q_ref|^2`` subject to reaching the target, from ``x0``."""
+        if self._penalty is None:
+            self._build_q_ref()
+        if self._constrained is None:
+            raise InvalidArgumentError(
+                f"a {self.kind} constraint needs at least {6 if self.kind == 'pose' else 3} "
+                f"joints, the chain has {self.dof}")
+        return self._run(self._constrained, x0, np.r_[p, q_ref], lbg=self._lbg, ubg=self._ubg)
+
+
+#: (robot fingerprint, kind, options) -> CasadiIK, least recently used last out.
+_CACHE: "OrderedDict[tuple, CasadiIK]" = OrderedDict()
+_CACHE_SIZE = 32
+
+
+def build_casadi_ik(robot, kind: str = "pose", options: CasadiOptions | None = None) -> CasadiIK:
+    """The cached :class:`CasadiIK` of ``robot`` for ``kind`` (``"pose"`` or ``"position"``).
+
+    Built once per robot chain (by :attr:`difik.Robot.fingerprint`), target kind and the options
+    baked into the NLPs (weights, IPOPT tolerances, verbosity); later calls return the same object.
+    """
+    options = options if options is not None else CasadiOptions()
+    key = (robot.fingerprint, kind, options._nlp_key())
+    prob = _CACHE.get(key)
+    if prob is None:
+        prob = CasadiIK(robot.spec, kind, options)
+        _CACHE[key] = prob
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return prob
+
+
+# ------------------------------------------------------------------------------------------------
+# Helpers
+# ------------------------------------------------------------------------------------------------
+
+
+def _wrap(a):
+    return np.remainder(a + np.pi, 2 * np.pi) - np.pi
+
+
+def joint_distance(robot, q, q_ref) -> torch.Tensor:
+    """``|q - q_ref|`` [rad, m] over the joints, ``(*batch,)``; continuous joints count the wrapped
+    angle difference (in [-pi, pi)). ``q`` and ``q_ref`` broadcast: ``(*batch, dof)``."""
+    q = robot.as_q(q, "q").double()
+    q_ref = robot.as_q(q_ref, "q_ref").double()
+    d = q - q_ref
+    d = torch.where(robot.continuous, torch.remainder(d + math.pi, 2 * math.pi) - math.pi, d)
+    return d.norm(dim=-1)
+
+
+def _errors_np(T: np.ndarray, target: np.ndarray, kind: str) -> tuple[float, float]:
+    """(pos_err [m], rot_err [rad]) of a pose ``T (4, 4)``, same formulas as difik.geometry."""
+    if kind == "position":
+        return float(np.linalg.norm(T[:3, 3] - target)), 0.0
+    pos = float(np.linalg.norm(T[:3, 3] - target[:3, 3]))
+    E = target[:3, :3].T @ T[:3, :3]
+    s = math.sqrt((E[2, 1] - E[1, 2]) ** 2 + (E[0, 2] - E[2, 0]) ** 2 + (E[1, 0] - E[0, 1]) ** 2)
+    return pos, math.atan2(s, E[0, 0] + E[1, 1] + E[2, 2] - 1.0)
+
+
+def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | None:
+    """``(dof,)`` or ``(*batch, dof)`` (broadcastable) -> ``(n, dof)`` float64 numpy, or None."""
+    if value is None:
+        return None
+    q = robot.as_q(value, name=name).detach().to("cpu", torch.float64)
+    if not bool(torch.isfinite(q).all()):
+        raise InvalidArgumentError(f"{name} contains NaN or inf")
+    try:
+        shape = torch.broadcast_shapes(tuple(q.shape[:-1]), batch)
+    except RuntimeError:
+        shape = None
+    if shape != batch:
+        raise ShapeError(name, tuple(q.shape), f"({robot.dof},) or (*batch, {robot.dof}) with "
+                         f"batch = {batch} (leading axes broadcastable to the target's)")
+    return q.expand(*batch, robot.dof).reshape(n, robot.dof).numpy().copy()
+
+
+# ------------------------------------------------------------------------------------------------
+# Solving
+# ------------------------------------------------------------------------------------------------
+
+
+def solve_casadi(robot, target, q0=None, q_ref=None,
+                 options: CasadiOptions | None = None) -> IKResult:
+    """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
+
+    Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
+    closest to ``q_ref`` that reaches the target (module docstring: the costs, the starts, the
+    handling of continuous joints).
+
+    Args:
+        robot: a :class:`difik.Robot` (the solve runs in float64 on the CPU whatever its dtype;
+            ``q`` comes back in the robot's dtype and device).
+        target: poses ``T_base_ee (*batch, 4, 4)`` or positions ``(*batch, 3)`` [m]. A single
+            target gives unbatched results.
+        q0: optional first start, ``(dof,)`` or ``(*batch, dof)``; projected into the limits. A
+            ``q0`` that already meets the tolerances is kept (refined by Gauss-Newton only).
+        q_ref: optional reference configuration, ``(dof,)`` or ``(*batch, dof)`` (it may lie
+            outside the limits, e.g. an all-zero configuration).
+        options: :class:`CasadiOptions` (defaults: 1e-6 m, 1e-5 rad, up to 32 starts).
+
+    Returns:
+        :class:`IKResult`: ``q (*batch, dof)`` inside the limits (continuous joints wrapped to
+        [-pi, pi)); ``success``, ``pos_err`` [m], ``rot_err`` [rad] recomputed by FK of that ``q``;
+        ``iterations`` (IPOPT iterations of the winning start, all its solves); ``status`` (a flat
+        list, one per target in row-major order: IPOPT's ``return_status`` of the solve that gave
+        the answer, or ``"Start_Meets_Tolerances"`` when the answer is a start that already met
+        the tolerances and was only refined); ``time_s``. ``extra`` holds ``starts`` and
+        ``solves`` (IPOPT calls) per target, and with ``q_ref`` also ``q_ref_distance``
+        (:func:`joint_distance` of the answer: the baseline cost).
+
+    Raises:
+        ShapeError: a target of another shape, or ``q0``/``q_ref`` of the wrong width or batch.
+        InvalidTargetError: NaN/inf in the target, a non-orthonormal rotation, a bad bottom row.
+        InvalidArgumentError: NaN/inf in ``q0``/``q_ref``.
+        InputTypeError: a non-numeric input, ``robot`` not a Robot, ``options`` not
+            :class:`CasadiOptions`.
+    """
+    from ..robot import Robot
+
+    t_start = time.perf_counter()
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
+                             f"{type(robot).__name__}")
+    opt = options if options is not None else CasadiOptions()
+    if not isinstance(opt, CasadiOptions):
+        raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")
+
+    t64, kind = as_target(target, torch.float64, "cpu")
+    batch = tuple(t64.shape[:-2]) if kind == "pose" else tuple(t64.shape[:-1])
+    n = math.prod(batch)
+    targets = t64.reshape(n, 4, 4).numpy() if kind == "pose" else t64.reshape(n, 3).numpy()
+    q0_np = _broadcast_q(robot, q0, "q0", batch, n)
+    q_ref_np = _broadcast_q(robot, q_ref, "q_ref", batch, n)
+
+    dof = robot.dof
+    lower = np.asarray(robot.spec.lower, dtype=np.float64)
+    upper = np.asarray(robot.spec.upper, dtype=np.float64)
+    cont = np.asarray(robot.spec.is_continuous, dtype=bool)
+
+    def project(q):  # into the limits; continuous joints wrapped
+        return np.where(cont, _wrap(q), np.clip(q, lower, upper))
+
+    # Random starts: always an (n, n_starts, dof) draw, so target b gets the same starts whatever
+    # q0 and q_ref are (the q_ref mode's guarantee rests on it); q0 takes the last one's place.
+    n_random = opt.n_starts - (1 if q0_np is not None else 0)
+    gen = torch.Generator().manual_seed(int(opt.seed))
+    u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
+    random_starts = (lower + u * (upper - lower))[:, :n_random]
+
+    q_out = np.zeros((n, dof))
+    status, iterations = [], np.zeros(n, dtype=np.int64)
+    n_starts_used, n_solves = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    if n:
+        prob = build_casadi_ik(robot, kind, opt)
+        fk = prob.kinematics.fk
+        w2 = opt.rot_weight ** 2
+
+        def check(q, b):
+            """(meets the tolerances, pose cost) of a projected q for target b."""
+            pe, re = _errors_np(np.asarray(fk(q), dtype=np.float64), targets[b], kind)
+            ok = pe <= opt.pos_tol and re <= opt.rot_tol
+            return ok, pe * pe + w2 * re * re
+
+        for b in range(n):
+            p = prob.params(targets[b])
+            starts = [] if q0_np is None else [project(q0_np[b])]
+            if q_ref_np is not None:
+                starts.append(project(q_ref_np[b]))
+            starts.extend(random_starts[b])
+            if q_ref_np is None:
+                res = _solve_error_only(prob, p, starts, b, check, project,
+                                        opt.refine_iterations)
+            else:
+                res = _solve_q_ref(prob, p, starts, b, check, project, q_ref_np[b], cont,
+                                   opt.q_ref_candidates, opt.refine_iterations)
+            q_out[b], st, iterations[b], n_starts_used[b], n_solves[b] = res
+            status.append(st)
+
+    # The answer in the robot's dtype/device, exactly inside the limits, and evaluated honestly.
+    q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
+    q = q.reshape(*batch, dof)
+    t_eval = t64.to(dtype=robot.dtype, device=robot.device)
+    pos_err, rot_err, success = evaluate(robot, t_eval, kind, q, opt.pos_tol, opt.rot_tol)
+    extra = {"starts": torch.as_tensor(n_starts_used).reshape(batch),
+             "solves": torch.as_tensor(n_solves).reshape(batch)}
+    if q_ref_np is not None:
+        extra["q_ref_distance"] = joint_distance(
+            robot, q, torch.as_tensor(q_ref_np, dtype=torch.float64).reshape(*batch, dof))
+    return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
+                    iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
+                    extra=extra)
+
+
+#: ``IKResult.status`` of an answer that is a start which already met the tolerances (no solve).
+START_MEETS_TOLERANCES = "Start_Meets_Tolerances"
+
+
+def _pose_error_step(prob, x0, p, b, check, project, refine):
+    """One start of the pose-error problem: ``(q, ok, cost, status, iters, solves)``.
+
+    A start that already meets the tolerances (a ``q0`` from another solver, say) is only refined
+    by Gauss-Newton, not handed to IPOPT: on a redundant arm IPOPT's barrier would move it along
+    the solution manifold, away from where the caller put it."""
+    ok, cost = check(x0, b)
+    if ok:
+        q = project(prob.refine(x0, p, refine)[0]) if refine else x0
+        ok_r, cost_r = check(q, b)
+        if not ok_r:
+            q, cost_r = x0, cost
+        return q, True, cost_r, START_MEETS_TOLERANCES, 0, 0
+    q, st, it = prob.solve_error(x0, p, refine)
+    q = project(q)
+    ok, cost = check(q, b)
+    return q, ok, cost, st, it, 1
+
+
+def _solve_error_only(prob, p, starts, b, check, project, refine):
+    """Pose-error IK over the starts in order; the first that meets the tolerances wins."""
+    best = None  # (cost, q, status, iters)
+    solves = 0
+    for k, x0 in enumerate(starts):
+        q, ok, cost, st, it, ns = _pose_error_step(prob, x0, p, b, check, project, refine)
+        solves += ns
+        if ok:
+            return q, st, it, k + 1, solves
+        if best is None or cost < best[0]:
+            best = (cost, q, st, it)
+    return best[1], best[2], best[3], len(starts), solves
+
+
+def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, refine):
+    """The closest configuration to q_ref that reaches the target (module docstring)."""
+
+    def dist(q):
+        d = q - q_ref
+        return float(np.linalg.norm(np.where(cont, _wrap(d), d)))
+
+    two_pi = 2.0 * np.pi
+    lo, hi = prob.lbx, prob.ubx  # -inf/inf on continuous joints
+    revolute = prob.revolute
+
+    def near_ref(q):
+        """The copy of q nearest to q_ref: FK is 2 pi-periodic in every revolute angle, so each
+        revolute joint moves by the multiple of 2 pi that brings it closest to q_ref while staying
+        inside its limits (the distance is separable and convex in the multiple, so the clamped
+        rounding is the optimum). Exact: it changes no pose."""
+        k = np.round((q_ref - q) / two_pi)
+        with np.errstate(invalid="ignore"):
+            k = np.clip(k, np.ceil((lo - q) / two_pi - 1e-12), np.floor((hi - q) / two_pi + 1e-12))
+        return np.where(revolute, q + two_pi * k, q)
+
+    best_fail = None  # (cost, q, status, iters)
+    best = None  # (dist, q, status, iters)
+    solves, reached, k = 0, 0, 0
+    for k, x0 in enumerate(starts):
+        q1, ok, cost, st1, it1, ns = _pose_error_step(prob, x0, p, b, check, project, refine)
+        solves += ns
+        if not ok:
+            if best_fail is None or cost < best_fail[0]:
+                best_fail = (cost, q1, st1, it1)
+            continue
+        reached += 1
+        cands = [(q1, st1, it1)]
+        q2, st2, it2 = prob.solve_penalty(near_ref(q1), p, q_ref)
+        solves += 1
+        if refine and np.all(np.isfinite(q2)):  # the penalty optimum is off the target a
+            q2 = prob.refine(q2, p, refine)[0]     # little: project it onto the target
+        q2 = project(q2)
+        if check(q2, b)[0]:
+            cands.append((q2, st2, it1 + it2))
+        if prob.can_constrain:
+            q3, st3, it3 = prob.solve_constrained(near_ref(q2), p, q_ref)
+            solves += 1
+            if refine and np.all(np.isfinite(q3)):
+                q3 = prob.refine(q3, p, refine)[0]
+            q3 = project(q3)
+            if check(q3, b)[0]:
+                cands.append((q3, st3, it1 + it2 + it3))
+        for q, st, it in cands:
+            q = project(near_ref(q))
+            d = dist(q)
+            if best is None or d < best[0]:
+                best = (d, q, st, it)
+        if reached >= n_candidates:
+            break
+    if best is None:
+        return best_fail[1], best_fail[2], best_fail[3], len(starts), solves
+    return best[1], best[2], best[3], k + 1, solves
