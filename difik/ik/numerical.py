@@ -1,0 +1,567 @@
+"""Batched numerical IK: projected Levenberg-Marquardt over many targets and seeds at once.
+
+Every target gets several *seeds* (random configurations inside the limits, plus ``q0`` when
+given). The seeds of all targets form one flat batch of *rows*; an iteration is one batched
+FK + Jacobian pass (:meth:`difik.Robot.fk_and_jacobian`) over the rows still running and one
+batched small linear solve.
+
+The step of a row at ``q``, with error ``e`` and Jacobian ``J`` (both weighted, rotation rows by
+``rot_weight``)::
+
+    dq = argmin |e - J dq|^2 + lambda |dq|^2 over the free joints,      q+ = Pi(q + dq)
+
+with ``e = [p_target - p; log(R_target R^T)]`` in the base frame, which matches the Jacobian's
+convention (rows ``[v; w]``, base-aligned at the end-effector origin), so ``e(q + dq) ~ e - J dq``;
+position targets use the first three rows only. The smaller of the two equivalent systems is
+solved: ``(J J^T + lambda I) y = e, dq = J^T y`` (6 x 6 for a 7-joint arm) or
+``(J^T J + lambda I) dq = J^T e``.
+
+- *Joint limits inside the iteration*: ``Pi`` clamps bounded joints and wraps continuous ones to
+  [-pi, pi). A bounded joint that sits on a bound while the descent direction ``J^T e`` pushes it
+  outward is held (its column dropped from ``J``), so the free joints take up the motion instead
+  of the step being cut by the clamp: a projected, active-set LM step.
+- *Safeguard and damping*: a candidate is accepted only if it lowers the cost ``|e|^2``, so a
+  row's cost never increases and its current ``q`` is its best. ``lambda = mu |e|^2 + floor``
+  vanishes with the error, which gives quadratic convergence near a solution (Yamashita and
+  Fukushima's LM; Sugihara's for IK); ``mu`` follows Nielsen's rule from the gain ratio (actual
+  over predicted decrease of the projected step): smaller after a good step, doubled and growing
+  after a rejected one.
+- *Restarts*: a row that stalls (no 5% decrease of its cost for several iterations in a row, its
+  damping run away, or ``seed_iterations`` used) is re-seeded with a new random configuration:
+  random-restart LM, the strategy behind TRAC-IK's KDL-RR.
+- *Early stop and a cheap tail*: a target is done when any of its rows meets both tolerances; its
+  rows leave the batch, so late iterations pay only for the targets still open, and the loop ends
+  when every target is done or after ``max_iterations``. When few rows are left, the targets still
+  open get more seeds in parallel (up to ``max_seeds``), since a batch of a few hundred rows costs
+  about as much per iteration as a batch of a few.
+
+The returned ``q`` is the converged row's, or the lowest-cost row seen for a target that did not
+converge: finite and inside the limits, so an unreachable target fails honestly, without an
+exception. ``success`` and the errors are recomputed from that ``q`` by
+:func:`difik.ik.result.evaluate`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError
+from ..geometry import as_target, log_so3
+from ..robot import Robot
+from .result import IKResult, evaluate
+
+
+@dataclass(frozen=True)
+class IKOptions:
+    """Options of :func:`solve`; the defaults work for 5-8 joint arms and the planar arms.
+
+    Attributes:
+        pos_tol: position tolerance [m]: success needs ``pos_err <= pos_tol``.
+        rot_tol: rotation tolerance [rad]: success needs ``rot_err <= rot_tol`` (pose targets).
+        num_seeds: random seeds per target at the start, in addition to ``q0``'s.
+        max_seeds: the most seeds one target runs at once; targets still open when few rows are
+            left get extra seeds up to this number.
+        max_iterations: iterations of the batched loop: the most any target can get.
+        seed_iterations: iterations one seed may run before it is replaced by a new one.
+        restarts: replace stalled seeds by new random ones (False: each seed runs to the end).
+        rot_weight: weight of the rotation error [m/rad] against the position error in the cost
+            ``|p_t - p|^2 + rot_weight^2 |log(R_t R^T)|^2``.
+        damping: initial LM damping factor ``mu`` of a seed: ``lambda = mu * cost + floor``.
+        max_step: the largest change of one joint in one step [rad or m] (``inf``: no cap).
+        threads: torch's intra-op threads during the solve (restored afterwards), or None to keep
+            torch's setting. The solve's tensors are small (thousands of rows), so threading
+            costs more than it gains; on a loaded machine much more (1000 Panda targets: 0.15 s
+            on one thread, 1.7-5.7 s on two, on a 2-core machine at load 4).
+    """
+
+    pos_tol: float = 1e-5
+    rot_tol: float = 1e-4
+    num_seeds: int = 4
+    max_seeds: int = 256
+    max_iterations: int = 200
+    seed_iterations: int = 40
+    restarts: bool = True
+    rot_weight: float = 1.0
+    damping: float = 0.1
+    max_step: float = 1.0
+    threads: int | None = 1
+
+    def __post_init__(self):
+        for name in ("pos_tol", "rot_tol", "rot_weight", "damping", "max_step"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or (
+                    math.isinf(v) and name != "max_step"):
+                raise InvalidArgumentError(
+                    f"IKOptions.{name} must be a finite number > 0"
+                    f"{' (or inf)' if name == 'max_step' else ''}, got {v!r}")
+        for name, least in (("num_seeds", 0), ("max_seeds", 1), ("max_iterations", 1),
+                            ("seed_iterations", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise InvalidArgumentError(f"IKOptions.{name} must be an int >= {least}, got {v!r}")
+        if self.threads is not None and (isinstance(self.threads, bool) or
+                                         not isinstance(self.threads, int) or self.threads < 1):
+            raise InvalidArgumentError(f"IKOptions.threads must be None or an int >= 1, got "
+                                       f"{self.threads!r}")
+        if not isinstance(self.restarts, bool):
+            raise InvalidArgumentError(f"IKOptions.restarts must be a bool, got {self.restarts!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+# Building the problem
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class IKProblem:
+    """A validated, flattened batch of IK problems (what :func:`solve` iterates on).
+
+    Attributes:
+        robot: the robot.
+        kind: ``"pose"`` or ``"position"``.
+        target: the validated target, ``(*batch, 4, 4)`` or ``(*batch, 3)``.
+        batch: the batch shape ``(*batch)``.
+        p_target: ``(N, 3)`` target positions [m], N = prod(batch).
+        R_target: ``(N, 3, 3)`` target rotations, or None for position targets.
+        seeds: ``(N, S0, dof)`` the caller's seeds (``q0``), inside the limits, S0 may be 0.
+    """
+
+    robot: object
+    kind: str
+    target: torch.Tensor
+    batch: tuple
+    p_target: torch.Tensor
+    R_target: torch.Tensor | None
+    seeds: torch.Tensor
+
+    @property
+    def n(self) -> int:
+        return self.p_target.shape[0]
+
+
+def build_problem(robot, target, q0=None) -> IKProblem:
+    """Validate ``target`` (and ``q0``) for ``robot`` and flatten them into an :class:`IKProblem`.
+
+    Args:
+        target: ``(*batch, 4, 4)`` poses ``T_base_ee`` or ``(*batch, 3)`` positions [m].
+        q0: optional seeds, ``(*batch, dof)`` (one per target) or ``(*batch, seeds, dof)``;
+            leading axes broadcast against ``batch``. Seeds outside the limits are projected in.
+
+    Raises:
+        ShapeError: a target of another shape, or ``q0`` of the wrong width or batch shape.
+        InvalidTargetError: NaN/inf in the target, a rotation that is not orthonormal (to
+            :data:`difik.geometry.ORTHONORMAL_TOL`) or a reflection, a bad bottom row.
+        InvalidArgumentError: NaN/inf in ``q0``.
+        InputTypeError: a non-numeric target or ``q0``, or ``robot`` not a :class:`difik.Robot`.
+    """
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
+                             f"{type(robot).__name__}")
+    t, kind = as_target(target, robot.dtype, robot.device)
+    batch = tuple(t.shape[:-2]) if kind == "pose" else tuple(t.shape[:-1])
+    n = math.prod(batch)
+    if kind == "pose":
+        flat = t.reshape(n, 4, 4)
+        p_target, R_target = flat[:, :3, 3].contiguous(), flat[:, :3, :3].contiguous()
+    else:
+        p_target, R_target = t.reshape(n, 3), None
+    dof = robot.dof
+    if q0 is None:
+        seeds = torch.empty(n, 0, dof, dtype=robot.dtype, device=robot.device)
+    else:
+        q = robot.as_q(q0, name="q0")
+        if not bool(torch.isfinite(q).all()):
+            raise InvalidArgumentError("q0 contains NaN or inf")
+        if q.dim() == len(batch) + 2:  # (*batch, seeds, dof)
+            lead, s0 = q.shape[:-2], q.shape[-2]
+        elif q.dim() <= len(batch) + 1:  # (*batch, dof), leading axes broadcast
+            lead, s0 = q.shape[:-1], 1
+            q = q.unsqueeze(-2)
+        else:
+            raise ShapeError("q0", tuple(q.shape),
+                             f"(*batch, {dof}) or (*batch, seeds, {dof}) with batch = {batch}")
+        try:
+            shape = torch.broadcast_shapes(tuple(lead), batch)
+        except RuntimeError:
+            shape = None
+        if shape != batch:
+            raise ShapeError("q0", tuple(q.shape),
+                             f"(*batch, {dof}) or (*batch, seeds, {dof}) with batch = {batch} "
+                             "(leading axes broadcastable to the target's)")
+        seeds = robot.clamp(q.expand(*batch, s0, dof).reshape(n, s0, dof))
+    return IKProblem(robot=robot, kind=kind, target=t, batch=batch, p_target=p_target,
+                     R_target=R_target, seeds=seeds)
+
+
+# ------------------------------------------------------------------------------------------------
+# Solving
+# ------------------------------------------------------------------------------------------------
+
+
+def solve(robot, target, q0=None, options: IKOptions | None = None,
+          generator: torch.Generator | None = None, **overrides) -> IKResult:
+    """Batched numerical IK with joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
+
+    Args:
+        robot: a :class:`difik.Robot`; the solve runs in its dtype and on its device.
+        target: end-effector poses ``T_base_ee (*batch, 4, 4)``, or positions ``(*batch, 3)`` [m]
+            for position-only IK. A single target gives unbatched results.
+        q0: optional initial guesses ``(*batch, dof)`` or ``(*batch, seeds, dof)``, run in
+            addition to ``options.num_seeds`` random seeds.
+        options: :class:`IKOptions` (defaults: 1e-5 m, 1e-4 rad, 4 seeds, ...).
+        generator: a CPU ``torch.Generator`` for the random seeds (reproducible results).
+        **overrides: fields of :class:`IKOptions` to override, e.g. ``pos_tol=1e-4``.
+
+    Returns:
+        :class:`IKResult` with ``q (*batch, dof)`` inside the limits, ``success``, ``pos_err``
+        [m], ``rot_err`` [rad] recomputed by FK of the returned ``q``, and ``iterations`` (of the
+        winning seed). ``extra`` holds ``loop_iterations`` (of the batched loop),
+        ``evaluations`` (FK + Jacobian rows computed) and ``seeds_used`` ``(*batch)`` (seeds tried
+        per target, restarts included).
+
+    Raises:
+        ShapeError, InvalidTargetError, InputTypeError: see :func:`build_problem`;
+        InvalidArgumentError: a bad option, or NaN/inf in ``q0``.
+    """
+    t_start = time.perf_counter()
+    opt = options if options is not None else IKOptions()
+    if not isinstance(opt, IKOptions):
+        raise InputTypeError(f"options must be an IKOptions, got {type(opt).__name__}")
+    if overrides:
+        names = {f.name for f in dataclasses.fields(IKOptions)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise InvalidArgumentError(f"unknown IK option(s) {', '.join(unknown)}; the options "
+                                       f"are: {', '.join(sorted(names))}")
+        opt = dataclasses.replace(opt, **overrides)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise InputTypeError(f"generator must be a torch.Generator, got "
+                             f"{type(generator).__name__}")
+    problem = build_problem(robot, target, q0)
+    if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
+        raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
+    threads = torch.get_num_threads()
+    if opt.threads is not None and opt.threads != threads:
+        torch.set_num_threads(opt.threads)
+    try:
+        return _solve(robot, problem, opt, generator, t_start)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+def _solve(robot, problem, opt, generator, t_start):
+    with torch.no_grad():
+        if problem.n == 0:
+            q = problem.seeds[:, :0].reshape(0, robot.dof)
+            iterations = torch.zeros(0, dtype=torch.long, device=robot.device)
+            extra = {"loop_iterations": 0, "evaluations": 0,
+                     "seeds_used": iterations.reshape(problem.batch)}
+        else:
+            q, iterations, extra = _solve_problem(problem, opt, generator)
+        q = q.reshape(*problem.batch, robot.dof)
+        pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q,
+                                             opt.pos_tol, opt.rot_tol)
+    return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
+                    iterations=iterations.reshape(problem.batch), pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
+
+
+#: Below this many rows the step uses batched LAPACK (few ops); from it on, the structure-of-arrays
+#: Cholesky (many ops, each streaming over all rows), which is ~5x faster on large batches.
+SOA_MIN_ROWS = 1024
+#: When fewer rows than this are left, the open targets get extra seeds (up to ``max_seeds``):
+#: an iteration over a few hundred rows costs about the same as over a few.
+TAIL_ROWS = 512
+
+
+class _Rows:
+    """The running rows, one seed of one target each, compacted as targets finish.
+
+    q (R, dof); pid (R,) target index; ew (R, m), Jw (R, m, dof): weighted error and Jacobian at
+    q; cost (R,) = |ew|^2; mu (R,) damping factor and nu (R,) its growth (Nielsen); it (R,)
+    iterations since the seed; slow (R,) iterations in a row without progress; fresh (R,) a new
+    seed whose FK has not been evaluated yet.
+    """
+
+    __slots__ = ("q", "pid", "ew", "Jw", "cost", "mu", "nu", "it", "slow", "fresh")
+
+    def __init__(self, q, pid, m, damping):
+        k, dof = q.shape
+        kw = dict(dtype=q.dtype, device=q.device)
+        self.q, self.pid = q, pid
+        self.ew = torch.zeros(k, m, **kw)
+        self.Jw = torch.zeros(k, m, dof, **kw)
+        self.cost = torch.full((k,), math.inf, **kw)
+        self.mu = torch.full((k,), damping, **kw)
+        self.nu = torch.full((k,), 2.0, **kw)
+        self.it = torch.zeros(k, dtype=torch.long, device=q.device)
+        self.slow = torch.zeros(k, dtype=torch.long, device=q.device)
+        self.fresh = torch.ones(k, dtype=torch.bool, device=q.device)
+
+    def __len__(self):
+        return self.pid.shape[0]
+
+    def select(self, keep):
+        """Keep the rows where the bool mask ``keep`` is True."""
+        idx = keep.nonzero().squeeze(-1)  # once, rather than once per field
+        for name in self.__slots__:
+            setattr(self, name, getattr(self, name).index_select(0, idx))
+
+    def extend(self, other: "_Rows"):
+        for name in self.__slots__:
+            setattr(self, name, torch.cat([getattr(self, name), getattr(other, name)]))
+
+
+def _solve_problem(problem: IKProblem, opt: IKOptions, generator):
+    """The LM loop. Returns ``q (N, dof)``, ``iterations (N,)`` and the ``extra`` dict."""
+    robot = problem.robot
+    dt, dev = robot.dtype, robot.device
+    n, dof = problem.n, robot.dof
+    pose = problem.kind == "pose"
+    m = 6 if pose else 3
+    cont = robot.continuous
+    any_cont = bool(cont.any())
+    w = torch.ones(m, dtype=dt, device=dev)  # error weights (square roots of the cost's)
+    if pose:
+        w[3:] = opt.rot_weight
+    weighted = pose and opt.rot_weight != 1.0
+    # lambda = mu * cost + floor: the damping vanishes with the error (quadratic convergence, as in
+    # the LM methods of Yamashita-Fukushima and Sugihara) and the floor keeps the system SPD.
+    floor = math.sqrt(torch.finfo(dt).eps) * 1e-2
+    # Converged is tested a hair inside the tolerances, so that evaluate(), which recomputes FK
+    # (maybe on the kernel's other code path), agrees to the last bit.
+    ptol, rtol = opt.pos_tol * (1 - 1e-9), opt.rot_tol * opt.rot_weight * (1 - 1e-9)
+
+    seeds = problem.seeds
+    if opt.num_seeds:
+        rand = robot.sample(n * opt.num_seeds, generator).reshape(n, opt.num_seeds, dof)
+        seeds = torch.cat([seeds, rand], 1)
+    S = seeds.shape[1]
+    rows = _Rows(seeds.reshape(n * S, dof), torch.arange(n, device=dev).repeat_interleave(S),
+                 m, opt.damping)
+
+    solved = torch.zeros(n, dtype=torch.bool, device=dev)
+    q_out = seeds[:, 0].clone()
+    best_cost = torch.full((n,), math.inf, dtype=dt, device=dev)
+    iters_out = torch.zeros(n, dtype=torch.long, device=dev)
+    seeds_used = torch.full((n,), S, dtype=torch.long, device=dev)
+    evaluations = 0
+
+    def keep_best(sel):
+        """Record rows ``sel`` (bool mask) as their target's best where they beat it."""
+        pid, cost = rows.pid[sel], rows.cost[sel]
+        if pid.numel() == 0:
+            return
+        cost = torch.where(torch.isnan(cost), math.inf, cost)
+        mins = best_cost.scatter_reduce(0, pid, cost, reduce="amin", include_self=True)
+        win = (cost <= mins[pid]) & (cost < best_cost[pid])
+        q_out[pid[win]] = rows.q[sel][win]
+        iters_out[pid[win]] = rows.it[sel][win]
+        best_cost.copy_(mins)
+
+    loop = 0
+    for loop in range(opt.max_iterations + 1):
+        # 1. Candidates: one projected LM step per row (a fresh row's candidate is its seed).
+        fresh = rows.fresh
+        any_fresh = bool(fresh.any())
+        if loop == 0:
+            q_c, pred = rows.q, None
+        else:
+            # (A fresh row's cost is inf and its step is discarded: keep its lambda finite.)
+            lam = rows.mu * torch.nan_to_num(rows.cost, posinf=0.0) + floor
+            dq = _lm_step(rows.Jw, rows.ew, lam, rows.q, robot, opt.max_step)
+            q_c = robot.clamp(rows.q + dq)
+            # The step taken: a wrapped continuous joint moved by dq, not by dq - 2 pi.
+            dq_p = torch.where(cont, dq, q_c - rows.q) if any_cont else q_c - rows.q
+            if any_fresh:
+                q_c = torch.where(fresh[:, None], rows.q, q_c)
+                dq_p = torch.where(fresh[:, None], 0.0, dq_p)
+            # Predicted decrease of the cost: |ew|^2 - |ew - Jw dq|^2.
+            r = rows.ew - (rows.Jw @ dq_p.unsqueeze(-1)).squeeze(-1)
+            pred = rows.cost - (r * r).sum(-1)
+
+        # 2. One FK + Jacobian pass over every row; accept the candidates that lower the cost.
+        T, J = robot.fk_and_jacobian(q_c)
+        evaluations += q_c.shape[0]
+        ew = _error(T, rows.pid, problem.p_target, problem.R_target)
+        Jw = J if pose else J[:, :3]
+        if weighted:
+            ew, Jw = ew * w, J * w[:, None]
+        cost = (ew * ew).sum(-1)
+        accept = cost < rows.cost  # NaN is never accepted, a fresh row (cost inf) always is
+        if pred is not None:
+            # Nielsen's damping update from the gain ratio rho = actual / predicted decrease.
+            rho = (rows.cost - cost) / pred.clamp_min(torch.finfo(dt).tiny)
+            shrink = torch.clamp(1 - (2 * rho - 1) ** 3, min=1 / 3)
+            mu = torch.where(accept, rows.mu * shrink, rows.mu * rows.nu)
+            rows.nu = torch.where(accept, 2.0, rows.nu * 2)
+            rows.mu = mu.clamp(_MU_MIN, _MU_MAX)
+            progress = accept & (cost <= (1 - _PROGRESS) * rows.cost)
+            rows.slow = torch.where(progress, 0, rows.slow + 1)
+            rows.it = rows.it + 1
+            if any_fresh:
+                rows.mu = torch.where(fresh, opt.damping, rows.mu)
+                rows.nu = torch.where(fresh, 2.0, rows.nu)
+                rows.slow = torch.where(fresh, 0, rows.slow)
+                rows.it = torch.where(fresh, 0, rows.it)
+        a = accept[:, None]
+        rows.q = torch.where(a, q_c, rows.q)
+        rows.ew = torch.where(a, ew, rows.ew)
+        rows.Jw = torch.where(a[..., None], Jw, rows.Jw)
+        rows.cost = torch.where(accept, cost, rows.cost)
+        if any_fresh:
+            rows.fresh = torch.zeros_like(fresh)
+
+        # 3. A row inside both tolerances finishes its target: the target's rows leave.
+        conv = accept & (ew[:, :3].norm(dim=-1) <= ptol)
+        if pose:
+            conv &= ew[:, 3:].norm(dim=-1) <= rtol
+        if bool(conv.any()):
+            pid = rows.pid[conv]
+            q_out[pid] = rows.q[conv]
+            iters_out[pid] = rows.it[conv]
+            solved[pid] = True
+            rows.select(~solved[rows.pid])
+            if len(rows) == 0:
+                break
+        if loop == opt.max_iterations:
+            break
+
+        if opt.restarts:
+            # 4. Stalled rows (no progress for a while, damping run away, out of iterations)
+            # start again from a new random seed.
+            stall = (rows.slow >= _PATIENCE) | (rows.mu >= _MU_MAX) | \
+                (rows.it >= opt.seed_iterations) | ~torch.isfinite(rows.cost)
+            k = int(stall.sum())
+            if k:
+                keep_best(stall)
+                seeds_used.index_add_(0, rows.pid[stall], torch.ones_like(rows.pid[stall]))
+                rows.q = rows.q.clone()
+                rows.q[stall] = robot.sample(k, generator)
+                rows.cost = torch.where(stall, math.inf, rows.cost)
+                rows.fresh = stall
+            # 5. The tail: the few targets still open get more seeds.
+            if len(rows) < TAIL_ROWS:
+                open_ = (~solved).nonzero().squeeze(-1)
+                have = torch.bincount(rows.pid, minlength=n)[open_]
+                want = -(-(TAIL_ROWS - len(rows)) // open_.numel())
+                # At most doubling per iteration: an easy target is done before it grows large.
+                add = torch.minimum((opt.max_seeds - have).clamp(0, want), have)
+                k = int(add.sum())
+                if k:
+                    seeds_used.index_add_(0, open_, add)
+                    rows.extend(_Rows(robot.sample(k, generator), open_.repeat_interleave(add),
+                                      m, opt.damping))
+
+    keep_best(torch.ones(len(rows), dtype=torch.bool, device=dev))  # targets still open
+    extra = {"loop_iterations": loop, "evaluations": evaluations,
+             "seeds_used": seeds_used.reshape(problem.batch)}
+    return q_out, iters_out, extra
+
+
+#: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
+#: ``_PATIENCE`` iterations in a row is stalled (in a local minimum, often against a limit).
+_PROGRESS = 0.05
+_PATIENCE = 6
+#: The range of the damping factor mu; a row whose mu reaches _MU_MAX is stuck.
+_MU_MIN, _MU_MAX = 1e-12, 1e3
+
+
+def _error(T, pid, p_target, R_target):
+    """Rows' errors ``(R, 6)`` ``[p_t - p; log(R_t R^T)]`` or ``(R, 3)`` ``p_t - p`` [m, rad]."""
+    ep = p_target[pid] - T[:, :3, 3]
+    if R_target is None:
+        return ep
+    er = log_so3(R_target[pid] @ T[:, :3, :3].transpose(-1, -2))
+    return torch.cat([ep, er], -1)
+
+
+def _lm_step(Jw, ew, lam, q, robot, max_step):
+    """The projected LM step ``(R, dof)`` of every row.
+
+    Minimises ``|ew - Jw dq|^2 + lam |dq|^2`` over the joints that are free: a bounded joint on a
+    bound whose descent direction ``g = Jw^T ew`` points outward is held (its column dropped).
+    The smaller system is solved: ``(Jw Jw^T + lam I) y = ew, dq = Jw^T y`` (m x m) when m <= dof,
+    else ``(Jw^T Jw + lam I) dq = Jw^T ew`` (dof x dof); both give the same dq.
+    """
+    R, m, dof = Jw.shape
+    g = (Jw.transpose(-1, -2) @ ew.unsqueeze(-1)).squeeze(-1)
+    held = ~robot.continuous & (((q <= robot.lower) & (g < 0)) | ((q >= robot.upper) & (g > 0)))
+    if bool(held.any()):
+        Jw = Jw * (~held).to(Jw.dtype).unsqueeze(-2)
+        g = g.masked_fill(held, 0.0)
+    if R >= SOA_MIN_ROWS:
+        dq = _solve_soa(Jw, ew, g, lam).t()
+    elif m <= dof:
+        A = Jw @ Jw.transpose(-1, -2)
+        A.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
+        dq = (Jw.transpose(-1, -2) @ torch.linalg.solve(A, ew.unsqueeze(-1))).squeeze(-1)
+    else:
+        H = Jw.transpose(-1, -2) @ Jw
+        H.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
+        dq = torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
+    if math.isfinite(max_step):  # cap the step's infinity norm, keeping its direction
+        big = dq.abs().amax(-1, keepdim=True)
+        dq = dq * (max_step / big.clamp_min(max_step))
+    return dq
+
+
+def _solve_soa(Jw, ew, g, lam):
+    """The damped least-squares step in structure-of-arrays layout: ``(dof, R)``.
+
+    Rows last, so every op streams over all rows; a batched matmul or LAPACK call on thousands
+    of 6x7 matrices is several times slower on the CPU.
+    """
+    R, m, dof = Jw.shape
+    if m <= dof:
+        Jn = Jw.permute(2, 1, 0).contiguous()  # (dof, m, R)
+        A = Jn[0, :, None] * Jn[0, None, :]  # (m, m, R) = sum over joints of J_i J_i^T
+        for i in range(1, dof):
+            A.addcmul_(Jn[i, :, None], Jn[i, None, :])
+        A.diagonal(dim1=0, dim2=1).add_(lam[:, None])
+        y = _cholesky_solve_soa(A, ew.t())
+        return (Jn * y.unsqueeze(0)).sum(1)
+    Jm = Jw.permute(1, 2, 0).contiguous()  # (m, dof, R)
+    H = Jm[0, :, None] * Jm[0, None, :]  # (dof, dof, R) = sum over error rows
+    for k in range(1, m):
+        H.addcmul_(Jm[k, :, None], Jm[k, None, :])
+    H.diagonal(dim1=0, dim2=1).add_(lam[:, None])
+    return _cholesky_solve_soa(H, g.t())
+
+
+def _cholesky_solve_soa(A, b):
+    """Solve ``A x = b`` for SPD ``A (k, k, R)`` (lower triangle read), ``b (k, R)`` -> ``(k, R)``.
+
+    Unrolled Cholesky ``A = L L^T`` on ``(R,)`` vectors, then the two triangular solves.
+    """
+    k = A.shape[0]
+    L = [[None] * k for _ in range(k)]
+    inv = [None] * k  # 1 / L_jj
+    for j in range(k):
+        for i in range(j, k):
+            s = A[i, j]
+            for p in range(j):
+                s = torch.addcmul(s, L[i][p], L[j][p], value=-1.0)
+            if i == j:
+                inv[j] = s.rsqrt()
+            else:
+                L[i][j] = s * inv[j]
+    y = [None] * k
+    for i in range(k):
+        s = b[i]
+        for p in range(i):
+            s = torch.addcmul(s, L[i][p], y[p], value=-1.0)
+        y[i] = s * inv[i]
+    x = [None] * k
+    for i in reversed(range(k)):
+        s = y[i]
+        for p in range(i + 1, k):
+            s = torch.addcmul(s, L[p][i], x[p], value=-1.0)
+        x[i] = s * inv[i]
+    return torch.stack(x)
