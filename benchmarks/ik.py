@@ -235,11 +235,15 @@ def main(argv=None):
                          "machine two threads made both libraries 10-20x slower)")
     ap.add_argument("--quick", action="store_true",
                     help="smaller runs: --n 200, --trac-n 1000, --sequential 20")
+    ap.add_argument("--casadi-n", type=int, default=100,
+                    help="CasADi/IPOPT on the first N of the same targets, with the optimality "
+                         "table (0: skip)")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.trac_n, args.sequential = min(args.n, 200), min(args.trac_n, 1000), \
             min(args.sequential, 20)
+        args.casadi_n = min(args.casadi_n, 20)
     torch.set_num_threads(args.threads)
 
     robot = difik.load(args.robot, dtype=torch.float64)
@@ -264,6 +268,15 @@ def main(argv=None):
                           for k, v in run.extra.items()), flush=True)
     print()
     print(side_by_side_table(report["side_by_side"]))
+
+    if args.casadi_n:
+        import ik_casadi
+
+        k = min(args.casadi_n, args.n)
+        print(f"\n## CasADi/IPOPT on the first {k} of the same targets, tolerance "
+              f"{ik_casadi.POS_TOL:g} m / {ik_casadi.ROT_TOL:g} rad\n")
+        q_ref = robot.sample(k, generator=torch.Generator().manual_seed(args.seed + 2000))
+        ik_casadi.compare_on_targets(robot, targets[:k], q_ref, args.seed)
 
     if args.trac_n:
         print(f"\n## TRAC-IK protocol: {args.trac_n} random reachable targets, tolerance 1e-5 m "

@@ -54,6 +54,19 @@ def _summary(robot, res, q_ref=None) -> dict:
     return out
 
 
+def _as_result(robot, targets, q, time_per_target_s: float):
+    """Another solver's answers as an IKResult judged at this benchmark's tolerances."""
+    from difik.geometry import as_target
+    from difik.ik import IKResult, evaluate
+
+    t, kind = as_target(targets, robot.dtype, robot.device)
+    q = robot.as_q(q).detach()
+    pos, rot, ok = evaluate(robot, t, kind, q, POS_TOL, ROT_TOL)
+    return IKResult(q=q, success=ok, pos_err=pos, rot_err=rot,
+                    iterations=torch.zeros(len(q), dtype=torch.long), pos_tol=POS_TOL,
+                    rot_tol=ROT_TOL, time_s=time_per_target_s * len(q))
+
+
 def run_casadi(robot, targets, q_ref=None, q0=None, options: CasadiOptions | None = None) -> dict:
     """CasADi/IPOPT on ``targets (N, 4, 4) | (N, 3)``: closest to ``q_ref (N, dof)`` when given.
 
@@ -120,7 +133,13 @@ def bench_robot(name: str, n: int, seed: int):
     q_ref = robot.sample(n, generator=torch.Generator().manual_seed(2000 + seed))
     print(f"\n== {name}: {robot.dof} joints, {n} random reachable targets, one random q_ref each, "
           f"tolerance {POS_TOL:g} m / {ROT_TOL:g} rad ==")
+    return compare_on_targets(robot, targets, q_ref, seed)
 
+
+def compare_on_targets(robot, targets, q_ref, seed: int, extra_answers: dict | None = None):
+    """CasADi (pose error, closest to ``q_ref``) and the numerical IK on the same targets: the
+    success/time table and the optimality table. ``extra_answers`` maps a name to another solver's
+    ``(q, time_per_target_s)`` (e.g. a learned IK) to grade in the optimality table too."""
     runs = {}
     plain = run_casadi(robot, targets)
     plain["distance"] = joint_distance(robot, plain["q"], q_ref)
@@ -148,6 +167,11 @@ def bench_robot(name: str, n: int, seed: int):
         seeded = run_casadi(robot, targets, q_ref=q_ref, q0=runs["numerical (difik.ik.solve)"]["q"])
         table["casadi (closest, q0 = numerical)"] = seeded
         runs["casadi (closest, q0 = numerical)"] = seeded
+    for label, (q, t) in (extra_answers or {}).items():
+        r = _summary(robot, _as_result(robot, targets, q, t), q_ref)
+        r["distance"] = joint_distance(robot, r["q"], q_ref)
+        runs[label] = r
+        table[label] = r
     print("success, accuracy, limits, time:")
     _print_runs(table, reference_time)
     solves = float(baseline["result"].extra["solves"].float().mean())

@@ -3,7 +3,7 @@
 The conventions (shapes, Jacobian frame, units) are documented once, in :mod:`difik.robot`.
 """
 
-from . import errors, reference
+from . import errors, ik, reference
 from .errors import (
     AmbiguousEndEffectorError,
     CheckpointError,
@@ -38,6 +38,7 @@ __all__ = [
     "UnknownRobotError",
     "UnsupportedJointError",
     "errors",
+    "ik",
     "known_robots",
     "load",
     "reference",
