@@ -1,6 +1,9 @@
-"""Franka Panda: kinematics checked against Pinocchio, numerical IK, CasADi IK, learned IK.
+"""Franka Emika Panda (7 dof): FK and Jacobian against Pinocchio, numerical IK, CasADi IK, learned IK.
 
     python examples/panda.py [--quick] [--out examples/out/panda]
+
+Prints one comparison table (success, errors, time per target) and writes
+examples/out/panda/summary.json and ik_errors.png. The workflow is in examples/arm_demo.py.
 """
 
 import sys

@@ -1,6 +1,9 @@
-"""Universal Robots UR5: kinematics checked against Pinocchio, numerical IK, CasADi IK, learned IK.
+"""Universal Robots UR5 (6 dof): FK and Jacobian against Pinocchio, numerical IK, CasADi IK, learned IK.
 
     python examples/ur5.py [--quick] [--out examples/out/ur5]
+
+Prints one comparison table (success, errors, time per target) and writes
+examples/out/ur5/summary.json and ik_errors.png. The workflow is in examples/arm_demo.py.
 """
 
 import sys

@@ -1,0 +1,19 @@
+"""Unitree Z1 (6 dof): FK and Jacobian against Pinocchio, numerical IK, CasADi IK, learned IK.
+
+    python examples/z1.py [--quick] [--out examples/out/z1]
+
+Prints one comparison table (success, errors, time per target) and writes
+examples/out/z1/summary.json and ik_errors.png. The workflow is in examples/arm_demo.py.
+"""
+
+import sys
+
+from arm_demo import run
+
+
+def main(argv=None):
+    return run("z1", argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
