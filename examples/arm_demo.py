@@ -87,7 +87,7 @@ def plot_errors(rows, path, title):
     for r in rows:
         e = torch.tensor(r["_pos_err"]).clamp_min(1e-17).sort().values
         ax.step(e, torch.arange(1, len(e) + 1) / len(e), where="post",
-                label=f"{r['method']} ({100 * r['success']:.0f}%)")
+                label=f"{r['method']} (success {100 * r['success']:.0f}%)")
     ax.axvline(1e-5, color="k", ls="--", lw=0.8)
     ax.text(1.2e-5, 0.03, "1e-5 m", fontsize=8)
     ax.set_xscale("log")

@@ -340,7 +340,7 @@ def plot_arm(robot, arms, target, path):
     ax.set_ylabel("y [m]")
     ax.set_title(f"planar_3link: links {', '.join(robot.link_names)}", fontsize=9)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower left", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -497,7 +497,11 @@ def _study(args, scale) -> dict:
         q_arm = model(tgt)
     r_arm = difik.ik.solve(robot, torch.cat([tgt, torch.zeros(1, 1, dtype=tgt.dtype)], -1),
                            q0=q_arm, num_seeds=0)
-    plot_arm(robot, [(f"network {best}", q_arm[0]), ("refined by difik.ik.solve", r_arm.q[0])],
+    with torch.no_grad():
+        e_net = float((xy_of(robot, q_arm) - tgt).norm())
+    plot_arm(robot, [(f"network {best} (tip error {e_net * 1e3:.1f} mm)", q_arm[0]),
+                     (f"refined by difik.ik.solve ({float(r_arm.pos_err[0]) * 1e3:.1e} mm)",
+                      r_arm.q[0])],
              ARM_TARGET, out / "arm.png")
 
     orig_mse = ORIGINAL_TRAIN_SSE / (2 * ORIGINAL_TRAIN_POINTS)
