@@ -3,8 +3,9 @@
     python benchmarks/kinematics.py [--robot panda] [--batches 1 1000 100000] [--threads N]
 
 Prints configurations per second for FK and the Jacobian, float32 and float64, and difik's speed-up
-over each peer measured in the same run. The Pinocchio loop is float64 (its only precision) and is
-timed on at most 20k configurations per batch (its rate does not depend on the batch).
+over each peer measured in the same run. The Pinocchio loop (float64, its only precision) calls
+Pinocchio once per configuration from Python and stores each result into a batch array, on 20k
+configurations (its rate does not depend on the batch). Timings are the best of repeated runs.
 """
 
 from __future__ import annotations
@@ -48,15 +49,17 @@ def pinocchio_rates(robot, n: int) -> tuple[float, float]:
     ref = Reference(robot)
     qs = [ref.q_pin(q) for q in robot.sample(n, torch.Generator().manual_seed(0)).numpy()]
     m, d, fid = ref.model, ref.data, ref.ee_id
+    T_out = np.empty((n, 4, 4))
+    J_out = np.empty((n, 6, m.nv))
 
-    def fk():
-        for q in qs:
-            pin.framesForwardKinematics(m, d, q)
-            d.oMf[fid]
+    def fk():  # joint placements, the end-effector frame, its matrix into a batch array
+        for i, q in enumerate(qs):
+            pin.forwardKinematics(m, d, q)
+            T_out[i] = pin.updateFramePlacement(m, d, fid).homogeneous
 
     def jac():
-        for q in qs:
-            pin.computeFrameJacobian(m, d, q, fid, pin.LOCAL_WORLD_ALIGNED)
+        for i, q in enumerate(qs):
+            J_out[i] = pin.computeFrameJacobian(m, d, q, fid, pin.LOCAL_WORLD_ALIGNED)
 
     return rate(fk, n, min_time=0.3, max_reps=5), rate(jac, n, min_time=0.3, max_reps=5)
 
@@ -92,8 +95,8 @@ def main(argv=None):
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for dt, B, d_fk, p_fk, d_jac, p_jac, d_both in rows:
         call = f"{1e6 / d_fk:.0f} / {1e6 / p_fk:.0f}" if B == 1 else ""
-        print(f"| {dt} | {B} | {d_fk:.3g} | {p_fk:.3g} | {d_fk / p_fk:.1f}x | {d_fk / pin_fk:.1f}x "
-              f"| {d_jac:.3g} | {p_jac:.3g} | {d_jac / p_jac:.1f}x | {d_jac / pin_jac:.1f}x "
+        print(f"| {dt} | {B} | {d_fk:.3g} | {p_fk:.3g} | {d_fk / p_fk:.1f}x | {d_fk / pin_fk:.2g}x "
+              f"| {d_jac:.3g} | {p_jac:.3g} | {d_jac / p_jac:.1f}x | {d_jac / pin_jac:.2g}x "
               f"| {d_both:.3g} | {call} |")
     print(f"\nPinocchio loop from Python (float64): FK {pin_fk:.3g}/s, Jacobian {pin_jac:.3g}/s")
 

@@ -164,18 +164,25 @@ class Kernel:
         return T_out, J.permute(2, 1, 0).contiguous()
 
     def _soa_inplace(self, q, want_jac: bool):
-        """The structure-of-arrays pass without autograd: in place, into one prefix buffer."""
+        """The structure-of-arrays pass without autograd, in place.
+
+        The pose ping-pongs between two (4, 3, B) buffers that stay in cache; the Jacobian keeps
+        only each joint's axis and origin (a full prefix buffer would be n times larger)."""
         Bn, n = q.shape[0], self.dof
+        kw = dict(dtype=q.dtype, device=q.device)
         qt = q.t().contiguous()
         c, s = torch.cos(qt), torch.sin(qt)
-        X = torch.empty(n, 4, 3, Bn, dtype=q.dtype, device=q.device)  # pose after each joint
-        tmp = torch.empty(3, Bn, dtype=q.dtype, device=q.device)
+        X = torch.empty(2, 4, 3, Bn, **kw)
+        if want_jac:
+            z = torch.empty(n, 3, Bn, **kw)  # joint axes in the base frame
+            p = torch.empty(n, 3, Bn, **kw)  # joint origins
+        tmp = torch.empty(3, Bn, **kw)
         for i in range(n):
-            Xi = X[i]
+            Xi = X[i % 2]
             if i == 0:
                 Xi.copy_(self.Pt[0, :, :3].unsqueeze(-1).expand(4, 3, Bn))
             else:
-                torch.matmul(self.Pt[i], X[i - 1].view(4, -1), out=Xi.view(4, -1))
+                torch.matmul(self.Pt[i], X[(i - 1) % 2].view(4, -1), out=Xi.view(4, -1))
             if self.rev_list[i]:
                 torch.mul(Xi[0], c[i], out=tmp)
                 tmp.addcmul_(Xi[1], s[i])
@@ -183,17 +190,19 @@ class Kernel:
                 Xi[0].copy_(tmp)
             else:
                 Xi[3].addcmul_(Xi[2], qt[i])
-        Te = torch.matmul(self.Pt[n], X[n - 1].view(4, -1)).view(4, 3, Bn)
-        T_out = torch.empty(Bn, 4, 4, dtype=q.dtype, device=q.device)
+            if want_jac:
+                z[i].copy_(Xi[2])
+                p[i].copy_(Xi[3])
+        Te = torch.matmul(self.Pt[n], X[(n - 1) % 2].view(4, -1)).view(4, 3, Bn)
+        T_out = torch.empty(Bn, 4, 4, **kw)
         T_out[:, :3].copy_(Te.permute(2, 1, 0))
         T_out[:, 3] = self.P_last[3]
         if not want_jac:
             return T_out, None
         # J_i = [z_i x (p_ee - p_i); z_i], written row by row into a (n, 6, B) buffer: every op
         # streams over contiguous (n, B) rows (torch.linalg.cross on these views is ~10x slower).
-        z = X[:, 2]  # (n, 3, B)
-        d = Te[3].unsqueeze(0) - X[:, 3]
-        J = torch.empty(n, 6, Bn, dtype=q.dtype, device=q.device)
+        d = p.neg_().add_(Te[3].unsqueeze(0))  # p_ee - p_i, in place
+        J = torch.empty(n, 6, Bn, **kw)
         for r, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
             torch.mul(z[:, a], d[:, b], out=J[:, r])
             J[:, r].addcmul_(z[:, b], d[:, a], value=-1.0)
@@ -202,7 +211,9 @@ class Kernel:
             pri = [i for i, rev in enumerate(self.rev_list) if not rev]
             J[pri, :3] = z[pri]
             J[pri, 3:] = 0.0
-        return T_out, J.permute(2, 1, 0).contiguous()
+        # A (B, 6, n) view of the (n, 6, B) buffer: a transposing copy would cost as much again,
+        # and batched consumers (torch.matmul, the IK's row-wise solve) read any strides.
+        return T_out, J.permute(2, 1, 0)
 
     # ---------------------------------------------------------------- public
 
