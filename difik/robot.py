@@ -163,7 +163,8 @@ class Robot:
 
     def jacobian(self, q) -> torch.Tensor:
         """``J_base_ee``: ``q (*batch, dof)`` -> ``(*batch, 6, dof)``, rows [v; w], base-aligned at
-        the end-effector origin (LOCAL_WORLD_ALIGNED)."""
+        the end-effector origin (LOCAL_WORLD_ALIGNED). Large batches without autograd return a
+        strided view (no transposing copy); ``.contiguous()`` makes it dense."""
         return self._run(q, want_jac=True)[1]
 
     def fk_and_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
