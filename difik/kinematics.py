@@ -10,8 +10,8 @@ operation while a batched 4x4 matmul on the CPU is slow per element:
 
 - *small batches* build every joint's transform in one shot, ``G_i = A_i + f_i B_i + g_i C_i``
   (``f, g = cos q, sin q`` for revolute joints and ``q, 0`` for prismatic ones, with the constant
-  offset ``P[i-1]`` already folded into ``A, B, C``), then multiply them in a log-depth tree (FK)
-  or prefix scan (FK + Jacobian): about a dozen ops in all, whatever the dof.
+  offset ``P[i-1]`` already folded into ``A, B, C``), then chain them with ``torch.bmm`` on
+  unbound views: the fewest, cheapest ops, since per-op overhead is what small batches pay.
 - *large batches* keep the pose as a structure of arrays, columns x rows x batch ``(4, 3, B)``:
   the constant offset is one large GEMM ``P^T @ T`` and the joint rotation is four multiply-adds on
   contiguous columns, so every op streams over long contiguous vectors.
@@ -84,29 +84,28 @@ class Kernel:
         G = torch.addcmul(A, f[..., None, None], B)
         return torch.addcmul(G, g[..., None, None], C)
 
-    def _prefixes(self, q):
-        """(B, n) -> (B, n, 4, 4): the poses T_{0,i} after each joint.
+    def _prefixes(self, q) -> list:
+        """(B, n) -> the n poses T_{0,i} (B, 4, 4) after each joint.
 
-        A parallel prefix product (Hillis-Steele): ceil(log2 n) batched matmuls instead of n - 1,
-        which is what small batches pay for (per-op overhead, not arithmetic)."""
-        X = self._joint_transforms(q)
-        d = 1
-        while d < self.dof:
-            X = torch.cat([X[:, :d], torch.matmul(X[:, :-d], X[:, d:])], 1)
-            d *= 2
-        return X
+        ``torch.bmm`` on unbound views: at small batches each op's overhead is the cost, and bmm
+        skips the broadcasting logic of ``matmul`` (2-3x cheaper per call at batch 1; faster
+        here than a log-depth prefix scan, which needs more slicing and concatenation)."""
+        Gs = self._joint_transforms(q).unbind(1)
+        Ts = [Gs[0]]
+        for G in Gs[1:]:
+            Ts.append(torch.bmm(Ts[-1], G))
+        return Ts
 
     def _small(self, q, want_jac: bool):
-        if not want_jac:
-            # A tree of pairwise products over the joints, with P[n] folded into the last joint.
-            X = self._joint_transforms(q, fold_last=True)
-            while X.shape[1] > 1:
-                m = X.shape[1]
-                pairs = torch.matmul(X[:, 0:m - 1:2], X[:, 1:m:2])
-                X = torch.cat([pairs, X[:, m - 1:]], 1) if m % 2 else pairs
-            return X[:, 0], None
-        Tp = self._prefixes(q)  # (B, n, 4, 4)
-        T = torch.matmul(Tp[:, -1], self.P_last)
+        if not want_jac:  # P[n] is folded into the last joint: n - 1 products
+            Gs = self._joint_transforms(q, fold_last=True).unbind(1)
+            T = Gs[0]
+            for G in Gs[1:]:
+                T = torch.bmm(T, G)
+            return T, None
+        Ts = self._prefixes(q)
+        T = torch.bmm(Ts[-1], self.P_last.expand(q.shape[0], 4, 4))
+        Tp = torch.stack(Ts, 1)  # (B, n, 4, 4)
         z = Tp[..., :3, 2]
         p = Tp[..., :3, 3]
         return T, self._jac_from(z, p, T[:, None, :3, 3], dim=-1).transpose(-1, -2)
@@ -229,5 +228,5 @@ class Kernel:
         """q (B, n) -> (B, n_links, 4, 4): the pose of every link on the chain."""
         Bn = q.shape[0]
         eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(Bn, 4, 4)
-        Tp = torch.cat([eye[:, None], self._prefixes(q)], 1)  # (B, n+1, 4, 4)
+        Tp = torch.stack([eye] + self._prefixes(q), 1)  # (B, n+1, 4, 4)
         return torch.matmul(Tp[:, self.link_index], self.link_offset)

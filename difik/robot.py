@@ -180,6 +180,11 @@ class Robot:
 
     def _run(self, q, want_jac):
         q = self.as_q(q)
+        if q.dim() == 2 and q.shape[0] > 0:  # the common case, without reshapes
+            return self._kernel.fk_and_jacobian(q, want_jac)
+        if q.dim() == 1:
+            T, J = self._kernel.fk_and_jacobian(q.unsqueeze(0), want_jac)
+            return T[0], (None if J is None else J[0])
         batch = q.shape[:-1]
         qf = q.reshape(-1, self.dof)
         if qf.shape[0] == 0:
