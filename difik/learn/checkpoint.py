@@ -1,0 +1,105 @@
+"""Checkpoints of the learned models: architecture + weights + the robot they belong to.
+
+A checkpoint is a ``torch.save`` of plain data (read back with ``weights_only=True``, so loading
+never runs code from the file)::
+
+    {"format": "difik.learn", "version": 1, "kind": "fk" | "ik", "config": {...},
+     "state_dict": {...}, "robot": {"name": ..., "fingerprint": ..., "dof": ...},
+     "dtype": "float32"}
+
+``load_model(path, robot)`` refuses a checkpoint made for another robot (another
+``Robot.fingerprint``: other kinematics or limits) and any file that is not a complete checkpoint,
+with a :class:`difik.CheckpointError` that says which.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+from ..errors import CheckpointError, InputTypeError
+from .models import FKNet, IKNet
+
+FORMAT = "difik.learn"
+VERSION = 1
+_CLASSES = {"fk": FKNet, "ik": IKNet}
+
+
+def save(model, path) -> None:
+    """Write ``model`` (an :class:`FKNet` or :class:`IKNet`) to ``path``."""
+    if not isinstance(model, (FKNet, IKNet)):
+        raise InputTypeError(f"save() takes an FKNet or IKNet, got {type(model).__name__}")
+    dtype = next(model.parameters()).dtype
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    torch.save({"format": FORMAT, "version": VERSION, "kind": model.kind,
+                "config": model.config, "state_dict": state,
+                "robot": {"name": model.robot_name, "fingerprint": model.fingerprint,
+                          "dof": model.dof},
+                "dtype": str(dtype).replace("torch.", "")}, os.fspath(path))
+
+
+def _error(path, message, **fields) -> CheckpointError:
+    err = CheckpointError(f"{os.fspath(path)}: {message}")
+    err.path = os.fspath(path)
+    for k, v in fields.items():
+        setattr(err, k, v)
+    return err
+
+
+def load_model(path, robot, device=None):
+    """Read a checkpoint written by :func:`save` for ``robot``.
+
+    Returns the :class:`FKNet` or :class:`IKNet` in eval mode, in its saved dtype, on ``device``
+    (default: the robot's); an IK net gets ``robot`` attached.
+
+    Raises:
+        CheckpointError (ValueError): the file is not a difik checkpoint (corrupt, truncated,
+            another format, a missing field), or it was trained for another robot (the message
+            names both robots and fingerprints; the error has ``path``, ``expected`` and
+            ``found`` fields).
+        FileNotFoundError: no file at ``path``.
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # any failure to read is the file's fault
+        raise _error(path, f"not a readable difik checkpoint ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise _error(path, "not a difik.learn checkpoint (no 'format': 'difik.learn' entry)")
+    if ckpt.get("version") != VERSION:
+        raise _error(path, f"checkpoint version {ckpt.get('version')!r}; this difik reads "
+                           f"version {VERSION}")
+    missing = [k for k in ("kind", "config", "state_dict", "robot", "dtype") if k not in ckpt]
+    if missing:
+        raise _error(path, f"incomplete checkpoint: missing {', '.join(missing)}")
+    info = ckpt["robot"]
+    if not isinstance(info, dict) or "fingerprint" not in info:
+        raise _error(path, "incomplete checkpoint: no robot fingerprint")
+    if info["fingerprint"] != robot.fingerprint:
+        expected = {"name": robot.name, "fingerprint": robot.fingerprint, "dof": robot.dof}
+        raise _error(
+            path, f"trained for robot {info.get('name')!r} (fingerprint {info['fingerprint']}, "
+                  f"dof {info.get('dof')}), not for robot {robot.name!r} (fingerprint "
+                  f"{robot.fingerprint}, dof {robot.dof}): the kinematics or limits differ",
+            expected=expected, found=dict(info))
+    cls = _CLASSES.get(ckpt["kind"])
+    if cls is None:
+        raise _error(path, f"unknown model kind {ckpt['kind']!r}; expected one of "
+                           f"{', '.join(_CLASSES)}")
+    dtype = {"float32": torch.float32, "float64": torch.float64}.get(ckpt["dtype"])
+    if dtype is None:
+        raise _error(path, f"unknown dtype {ckpt['dtype']!r}")
+    try:
+        model = cls(**ckpt["config"])
+        model.load_state_dict(ckpt["state_dict"])
+    except Exception as exc:
+        raise _error(path, f"the architecture and weights do not fit together "
+                           f"({type(exc).__name__}: {str(exc)[:300]})") from exc
+    model = model.to(dtype=dtype, device=robot.device if device is None else device).eval()
+    if isinstance(model, IKNet):
+        model.attach(robot if device is None else robot.to(device=device))
+    return model
