@@ -123,10 +123,11 @@ def print_tables(fk: list[dict], ik: list[dict]):
     for r in ik:
         within = ("-" if "net_within_10mm_2deg" not in r
                   else f"{100 * r['net_within_10mm_2deg']:.1f}%")
+        inside = "-" if "inside_limits" not in r else f"{100 * r['inside_limits']:.0f}%"
         print(f"| {r['robot']} | {r['ik']} | {fmt(r.get('net_pos_median_mm'))} | "
               f"{fmt(r.get('net_rot_median_deg'))} | "
               f"{within} | "
-              f"{fmt(r.get('inside_limits'))} | {100 * r['success']:.1f}% | "
+              f"{inside} | {100 * r['success']:.1f}% | "
               f"{fmt(r['iters_mean'], '.1f')} | {fmt(r['evals_per_target'], '.0f')} | "
               f"{fmt(r['time_s'], '.2f')} | {fmt(r.get('train_s'), '.1f')} |")
     print(f"\nReference: {IKFLOW}.")

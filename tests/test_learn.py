@@ -468,3 +468,17 @@ def test_trains_on_cuda(r2):
     ik, _ = train_ik(r2, n_samples=500, epochs=1, hidden=(8,), device="cuda", progress=False)
     t = difik.learn.ik_targets(r2.to(device="cuda"), 10, target="position")
     assert ik(t).is_cuda and bool(r2.to(device="cuda").within_limits(ik(t).double()).all())
+
+
+def test_noise_does_not_add_a_constant_coordinate():
+    """Regression: noise was added before the task coordinates were chosen, so a planar arm's
+    constant z became a learned output."""
+    robot = difik.load("planar_2r")
+    model, _ = difik.learn.train_fk(robot, output="position", n_samples=500, epochs=1,
+                                    hidden=(16,), noise_std=1e-3, progress=False)
+    assert model.config["axes"] == [0, 1]
+    q = robot.sample(20, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        p = model(q.to(next(model.parameters()).dtype))
+    z = p[..., 2, 3] if p.dim() == 3 and p.shape[-1] == 4 else p[..., 2]
+    assert float(z.abs().max()) == 0.0

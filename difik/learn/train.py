@@ -47,8 +47,9 @@ from .models import FKNet, IKNet, target_error
 
 @dataclass(frozen=True)
 class FKConfig:
-    """Options of :func:`train_fk`. The defaults train a Panda pose net in about 4 minutes on one
-    free CPU core (measured: 60 epochs in 200 s), to ~6 mm / 1.8 degrees on held-out data.
+    """Options of :func:`train_fk`. The defaults train a Panda pose net in under 4 minutes on one
+    free CPU core (measured: 205 s, one thread), to 5.4 mm position MAE, 1.5 degrees median
+    rotation error and 2.8% linear-Jacobian error on held-out configurations.
 
     Attributes:
         output: ``"pose"`` (``(*batch, 4, 4)``) or ``"position"`` (``(*batch, 3)``); None picks
@@ -91,8 +92,9 @@ class FKConfig:
 
 @dataclass(frozen=True)
 class IKConfig:
-    """Options of :func:`train_ik`. The defaults train a Panda pose net in about 4 minutes on one
-    free CPU core (measured: 32 epochs in 146 s).
+    """Options of :func:`train_ik`. The defaults train a Panda pose net in under 5 minutes on one
+    free CPU core (measured: 271 s, one thread), to a held-out median error of 12 mm / 2.6
+    degrees (K = 1: 16 mm / 3.3 degrees in 168 s), always inside the limits.
 
     Attributes:
         target: ``"pose"`` or ``"position"``; None: pose for robots with >= 6 joints, else
@@ -355,11 +357,14 @@ def train_fk(robot, config: FKConfig | None = None, *, progress: bool = True, de
     tr_idx, va_idx = split_indices(len(data), cfg.val_fraction, cfg.seed)
     kw = dict(dtype=cfg.dtype, device=dev)
     train, val = data.subset(tr_idx.to(dev)).to(**kw), data.subset(va_idx.to(dev)).to(**kw)
-    if cfg.noise_std > 0:  # noise on the training positions only, from its own generator
+    # The task coordinates come from the clean positions: noise must not turn a planar arm's
+    # constant z into a coordinate to learn.
+    offset, scale, axes = position_normalisation(train.position)
+    if cfg.noise_std > 0:  # noise on the training positions' task coordinates only
         noise = torch.randn(train.position.shape, generator=generator(cfg.seed + 1),
                             dtype=torch.float64)
+        noise[:, [i for i in range(3) if i not in axes]] = 0.0
         train.position = train.position + (cfg.noise_std * noise).to(**kw)
-    offset, scale, axes = position_normalisation(train.position)
     torch.manual_seed(cfg.seed)
     model = FKNet(joint_types=robot.joint_types, lower=robot.lower.tolist(),
                   upper=robot.upper.tolist(), hidden=cfg.hidden, activation=cfg.activation,
