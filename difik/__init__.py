@@ -3,7 +3,7 @@
 The conventions (shapes, Jacobian frame, units) are documented once, in :mod:`difik.robot`.
 """
 
-from . import errors, ik, reference
+from . import errors, ik, learn, reference
 from .errors import (
     AmbiguousEndEffectorError,
     CheckpointError,
@@ -39,6 +39,7 @@ __all__ = [
     "UnsupportedJointError",
     "errors",
     "ik",
+    "learn",
     "known_robots",
     "load",
     "reference",
