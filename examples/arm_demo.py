@@ -110,7 +110,19 @@ def run(name: str, argv=None, description: str = "") -> int:
     ap.add_argument("--casadi-targets", type=int, default=20)
     ap.add_argument("--train-seconds", type=float, default=90.0,
                     help="time budget of the learned IK's training")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: these small tensors gain nothing from more, "
+                         "and a shared machine makes more much slower)")
     args = ap.parse_args(argv)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        return _run(name, args)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(name: str, args) -> int:
     if args.quick:
         args.targets, args.casadi_targets, args.train_seconds = 50, 3, 4.0
     os.makedirs(args.out, exist_ok=True)
