@@ -26,3 +26,27 @@ def robots():
         return cache[key]
 
     return get
+
+
+def load_example(path, name: str):
+    """Import an example script (examples/ is not a package) as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def numbers(obj):
+    """Every number inside nested dicts/lists (for checking a summary.json is finite)."""
+    if isinstance(obj, bool):
+        return
+    if isinstance(obj, (int, float)):
+        yield obj
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from numbers(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            yield from numbers(v)

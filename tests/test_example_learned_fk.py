@@ -1,11 +1,11 @@
 """Smoke test of examples/learned_fk_study.py: the quick run writes every file, sane numbers."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
+from conftest import load_example, numbers
 
 pytest.importorskip("matplotlib")
 
@@ -23,23 +23,7 @@ IK_SUCCESS_MIN = 0.95
 
 
 def _load_example():
-    spec = importlib.util.spec_from_file_location("learned_fk_study_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _numbers(obj):
-    if isinstance(obj, bool):
-        return
-    if isinstance(obj, (int, float)):
-        yield obj
-    elif isinstance(obj, dict):
-        for v in obj.values():
-            yield from _numbers(v)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
-            yield from _numbers(v)
+    return load_example(EXAMPLE, "learned_fk_study_example")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +47,7 @@ def test_writes_every_file(quick_run):
 def test_summary_numbers_are_finite(quick_run):
     _, _, returned, summary = quick_run
     assert summary["robots"].keys() == returned["robots"].keys()
-    values = list(_numbers(summary["robots"]))
+    values = list(numbers(summary["robots"]))
     assert len(values) > 100
     assert all(math.isfinite(v) for v in values)
     for key, res in summary["robots"].items():

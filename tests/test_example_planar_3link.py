@@ -1,11 +1,11 @@
 """Smoke test of examples/planar_3link.py: the quick run writes every file, with sane numbers."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
+from conftest import load_example, numbers
 
 pytest.importorskip("matplotlib")
 
@@ -18,23 +18,7 @@ QUICK_GRID_MSE_MAX = 1e-2
 
 
 def _load_example():
-    spec = importlib.util.spec_from_file_location("planar_3link_example", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _numbers(obj):
-    if isinstance(obj, bool):
-        return
-    if isinstance(obj, (int, float)):
-        yield obj
-    elif isinstance(obj, dict):
-        for v in obj.values():
-            yield from _numbers(v)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
-            yield from _numbers(v)
+    return load_example(EXAMPLE, "planar_3link_example")
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +50,7 @@ def test_summary_numbers_are_finite(quick_run):
         for key in ("train_mse", "val_mse", "grid_mse", "train_sse"):
             assert isinstance(run[key], float) and math.isfinite(run[key]), (name, key, run[key])
     for section in ("runs", "reach", "refinement", "original_comparison"):
-        values = list(_numbers(summary[section]))
+        values = list(numbers(summary[section]))
         assert values, section
         assert all(math.isfinite(v) for v in values), section
 
