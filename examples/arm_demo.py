@@ -19,6 +19,7 @@ import torch
 
 import difik
 import difik.learn
+from difik.threads import torch_threads
 
 
 def check_against_pinocchio(robot, n: int) -> dict:
@@ -114,12 +115,8 @@ def run(name: str, argv=None, description: str = "") -> int:
                     help="torch threads (default 1: these small tensors gain nothing from more, "
                          "and a shared machine makes more much slower)")
     args = ap.parse_args(argv)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(args.threads)
-    try:
+    with torch_threads(args.threads):
         return _run(name, args)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(name: str, args) -> int:

@@ -50,6 +50,7 @@ import torch
 import difik
 import difik.ik
 import difik.learn as learn
+from difik.threads import torch_threads
 
 #: Study keys -> bundled robots.
 ROBOTS = {"r2": "planar_2r", "r3": "planar_3r", "r5": "spatial_5r"}
@@ -445,15 +446,11 @@ def main(argv=None) -> dict:
                     default=sys.stderr.isatty(), help="tqdm bars during training")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    try:
+    with torch_threads(args.threads):
         keys = list(ROBOTS) if args.robot == "all" else [args.robot]
         results = {k: study(k, args, out) for k in keys}
-    finally:
-        torch.set_num_threads(threads)
     print_overview(results)
     summary = {"study": "learned FK on the R2, R3, R5 arms", "seed": args.seed,
                "quick": args.quick, "threads": args.threads, "dtype": "float32 nets, float64 chain",

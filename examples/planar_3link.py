@@ -42,6 +42,7 @@ from torch import nn
 
 import difik
 import difik.ik
+from difik.threads import torch_threads
 
 #: Original study: summed squared error of its best network over its 8,000 training points.
 ORIGINAL_TRAIN_SSE = 1.4
@@ -422,12 +423,8 @@ def main(argv=None) -> dict:
         ap.error(f"--epochs-scale must be > 0, got {scale}")
     if args.threads < 1:
         ap.error(f"--threads must be >= 1, got {args.threads}")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(args.threads)
-    try:
+    with torch_threads(args.threads):
         return _study(args, scale)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _study(args, scale) -> dict:

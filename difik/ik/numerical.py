@@ -53,6 +53,7 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target, log_so3
 from ..robot import Robot
+from ..threads import torch_threads
 from .result import IKResult, evaluate
 
 
@@ -245,14 +246,8 @@ def solve(robot, target, q0=None, options: IKOptions | None = None,
     problem = build_problem(robot, target, q0)
     if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
         raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
-    threads = torch.get_num_threads()
-    if opt.threads is not None and opt.threads != threads:
-        torch.set_num_threads(opt.threads)
-    try:
+    with torch_threads(opt.threads):
         return _solve(robot, problem, opt, generator, t_start)
-    finally:
-        if torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
 
 
 def _solve(robot, problem, opt, generator, t_start):
