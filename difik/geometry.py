@@ -70,14 +70,31 @@ def pose_errors(T_target: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, 
     return pos, rotation_error(T_target[..., :3, :3], T[..., :3, :3])
 
 
-def as_target(target, dtype: torch.dtype, device, name: str = "target"):
+def _first_bad(mask: torch.Tensor, batch: tuple) -> tuple:
+    """The batch index (a tuple) of the first True entry of ``mask (*batch)``."""
+    flat = int(mask.reshape(-1).nonzero()[0, 0])
+    return tuple(int(i) for i in torch.unravel_index(torch.tensor(flat), batch)) if batch else ()
+
+
+def as_target(target, dtype: torch.dtype, device, name: str = "target", kind: str | None = None):
     """Validate an IK target and return ``(tensor, kind)``.
 
     ``kind`` is ``"pose"`` for ``(*batch, 4, 4)`` homogeneous transforms or ``"position"`` for
-    ``(*batch, 3)`` points. Raises ShapeError for other shapes, InvalidTargetError for NaN/inf,
-    a rotation that is not orthonormal to ``ORTHONORMAL_TOL`` (or is a reflection), or a bottom
-    row that is not ``[0, 0, 0, 1]``.
+    ``(*batch, 3)`` points. A ``(..., 3, 3)`` tensor is ambiguous (rotation matrices, which are
+    not IK targets, or rows of positions) and is refused unless ``kind="position"`` is given.
+
+    Raises:
+        ShapeError: other shapes, a shape that does not match the stated ``kind``, or an
+            ambiguous ``(..., 3, 3)`` target without ``kind``.
+        InvalidTargetError: NaN/inf (the message names the first bad batch index), a rotation
+            that is not orthonormal to ``ORTHONORMAL_TOL`` (or is a reflection), or a bottom row
+            that is not ``[0, 0, 0, 1]``.
+        InvalidArgumentError: ``kind`` not None, "pose" or "position".
     """
+    from .errors import InvalidArgumentError
+
+    if kind not in (None, "pose", "position"):
+        raise InvalidArgumentError(f"kind must be None, 'pose' or 'position', got {kind!r}")
     if not isinstance(target, torch.Tensor):
         try:
             target = torch.as_tensor(target)
@@ -88,15 +105,32 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target"):
             target.is_floating_point() or target.dtype in (torch.int32, torch.int64)):
         raise InputTypeError(f"{name} must be real numeric, got dtype {target.dtype}")
     t = target.to(dtype=dtype, device=device)
-    if t.dim() >= 2 and t.shape[-2:] == (4, 4):
-        kind = "pose"
-    elif t.dim() >= 1 and t.shape[-1] == 3:
-        kind = "position"
-    else:
-        raise ShapeError(name, tuple(t.shape),
-                         "(*batch, 4, 4) poses or (*batch, 3) positions")
-    if not bool(torch.isfinite(t).all()):
-        raise InvalidTargetError(f"{name} contains NaN or inf")
+    shape = tuple(t.shape)
+    is_pose = t.dim() >= 2 and shape[-2:] == (4, 4)
+    is_pos = t.dim() >= 1 and shape[-1] == 3
+    if kind is None:
+        if t.dim() >= 2 and shape[-2:] == (3, 3):
+            raise ShapeError(name, shape,
+                             "an unambiguous target: a (..., 3, 3) tensor could be rotation "
+                             "matrices or rows of 3 positions; pass kind='position' for "
+                             "positions, or (..., 4, 4) poses (rotations alone are not targets)")
+        if is_pose:
+            kind = "pose"
+        elif is_pos:
+            kind = "position"
+        else:
+            raise ShapeError(name, shape, "(*batch, 4, 4) poses or (*batch, 3) positions")
+    elif kind == "pose" and not is_pose:
+        raise ShapeError(name, shape, "(*batch, 4, 4) poses (kind='pose')")
+    elif kind == "position" and not is_pos:
+        raise ShapeError(name, shape, "(*batch, 3) positions (kind='position')")
+    batch = shape[:-2] if kind == "pose" else shape[:-1]
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        bad = ~finite.reshape(*batch, -1).all(-1)
+        raise InvalidTargetError(f"{name} contains NaN or inf at batch index "
+                                 f"{_first_bad(bad, batch)} ({int(bad.sum())} of "
+                                 f"{max(bad.numel(), 1)} targets); every target must be finite")
     if kind == "pose":
         R = t[..., :3, :3].double()
         eye = torch.eye(3, dtype=torch.float64, device=R.device)
@@ -107,9 +141,11 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target"):
         if dev.numel() and float(dev.max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(
                 f"{name} rotation is not orthonormal: max |R^T R - I| = {float(dev.max()):.2e} > "
-                f"{ORTHONORMAL_TOL:g}")
+                f"{ORTHONORMAL_TOL:g} (first at batch index "
+                f"{_first_bad(dev > ORTHONORMAL_TOL, batch)})")
         if det.numel() and float(det.min()) < 0:
-            raise InvalidTargetError(f"{name} rotation has determinant < 0 (a reflection)")
+            raise InvalidTargetError(f"{name} rotation has determinant < 0 (a reflection) at "
+                                     f"batch index {_first_bad(det < 0, batch)}")
         if bottom.numel() and float(bottom.abs().max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(f"{name} bottom row must be [0, 0, 0, 1]")
     return t, kind

@@ -271,7 +271,8 @@ def test_batch_shapes_position(robots, batch):
     robot = robots("spatial_5r")
     n = math.prod(batch)
     p = robot.fk(robot.sample(n, gen(34)))[:, :3, 3].reshape(*batch, 3)
-    res = ik.solve(robot, p, generator=gen(35))
+    # (2, 3, 3) could be rotations: the kind is stated (test_ambiguous_target_needs_kind).
+    res = ik.solve(robot, p, generator=gen(35), kind="position")
     check_result(robot, p, "position", res, batch)
     assert bool(res.success.all())
 

@@ -71,7 +71,17 @@ class IKOptions:
         seed_iterations: iterations one seed may run before it is replaced by a new one.
         restarts: replace stalled seeds by new random ones (False: each seed runs to the end).
         rot_weight: weight of the rotation error [m/rad] against the position error in the cost
-            ``|p_t - p|^2 + rot_weight^2 |log(R_t R^T)|^2``.
+            ``|p_t - p|^2 + rot_weight^2 |log(R_t R^T)|^2`` (> 0). To put the position first and
+            reach the rotation only as far as the joints allow, use ``rotation="best_effort"``
+            (not a weight: a prioritised step); to ignore the rotation, pass the position
+            ``target[..., :3, 3]``.
+        ref_gain: with ``q_ref``: the fraction ``(0, 1]`` of the null-space step towards
+            ``q_ref`` taken per iteration once a row meets the tolerances (1: the full
+            projected step, ``dq = J^+ e + (I - J^+ J)(q_ref - q)``). It costs no accuracy: the
+            answer still meets the tolerances and is a local minimiser of ``1/2 |q - q_ref|^2``
+            over the solutions; a smaller gain only takes more iterations.
+        warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
+            seeds join a target still open (a warm start converges in a few).
         damping: initial LM damping factor ``mu`` of a seed: ``lambda = mu * cost + floor``.
         max_step: the largest change of one joint in one step [rad or m] (``inf``: no cap).
         threads: torch's intra-op threads during the solve (restored afterwards), or None to keep
@@ -91,6 +101,8 @@ class IKOptions:
     damping: float = 0.1
     max_step: float = 1.0
     threads: int | None = 1
+    ref_gain: float = 1.0
+    warm_iterations: int = 8
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "rot_weight", "damping", "max_step"):
@@ -100,8 +112,18 @@ class IKOptions:
                 raise InvalidArgumentError(
                     f"IKOptions.{name} must be a finite number > 0"
                     f"{' (or inf)' if name == 'max_step' else ''}, got {v!r}")
+        if isinstance(self.rot_weight, (int, float)) and not isinstance(self.rot_weight, bool) \
+                and self.rot_weight == 0:
+            raise InvalidArgumentError(
+                "IKOptions.rot_weight must be > 0; for position first with the rotation as close "
+                "as the joints allow use solve(..., rotation='best_effort'); to ignore the "
+                "rotation pass the position target[..., :3, 3]")
+        if isinstance(self.ref_gain, bool) or not isinstance(self.ref_gain, (int, float)) or \
+                not 0 < self.ref_gain <= 1:
+            raise InvalidArgumentError(f"IKOptions.ref_gain must be in (0, 1], got "
+                                       f"{self.ref_gain!r}")
         for name, least in (("num_seeds", 0), ("max_seeds", 1), ("max_iterations", 1),
-                            ("seed_iterations", 1)):
+                            ("seed_iterations", 1), ("warm_iterations", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise InvalidArgumentError(f"IKOptions.{name} must be an int >= {least}, got {v!r}")
@@ -124,79 +146,191 @@ class IKProblem:
 
     Attributes:
         robot: the robot.
-        kind: ``"pose"`` or ``"position"``.
-        target: the validated target, ``(*batch, 4, 4)`` or ``(*batch, 3)``.
+        kind: ``"pose"`` or ``"position"`` (one frame), ``"frames"`` (a dict of targets).
+        target: the validated target, ``(*batch, 4, 4)`` or ``(*batch, 3)``, or for several
+            frames the dict ``{frame: tensor}`` (each broadcast to ``batch``).
         batch: the batch shape ``(*batch)``.
-        p_target: ``(N, 3)`` target positions [m], N = prod(batch).
-        R_target: ``(N, 3, 3)`` target rotations, or None for position targets.
+        p_target: ``(N, 3)`` target positions [m], N = prod(batch) (one frame; None for several).
+        R_target: ``(N, 3, 3)`` target rotations, or None for position targets or several frames.
         seeds: ``(N, S0, dof)`` the caller's seeds (``q0``), inside the limits, S0 may be 0.
+        frames: None (the end effector) or the frame names, in the dict's order.
+        kinds: ``(F,)`` "pose" or "position" per frame.
+        best: ``(F,)`` bool: the frame's rotation is best effort (``rotation="best_effort"``).
+        weights: ``(F,)`` per-frame weights of the error rows.
+        q_ref: ``(N, dof)`` reference posture or None.
     """
 
     robot: object
     kind: str
-    target: torch.Tensor
+    target: object
     batch: tuple
-    p_target: torch.Tensor
+    p_target: torch.Tensor | None
     R_target: torch.Tensor | None
     seeds: torch.Tensor
+    frames: list | None = None
+    kinds: list = dataclasses.field(default_factory=list)
+    best: list = dataclasses.field(default_factory=list)
+    weights: list = dataclasses.field(default_factory=list)
+    q_ref: torch.Tensor | None = None
 
     @property
     def n(self) -> int:
-        return self.p_target.shape[0]
+        return math.prod(self.batch)
+
+    @property
+    def plain(self) -> bool:
+        """One frame, rotation in full (or a position), no q_ref: the PyTorch loop's case."""
+        return self.frames is None and not any(self.best) and self.q_ref is None
 
 
-def build_problem(robot, target, q0=None) -> IKProblem:
-    """Validate ``target`` (and ``q0``) for ``robot`` and flatten them into an :class:`IKProblem`.
+_ROTATIONS = ("full", "best_effort")
+
+
+def _per_frame(value, frames, name, check):
+    """A per-frame option: one value for every frame, or a dict {frame: value}."""
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(frames))
+        if unknown:
+            raise InvalidArgumentError(f"{name} names frame(s) {unknown} that are not targets; "
+                                       f"the target frames are {frames}")
+        return [check(value.get(f, None)) for f in frames]
+    return [check(value)] * len(frames)
+
+
+def _check_rotation(r):
+    r = "full" if r is None else r
+    if r not in _ROTATIONS:
+        raise InvalidArgumentError(f"rotation must be 'full' or 'best_effort', got {r!r}")
+    return r
+
+
+def _check_weight(w):
+    w = 1.0 if w is None else w
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not (0 < w < math.inf):
+        raise InvalidArgumentError(f"a frame weight must be a finite number > 0, got {w!r}")
+    return float(w)
+
+
+def _as_seeds(robot, value, name, batch, n, per_row_extra_axis=True):
+    """``q0``/``q_ref`` validated and broadcast: ``(N, S, dof)`` (or ``(N, dof)`` when
+    ``per_row_extra_axis`` is False)."""
+    dof = robot.dof
+    q = robot.as_q(value, name=name)
+    if not bool(torch.isfinite(q).all()):
+        raise InvalidArgumentError(f"{name} contains NaN or inf")
+    if per_row_extra_axis and q.dim() == len(batch) + 2:  # (*batch, seeds, dof)
+        lead, s0 = q.shape[:-2], q.shape[-2]
+    elif q.dim() <= len(batch) + 1:  # (*batch, dof), leading axes broadcast
+        lead, s0 = q.shape[:-1], 1
+        q = q.unsqueeze(-2)
+    else:
+        want = f"(*batch, {dof})" + (f" or (*batch, seeds, {dof})" if per_row_extra_axis else "")
+        raise ShapeError(name, tuple(q.shape), f"{want} with batch = {batch}")
+    try:
+        shape = torch.broadcast_shapes(tuple(lead), batch)
+    except RuntimeError:
+        shape = None
+    if shape != batch:
+        want = f"(*batch, {dof})" + (f" or (*batch, seeds, {dof})" if per_row_extra_axis else "")
+        raise ShapeError(name, tuple(q.shape),
+                         f"{want} with batch = {batch} (leading axes broadcastable to the "
+                         "target's)")
+    out = q.expand(*batch, s0, dof).reshape(n, s0, dof)
+    return out if per_row_extra_axis else out[:, 0]
+
+
+def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full",
+                  weights=None) -> IKProblem:
+    """Validate ``target`` (and ``q0``, ``q_ref``) for ``robot`` and flatten them into an
+    :class:`IKProblem`.
 
     Args:
-        target: ``(*batch, 4, 4)`` poses ``T_base_ee`` or ``(*batch, 3)`` positions [m].
+        target: ``(*batch, 4, 4)`` poses ``T_base_ee`` or ``(*batch, 3)`` positions [m], or a dict
+            ``{frame: pose or position}`` (batch shapes broadcast together).
         q0: optional seeds, ``(*batch, dof)`` (one per target) or ``(*batch, seeds, dof)``;
             leading axes broadcast against ``batch``. Seeds outside the limits are projected in.
+        q_ref: optional reference posture ``(dof,)`` or ``(*batch, dof)``.
+        kind: None (from the shape), "pose" or "position"; needed for a ``(..., 3, 3)`` target.
+        rotation: "full" or "best_effort", or a dict ``{frame: ...}`` for several frames.
+        weights: several frames only: a dict ``{frame: weight}`` (default 1 each).
 
     Raises:
-        ShapeError: a target of another shape, or ``q0`` of the wrong width or batch shape.
-        InvalidTargetError: NaN/inf in the target, a rotation that is not orthonormal (to
-            :data:`difik.geometry.ORTHONORMAL_TOL`) or a reflection, a bad bottom row.
-        InvalidArgumentError: NaN/inf in ``q0``.
+        ShapeError: a target of another shape (or an ambiguous ``(..., 3, 3)`` one without
+            ``kind``), or ``q0``/``q_ref`` of the wrong width or batch shape.
+        InvalidTargetError: NaN/inf in the target (the message names the batch index), a
+            rotation that is not orthonormal (to :data:`difik.geometry.ORTHONORMAL_TOL`) or a
+            reflection, a bad bottom row.
+        InvalidArgumentError: NaN/inf in ``q0`` or ``q_ref``, a bad ``rotation``/``weights``.
         InputTypeError: a non-numeric target or ``q0``, or ``robot`` not a :class:`difik.Robot`.
     """
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                              f"{type(robot).__name__}")
-    t, kind = as_target(target, robot.dtype, robot.device)
-    batch = tuple(t.shape[:-2]) if kind == "pose" else tuple(t.shape[:-1])
-    n = math.prod(batch)
-    if kind == "pose":
-        flat = t.reshape(n, 4, 4)
-        p_target, R_target = flat[:, :3, 3].contiguous(), flat[:, :3, :3].contiguous()
-    else:
-        p_target, R_target = t.reshape(n, 3), None
     dof = robot.dof
+    if isinstance(target, dict):
+        if not target:
+            raise InvalidArgumentError("a dict target needs at least one {frame: target}")
+        frames = list(target)
+        for f in frames:
+            if not isinstance(f, str):
+                raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
+        known = getattr(robot, "frames", None)
+        if known is None:
+            raise InvalidArgumentError("several frames need a robot with named frames "
+                                       "(robot.frames); this one has only its end effector")
+        missing = [f for f in frames if f not in known]
+        if missing:
+            from ..errors import UnknownLinkError
+            raise UnknownLinkError(missing[0], known)
+        rot = _per_frame(rotation, frames, "rotation", _check_rotation)
+        wts = _per_frame(weights, frames, "weights", _check_weight)
+        kind_of = kind if isinstance(kind, dict) else {f: kind for f in frames}
+        ts, kinds = {}, []
+        for f in frames:
+            t, k = as_target(target[f], robot.dtype, robot.device, name=f"target[{f!r}]",
+                             kind=kind_of.get(f))
+            ts[f], _ = t, kinds.append(k)
+        try:
+            batch = tuple(torch.broadcast_shapes(*[
+                ts[f].shape[:-2] if k == "pose" else ts[f].shape[:-1]
+                for f, k in zip(frames, kinds)]))
+        except RuntimeError as exc:
+            raise ShapeError("target", tuple(len(t.shape) for t in ts.values()),
+                             "per-frame targets with broadcastable batch shapes") from exc
+        for f, k in zip(frames, kinds):
+            ts[f] = ts[f].expand(*batch, *((4, 4) if k == "pose" else (3,)))
+        p_target = R_target = None
+        kind_all = "frames"
+        t_all = ts
+    else:
+        if weights is not None:
+            raise InvalidArgumentError("weights= is for several frames (a dict target); for one "
+                                       "frame use rot_weight")
+        if isinstance(rotation, dict):
+            raise InvalidArgumentError("a rotation dict is for several frames; pass 'full' or "
+                                       "'best_effort'")
+        t, kind_all = as_target(target, robot.dtype, robot.device, kind=kind)
+        batch = tuple(t.shape[:-2]) if kind_all == "pose" else tuple(t.shape[:-1])
+        n = math.prod(batch)
+        if kind_all == "pose":
+            flat = t.reshape(n, 4, 4)
+            p_target, R_target = flat[:, :3, 3].contiguous(), flat[:, :3, :3].contiguous()
+        else:
+            p_target, R_target = t.reshape(n, 3), None
+        frames, kinds, wts = None, [kind_all], [1.0]
+        rot = [_check_rotation(rotation)]
+        t_all = t
+    best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+    n = math.prod(batch)
     if q0 is None:
         seeds = torch.empty(n, 0, dof, dtype=robot.dtype, device=robot.device)
     else:
-        q = robot.as_q(q0, name="q0")
-        if not bool(torch.isfinite(q).all()):
-            raise InvalidArgumentError("q0 contains NaN or inf")
-        if q.dim() == len(batch) + 2:  # (*batch, seeds, dof)
-            lead, s0 = q.shape[:-2], q.shape[-2]
-        elif q.dim() <= len(batch) + 1:  # (*batch, dof), leading axes broadcast
-            lead, s0 = q.shape[:-1], 1
-            q = q.unsqueeze(-2)
-        else:
-            raise ShapeError("q0", tuple(q.shape),
-                             f"(*batch, {dof}) or (*batch, seeds, {dof}) with batch = {batch}")
-        try:
-            shape = torch.broadcast_shapes(tuple(lead), batch)
-        except RuntimeError:
-            shape = None
-        if shape != batch:
-            raise ShapeError("q0", tuple(q.shape),
-                             f"(*batch, {dof}) or (*batch, seeds, {dof}) with batch = {batch} "
-                             "(leading axes broadcastable to the target's)")
-        seeds = robot.clamp(q.expand(*batch, s0, dof).reshape(n, s0, dof))
-    return IKProblem(robot=robot, kind=kind, target=t, batch=batch, p_target=p_target,
-                     R_target=R_target, seeds=seeds)
+        seeds = robot.clamp(_as_seeds(robot, q0, "q0", batch, n))
+    qr = None if q_ref is None else _as_seeds(robot, q_ref, "q_ref", batch, n,
+                                              per_row_extra_axis=False)
+    return IKProblem(robot=robot, kind=kind_all, target=t_all, batch=batch, p_target=p_target,
+                     R_target=R_target, seeds=seeds, frames=frames, kinds=kinds, best=best,
+                     weights=wts, q_ref=qr)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -204,30 +338,52 @@ def build_problem(robot, target, q0=None) -> IKProblem:
 # ------------------------------------------------------------------------------------------------
 
 
-def solve(robot, target, q0=None, options: IKOptions | None = None,
-          generator: torch.Generator | None = None, **overrides) -> IKResult:
-    """Batched numerical IK with joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
+def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
+          generator: torch.Generator | None = None, *, kind: str | None = None,
+          rotation="full", weights: dict | None = None, **overrides) -> IKResult:
+    """Numerical IK with joint limits: ``target (*batch, 4, 4) | (*batch, 3) | {frame: ...}`` ->
+    IKResult.
 
     Args:
-        robot: a :class:`difik.Robot`; the solve runs in its dtype and on its device.
+        robot: a :class:`difik.Robot`; the solve runs in its dtype and on its device (the lean
+            loop for small batches and the modes below runs in float64 numpy on the CPU).
         target: end-effector poses ``T_base_ee (*batch, 4, 4)``, or positions ``(*batch, 3)`` [m]
-            for position-only IK. A single target gives unbatched results.
-        q0: optional initial guesses ``(*batch, dof)`` or ``(*batch, seeds, dof)``, run in
-            addition to ``options.num_seeds`` random seeds.
+            for position-only IK, or several frames at once: a dict ``{frame: pose (*batch, 4, 4)
+            or position (*batch, 3)}`` (names from ``robot.frames``; success needs every frame).
+            A single target gives unbatched results.
+        q0: optional initial guesses ``(*batch, dof)`` or ``(*batch, seeds, dof)``. With ``q0``
+            its seeds run alone for ``warm_iterations`` iterations; random seeds
+            (``num_seeds``, restarts) join only a target still open after them.
+        q_ref: optional reference posture ``(dof,)`` or ``(*batch, dof)``: among the solutions,
+            the answer is a local minimiser of ``1/2 |q - q_ref|^2`` (a null-space step once the
+            tolerances are met, gain ``ref_gain``; it costs no accuracy). Tracking a trajectory:
+            ``solve(robot, T_k, q0=q_prev, q_ref=q_prev)`` per step.
         options: :class:`IKOptions` (defaults: 1e-5 m, 1e-4 rad, 4 seeds, ...).
         generator: a CPU ``torch.Generator`` for the random seeds (reproducible results).
+        kind: "pose" or "position": how to read the target; needed for a ``(..., 3, 3)`` tensor
+            (rows of positions), which is refused as ambiguous otherwise. A dict per frame for
+            several frames.
+        rotation: "full" (the pose within both tolerances) or "best_effort": the position is the
+            primary task and the rotation error is minimised in the freedom left (a prioritised
+            null-space step); ``success`` then means ``pos_err <= pos_tol`` inside the limits
+            and ``rot_err`` reports the rotation error that remains. A dict ``{frame: ...}``
+            for several frames.
+        weights: several frames only: ``{frame: weight}`` (default 1) scaling that frame's error
+            rows (only matters when not every frame can be reached).
         **overrides: fields of :class:`IKOptions` to override, e.g. ``pos_tol=1e-4``.
 
     Returns:
         :class:`IKResult` with ``q (*batch, dof)`` inside the limits, ``success``, ``pos_err``
-        [m], ``rot_err`` [rad] recomputed by FK of the returned ``q``, and ``iterations`` (of the
-        winning seed). ``extra`` holds ``loop_iterations`` (of the batched loop),
-        ``evaluations`` (FK + Jacobian rows computed) and ``seeds_used`` ``(*batch)`` (seeds tried
-        per target, restarts included).
+        [m], ``rot_err`` [rad] recomputed by FK of the returned ``q`` (``(*batch, F)`` errors for
+        several frames, in the dict's order), and ``iterations`` (of the winning seed).
+        ``extra`` holds ``loop_iterations`` (of the batched loop), ``evaluations`` (FK + Jacobian
+        rows computed), ``seeds_used`` ``(*batch)`` (seeds tried per target, restarts included)
+        and ``path`` ("lean" or "batched").
 
     Raises:
-        ShapeError, InvalidTargetError, InputTypeError: see :func:`build_problem`;
-        InvalidArgumentError: a bad option, or NaN/inf in ``q0``.
+        ShapeError, InvalidTargetError, InputTypeError: see :func:`build_problem` (a NaN/inf
+        target raises, naming its batch index; no row is solved);
+        InvalidArgumentError: a bad option, NaN/inf in ``q0``/``q_ref``, a bad ``rotation``.
     """
     t_start = time.perf_counter()
     opt = options if options is not None else IKOptions()
@@ -243,25 +399,90 @@ def solve(robot, target, q0=None, options: IKOptions | None = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
-    problem = build_problem(robot, target, q0)
+    problem = build_problem(robot, target, q0, q_ref=q_ref, kind=kind, rotation=rotation,
+                            weights=weights)
     if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
         raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
-    with torch_threads(opt.threads):
-        return _solve(robot, problem, opt, generator, t_start)
+    with torch_threads(opt.threads), torch.no_grad():
+        q, iterations, extra = _solve(robot, problem, opt, generator)
+    return _result(robot, problem, opt, q, iterations, extra, t_start)
 
 
-def _solve(robot, problem, opt, generator, t_start):
-    with torch.no_grad():
-        if problem.n == 0:
-            q = problem.seeds[:, :0].reshape(0, robot.dof)
-            iterations = torch.zeros(0, dtype=torch.long, device=robot.device)
-            extra = {"loop_iterations": 0, "evaluations": 0,
-                     "seeds_used": iterations.reshape(problem.batch)}
-        else:
-            q, iterations, extra = _solve_problem(problem, opt, generator)
-        q = q.reshape(*problem.batch, robot.dof)
-        pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q,
-                                             opt.pos_tol, opt.rot_tol)
+#: Problems with at most this many targets (or any with q_ref, best effort or several frames)
+#: run the lean numpy loop; larger plain ones the PyTorch loop.
+LEAN_MAX_TARGETS = 64
+
+
+def _solve(robot, problem, opt, generator):
+    """``q (N, dof)``, ``iterations (N,)``, ``extra``, in the robot's dtype and device."""
+    n = problem.n
+    if n == 0:
+        q = problem.seeds[:, :0].reshape(0, robot.dof)
+        iterations = torch.zeros(0, dtype=torch.long, device=robot.device)
+        return q, iterations, {"loop_iterations": 0, "evaluations": 0,
+                               "seeds_used": iterations, "path": "none"}
+    if problem.plain and n > LEAN_MAX_TARGETS:
+        q, it, extra = _solve_problem(problem, opt, generator)
+        extra["path"] = "batched"
+        return q, it, extra
+    from . import small
+
+    prob = _lean_problem(robot, problem, opt)
+    sample = small.sampler(robot, generator)
+    seeds = problem.seeds.detach().cpu().double().numpy()
+    q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
+    if problem.plain and isinstance(prob.fk, small.ChainFK):
+        q, it, extra = small.plain_loop(prob.fk, prob.p_t[:, 0],
+                                        None if prob.R_t is None else prob.R_t[:, 0], seeds,
+                                        prob.lower, prob.upper, prob.cont, opt, sample)
+    else:
+        q, it, extra = small.solve_rows(prob, seeds, q_ref, opt, sample,
+                                        warm_iterations=opt.warm_iterations)
+    extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
+    extra["path"] = "lean"
+    return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
+            torch.as_tensor(it, device=robot.device), extra)
+
+
+def _lean_problem(robot, problem, opt):
+    import numpy as np
+
+    from . import small
+
+    n = problem.n
+    if problem.frames is None:
+        fk = small.fk_function(robot)
+        p_t = problem.p_target.detach().cpu().double().numpy().reshape(n, 1, 3)
+        R_t = None if problem.R_target is None else \
+            problem.R_target.detach().cpu().double().numpy().reshape(n, 1, 3, 3)
+    else:
+        fk = small.fk_function(robot, problem.frames)
+        F = len(problem.frames)
+        p_t = np.zeros((n, F, 3))
+        R_t = np.tile(np.eye(3), (n, F, 1, 1))
+        for i, (f, k) in enumerate(zip(problem.frames, problem.kinds)):
+            t = problem.target[f].detach().cpu().double().numpy()
+            if k == "pose":
+                t = t.reshape(n, 4, 4)
+                p_t[:, i], R_t[:, i] = t[:, :3, 3], t[:, :3, :3]
+            else:
+                p_t[:, i] = t.reshape(n, 3)
+    pose = [k == "pose" for k in problem.kinds]
+    w = np.asarray(problem.weights, float)
+    return small.Problem(fk, p_t, R_t if any(pose) else None, pose, problem.best, w,
+                         w * opt.rot_weight, problem.frames is not None,
+                         robot.lower.detach().cpu().double().numpy(),
+                         robot.upper.detach().cpu().double().numpy(),
+                         robot.continuous.detach().cpu().numpy())
+
+
+def _result(robot, problem, opt, q, iterations, extra, t_start):
+    """The IKResult of ``q (N, dof)``: errors and success recomputed from it by FK."""
+    q = q.reshape(*problem.batch, robot.dof)
+    pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q, opt.pos_tol,
+                                         opt.rot_tol, frames=problem.frames, kinds=problem.kinds,
+                                         best=problem.best)
+    extra["seeds_used"] = extra["seeds_used"].reshape(problem.batch)
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=iterations.reshape(problem.batch), pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)

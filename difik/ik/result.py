@@ -17,9 +17,12 @@ class IKResult:
         q: ``(*batch, dof)`` the best configuration found per target, always inside the joint
             limits (continuous joints wrapped to [-pi, pi)).
         success: ``(*batch,)`` bool, True only when ``q`` meets both tolerances *and* the limits,
-            as recomputed by forward kinematics of the returned ``q``.
-        pos_err: ``(*batch,)`` position error of ``q`` [m].
-        rot_err: ``(*batch,)`` rotation error of ``q`` [rad]; zeros for position-only targets.
+            as recomputed by forward kinematics of the returned ``q`` (with
+            ``rotation="best_effort"`` the rotation is reported, not judged; with several frames
+            every frame must meet them).
+        pos_err: ``(*batch,)`` position error of ``q`` [m]; ``(*batch, F)`` for several frames.
+        rot_err: ``(*batch,)`` rotation error of ``q`` [rad]; zeros for position-only targets;
+            ``(*batch, F)`` for several frames.
         iterations: ``(*batch,)`` iterations the solver spent on the winning seed.
         pos_tol, rot_tol: the tolerances ``success`` was judged with [m, rad].
         status: solver-specific status per target (IPOPT's return status), or None.
@@ -48,20 +51,49 @@ class IKResult:
                 f"time {self.time_s:.3f} s)")
 
 
-def evaluate(robot, target: torch.Tensor, kind: str, q: torch.Tensor, pos_tol: float,
-             rot_tol: float, limit_tol: float = 0.0):
+def evaluate(robot, target, kind: str, q: torch.Tensor, pos_tol: float, rot_tol: float,
+             limit_tol: float = 0.0, *, frames=None, kinds=None, best=None):
     """Errors and the truthful success flag of ``q`` for ``target`` (validated by ``as_target``).
 
-    Returns ``(pos_err, rot_err, success)``, each ``(*batch,)``.
+    Args:
+        target: ``(*batch, 4, 4)`` / ``(*batch, 3)``, or for several frames a dict
+            ``{frame: target}`` with ``frames`` (its keys, in order) and ``kinds`` (per frame).
+        kind: "pose", "position" (one frame) or "frames".
+        best: per frame, whether its rotation is best effort (not judged; still reported).
+
+    Returns:
+        ``(pos_err, rot_err, success)``: errors ``(*batch,)``, or ``(*batch, F)`` for several
+        frames (in ``frames`` order); ``success (*batch,)`` needs every frame within
+        ``pos_tol`` (and ``rot_tol`` for judged rotations) and ``q`` inside the limits.
     """
     with torch.no_grad():
-        T = robot.fk(q)
-        if kind == "pose":
-            pos_err, rot_err = pose_errors(target, T)
-        else:
-            pos_err = (T[..., :3, 3] - target).norm(dim=-1)
-            rot_err = torch.zeros_like(pos_err)
         inside = robot.within_limits(q, tol=limit_tol)
         finite = torch.isfinite(q).all(-1)
-        success = (pos_err <= pos_tol) & (rot_err <= rot_tol) & inside & finite
-    return pos_err, rot_err, success
+        if frames is None:
+            T = robot.fk(q)
+            if kind == "pose":
+                pos_err, rot_err = pose_errors(target, T)
+            else:
+                pos_err = (T[..., :3, 3] - target).norm(dim=-1)
+                rot_err = torch.zeros_like(pos_err)
+            judged = not (best and best[0])
+            success = (pos_err <= pos_tol) & inside & finite
+            if judged:
+                success &= rot_err <= rot_tol
+            return pos_err, rot_err, success
+        T = robot.fk(q, frame=list(frames))  # (*batch, F, 4, 4)
+        pos, rot = [], []
+        success = inside & finite
+        for i, f in enumerate(frames):
+            Ti = T[..., i, :, :]
+            if kinds[i] == "pose":
+                p, r = pose_errors(target[f], Ti)
+            else:
+                p = (Ti[..., :3, 3] - target[f]).norm(dim=-1)
+                r = torch.zeros_like(p)
+            success = success & (p <= pos_tol)
+            if kinds[i] == "pose" and not (best and best[i]):
+                success = success & (r <= rot_tol)
+            pos.append(p)
+            rot.append(r)
+    return torch.stack(pos, -1), torch.stack(rot, -1), success

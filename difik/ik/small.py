@@ -1,0 +1,815 @@
+"""The lean IK loop: float64 numpy, few array ops per iteration, for small batches and the modes.
+
+:func:`difik.ik.solve` runs this loop for single targets and small batches (where eager
+PyTorch's few microseconds per op, times ~80 ops per iteration, are the whole cost: ~9 ms per
+Panda target) and for every problem with ``q_ref`` or ``rotation="best_effort"``. The large-batch
+plain pose/position case keeps the PyTorch loop of :mod:`difik.ik.numerical`, whose
+structure-of-arrays kernel is faster there. Both share the step, the safeguard and the damping
+rule; this module adds the reference posture and the prioritised (position-first) step.
+
+One row is one seed of one target. At ``q`` with task error ``e`` and Jacobian ``J``:
+
+- *Full pose / position*: ``dq = J^T (J J^T + lam I)^-1 (e - J d) + d`` with
+  ``d = gain (q_ref - q)`` once the row meets the tolerances (``d = 0`` without ``q_ref``). For a
+  small ``lam`` this is the minimum-norm correction of ``e`` plus the projection of ``d`` onto the
+  null space of ``J``: the task is kept and, among its solutions, ``|q - q_ref|`` decreases.
+  Its fixed points with ``e = 0`` are those where ``q - q_ref`` lies in the row space of ``J``:
+  the first-order conditions of ``min 1/2 |q - q_ref|^2 s.t. FK(q) = target``.
+- *Best effort* (position first): with ``Jp, Jr`` the position and rotation rows,
+  ``dq1 = Jp^T (Jp Jp^T + lam I)^-1 ep``, ``Np = I - Jp^+ Jp``, ``Jh = Jr Np``,
+  ``dq = dq1 + Jh^T (Jh Jh^T + lam_r I)^-1 (er - Jr dq1)``: the rotation step lives in the null
+  space of the position task (task priority, Siciliano-Slotine), so it never trades position for
+  rotation; ``q_ref`` comes third, projected into the null space of both.
+
+A step is accepted when it lowers the primary cost ``|e|^2``; once a row meets its tolerances,
+when it still meets them and lowers the secondary objective (``|q - q_ref|^2``, or the rotation
+cost in best-effort mode). A row is done when it meets its tolerances and, in those modes, its
+secondary objective has stopped decreasing (relative decrease below ``1e-9`` or three rejected
+steps in a row).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+#: A step "makes progress" when it lowers the cost by this fraction; see numerical._PROGRESS.
+_PROGRESS = 0.05
+_PATIENCE = 6
+_MU_MIN, _MU_MAX = 1e-12, 1e3
+#: Damping of the null-space projectors (nearly exact projections, kept SPD).
+_LAM0 = 1e-10
+#: The secondary objective is stationary when one step lowers it by less than this fraction.
+_STATIONARY = 1e-9
+_NEAR_REJECTS = 3
+_TINY = np.finfo(np.float64).tiny
+_FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
+
+
+class ChainFK:
+    """FK and Jacobian of a serial chain in float64 numpy (the kernel's arithmetic, few ops)."""
+
+    def __init__(self, robot):
+        k = robot._kernel
+        dt = torch.float64
+        spec = robot.spec
+        from ..kinematics import Kernel
+
+        if k.A.dtype != dt:
+            k = Kernel(spec, dt, torch.device("cpu"))
+        self.A = k.A.cpu().numpy()
+        self.B = k.B.cpu().numpy()
+        self.C = k.C.cpu().numpy()
+        self.P_last = k.P_last.cpu().numpy()
+        self.rev = np.asarray(spec.is_revolute, dtype=bool)
+        self.all_rev = bool(self.rev.all())
+        self.n = spec.dof
+
+    def __call__(self, q):
+        """q (R, n) -> T (R, 4, 4), J (R, 6, n)."""
+        R, n = q.shape
+        if self.all_rev:
+            f, g = np.cos(q), np.sin(q)
+        else:
+            f = np.where(self.rev, np.cos(q), q)
+            g = np.where(self.rev, np.sin(q), 0.0)
+        G = self.A + f[:, :, None, None] * self.B
+        G += g[:, :, None, None] * self.C
+        Tp = np.empty((R, n, 4, 4))
+        Tp[:, 0] = G[:, 0]
+        for i in range(1, n):
+            np.matmul(Tp[:, i - 1], G[:, i], out=Tp[:, i])
+        T = Tp[:, -1] @ self.P_last
+        z = Tp[:, :, :3, 2]
+        d = T[:, None, :3, 3] - Tp[:, :, :3, 3]
+        J = np.empty((R, 6, n))
+        J[:, 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
+        J[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
+        J[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
+        J[:, 3:] = z.transpose(0, 2, 1)
+        if not self.all_rev:
+            pri = ~self.rev
+            J[:, :3, pri] = z[:, pri].transpose(0, 2, 1)
+            J[:, 3:, pri] = 0.0
+        return T, J
+
+
+class TorchFK:
+    """FK and Jacobian through the robot's own torch kernel (any robot, any frames)."""
+
+    def __init__(self, robot, frames=None):
+        self.robot = robot.to(torch.float64, "cpu") if (
+            robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
+        self.frames = frames
+
+    def __call__(self, q):
+        with torch.no_grad():
+            qt = torch.from_numpy(q)
+            if self.frames is None:
+                T, J = self.robot.fk_and_jacobian(qt)
+            else:
+                T, J = self.robot.fk_and_jacobian(qt, frame=self.frames)
+        return T.numpy(), np.ascontiguousarray(J.numpy())
+
+
+def fk_function(robot, frames=None):
+    """The fastest float64 numpy FK + Jacobian function for ``robot`` (cached on it)."""
+    key = "_difik_ik_fk" if frames is None else None
+    if key is not None:
+        fn = robot.__dict__.get(key)
+        if fn is not None:
+            return fn
+    if frames is None and hasattr(robot, "spec") and hasattr(robot.spec, "P") and hasattr(
+            robot, "_kernel") and hasattr(robot._kernel, "A"):
+        fn = ChainFK(robot)
+    else:
+        fn = TorchFK(robot, frames)
+    if key is not None:
+        object.__setattr__(robot, key, fn)
+    return fn
+
+
+_I0, _I1 = (2, 0, 1), (1, 2, 0)
+
+
+def sampler(robot, generator):
+    """k -> (k, dof) float64 numpy configurations uniform inside the limits (``robot.sample``'s
+    distribution and generator stream, without its per-call tensor conversions)."""
+    lo = robot.lower.detach().cpu().double().numpy()
+    span = robot.upper.detach().cpu().double().numpy() - lo
+    dof = robot.dof
+
+    def sample(k):
+        u = torch.rand(int(k), dof, generator=generator, dtype=torch.float64).numpy()
+        return lo + u * span
+
+    return sample
+
+
+_VEE = np.array([7, 2, 3])  # (2,1), (0,2), (1,0) of a flattened 3x3
+
+
+def log_so3(M):
+    """Rotation vectors (R, 3) of rotation matrices (R, 3, 3), stable near 0 and pi."""
+    R = M.shape[0]
+    Mf = M.reshape(R, 9)
+    K = Mf - M.transpose(0, 2, 1).reshape(R, 9)
+    vee = K[:, _VEE]  # 2 sin(theta) axis
+    s = np.sqrt(np.einsum("ij,ij->i", vee, vee))
+    c = Mf[:, 0] + Mf[:, 4] + Mf[:, 8] - 1.0
+    theta = np.arctan2(s, c)
+    # theta / (2 sin theta) = theta / s -> 1/2 at 0; 0 / tiny = 0 where s = 0 (vee = 0 anyway).
+    w = vee * (theta / (s + 1e-300))[:, None]
+    if c.min() < -2.0 + 1e-6:  # near pi the axis comes from the symmetric part
+        from ..geometry import log_so3 as log_t
+
+        near_pi = c < -2.0 + 1e-6
+        w[near_pi] = log_t(torch.from_numpy(np.ascontiguousarray(M[near_pi]))).numpy()
+    return w
+
+
+def _solve_spd(A, b):
+    """Batched ``A x = b`` for SPD ``A (R, k, k)``, ``b (R, k)`` or ``(R, k, c)``."""
+    if b.ndim == A.ndim - 1:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    return np.linalg.solve(A, b)
+
+
+def _dls(J, r, lam):
+    """``J^T (J J^T + lam I)^-1 r`` for ``J (R, m, n)``, ``r (R, m)``, ``lam (R,)``; the
+    ``(J^T J + lam I)^-1 J^T r`` form when m > n (the same vector)."""
+    R, m, n = J.shape
+    Jt = J.transpose(0, 2, 1)
+    if m <= n:
+        A = J @ Jt
+        A[:, range(m), range(m)] += lam[:, None]
+        return (Jt @ _solve_spd(A, r)[..., None])[..., 0]
+    H = Jt @ J
+    H[:, range(n), range(n)] += lam[:, None]
+    return _solve_spd(H, (Jt @ r[..., None])[..., 0])
+
+
+def _null(J, d):
+    """``d - J^+ J d``: ``d (R, n)`` projected onto the null space of ``J (R, m, n)``."""
+    R = J.shape[0]
+    return d - _dls(J, (J @ d[..., None])[..., 0], np.full(R, _LAM0))
+
+
+class Problem:
+    """What the lean loop solves (all numpy float64, flattened to N targets).
+
+    fk: function q (R, dof) -> T (R, [F,] 4, 4), J (R, [F,] 6, dof).
+    p_t (N, F, 3), R_t (N, F, 3, 3) or None (no frame has a rotation target); pose (F,) bool: the
+    frame has a rotation target; best (F,) bool: its rotation is best effort; wp, wr (F,):
+    position and rotation weights; multi: fk returns a frame axis.
+    """
+
+    def __init__(self, fk, p_t, R_t, pose, best, wp, wr, multi, lower, upper, continuous):
+        self.fk, self.p_t, self.R_t, self.multi = fk, p_t, R_t, multi
+        self.pose, self.best = np.asarray(pose, bool), np.asarray(best, bool)
+        self.wp, self.wr = np.asarray(wp, float), np.asarray(wr, float)
+        self.lower, self.upper, self.cont = lower, upper, continuous
+        self.F = F = len(self.pose)
+        # The stacked task: per frame 3 position rows, then 3 rotation rows for a pose frame;
+        # best-effort rotation rows form the secondary task, the rest the primary one.
+        prim, sec = [], []
+        for f in range(F):
+            prim += [6 * f, 6 * f + 1, 6 * f + 2]
+            if self.pose[f]:
+                (sec if self.best[f] else prim).extend([6 * f + 3, 6 * f + 4, 6 * f + 5])
+        w = np.repeat(np.stack([self.wp, self.wr], 1), 3, axis=1).reshape(-1)  # (6F,)
+        self.prim, self.sec = np.array(prim), np.array(sec, dtype=int)
+        self.w_prim, self.w_sec = w[self.prim], w[self.sec]
+        self.all_prim = len(prim) == 6 * F  # no row dropped or moved: skip the gathers
+        self.unit = bool((w == 1).all())
+        self.fr_pose = np.nonzero(self.pose)[0]
+        self.judged = self.pose & ~self.best  # frames whose rotation tolerance counts
+
+    def targets(self, pid):
+        """Per-row target positions ``(R, F, 3)`` and rotations ``(R, F', 3, 3)`` (pose frames)."""
+        Rt = None if self.R_t is None else self.R_t[pid][:, self.fr_pose]
+        return self.p_t[pid], Rt
+
+    def errors(self, q, pt, Rt):
+        """Rows' stacked errors ``(R, 6F)`` (unweighted ``[p_t - p; log(R_t R^T)]`` per frame,
+        zeros for a position frame's rotation) and Jacobians ``(R, 6F, dof)``."""
+        T, J = self.fk(q)
+        R = q.shape[0]
+        if not self.multi:
+            e = np.zeros((R, 6))
+            e[:, :3] = pt[:, 0] - T[:, :3, 3]
+            if Rt is not None:
+                e[:, 3:] = log_so3(Rt[:, 0] @ T[:, :3, :3].transpose(0, 2, 1))
+            return e, J
+        e = np.zeros((R, self.F, 6))
+        e[..., :3] = pt - T[..., :3, 3]
+        if Rt is not None:
+            M = Rt @ T[:, self.fr_pose, :3, :3].transpose(0, 1, 3, 2)
+            e[:, self.fr_pose, 3:] = log_so3(M.reshape(-1, 3, 3)).reshape(R, -1, 3)
+        return e.reshape(R, 6 * self.F), J.reshape(R, 6 * self.F, -1)
+
+
+def solve_rows(*args, **kw):
+    """:func:`_solve_rows` with numpy's floating-point warnings off."""
+    with np.errstate(all="ignore"):
+        return _solve_rows(*args, **kw)
+
+
+def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8):
+    """The lean loop over N targets.
+
+    Args:
+        prob: the :class:`Problem`.
+        seeds0: ``(N, S0, dof)`` the caller's seeds (inside the limits), S0 may be 0.
+        q_ref: ``(N, dof)`` or None.
+        opt: the :class:`difik.ik.IKOptions`.
+        sample: function k -> (k, dof) numpy random configurations inside the limits.
+        warm_iterations: with seeds from ``q0``, iterations they run alone before random seeds
+            join a target that is still open.
+
+    Returns:
+        q (N, dof), iterations (N,), extra dict (loop_iterations, evaluations, seeds_used (N,)).
+    """
+    N, S0, dof = seeds0.shape
+    F = prob.F
+    lower, upper, cont = prob.lower, prob.upper, prob.cont
+    bounded = ~cont
+    any_cont = bool(cont.any())
+    ptol, rtol = opt.pos_tol * (1 - 1e-9), opt.rot_tol * (1 - 1e-9)
+    ptol2, rtol2 = ptol * ptol, rtol * rtol
+    gain = opt.ref_gain
+    has_ref = q_ref is not None
+    has_sec = prob.sec.size > 0
+    modes = has_ref or has_sec
+    judged = prob.judged
+    any_judged = bool(judged.any())
+    tiny = np.finfo(float).tiny
+    max_step = opt.max_step if math.isfinite(opt.max_step) else None
+
+    def clamp(q):
+        out = np.minimum(np.maximum(q, lower), upper)
+        if any_cont:
+            out = np.where(cont, np.remainder(q + math.pi, 2 * math.pi) - math.pi, out)
+        return out
+
+    def near_of(e):
+        """(R,) bool: every frame inside its tolerances (rotation only where judged)."""
+        if F == 1:
+            ok = (e[:, :3] ** 2).sum(-1) <= ptol2
+            if any_judged:
+                ok &= (e[:, 3:] ** 2).sum(-1) <= rtol2
+            return ok
+        ee = (e.reshape(-1, F, 2, 3) ** 2).sum(-1)
+        ok = (ee[..., 0] <= ptol2).all(-1)
+        if any_judged:
+            ok &= (ee[:, judged, 1] <= rtol2).all(-1)
+        return ok
+
+    def refd(q, pid):
+        d = q_ref[pid] - q
+        if any_cont:
+            d = np.where(cont, np.remainder(d + math.pi, 2 * math.pi) - math.pi, d)
+        return d
+
+    def secondary(e, q, pid):
+        h = np.zeros(q.shape[0])
+        if has_sec:
+            es = e[:, prob.sec] * prob.w_sec
+            h = h + (es * es).sum(-1)
+        if has_ref:
+            d = refd(q, pid)
+            h = h + (1e-9 if has_sec else 1.0) * (d * d).sum(-1)
+        return h
+
+    def primary(e, J):
+        if prob.all_prim:
+            return (e, J) if prob.unit else (e * prob.w_prim, J * prob.w_prim[:, None])
+        return e[:, prob.prim] * prob.w_prim, J[:, prob.prim] * prob.w_prim[:, None]
+
+    class S:  # the rows' state (a namespace)
+        pass
+
+    st = S()
+    if S0:
+        q0 = seeds0.reshape(N * S0, dof).copy()
+        pid0 = np.repeat(np.arange(N), S0)
+        warm = True
+    else:
+        q0 = sample(N * opt.num_seeds)
+        pid0 = np.repeat(np.arange(N), opt.num_seeds)
+        warm = False
+    seeds_used = np.full(N, S0 if S0 else opt.num_seeds, dtype=np.int64)
+    solved = np.zeros(N, bool)
+    q_out = q0[np.searchsorted(pid0, np.arange(N))].copy()
+    iters_out = np.zeros(N, dtype=np.int64)
+    best_rank = np.full(N, np.inf)  # keep_best's order: (near) -1 / (1 + h) < (far) 1 + cost
+    evaluations = 0
+    names = ("q", "pid", "pt", "Rt", "e", "J", "cost", "h", "near", "mu", "nu", "mu_r", "gn",
+             "it", "slow", "fresh")
+
+    def new_rows(q, pid):
+        k = len(q)
+        pt, Rt = prob.targets(pid)
+        return dict(q=q, pid=pid, pt=pt, Rt=Rt, e=np.zeros((k, 6 * F)),
+                    J=np.zeros((k, 6 * F, dof)), cost=np.full(k, np.inf), h=np.full(k, np.inf),
+                    near=np.zeros(k, bool), mu=np.full(k, opt.damping), nu=np.full(k, 2.0),
+                    mu_r=np.full(k, opt.damping), gn=np.full(k, gain),
+                    it=np.zeros(k, np.int64), slow=np.zeros(k, np.int64),
+                    fresh=np.ones(k, bool))
+
+    for k_, v in new_rows(q0, pid0).items():
+        setattr(st, k_, v)
+
+    def select(keep):
+        for k_ in names:
+            v = getattr(st, k_)
+            if v is not None:
+                setattr(st, k_, v[keep])
+
+    def extend(d):
+        for k_ in names:
+            v = getattr(st, k_)
+            if v is not None:
+                setattr(st, k_, np.concatenate([v, d[k_]]))
+
+    def keep_best(sel):
+        if not sel.any():
+            return
+        p = st.pid[sel]
+        rk = np.where(st.near[sel], -1.0 / (1.0 + st.h[sel]), 1.0 + st.cost[sel])
+        rk = np.where(np.isnan(rk), np.inf, rk)
+        idx = np.nonzero(sel)[0]
+        order = np.lexsort((rk, p))
+        p, rk, idx = p[order], rk[order], idx[order]
+        first = np.ones(len(p), bool)
+        first[1:] = p[1:] != p[:-1]
+        p, rk, idx = p[first], rk[first], idx[first]
+        win = rk < best_rank[p]
+        q_out[p[win]] = st.q[idx[win]]
+        iters_out[p[win]] = st.it[idx[win]]
+        best_rank[p[win]] = rk[win]
+
+    def finish(done):
+        p = st.pid[done]
+        uniq, first = np.unique(p, return_index=True)
+        idx = np.nonzero(done)[0][first]
+        q_out[uniq] = st.q[idx]
+        iters_out[uniq] = st.it[idx]
+        solved[uniq] = True
+        select(~solved[st.pid])
+
+    loop = 0
+    for loop in range(opt.max_iterations + 1):
+        R = len(st.q)
+        q, e, J, cost, near = st.q, st.e, st.J, st.cost, st.near
+        fresh = st.fresh
+        any_fresh = bool(fresh.any())
+        # ---- 1. the candidate step of every row (a fresh row's candidate is its seed)
+        if loop == 0:
+            q_c, pred = q, None
+        else:
+            ep, Jp = primary(e, J)
+            g = (Jp.transpose(0, 2, 1) @ ep[..., None])[..., 0]
+            if has_sec:
+                Js = J[:, prob.sec] * prob.w_sec[:, None]
+                es = e[:, prob.sec] * prob.w_sec
+                g = g + (Js.transpose(0, 2, 1) @ es[..., None])[..., 0]
+            if has_ref:
+                dref = refd(q, st.pid) * (st.gn * near)[:, None]
+                g = g + dref
+            # Held joints: on a bound, with the descent direction pointing outward.
+            at = (q <= lower) | (q >= upper)
+            if at.any():
+                held = bounded & at & (((q <= lower) & (g < 0)) | ((q >= upper) & (g > 0)))
+                free = (~held).astype(float)[:, None, :]
+                Jp = Jp * free
+                if has_sec:
+                    Js = Js * free
+                if has_ref:
+                    dref = np.where(held, 0.0, dref)
+            lam = st.mu * np.where(np.isfinite(cost), cost, 0.0) + _FLOOR
+            if not has_sec:
+                rhs = ep if not has_ref else ep - (Jp @ dref[..., None])[..., 0]
+                dq = _dls(Jp, rhs, lam)
+                if has_ref:
+                    dq = dq + dref
+            else:
+                dq1 = _dls(Jp, ep, lam)
+                m = Jp.shape[1]
+                A0 = Jp @ Jp.transpose(0, 2, 1)
+                A0[:, range(m), range(m)] += _LAM0
+                Np = np.eye(dof) - Jp.transpose(0, 2, 1) @ np.linalg.solve(A0, Jp)
+                Jh = Js @ Np
+                r2 = es - (Js @ dq1[..., None])[..., 0]
+                lam_r = st.mu_r * (es * es).sum(-1) + _FLOOR
+                dq = dq1 + _dls(Jh, r2, lam_r)
+                if has_ref:
+                    dq = dq + _null(Jh, (Np @ dref[..., None])[..., 0])
+            if max_step is not None:
+                big = np.abs(dq).max(-1, keepdims=True)
+                dq = dq * (max_step / np.maximum(big, max_step))
+            q_c = clamp(q + dq)
+            dq_p = np.where(cont, dq, q_c - q) if any_cont else q_c - q
+            if any_fresh:
+                q_c = np.where(fresh[:, None], q, q_c)
+                dq_p = np.where(fresh[:, None], 0.0, dq_p)
+            r = ep - (Jp @ dq_p[..., None])[..., 0]
+            pred = cost - (r * r).sum(-1)
+
+        # ---- 2. one FK + Jacobian pass; accept the candidates that improve
+        e_c, J_c = prob.errors(q_c, st.pt, st.Rt)
+        evaluations += R
+        ep_c = primary(e_c, J_c)[0] if not prob.unit or not prob.all_prim else e_c
+        cost_c = (ep_c * ep_c).sum(-1)
+        near_c = near_of(e_c)
+        if modes:
+            h_c = secondary(e_c, q_c, st.pid)
+            # Inside the tolerances: stay inside and lower the secondary objective.
+            acc = np.where(near, near_c & (h_c < st.h), cost_c < cost)
+        else:
+            acc = cost_c < cost  # NaN is never accepted, a fresh row (cost inf) always is
+        if pred is not None:
+            rho = (cost - cost_c) / np.maximum(pred, tiny)
+            shrink = np.maximum(1 - (2 * np.clip(rho, -1.0, 2.0) - 1) ** 3, 1 / 3)
+            upd = ~near  # the primary damping follows the primary task only
+            mu = np.where(acc, st.mu * shrink, st.mu * st.nu)
+            nu = np.where(acc, 2.0, st.nu * 2)
+            if modes:
+                mu, nu = np.where(upd, mu, st.mu), np.where(upd, nu, st.nu)
+            st.mu, st.nu = np.clip(mu, _MU_MIN, _MU_MAX), nu
+            progress = acc & (cost_c <= (1 - _PROGRESS) * cost)
+            st.slow = np.where(progress, 0, st.slow + 1)
+            st.it = st.it + 1
+            if modes:
+                ok_n, bad_n = near & acc, near & ~acc
+                st.mu_r = np.where(ok_n, np.maximum(st.mu_r / 3, _MU_MIN),
+                                   np.where(bad_n, st.mu_r * 4, st.mu_r))
+                st.gn = np.where(ok_n, np.minimum(st.gn * 2, gain),
+                                 np.where(bad_n, st.gn * 0.5, st.gn))
+                stat = ok_n & (st.h - h_c <= _STATIONARY * st.h + 1e-30)
+                st.slow = np.where(ok_n, 0, st.slow)
+            if any_fresh:
+                for k_, v in (("mu", opt.damping), ("nu", 2.0), ("mu_r", opt.damping),
+                              ("gn", gain), ("slow", 0), ("it", 0)):
+                    setattr(st, k_, np.where(fresh, v, getattr(st, k_)))
+        was_near = near
+        a = acc[:, None]
+        st.q = np.where(a, q_c, q)
+        st.e = np.where(a, e_c, e)
+        st.J = np.where(a[..., None], J_c, J)
+        st.cost = np.where(acc, cost_c, cost)
+        st.near = np.where(acc, near_c, near)
+        if modes:
+            st.h = np.where(acc, h_c, st.h)
+        if any_fresh:
+            st.fresh = np.zeros(R, bool)
+
+        # ---- 3. done rows finish their target, whose other rows leave
+        if modes:
+            if pred is None:
+                done = np.zeros(R, bool)
+            else:
+                done = st.near & (stat | (was_near & (st.slow >= _NEAR_REJECTS)))
+            if has_sec and not has_ref:
+                es_now = (st.e[:, prob.sec] * prob.w_sec).reshape(R, -1, 3)
+                done |= st.near & ((es_now ** 2).sum(-1) <= rtol2).all(-1)
+        else:
+            done = st.near
+        if done.any():
+            finish(done)
+            if len(st.q) == 0:
+                break
+        if loop == opt.max_iterations:
+            break
+
+        if opt.restarts:
+            # ---- 4. stalled rows (outside the tolerances) restart from a random seed
+            stall = ~st.near & ((st.slow >= _PATIENCE) | (st.mu >= _MU_MAX) |
+                                (st.it >= opt.seed_iterations) | ~np.isfinite(st.cost))
+            if loop and stall.any():
+                keep_best(stall)
+                k = int(stall.sum())
+                np.add.at(seeds_used, st.pid[stall], 1)
+                st.q = st.q.copy()
+                st.q[stall] = sample(k)
+                st.cost = np.where(stall, np.inf, st.cost)
+                st.fresh = stall
+            # ---- 5. seeds join: after the warm start's iterations, and as targets take long
+            if warm and loop >= warm_iterations:
+                warm = False
+            if not warm and loop >= _GROW_AFTER:
+                open_ = np.nonzero(~solved)[0]
+                have = np.bincount(st.pid, minlength=N)[open_]
+                cap = min(opt.max_seeds, max(opt.num_seeds, _TAIL_ROWS // len(open_)))
+                add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
+                k = int(add.sum())
+                if k:
+                    np.add.at(seeds_used, open_, add)
+                    extend(new_rows(sample(k), np.repeat(open_, add)))
+                    st.fresh = np.concatenate([st.fresh[:len(st.fresh) - k],
+                                               np.ones(k, bool)])
+
+    if len(st.q):
+        keep_best(np.ones(len(st.q), bool))
+    extra = {"loop_iterations": loop, "evaluations": evaluations, "seeds_used": seeds_used}
+    return q_out, iters_out, extra
+
+
+#: Rows the lean loop grows to (over all open targets) once a target takes longer than
+#: ``_GROW_AFTER`` iterations: more seeds in parallel cost little at these sizes.
+_TAIL_ROWS = 64
+_GROW_AFTER = 8
+
+
+try:  # the batched LAPACK solve without np.linalg.solve's Python checks (~10 us a call)
+    from numpy.linalg import _umath_linalg as _ul
+
+    def _solve_vec(A, b):
+        return _ul.solve1(A, b)
+except Exception:  # pragma: no cover - other numpy layouts
+    def _solve_vec(A, b):
+        return np.linalg.solve(A, b[..., None])[..., 0]
+
+#: Levi-Civita as a (9, 3) matrix: the cross products of (z_k, d_k) pairs are one matmul of
+#: their outer products.
+_EPS = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_j, _k, _i], _EPS[_k, _j, _i] = 1.0, -1.0
+_EPS = _EPS.reshape(9, 3)
+
+
+def plain_loop(*args):
+    """:func:`_plain_loop` with numpy's floating-point warnings off (a fresh row's cost is inf;
+    its gain ratio is discarded)."""
+    with np.errstate(all="ignore"):
+        return _plain_loop(*args)
+
+
+def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample):
+    """The plain case (one chain frame, pose in full or position, no ``q_ref``) in as few array
+    ops per iteration as the method allows.
+
+    The same method as :func:`solve_rows` (projected LM, the safeguard, restarts, more seeds as
+    a target takes long) with Marquardt's damping rule (``mu / 3`` after an accepted step,
+    ``2 mu`` after a rejected one) and the row state packed into two arrays.
+
+    Args:
+        fkc: the chain's FK.
+        p_t (N, 3), R_t (N, 3, 3) or None; seeds0 (N, S0, dof); lower, upper, cont (dof,).
+
+    Returns:
+        q (N, dof), iterations (N,), extra dict.
+    """
+    N, S0, dof = seeds0.shape
+    pose = R_t is not None
+    m = 6 if pose else 3
+    any_cont = bool(cont.any())
+    bounded = ~cont
+    ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
+    rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
+    w = opt.rot_weight
+    wr2 = w * w
+    max_step = opt.max_step if math.isfinite(opt.max_step) else None
+    small_form = m <= dof
+    eye_m = np.eye(m if small_form else dof)
+    A_, B_, C_, Pl = fkc.A[:, None], fkc.B[:, None], fkc.C[:, None], fkc.P_last
+    all_rev, rev = fkc.all_rev, fkc.rev
+    n = fkc.n
+    # Column layout of the packed state X: q | e (weighted) | cost | near | mu | slow | start.
+    iq, ie, ic, inr, imu, isl, inu, ist = (0, dof, dof + m, dof + m + 1, dof + m + 2,
+                                           dof + m + 3, dof + m + 4, dof + m + 5)
+    width = dof + m + 6
+
+    def fk_err(q, pt, Rt):
+        """e (R, m) weighted errors and J (R, m, dof) weighted Jacobians at q."""
+        R = q.shape[0]
+        if all_rev:
+            f, g = np.cos(q), np.sin(q)
+        else:
+            f, g = np.where(rev, np.cos(q), q), np.where(rev, np.sin(q), 0.0)
+        # joints first, so that every product reads contiguous (R, 4, 4) blocks
+        ft, gt = f.T[:, :, None, None], g.T[:, :, None, None]
+        G = A_ + ft * B_
+        G += gt * C_
+        Tp = np.empty((n, R, 4, 4))
+        Tp[0] = G[0]
+        for i in range(1, n):
+            np.matmul(Tp[i - 1], G[i], out=Tp[i])
+        T = Tp[-1] @ Pl
+        z = Tp[:, :, :3, 2].transpose(1, 0, 2)
+        d = T[:, None, :3, 3] - Tp[:, :, :3, 3].transpose(1, 0, 2)
+        J = np.empty((R, m, n))
+        v = ((z[..., :, None] * d[..., None, :]).reshape(R, n, 9) @ _EPS)  # (R, n, 3)
+        if not all_rev:
+            v = np.where(rev[:, None], v, z)
+        J[:, :3] = v.transpose(0, 2, 1)
+        e = np.empty((R, m))
+        e[:, :3] = pt - T[:, :3, 3]
+        if pose:
+            zt = z.transpose(0, 2, 1)
+            J[:, 3:] = zt if all_rev else np.where(rev, zt, 0.0)
+            e[:, 3:] = log_so3(Rt @ T[:, :3, :3].transpose(0, 2, 1))
+            if w != 1.0:
+                e[:, 3:] *= w
+                J[:, 3:] *= w
+        return e, J
+
+    def near_of(e):
+        ok = (e[:, :3] ** 2).sum(-1) <= ptol2
+        if pose:
+            ok &= (e[:, 3:] ** 2).sum(-1) <= rtol2 * wr2
+        return ok
+
+    # rows
+    if S0:
+        q = seeds0.reshape(N * S0, dof).copy()
+        pid = np.repeat(np.arange(N), S0)
+        warm = True
+    else:
+        q = sample(N * opt.num_seeds)
+        pid = np.repeat(np.arange(N), opt.num_seeds)
+        warm = False
+    seeds_used = np.full(N, len(q) // N, dtype=np.int64)
+    solved = np.zeros(N, bool)
+    q_out = q[np.searchsorted(pid, np.arange(N))].copy()
+    iters_out = np.zeros(N, dtype=np.int64)
+    best_cost = np.full(N, np.inf)
+    pt, Rt = p_t[pid], (R_t[pid] if pose else None)
+    e, J = fk_err(q, pt, Rt)
+    evaluations = len(q)
+    X = np.empty((len(q), width))
+    X[:, iq:ie], X[:, ie:ic] = q, e
+    X[:, ic] = (e * e).sum(-1)
+    X[:, inr] = near_of(e)
+    X[:, imu], X[:, isl], X[:, inu], X[:, ist] = opt.damping, 0.0, 2.0, 0.0
+    fresh = None
+    full_rows = max(_TAIL_ROWS, N * opt.num_seeds) if opt.restarts else 0
+
+    def keep_best(sel):
+        p, c = pid[sel], X[sel, ic]
+        c = np.where(np.isnan(c), np.inf, c)
+        order = np.lexsort((c, p))
+        p, c, idx = p[order], c[order], np.nonzero(sel)[0][order]
+        first = np.ones(len(p), bool)
+        first[1:] = p[1:] != p[:-1]
+        p, c, idx = p[first], c[first], idx[first]
+        win = c < best_cost[p]
+        q_out[p[win]] = X[idx[win], iq:ie]
+        iters_out[p[win]] = (loop - X[idx[win], ist]).astype(np.int64)
+        best_cost[p[win]] = c[win]
+
+    loop = 0
+    for loop in range(opt.max_iterations + 1):
+        near = X[:, inr] > 0
+        if loop == 0 or near.any():
+            p = pid[near]
+            uniq, first = np.unique(p, return_index=True)
+            idx = np.nonzero(near)[0][first]
+            q_out[uniq] = X[idx, iq:ie]
+            iters_out[uniq] = (loop - X[idx, ist]).astype(np.int64)
+            solved[uniq] = True
+            keep = ~solved[pid]
+            if not keep.any():
+                break
+            X, J, pid, pt = X[keep], J[keep], pid[keep], pt[keep]
+            if pose:
+                Rt = Rt[keep]
+            if fresh is not None:
+                fresh = fresh[keep]
+        if loop == opt.max_iterations:
+            break
+        q, e, cost, mu = X[:, iq:ie], X[:, ie:ic], X[:, ic], X[:, imu]
+        # the projected LM step: held joints (on a bound, pushed outward) drop their column
+        Jt = J.transpose(0, 2, 1)
+        lo_, hi_ = q <= lower, q >= upper
+        if lo_.any() or hi_.any():
+            g = (Jt @ e[..., None])[..., 0]
+            held = bounded & ((lo_ & (g < 0)) | (hi_ & (g > 0)))
+            Jh = J * (~held)[:, None, :]
+            Jt = Jh.transpose(0, 2, 1)
+        else:
+            Jh = J
+        lam = (mu * np.minimum(cost, 1e100) + _FLOOR)[:, None, None]
+        if small_form:
+            y = _solve_vec(Jh @ Jt + lam * eye_m, e)
+            dq = (Jt @ y[..., None])[..., 0]
+        else:
+            dq = _solve_vec(Jt @ Jh + lam * eye_m, (Jt @ e[..., None])[..., 0])
+        if max_step is not None:
+            big = np.abs(dq).max()
+            if big > max_step:
+                dq = dq * (max_step / np.maximum(np.abs(dq).max(-1, keepdims=True), max_step))
+        q_c = np.minimum(np.maximum(q + dq, lower), upper)
+        if any_cont:
+            q_c = np.where(cont, np.remainder(q + dq + math.pi, 2 * math.pi) - math.pi, q_c)
+        if fresh is not None:
+            q_c = np.where(fresh[:, None], q, q_c)
+        e_c, J_c = fk_err(q_c, pt, Rt)
+        evaluations += len(q_c)
+        Xc = np.empty_like(X)
+        Xc[:, iq:ie], Xc[:, ie:ic] = q_c, e_c
+        cost_c = Xc[:, ic]
+        np.einsum("ij,ij->i", e_c, e_c, out=cost_c)
+        acc = cost_c < cost  # NaN never, a fresh row (cost inf) always
+        Xc[:, inr] = near_of(e_c)
+        Xc[:, ist] = X[:, ist]
+        Xn = np.where(acc[:, None], Xc, X)
+        # Nielsen's damping rule from the gain ratio rho = actual / predicted decrease
+        r = e - (Jh @ (q_c - q)[..., None])[..., 0] if not any_cont else \
+            e - (Jh @ np.where(cont, dq, q_c - q)[..., None])[..., 0]
+        rho = (cost - cost_c) / np.maximum(cost - np.einsum("ij,ij->i", r, r), _TINY)
+        nu = X[:, inu]
+        Xn[:, imu] = np.where(acc, mu * np.maximum(1 - (2 * np.clip(rho, 0.0, 1.0) - 1) ** 3,
+                                                   1 / 3), mu * nu)
+        Xn[:, inu] = np.where(acc, 2.0, 2 * nu)
+        Xn[:, isl] = np.where(acc & (cost_c <= (1 - _PROGRESS) * cost), 0.0, X[:, isl] + 1)
+        if fresh is not None:
+            Xn[fresh, imu], Xn[fresh, isl], Xn[fresh, inu] = opt.damping, 0.0, 2.0
+            fresh = None
+        X = Xn
+        J = np.where(acc[:, None, None], J_c, J)
+        if not opt.restarts:
+            continue
+        # restarts: stalled rows (not yet inside the tolerances) start again from a random seed
+        stall = ((X[:, isl] >= _PATIENCE) | (X[:, ist] <= loop + 1 - opt.seed_iterations)) & \
+            (X[:, inr] == 0)
+        if stall.any():
+            k = int(stall.sum())
+            keep_best(stall)
+            np.add.at(seeds_used, pid[stall], 1)
+            X[stall, iq:ie] = sample(k)
+            X[stall, ic], X[stall, inr], X[stall, ist] = np.inf, 0.0, loop + 1
+            X[stall, imu], X[stall, inu], X[stall, isl] = opt.damping, 2.0, 0.0
+            fresh = stall
+        # more seeds: after the warm start's iterations, and as targets take long
+        if warm and loop + 1 >= opt.warm_iterations:
+            warm = False
+        if not warm and loop + 1 >= _GROW_AFTER and len(X) < full_rows:
+            open_ = np.nonzero(~solved)[0]
+            have = np.bincount(pid, minlength=N)[open_]
+            cap = min(opt.max_seeds, max(opt.num_seeds, _TAIL_ROWS // len(open_)))
+            add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
+            k = int(add.sum())
+            if k:
+                np.add.at(seeds_used, open_, add)
+                newp = np.repeat(open_, add)
+                Xa = np.zeros((k, width))
+                Xa[:, iq:ie] = sample(k)
+                Xa[:, ic], Xa[:, imu], Xa[:, inu], Xa[:, ist] = np.inf, opt.damping, 2.0, loop + 1
+                X = np.concatenate([X, Xa])
+                J = np.concatenate([J, np.zeros((k, m, dof))])
+                pid = np.concatenate([pid, newp])
+                pt = p_t[pid]
+                if pose:
+                    Rt = R_t[pid]
+                fresh = np.concatenate([fresh if fresh is not None else np.zeros(len(X) - k, bool),
+                                        np.ones(k, bool)])
+            else:
+                full_rows = len(X)
+
+    if len(X) and not solved.all():
+        keep_best(np.ones(len(X), bool))
+    extra = {"loop_iterations": loop, "evaluations": evaluations, "seeds_used": seeds_used}
+    return q_out, iters_out, extra
