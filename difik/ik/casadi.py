@@ -100,7 +100,9 @@ class CasadiOptions:
             (one IPOPT solve succeeds from ~60% of random starts on Panda and UR5), a hard one
             may need 20+, and an unreachable one pays for all.
         q_ref_candidates: with ``q_ref``: how many starts that reach the target are refined
-            towards ``q_ref`` (more: closer to the global optimum, slower).
+            towards ``q_ref`` (more: closer to the global optimum, slower). With
+            ``rotation="best_effort"``: how many starts that reach the position are refined to
+            the least rotation error (the smallest is returned).
         seed: seed of the random starts (results are reproducible).
         rot_weight: ``w`` [m/rad] of the pose cost ``|dp|^2 + w^2 / 2 |R - R_t|_F^2``.
         penalty: weight [rad^2/m^2] of the pose cost against ``1/2 |q - q_ref|^2`` in the q_ref
@@ -280,6 +282,57 @@ class CasadiIK:
                                       {"x": sk.q, "p": p_ref, "f": dist, "g": g},
                                       self._ipopt(o.ref_tol, o.constr_viol_tol))
 
+    def _build_best(self):
+        """The best-effort NLPs of a pose target: (a) the position error alone, (b) the
+        rotation error subject to reaching the position exactly (both inside the bounds)."""
+        ca, sk, o = self._ca, self.kinematics, self.options
+        dp = sk.p - self._p_t
+        self._pos_only = ca.nlpsol("difik_ik_position_first", "ipopt",
+                                   {"x": sk.q, "p": self._p, "f": ca.sumsqr(dp)},
+                                   self._ipopt(o.tol, early_acceptable=True))
+        # 1/2 |R - R_t|_F^2 = 2 (1 - cos theta): monotone in the angle, as a sum of squares.
+        self._best = ca.nlpsol("difik_ik_best_effort", "ipopt",
+                               {"x": sk.q, "p": self._p, "f": 0.5 * ca.sumsqr(sk.R - self._R_t),
+                                "g": dp}, self._ipopt(o.ref_tol, o.constr_viol_tol))
+        self._pos_residual = ca.Function("difik_ik_pos_residual", [sk.q, self._p],
+                                         [dp, ca.jacobian(dp, sk.q)])
+
+    def solve_best_effort(self, x0, p, refine_iterations: int = 0):
+        """Position first from ``x0``: reach the position (a), then minimise the rotation error
+        on it (b); ``(q_a, q_b, status_b, iters)`` (``q_b`` None when (a) missed the position
+        by more than 1e-3 m)."""
+        if getattr(self, "_best", None) is None:
+            self._build_best()
+        qa, sta, ita = self._run(self._pos_only, x0, p)
+        if refine_iterations and np.all(np.isfinite(qa)):
+            qa = self.refine_position(qa, p, refine_iterations)
+        r = np.asarray(self._pos_residual(qa, p)[0]).reshape(-1)
+        if not (np.all(np.isfinite(qa)) and float(r @ r) < 1e-6):
+            return qa, None, sta, ita
+        qb, stb, itb = self._run(self._best, qa, p, lbg=np.zeros(3), ubg=np.zeros(3))
+        if refine_iterations and np.all(np.isfinite(qb)):
+            qb = self.refine_position(qb, p, refine_iterations)
+        return qa, qb, stb, ita + itb
+
+    def refine_position(self, q, p, iterations: int = 3):
+        """Minimum-norm Gauss-Newton steps on the position residual alone (they leave the
+        rotation where it is to first order), projected into the bounds, kept while the
+        position error drops."""
+        r, J = self._pos_residual(q, p)
+        r, J = np.asarray(r).reshape(-1), np.asarray(J)
+        cost = float(r @ r)
+        for _ in range(iterations):
+            if not cost > 0.0:
+                break
+            q_new = np.clip(q + np.linalg.lstsq(J, -r, rcond=None)[0], self.lbx, self.ubx)
+            r_new, J_new = self._pos_residual(q_new, p)
+            r_new = np.asarray(r_new).reshape(-1)
+            cost_new = float(r_new @ r_new)
+            if not cost_new < cost:
+                break
+            q, r, J, cost = q_new, r_new, np.asarray(J_new), cost_new
+        return q
+
     def params(self, target_row: np.ndarray) -> np.ndarray:
         """The parameter vector of one target: ``(4, 4)`` pose or ``(3,)`` position, float64."""
         if self.kind == "pose":
@@ -412,7 +465,8 @@ def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | 
 
 
 def solve_casadi(robot, target, q0=None, q_ref=None,
-                 options: CasadiOptions | None = None) -> IKResult:
+                 options: CasadiOptions | None = None, *, kind: str | None = None,
+                 rotation: str = "full") -> IKResult:
     """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
 
     Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
@@ -429,6 +483,13 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         q_ref: optional reference configuration, ``(dof,)`` or ``(*batch, dof)`` (it may lie
             outside the limits, e.g. an all-zero configuration).
         options: :class:`CasadiOptions` (defaults: 1e-6 m, 1e-5 rad, up to 32 starts).
+        kind: "pose" or "position" (needed for a ``(..., 3, 3)`` target of positions).
+        rotation: "full", or "best_effort" (pose targets): the optimal baseline of
+            ``difik.ik.solve(..., rotation="best_effort")``: ``min 1/2 |R(q) - R_t|_F^2`` (the
+            rotation angle, monotonically) subject to ``p(q) = p_t`` and the hard limits, over
+            the first ``q_ref_candidates`` starts that reach the position (the least rotation
+            error wins). ``success`` then judges the position only; ``rot_err`` is what remains.
+            Not combined with ``q_ref``.
 
     Returns:
         :class:`IKResult`: ``q (*batch, dof)`` inside the limits (continuous joints wrapped to
@@ -457,7 +518,13 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")
 
-    t64, kind = as_target(target, torch.float64, "cpu")
+    if rotation not in ("full", "best_effort"):
+        raise InvalidArgumentError(f"rotation must be 'full' or 'best_effort', got {rotation!r}")
+    t64, kind = as_target(target, torch.float64, "cpu", kind=kind)
+    best_effort = rotation == "best_effort" and kind == "pose"
+    if best_effort and q_ref is not None:
+        raise InvalidArgumentError("solve_casadi: rotation='best_effort' is not combined with "
+                                   "q_ref (it minimises the rotation error)")
     batch = tuple(t64.shape[:-2]) if kind == "pose" else tuple(t64.shape[:-1])
     n = math.prod(batch)
     targets = t64.reshape(n, 4, 4).numpy() if kind == "pose" else t64.reshape(n, 3).numpy()
@@ -499,7 +566,9 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             if q_ref_np is not None:
                 starts.append(project(q_ref_np[b]))
             starts.extend(random_starts[b])
-            if q_ref_np is None:
+            if best_effort:
+                res = _solve_best_effort(prob, p, starts, b, fk, targets, project, opt)
+            elif q_ref_np is None:
                 res = _solve_error_only(prob, p, starts, b, check, project,
                                         opt.refine_iterations)
             else:
@@ -512,7 +581,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
     q = q.reshape(*batch, dof)
     t_eval = t64.to(dtype=robot.dtype, device=robot.device)
-    pos_err, rot_err, success = evaluate(robot, t_eval, kind, q, opt.pos_tol, opt.rot_tol)
+    pos_err, rot_err, success = evaluate(robot, t_eval, kind, q, opt.pos_tol, opt.rot_tol,
+                                         best=[best_effort])
     extra = {"starts": torch.as_tensor(n_starts_used).reshape(batch),
              "solves": torch.as_tensor(n_solves).reshape(batch)}
     if q_ref_np is not None:
@@ -559,6 +629,32 @@ def _solve_error_only(prob, p, starts, b, check, project, refine):
         if best is None or cost < best[0]:
             best = (cost, q, st, it)
     return best[1], best[2], best[3], len(starts), solves
+
+
+def _solve_best_effort(prob, p, starts, b, fk, targets, project, opt):
+    """Position first, the least rotation error: over the starts in order, until
+    ``q_ref_candidates`` of them reached the position; the reached answer with the smallest
+    rotation error wins (else the answer closest to the position)."""
+    best = None  # (rot, q, status, iters)
+    best_fail = None  # (pos, q, status, iters)
+    solves, reached, k = 0, 0, 0
+    for k, x0 in enumerate(starts):
+        qa, qb, st, it = prob.solve_best_effort(x0, p, opt.refine_iterations)
+        solves += 1 if qb is None else 2
+        for q in ([qa] if qb is None else [qa, qb]):
+            q = project(q)
+            pe, re = _errors_np(np.asarray(fk(q), dtype=np.float64), targets[b], "pose")
+            if pe <= opt.pos_tol:
+                if best is None or re < best[0]:
+                    best = (re, q, st, it)
+            elif best_fail is None or pe < best_fail[0]:
+                best_fail = (pe, q, st, it)
+        if best is not None:
+            reached += 1
+            if reached >= opt.q_ref_candidates:
+                break
+    win = best if best is not None else best_fail
+    return win[1], win[2], win[3], k + 1, solves
 
 
 def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, refine):

@@ -82,6 +82,10 @@ class IKOptions:
             over the solutions; a smaller gain only takes more iterations.
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
             seeds join a target still open (a warm start converges in a few).
+        candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
+            (each a local minimum of the rotation error over the position's solutions) compared
+            before the least rotation error is returned; 1: the first answer. With ``q0`` the
+            answer reached from ``q0`` is kept (continuity when tracking).
         damping: initial LM damping factor ``mu`` of a seed: ``lambda = mu * cost + floor``.
         max_step: the largest change of one joint in one step [rad or m] (``inf``: no cap).
         threads: torch's intra-op threads during the solve (restored afterwards), or None to keep
@@ -103,6 +107,7 @@ class IKOptions:
     threads: int | None = 1
     ref_gain: float = 1.0
     warm_iterations: int = 8
+    candidates: int = 4
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "rot_weight", "damping", "max_step"):
@@ -123,7 +128,7 @@ class IKOptions:
             raise InvalidArgumentError(f"IKOptions.ref_gain must be in (0, 1], got "
                                        f"{self.ref_gain!r}")
         for name, least in (("num_seeds", 0), ("max_seeds", 1), ("max_iterations", 1),
-                            ("seed_iterations", 1), ("warm_iterations", 0)):
+                            ("seed_iterations", 1), ("warm_iterations", 0), ("candidates", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
                 raise InvalidArgumentError(f"IKOptions.{name} must be an int >= {least}, got {v!r}")

@@ -43,7 +43,12 @@ _MU_MIN, _MU_MAX = 1e-12, 1e3
 _LAM0 = 1e-10
 #: The secondary objective is stationary when one step lowers it by less than this fraction.
 _STATIONARY = 1e-9
-_NEAR_REJECTS = 3
+_NEAR_REJECTS = 6
+#: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
+#: many times the tolerances, so that its curvature can move the primary error a little.
+_BAND = 100.0
+#: The secondary objective a primary correction may cost, per unit of primary error removed.
+_NU = 100.0
 _TINY = np.finfo(np.float64).tiny
 _FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
 
@@ -307,6 +312,21 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             ok &= (ee[:, judged, 1] <= rtol2).all(-1)
         return ok
 
+    bp2, br2 = ptol2 * _BAND ** 2, rtol2 * _BAND ** 2
+
+    def band_of(e):
+        """(R,) bool: every frame within _BAND times its tolerances (the secondary phase)."""
+        if F == 1:
+            ok = (e[:, :3] ** 2).sum(-1) <= bp2
+            if any_judged:
+                ok &= (e[:, 3:] ** 2).sum(-1) <= br2
+            return ok
+        ee = (e.reshape(-1, F, 2, 3) ** 2).sum(-1)
+        ok = (ee[..., 0] <= bp2).all(-1)
+        if any_judged:
+            ok &= (ee[:, judged, 1] <= br2).all(-1)
+        return ok
+
     def refd(q, pid):
         d = q_ref[pid] - q
         if any_cont:
@@ -346,7 +366,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     iters_out = np.zeros(N, dtype=np.int64)
     best_rank = np.full(N, np.inf)  # keep_best's order: (near) -1 / (1 + h) < (far) 1 + cost
     evaluations = 0
-    names = ("q", "pid", "pt", "Rt", "e", "J", "cost", "h", "near", "mu", "nu", "mu_r", "gn",
+    names = ("q", "pid", "pt", "Rt", "e", "J", "cost", "h", "near", "band", "mu", "nu", "mu_r",
+             "gn",
              "it", "slow", "fresh")
 
     def new_rows(q, pid):
@@ -354,7 +375,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         pt, Rt = prob.targets(pid)
         return dict(q=q, pid=pid, pt=pt, Rt=Rt, e=np.zeros((k, 6 * F)),
                     J=np.zeros((k, 6 * F, dof)), cost=np.full(k, np.inf), h=np.full(k, np.inf),
-                    near=np.zeros(k, bool), mu=np.full(k, opt.damping), nu=np.full(k, 2.0),
+                    near=np.zeros(k, bool), band=np.zeros(k, bool), mu=np.full(k, opt.damping), nu=np.full(k, 2.0),
                     mu_r=np.full(k, opt.damping), gn=np.full(k, gain),
                     it=np.zeros(k, np.int64), slow=np.zeros(k, np.int64),
                     fresh=np.ones(k, bool))
@@ -391,7 +412,34 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         iters_out[p[win]] = st.it[idx[win]]
         best_rank[p[win]] = rk[win]
 
+    cands = np.zeros(N, dtype=np.int64)
+    compare = has_sec and not S0 and opt.candidates > 1
+
     def finish(done):
+        if compare:
+            # Best effort from random seeds: several answers (local minima of the rotation error
+            # on the position's solutions) are compared; a done row records its answer and
+            # restarts, until the target has ``candidates`` of them or a rotation that is met.
+            keep_best(done)
+            np.add.at(cands, st.pid[done], 1)
+            es_now = (st.e[:, prob.sec] * prob.w_sec).reshape(len(st.q), -1, 3)
+            met = done & ((es_now ** 2).sum(-1) <= rtol2).all(-1)
+            full = (cands >= opt.candidates)
+            full[st.pid[met]] = True
+            solved[np.unique(st.pid[done])[full[np.unique(st.pid[done])]]] = True
+            again = done & ~solved[st.pid]
+            if again.any():
+                k = int(again.sum())
+                np.add.at(seeds_used, st.pid[again], 1)
+                st.q = st.q.copy()
+                st.q[again] = sample(k)
+                st.cost = np.where(again, np.inf, st.cost)
+                st.near = np.where(again, False, st.near)
+                st.band = np.where(again, False, st.band)
+                st.h = np.where(again, np.inf, st.h)
+                st.fresh = st.fresh | again
+            select(~solved[st.pid])
+            return
         p = st.pid[done]
         uniq, first = np.unique(p, return_index=True)
         idx = np.nonzero(done)[0][first]
@@ -403,7 +451,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     loop = 0
     for loop in range(opt.max_iterations + 1):
         R = len(st.q)
-        q, e, J, cost, near = st.q, st.e, st.J, st.cost, st.near
+        q, e, J, cost, near, band = st.q, st.e, st.J, st.cost, st.near, st.band
         fresh = st.fresh
         any_fresh = bool(fresh.any())
         # ---- 1. the candidate step of every row (a fresh row's candidate is its seed)
@@ -417,7 +465,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 es = e[:, prob.sec] * prob.w_sec
                 g = g + (Js.transpose(0, 2, 1) @ es[..., None])[..., 0]
             if has_ref:
-                dref = refd(q, st.pid) * (st.gn * near)[:, None]
+                dref = refd(q, st.pid) * (st.gn * band)[:, None]
                 g = g + dref
             # Held joints: on a bound, with the descent direction pointing outward.
             at = (q <= lower) | (q >= upper)
@@ -464,16 +512,26 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         ep_c = primary(e_c, J_c)[0] if not prob.unit or not prob.all_prim else e_c
         cost_c = (ep_c * ep_c).sum(-1)
         near_c = near_of(e_c)
+        band_c = band_of(e_c) if modes else near_c
         if modes:
             h_c = secondary(e_c, q_c, st.pid)
             # Inside the tolerances: stay inside and lower the secondary objective.
-            acc = np.where(near, near_c & (h_c < st.h), cost_c < cost)
+            # In the band: stay in it, and lower the secondary objective (or the primary cost
+            # at no real loss of the secondary: the position's own correction).
+            # The merit h + nu |e| (an exact penalty) lets a step trade a little of the
+            # secondary objective for the primary error near the end.
+            # In the band: lower the secondary objective without raising the primary error
+            # (or inside the tolerances), or lower the primary error at a bounded cost in the
+            # secondary one (the position's own correction near the end).
+            acc = np.where(band, ((h_c < st.h) & ((cost_c <= cost) | near_c)) | (
+                (cost_c < cost) & (h_c <= st.h + _NU * (np.sqrt(cost) - np.sqrt(cost_c)))),
+                cost_c < cost)
         else:
             acc = cost_c < cost  # NaN is never accepted, a fresh row (cost inf) always is
         if pred is not None:
             rho = (cost - cost_c) / np.maximum(pred, tiny)
             shrink = np.maximum(1 - (2 * np.clip(rho, -1.0, 2.0) - 1) ** 3, 1 / 3)
-            upd = ~near  # the primary damping follows the primary task only
+            upd = ~band  # the primary damping follows the primary task only
             mu = np.where(acc, st.mu * shrink, st.mu * st.nu)
             nu = np.where(acc, 2.0, st.nu * 2)
             if modes:
@@ -483,24 +541,25 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             st.slow = np.where(progress, 0, st.slow + 1)
             st.it = st.it + 1
             if modes:
-                ok_n, bad_n = near & acc, near & ~acc
+                ok_n, bad_n = band & acc, band & ~acc
                 st.mu_r = np.where(ok_n, np.maximum(st.mu_r / 3, _MU_MIN),
                                    np.where(bad_n, st.mu_r * 4, st.mu_r))
                 st.gn = np.where(ok_n, np.minimum(st.gn * 2, gain),
                                  np.where(bad_n, st.gn * 0.5, st.gn))
-                stat = ok_n & (st.h - h_c <= _STATIONARY * st.h + 1e-30)
+                stat = ok_n & (np.abs(st.h - h_c) <= _STATIONARY * st.h + 1e-30)
                 st.slow = np.where(ok_n, 0, st.slow)
             if any_fresh:
                 for k_, v in (("mu", opt.damping), ("nu", 2.0), ("mu_r", opt.damping),
                               ("gn", gain), ("slow", 0), ("it", 0)):
                     setattr(st, k_, np.where(fresh, v, getattr(st, k_)))
-        was_near = near
+        was_band = band
         a = acc[:, None]
         st.q = np.where(a, q_c, q)
         st.e = np.where(a, e_c, e)
         st.J = np.where(a[..., None], J_c, J)
         st.cost = np.where(acc, cost_c, cost)
         st.near = np.where(acc, near_c, near)
+        st.band = np.where(acc, band_c, band)
         if modes:
             st.h = np.where(acc, h_c, st.h)
         if any_fresh:
@@ -511,7 +570,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             if pred is None:
                 done = np.zeros(R, bool)
             else:
-                done = st.near & (stat | (was_near & (st.slow >= _NEAR_REJECTS)))
+                done = st.near & (stat | (was_band & (st.slow >= _NEAR_REJECTS)))
             if has_sec and not has_ref:
                 es_now = (st.e[:, prob.sec] * prob.w_sec).reshape(R, -1, 3)
                 done |= st.near & ((es_now ** 2).sum(-1) <= rtol2).all(-1)
@@ -526,8 +585,11 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
 
         if opt.restarts:
             # ---- 4. stalled rows (outside the tolerances) restart from a random seed
-            stall = ~st.near & ((st.slow >= _PATIENCE) | (st.mu >= _MU_MAX) |
-                                (st.it >= opt.seed_iterations) | ~np.isfinite(st.cost))
+            stall = ~st.fresh & ~st.band & (
+                (st.slow >= _PATIENCE) | (st.mu >= _MU_MAX) | (st.it >= opt.seed_iterations)
+                | ~np.isfinite(st.cost))
+            if modes:  # stuck in the band without meeting the tolerances
+                stall |= ~st.fresh & st.band & ~st.near & (st.slow >= 2 * _NEAR_REJECTS)
             if loop and stall.any():
                 keep_best(stall)
                 k = int(stall.sum())
@@ -535,7 +597,10 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 st.q = st.q.copy()
                 st.q[stall] = sample(k)
                 st.cost = np.where(stall, np.inf, st.cost)
-                st.fresh = stall
+                st.h = np.where(stall, np.inf, st.h)
+                st.near = st.near & ~stall
+                st.band = st.band & ~stall
+                st.fresh = st.fresh | stall
             # ---- 5. seeds join: after the warm start's iterations, and as targets take long
             if warm and loop >= warm_iterations:
                 warm = False
