@@ -445,6 +445,11 @@ def _solve(robot, problem, opt, generator):
                                         warm_iterations=opt.warm_iterations)
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
     extra["path"] = "lean"
+    if isinstance(prob.fk, small.ChainFK) and robot.dtype == torch.float64:
+        # Judged here, from the returned q, by the same float64 FK (saves ~20 torch ops).
+        extra["_errors"] = small.evaluate(
+            prob.fk, prob.p_t[:, 0], None if prob.R_t is None else prob.R_t[:, 0], q,
+            prob.lower, prob.upper, opt.pos_tol, opt.rot_tol, judge_rotation=not problem.best[0])
     return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
             torch.as_tensor(it, device=robot.device), extra)
 
@@ -484,9 +489,14 @@ def _lean_problem(robot, problem, opt):
 def _result(robot, problem, opt, q, iterations, extra, t_start):
     """The IKResult of ``q (N, dof)``: errors and success recomputed from it by FK."""
     q = q.reshape(*problem.batch, robot.dof)
-    pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q, opt.pos_tol,
-                                         opt.rot_tol, frames=problem.frames, kinds=problem.kinds,
-                                         best=problem.best)
+    errors = extra.pop("_errors", None)
+    if errors is None:
+        pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q, opt.pos_tol,
+                                             opt.rot_tol, frames=problem.frames,
+                                             kinds=problem.kinds, best=problem.best)
+    else:
+        pos_err, rot_err, success = (torch.as_tensor(v, device=robot.device).reshape(
+            problem.batch) for v in errors)
     extra["seeds_used"] = extra["seeds_used"].reshape(problem.batch)
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=iterations.reshape(problem.batch), pos_tol=opt.pos_tol,

@@ -24,7 +24,7 @@ One row is one seed of one target. At ``q`` with task error ``e`` and Jacobian `
 A step is accepted when it lowers the primary cost ``|e|^2``; once a row meets its tolerances,
 when it still meets them and lowers the secondary objective (``|q - q_ref|^2``, or the rotation
 cost in best-effort mode). A row is done when it meets its tolerances and, in those modes, its
-secondary objective has stopped decreasing (relative decrease below ``1e-9`` or three rejected
+secondary objective has stopped decreasing (relative change below ``1e-6`` or three rejected
 steps in a row).
 """
 
@@ -42,7 +42,7 @@ _MU_MIN, _MU_MAX = 1e-12, 1e3
 #: Damping of the null-space projectors (nearly exact projections, kept SPD).
 _LAM0 = 1e-10
 #: The secondary objective is stationary when one step lowers it by less than this fraction.
-_STATIONARY = 1e-9
+_STATIONARY = 1e-6
 _NEAR_REJECTS = 6
 #: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
 #: many times the tolerances, so that its curvature can move the primary error a little.
@@ -51,6 +51,23 @@ _BAND = 100.0
 _NU = 100.0
 _TINY = np.finfo(np.float64).tiny
 _FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
+
+
+#: Levi-Civita as a (9, 3) matrix: the cross products of (z_k, d_k) pairs are one matmul of
+#: their outer products.
+_EPS = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_j, _k, _i], _EPS[_k, _j, _i] = 1.0, -1.0
+_EPS = _EPS.reshape(9, 3)
+
+try:  # the batched LAPACK solve without np.linalg.solve's Python checks (~10 us a call)
+    from numpy.linalg import _umath_linalg as _ul
+
+    def _solve_vec(A, b):
+        return _ul.solve1(A, b)
+except Exception:  # pragma: no cover - other numpy layouts
+    def _solve_vec(A, b):
+        return np.linalg.solve(A, b[..., None])[..., 0]
 
 
 class ChainFK:
@@ -80,25 +97,41 @@ class ChainFK:
         else:
             f = np.where(self.rev, np.cos(q), q)
             g = np.where(self.rev, np.sin(q), 0.0)
-        G = self.A + f[:, :, None, None] * self.B
-        G += g[:, :, None, None] * self.C
-        Tp = np.empty((R, n, 4, 4))
-        Tp[:, 0] = G[:, 0]
+        # joints first, so that every product reads contiguous (R, 4, 4) blocks
+        G = self.A[:, None] + f.T[:, :, None, None] * self.B[:, None]
+        G += g.T[:, :, None, None] * self.C[:, None]
+        Tp = np.empty((n, R, 4, 4))
+        Tp[0] = G[0]
         for i in range(1, n):
-            np.matmul(Tp[:, i - 1], G[:, i], out=Tp[:, i])
-        T = Tp[:, -1] @ self.P_last
-        z = Tp[:, :, :3, 2]
-        d = T[:, None, :3, 3] - Tp[:, :, :3, 3]
+            np.matmul(Tp[i - 1], G[i], out=Tp[i])
+        T = Tp[-1] @ self.P_last
+        z = Tp[:, :, :3, 2].transpose(1, 0, 2)  # (R, n, 3)
+        d = T[:, None, :3, 3] - Tp[:, :, :3, 3].transpose(1, 0, 2)
+        v = (z[..., :, None] * d[..., None, :]).reshape(R, n, 9) @ _EPS  # z x d
         J = np.empty((R, 6, n))
-        J[:, 0] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
-        J[:, 1] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
-        J[:, 2] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
-        J[:, 3:] = z.transpose(0, 2, 1)
-        if not self.all_rev:
-            pri = ~self.rev
-            J[:, :3, pri] = z[:, pri].transpose(0, 2, 1)
-            J[:, 3:, pri] = 0.0
+        if self.all_rev:
+            J[:, :3] = v.transpose(0, 2, 1)
+            J[:, 3:] = z.transpose(0, 2, 1)
+        else:
+            rev = self.rev[:, None]
+            J[:, :3] = np.where(rev, v, z).transpose(0, 2, 1)
+            J[:, 3:] = np.where(rev, z, 0.0).transpose(0, 2, 1)
         return T, J
+
+    def fk(self, q):
+        """q (R, n) -> T (R, 4, 4) only."""
+        R, n = q.shape
+        if self.all_rev:
+            f, g = np.cos(q), np.sin(q)
+        else:
+            f = np.where(self.rev, np.cos(q), q)
+            g = np.where(self.rev, np.sin(q), 0.0)
+        G = self.A[:, None] + f.T[:, :, None, None] * self.B[:, None]
+        G += g.T[:, :, None, None] * self.C[:, None]
+        T = G[0]
+        for i in range(1, n):
+            T = T @ G[i]
+        return T @ self.P_last
 
 
 class TorchFK:
@@ -136,7 +169,7 @@ def fk_function(robot, frames=None):
     return fn
 
 
-_I0, _I1 = (2, 0, 1), (1, 2, 0)
+_VEE = np.array([7, 2, 3])  # (2,1), (0,2), (1,0) of a flattened 3x3
 
 
 def sampler(robot, generator):
@@ -153,7 +186,24 @@ def sampler(robot, generator):
     return sample
 
 
-_VEE = np.array([7, 2, 3])  # (2,1), (0,2), (1,0) of a flattened 3x3
+def evaluate(fkc: ChainFK, p_t, R_t, q, lower, upper, pos_tol, rot_tol, judge_rotation=True):
+    """:func:`difik.ik.result.evaluate` in float64 numpy for one chain frame: FK of the returned
+    ``q (N, dof)`` -> ``pos_err (N,)``, ``rot_err (N,)`` (the stable angle of ``R_t^T R``) and
+    ``success (N,)``."""
+    T = fkc.fk(q)
+    dp = T[:, :3, 3] - p_t
+    pos = np.sqrt(np.einsum("ij,ij->i", dp, dp))
+    if R_t is None:
+        rot = np.zeros_like(pos)
+    else:
+        E = R_t.transpose(0, 2, 1) @ T[:, :3, :3]
+        vee = (E.reshape(-1, 9) - E.transpose(0, 2, 1).reshape(-1, 9))[:, _VEE]
+        rot = np.arctan2(np.sqrt(np.einsum("ij,ij->i", vee, vee)),
+                         E[:, 0, 0] + E[:, 1, 1] + E[:, 2, 2] - 1.0)
+    ok = (pos <= pos_tol) & ((q >= lower) & (q <= upper)).all(-1) & np.isfinite(q).all(-1)
+    if judge_rotation:
+        ok &= rot <= rot_tol
+    return pos, rot, ok
 
 
 def log_so3(M):
@@ -187,13 +237,11 @@ def _dls(J, r, lam):
     ``(J^T J + lam I)^-1 J^T r`` form when m > n (the same vector)."""
     R, m, n = J.shape
     Jt = J.transpose(0, 2, 1)
+    lam = lam[:, None, None]
     if m <= n:
-        A = J @ Jt
-        A[:, range(m), range(m)] += lam[:, None]
-        return (Jt @ _solve_spd(A, r)[..., None])[..., 0]
-    H = Jt @ J
-    H[:, range(n), range(n)] += lam[:, None]
-    return _solve_spd(H, (Jt @ r[..., None])[..., 0])
+        y = _solve_vec(J @ Jt + lam * np.eye(m), r)
+        return (Jt @ y[..., None])[..., 0]
+    return _solve_vec(Jt @ J + lam * np.eye(n), (Jt @ r[..., None])[..., 0])
 
 
 def _null(J, d):
@@ -628,21 +676,7 @@ _TAIL_ROWS = 64
 _GROW_AFTER = 8
 
 
-try:  # the batched LAPACK solve without np.linalg.solve's Python checks (~10 us a call)
-    from numpy.linalg import _umath_linalg as _ul
 
-    def _solve_vec(A, b):
-        return _ul.solve1(A, b)
-except Exception:  # pragma: no cover - other numpy layouts
-    def _solve_vec(A, b):
-        return np.linalg.solve(A, b[..., None])[..., 0]
-
-#: Levi-Civita as a (9, 3) matrix: the cross products of (z_k, d_k) pairs are one matmul of
-#: their outer products.
-_EPS = np.zeros((3, 3, 3))
-for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _EPS[_j, _k, _i], _EPS[_k, _j, _i] = 1.0, -1.0
-_EPS = _EPS.reshape(9, 3)
 
 
 def plain_loop(*args):
