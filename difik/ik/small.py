@@ -24,7 +24,7 @@ One row is one seed of one target. At ``q`` with task error ``e`` and Jacobian `
 A step is accepted when it lowers the primary cost ``|e|^2``; once a row meets its tolerances,
 when it still meets them and lowers the secondary objective (``|q - q_ref|^2``, or the rotation
 cost in best-effort mode). A row is done when it meets its tolerances and, in those modes, its
-secondary objective has stopped decreasing (relative change below ``1e-6`` or three rejected
+secondary objective has stopped decreasing (relative change below ``1e-6``, ``1e-9`` in best-effort mode or three rejected
 steps in a row).
 """
 
@@ -43,6 +43,7 @@ _MU_MIN, _MU_MAX = 1e-12, 1e3
 _LAM0 = 1e-10
 #: The secondary objective is stationary when one step lowers it by less than this fraction.
 _STATIONARY = 1e-6
+_STATIONARY_ROT = 1e-9
 _NEAR_REJECTS = 6
 #: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
 #: many times the tolerances, so that its curvature can move the primary error a little.
@@ -336,6 +337,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     has_ref = q_ref is not None
     has_sec = prob.sec.size > 0
     modes = has_ref or has_sec
+    # Best effort: the rotation's optimum to ~1e-5 rad; q_ref: a relative 1e-6 of the distance.
+    stationary = _STATIONARY_ROT if has_sec else _STATIONARY
     judged = prob.judged
     any_judged = bool(judged.any())
     tiny = np.finfo(float).tiny
@@ -594,7 +597,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                                    np.where(bad_n, st.mu_r * 4, st.mu_r))
                 st.gn = np.where(ok_n, np.minimum(st.gn * 2, gain),
                                  np.where(bad_n, st.gn * 0.5, st.gn))
-                stat = ok_n & (np.abs(st.h - h_c) <= _STATIONARY * st.h + 1e-30)
+                stat = ok_n & (np.abs(st.h - h_c) <= stationary * st.h + 1e-30)
                 st.slow = np.where(ok_n, 0, st.slow)
             if any_fresh:
                 for k_, v in (("mu", opt.damping), ("nu", 2.0), ("mu_r", opt.damping),
