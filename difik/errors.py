@@ -57,7 +57,8 @@ class UnsupportedJointError(DifikError, ValueError):
 
 
 class UnknownLinkError(DifikError, KeyError):
-    """An end-effector or base link that is not in the robot (or not on a valid chain)."""
+    """An end-effector, base or frame link that is not in the robot (or not on a valid chain);
+    ``candidates`` lists the valid names, the closest first where they were ranked."""
 
     def __init__(self, link: str, candidates: Sequence[str], what: str = "link"):
         self.link = link
@@ -71,13 +72,16 @@ class UnknownLinkError(DifikError, KeyError):
 
 
 class AmbiguousEndEffectorError(DifikError, ValueError):
-    """``ee=None`` on a tree with several leaves."""
+    """A tree with several leaves asked for "the" end effector (``fk(q)`` without ``frame=``)."""
 
-    def __init__(self, candidates: Sequence[str]):
+    def __init__(self, candidates: Sequence[str], frames: Sequence[str] = ()):
         self.candidates = tuple(candidates)
+        self.frames = tuple(frames)
         super().__init__(
-            "the robot has several leaf links, so the end effector is ambiguous; pass ee= one of: "
-            + ", ".join(self.candidates)
+            "the robot is a tree with several leaf links, so there is no default end effector; "
+            "pass frame= a frame or a list of frames (or load the chain with difik.load(..., "
+            "ee=...)); its leaves: " + ", ".join(self.candidates)
+            + (f"; every frame: {', '.join(self.frames)}" if self.frames else "")
         )
 
 

@@ -32,6 +32,24 @@ from .urdf import ChainSpec
 SOA_MIN_BATCH = 256
 
 
+def fold_joint_constants(P: torch.Tensor, rev: torch.Tensor):
+    """``P (n, 4, 4)`` float64, ``rev (n,)`` bool -> ``A, B, C (n, 4, 4)`` with
+    ``P[i] Z_i(q) = A_i + f B_i + g C_i``: ``f, g = cos q, sin q`` (revolute) or ``q, 0``
+    (prismatic). Revolute: ``Z(q) = diag(0,0,1,1) + cos q diag(1,1,0,0) + sin q S`` with
+    ``S = e1 e0^T - e0 e1^T``; prismatic: ``Z(q) = I + q E_23``."""
+    Dz = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=torch.float64))
+    Dxy = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
+    S = torch.zeros(4, 4, dtype=torch.float64)
+    S[1, 0], S[0, 1] = 1.0, -1.0
+    E23 = torch.zeros(4, 4, dtype=torch.float64)
+    E23[2, 3] = 1.0
+    r = rev[:, None, None]
+    A = torch.where(r, P @ Dz, P)
+    B = torch.where(r, P @ Dxy, P @ E23)
+    C = torch.where(r, P @ S, torch.zeros_like(P))
+    return A, B, C
+
+
 class Kernel:
     """The chain's constants in one dtype and device, and the FK/Jacobian functions over them."""
 
@@ -42,19 +60,7 @@ class Kernel:
         rev = torch.as_tensor(spec.is_revolute)
         self.all_revolute = bool(rev.all())
         self.any_revolute = bool(rev.any())
-        Pi = P[:n]
-        # Revolute: Z(q) = diag(0,0,1,1) + cos q diag(1,1,0,0) + sin q S, S = e1 e0^T - e0 e1^T.
-        # Prismatic: Z(q) = I + q E_23.
-        Dz = torch.diag(torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=torch.float64))
-        Dxy = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
-        S = torch.zeros(4, 4, dtype=torch.float64)
-        S[1, 0], S[0, 1] = 1.0, -1.0
-        E23 = torch.zeros(4, 4, dtype=torch.float64)
-        E23[2, 3] = 1.0
-        r = rev[:, None, None]
-        A = torch.where(r, Pi @ Dz, Pi)
-        B = torch.where(r, Pi @ Dxy, Pi @ E23)
-        C = torch.where(r, Pi @ S, torch.zeros_like(Pi))
+        A, B, C = fold_joint_constants(P[:n], rev)
         kw = dict(dtype=dtype, device=device)
         self.A, self.B, self.C = A.to(**kw), B.to(**kw), C.to(**kw)
         # The same with the end-effector offset P[n] folded into the last joint (FK only).
@@ -230,3 +236,248 @@ class Kernel:
         eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(Bn, 4, 4)
         Tp = torch.stack([eye] + self._prefixes(q), 1)  # (B, n+1, 4, 4)
         return torch.matmul(Tp[:, self.link_index], self.link_offset)
+
+
+# ------------------------------------------------------------------------------------------------
+# Trees
+# ------------------------------------------------------------------------------------------------
+
+
+class _TreePlan:
+    """What one set of requested frames needs: the joints on their paths (nothing else), grouped
+    level by level, revolute joints first within a level, and the frames' attachments.
+
+    Poses are stored joint-major, ``X (1 + n, B, rows, 4)`` with ``X[0]`` the base (identity) and
+    the joints of one level in one contiguous block, so a level reads its parents from the block
+    before (one gather) and writes its own block."""
+
+    def __init__(self, kernel: "TreeKernel", frames: tuple):
+        tree = kernel.tree
+        need = set()
+        for f in frames:
+            need.update(tree.joint_path(f))
+        levels = {}
+        for j in sorted(need):
+            levels.setdefault(int(tree.joint_level[j]), []).append(j)
+        order, self.levels = [], []
+        pos = {-1: 0}
+        for lvl in sorted(levels):
+            js = levels[lvl]
+            rev = [j for j in js if kernel.rev_list[j]]
+            pri = [j for j in js if not kernel.rev_list[j]]
+            lo = len(order)
+            prev_lo = self.levels[-1][0] if self.levels else -1
+            block = rev + pri
+            for j in block:
+                pos[j] = 1 + len(order)
+                order.append(j)
+            # parents' indices inside the previous level's block (level 1: the base)
+            par = [pos[int(tree.joint_parent[j])] - 1 - prev_lo for j in block] if lvl > 1 else None
+            self.levels.append((lo, lo + len(rev), len(order), par))
+        dev = kernel.device
+        self.n = len(order)
+        idx = torch.as_tensor(order, dtype=torch.long, device=dev)
+        self.order = order
+        self.par_index = [None if par is None else
+                          (None if par == list(range(hi - lo)) and self._prev_len(k) == hi - lo
+                           else torch.as_tensor(par, dtype=torch.long, device=dev))
+                          for k, (lo, mid, hi, par) in enumerate(self.levels)]
+        self.A, self.B, self.C, self.P = (M.index_select(0, idx) if self.n else M[:0]
+                                          for M in (kernel.A, kernel.B, kernel.C, kernel.P))
+        self.coord = kernel.coord.index_select(0, idx)
+        self.scale = kernel.scale.index_select(0, idx)
+        self.offset = kernel.offset.index_select(0, idx)
+        self.rev = kernel.rev.index_select(0, idx)
+        self.n_rev = int(self.rev.sum())
+        self.all_rev = self.n_rev == self.n
+        self.S = kernel.S.index_select(0, idx)  # (n, dof): joint columns -> coordinates
+        self.frames = frames
+        self.frame_pos = torch.as_tensor([pos[int(tree.frame_joint[f])] for f in frames],
+                                         dtype=torch.long, device=dev)
+        self.O = kernel.O.index_select(0, torch.as_tensor(frames, dtype=torch.long, device=dev))
+        anc = torch.zeros(len(frames), self.n, dtype=kernel.dtype)
+        for i, f in enumerate(frames):
+            for j in tree.joint_path(f):
+                anc[i, pos[j] - 1] = 1.0
+        self.anc = anc.to(dev)
+
+    def _prev_len(self, k):
+        if k == 0:
+            return 1
+        lo, _, hi, _ = self.levels[k - 1]
+        return hi - lo
+
+    def theta(self, q):
+        """q (B, dof) -> (n, B): every planned joint's value (mimic joints from their masters)."""
+        th = q.t().index_select(0, self.coord)
+        if self.plain:
+            return th
+        return torch.addcmul(self.offset[:, None], th, self.scale[:, None])
+
+
+class TreeKernel:
+    """The tree's constants in one dtype and device, and batched FK/Jacobians of any frames.
+
+    One source of constants (:class:`difik.urdf.TreeSpec`), two execution paths like the chain's:
+    small batches build every joint transform ``G_j = A_j + f B_j + g C_j`` at once and chain
+    them level by level with ``torch.matmul`` (op count grows with the tree's depth, not its joint
+    count); large batches keep poses as 3x4 blocks, apply each level's constant offsets as one
+    batched GEMM ``X_parent @ P`` and the joint motions as multiply-adds on columns."""
+
+    def __init__(self, tree, dtype: torch.dtype, device: torch.device):
+        self.tree, self.dtype, self.device = tree, dtype, device
+        kw = dict(dtype=dtype, device=device)
+        P = torch.as_tensor(tree.joint_P, dtype=torch.float64)
+        self.rev_list = [t != "prismatic" for t in tree.joint_types]
+        rev = torch.as_tensor(self.rev_list, dtype=torch.bool)
+        A, B, C = fold_joint_constants(P, rev)
+        self.A, self.B, self.C, self.P = (M.to(**kw) for M in (A, B, C, P))
+        self.O = torch.as_tensor(tree.frame_offset, **kw)
+        self.rev = rev.to(device)
+        self.coord = torch.as_tensor(tree.joint_coord, device=device)
+        self.scale = torch.as_tensor(tree.joint_scale, **kw)
+        self.offset = torch.as_tensor(tree.joint_offset, **kw)
+        n = len(tree.joint_names)
+        S = torch.zeros(n, tree.dof, dtype=torch.float64)
+        S[torch.arange(n), torch.as_tensor(tree.joint_coord)] = torch.as_tensor(tree.joint_scale)
+        self.S = S.to(**kw)
+        self._plans: dict = {}
+
+    def plan(self, frames: tuple) -> _TreePlan:
+        p = self._plans.get(frames)
+        if p is None:
+            p = _TreePlan(self, frames)
+            p.plain = bool((p.scale == 1).all() and (p.offset == 0).all())
+            if len(self._plans) > 64:
+                self._plans.clear()
+            self._plans[frames] = p
+        return p
+
+    # ---------------------------------------------------------------- joint poses
+
+    def _small(self, plan, th):
+        """th (n, B) -> X (1 + n, B, 4, 4)."""
+        Bn = th.shape[1]
+        if plan.all_rev:
+            f, g = torch.cos(th), torch.sin(th)
+        else:
+            r = plan.rev[:, None]
+            f = torch.where(r, torch.cos(th), th)
+            g = torch.where(r, torch.sin(th), torch.zeros_like(th))
+        G = torch.addcmul(plan.A[:, None], f[..., None, None], plan.B[:, None])
+        G = torch.addcmul(G, g[..., None, None], plan.C[:, None])  # (n, B, 4, 4)
+        eye = torch.eye(4, dtype=th.dtype, device=th.device).expand(1, Bn, 4, 4)
+        blocks = [eye]
+        prev = None
+        for k, (lo, _mid, hi, _par) in enumerate(plan.levels):
+            Gl = G[lo:hi]
+            if prev is None:
+                X = Gl
+            else:
+                idx = plan.par_index[k]
+                Xp = prev if idx is None else prev.index_select(0, idx)
+                X = torch.matmul(Xp, Gl)
+            blocks.append(X)
+            prev = X
+        return torch.cat(blocks, 0)
+
+    def _large(self, plan, th):
+        """th (n, B) -> X (1 + n, B, 3, 4): 3x4 blocks, constant offsets as batched GEMMs."""
+        Bn = th.shape[1]
+        kw = dict(dtype=th.dtype, device=th.device)
+        inplace = not (torch.is_grad_enabled() and th.requires_grad)
+        c, s = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (n, B, 1)
+        if inplace:
+            X = torch.empty(1 + plan.n, Bn, 3, 4, **kw)
+            X[0] = torch.eye(4, **kw)[:3]
+        blocks = [torch.eye(4, **kw)[:3].expand(1, Bn, 3, 4)]
+        prev = None
+        for k, (lo, mid, hi, _par) in enumerate(plan.levels):
+            L = hi - lo
+            P = plan.P[lo:hi]
+            if inplace:
+                M = X[1 + lo:1 + hi]
+                if prev is None:
+                    M.copy_(P[:, None, :3, :].expand(L, Bn, 3, 4))
+                else:
+                    idx = plan.par_index[k]
+                    Xp = prev if idx is None else prev.index_select(0, idx)
+                    torch.bmm(Xp.reshape(L, Bn * 3, 4), P, out=M.view(L, Bn * 3, 4))
+                if mid > lo:  # revolute: columns 0, 1 turn by q about z
+                    Mr = M[:mid - lo]
+                    cr, sr = c[lo:mid], s[lo:mid]
+                    t = Mr[..., 0] * cr
+                    t.addcmul_(Mr[..., 1], sr)
+                    Mr[..., 1].mul_(cr).addcmul_(Mr[..., 0], sr, value=-1.0)
+                    Mr[..., 0].copy_(t)
+                if hi > mid:  # prismatic: translate along z
+                    Mp = M[mid - lo:]
+                    Mp[..., 3].addcmul_(Mp[..., 2], th[mid:hi, :, None])
+                prev = M
+            else:
+                if prev is None:
+                    M = P[:, None, :3, :].expand(L, Bn, 3, 4)
+                else:
+                    idx = plan.par_index[k]
+                    Xp = prev if idx is None else prev.index_select(0, idx)
+                    M = torch.bmm(Xp.reshape(L, Bn * 3, 4), P).view(L, Bn, 3, 4)
+                parts = []
+                if mid > lo:
+                    Mr = M[:mid - lo]
+                    cr, sr = c[lo:mid], s[lo:mid]
+                    parts.append(torch.stack([Mr[..., 0] * cr + Mr[..., 1] * sr,
+                                              Mr[..., 1] * cr - Mr[..., 0] * sr,
+                                              Mr[..., 2], Mr[..., 3]], -1))
+                if hi > mid:
+                    Mp = M[mid - lo:]
+                    parts.append(torch.stack([Mp[..., 0], Mp[..., 1], Mp[..., 2],
+                                              Mp[..., 3] + Mp[..., 2] * th[mid:hi, :, None]], -1))
+                X_l = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+                blocks.append(X_l)
+                prev = X_l
+        return X if inplace else torch.cat(blocks, 0)
+
+    # ---------------------------------------------------------------- public
+
+    def frames(self, q, plan: _TreePlan, want_jac: bool = False, points=None):
+        """q (B, dof) -> T (B, F, 4, 4) of the plan's frames, and J (B, F, 6, dof) or None at
+        ``points`` ((F, 3) in each frame's coordinates, or None for the origins)."""
+        Bn = q.shape[0]
+        th = plan.theta(q)
+        large = Bn >= SOA_MIN_BATCH
+        X = self._large(plan, th) if large else self._small(plan, th)
+        rows = 3 if large else 4
+        F = len(plan.frames)
+        Xf = X.index_select(0, plan.frame_pos)
+        Tf = torch.bmm(Xf.reshape(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
+        if large:
+            T = torch.empty(Bn, F, 4, 4, dtype=q.dtype, device=q.device) if not (
+                torch.is_grad_enabled() and q.requires_grad) else None
+            if T is None:
+                bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device)
+                T = torch.cat([Tf.transpose(0, 1), bottom.expand(Bn, F, 1, 4)], 2)
+            else:
+                T[:, :, :3].copy_(Tf.transpose(0, 1))
+                T[:, :, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device)
+        else:
+            T = Tf.transpose(0, 1)
+        if not want_jac:
+            return T, None
+        z = X[1:, :, :3, 2]  # (n, B, 3) joint axes in the base frame
+        p = X[1:, :, :3, 3]  # joint origins
+        pf = Tf[:, :, :3, 3]  # (F, B, 3)
+        if points is not None:
+            pf = pf + torch.einsum("fbij,fj->fbi", Tf[:, :, :3, :3], points)
+        d = pf[:, None] - p[None]  # (F, n, B, 3)
+        zz = z[None].expand_as(d)
+        v = torch.linalg.cross(zz, d, dim=-1)
+        if plan.all_rev:
+            w = zz
+        else:
+            r = plan.rev[None, :, None, None]
+            v = torch.where(r, v, zz)
+            w = torch.where(r, zz, torch.zeros_like(zz))
+        a = plan.anc[:, :, None, None]
+        Jj = torch.cat([v * a, w * a], -1)  # (F, n, B, 6)
+        J = torch.matmul(Jj.permute(2, 0, 3, 1), plan.S)  # (B, F, 6, dof)
+        return T, J

@@ -1,13 +1,22 @@
-"""``difik.load`` and the ``Robot``: a serial chain with batched, differentiable FK and Jacobians.
+"""``difik.load`` and the ``Robot``: a serial chain or a whole kinematic tree, with batched,
+differentiable FK and Jacobians of any frame and of points on it.
 
 Conventions (the only place they are spelled out; every docstring refers here):
 
 - Batch axes first: ``q`` is ``(*batch, dof)``; a pose ``T_base_ee`` is ``(*batch, 4, 4)``; a
   Jacobian ``J_base_ee`` is ``(*batch, 6, dof)``. A single configuration ``(dof,)`` gives unbatched
   results.
+- Frames: every link reachable from the base is a frame (``robot.frames``: base first, then
+  depth first in URDF order). ``frame=`` picks one (``(*batch, 4, 4)``) or a list
+  (``(*batch, F, 4, 4)``); the default is the end effector ``robot.ee``.
 - Jacobian: geometric, rows ``[v; w]`` (linear, then angular velocity), expressed in the base frame
-  and taken at the end-effector origin: Pinocchio's ``LOCAL_WORLD_ALIGNED`` (not ``WORLD``), so
-  ``dp_ee/dq = J[:3]`` and ``dR/dt = [J[3:] qdot]_x R``.
+  and taken at the frame's origin (or at ``point``, given in the frame's own coordinates):
+  Pinocchio's ``LOCAL_WORLD_ALIGNED`` (not ``WORLD``), so ``dp/dq = J[:3]`` and
+  ``dR/dt = [J[3:] qdot]_x R``. It spans all of ``q``: joints that do not move the frame have
+  zero columns. ``(*batch, 6, dof)``, or ``(*batch, F, 6, dof)`` for a list of frames.
+- Coordinates: every movable joint except mimic joints, depth first in URDF order (a chain:
+  base to end effector). A mimic joint follows ``multiplier * q[master] + offset``; its Jacobian
+  column is added into its master's, times the multiplier (``robot.mimic`` lists them).
 - Units: meters and radians.
 - dtype and device belong to the robot; ``q`` is cast to them. float64 is the precision reference,
   float32 the fast path.
@@ -17,6 +26,7 @@ Conventions (the only place they are spelled out; every docstring refers here):
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -24,114 +34,259 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .errors import InputTypeError, InvalidArgumentError, ShapeError
-from .kinematics import Kernel
-from .urdf import ChainSpec, build_chain_spec, parse_urdf, resolve_source
+from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError,
+                     URDFParseError)
+from .kinematics import Kernel, TreeKernel
+from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree_spec, leaves,
+                   parse_urdf, resolve_source)
 
 
 def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dtype = torch.float64,
-         device="cpu") -> "Robot":
-    """Load a robot.
+         device="cpu", missing_mimic: str = "error") -> "Robot":
+    """Load a robot: a chain from ``base`` to ``ee``, or the whole tree.
 
     Args:
         source: a bundled robot name (``robots/``, e.g. ``"planar_3link"``), an example-robot-data
-            name (``"panda"``, ``"ur5"``, ... see ``difik.known_robots()``), a path to a URDF file,
-            or URDF text.
-        ee: end-effector link. Default: the robot's default for named robots, else the single
-            leaf of the URDF tree (an error lists the leaves when there are several).
-        base: base link, an ancestor of ``ee``. Default: the root link (or the named robot's).
+            name (``"panda"``, ``"baxter"``, ... see ``difik.known_robots()``), a path to a URDF
+            file, or URDF text.
+        ee: end-effector link: the robot is the chain from ``base`` to it (only its joints are
+            coordinates). Default: the named robot's default chain; for a URDF with one leaf,
+            the chain to it; else the whole tree (every movable joint but mimic ones), whose
+            ``ee`` is None.
+        base: base link. Default: the root link (or the named robot's).
         dtype: ``torch.float64`` (default, exact) or ``torch.float32``.
         device: where the kinematics run.
+        missing_mimic: what a ``<mimic joint=...>`` naming a joint that does not exist means:
+            an error (``"error"``, the default), or an independent joint (``"independent"``, with
+            a warning; one URDF of example-robot-data, ``alex_psyonic_hands.urdf``, needs it).
 
     Raises:
         UnknownRobotError (KeyError), RobotFileNotFoundError (FileNotFoundError),
-        URDFParseError (ValueError), UnknownLinkError (KeyError), AmbiguousEndEffectorError,
-        UnsupportedJointError (ValueError).
+        URDFParseError (ValueError), UnknownLinkError (KeyError), UnsupportedJointError
+        (ValueError).
     """
     src = resolve_source(source)
     model = parse_urdf(src.text)
-    spec = build_chain_spec(model, base if base is not None else src.default_base,
-                            ee if ee is not None else src.default_ee)
-    return Robot(spec=spec, urdf=src.text, name=src.name, dtype=dtype, device=torch.device(device))
+    base = base if base is not None else src.default_base
+    chain_spec = None
+    if ee is None and src.default_ee is not None and not src.whole:
+        ee = src.default_ee
+    if ee is None and not src.whole:
+        from .urdf import _tree_structure, root_link
+        _tree_structure(model)  # clear errors for broken trees before anything else
+        lv = leaves(model) if base is None or base == root_link(model) else []
+        if len(lv) == 1:
+            ee = lv[0]
+    if ee is not None:
+        chain_spec = build_chain_spec(model, base, ee)
+        tree = build_tree_spec(model, chain_spec.base, chain_spec.ee,
+                               only_joints=set(chain_spec.joint_names), missing_mimic=missing_mimic)
+    else:
+        tree = build_tree_spec(model, base, src.default_ee, missing_mimic=missing_mimic)
+    return Robot(tree=tree, urdf=src.text, name=src.name, dtype=dtype, device=torch.device(device),
+                 chain_spec=chain_spec)
+
+
+@dataclass(frozen=True)
+class FrameChain:
+    """The serial chain from the base to one frame, in the robot's coordinates.
+
+    ``spec`` is its :class:`difik.urdf.ChainSpec` (None if no joint moves the frame); its joint
+    ``i`` takes ``scale[i] * q[coord[i]] + offset[i]`` (mimic joints follow their masters)."""
+
+    spec: ChainSpec | None
+    coord: np.ndarray
+    scale: np.ndarray
+    offset: np.ndarray
+
+    @property
+    def identity(self) -> bool:
+        """The chain's joints are the coordinates themselves, in order."""
+        n = len(self.coord)
+        return (self.spec is not None and bool(np.array_equal(self.coord, np.arange(n)))
+                and bool((self.scale == 1).all() and (self.offset == 0).all()))
+
+
+class _FrameKernel:
+    """The chain kernel of one frame, with its map from ``q``."""
+
+    def __init__(self, chain: FrameChain, dof, dtype, device, pose):
+        kw = dict(dtype=dtype, device=device)
+        self.kernel = None if chain.spec is None else Kernel(chain.spec, dtype, device)
+        self.identity = chain.identity and len(chain.coord) == dof
+        self.coord = torch.as_tensor(chain.coord, dtype=torch.long, device=device)
+        self.scale = torch.as_tensor(chain.scale, **kw)
+        self.offset = torch.as_tensor(chain.offset, **kw)
+        self.plain = bool((chain.scale == 1).all() and (chain.offset == 0).all())
+        S = torch.zeros(len(chain.coord), dof, dtype=torch.float64)
+        if len(chain.coord):
+            S[torch.arange(len(chain.coord)), self.coord.cpu()] = torch.as_tensor(chain.scale)
+        self.S = S.to(**kw)
+        self.pose = torch.as_tensor(pose, **kw)  # the frame's pose when no joint moves it
+
+    def run(self, q, want_jac):
+        Bn, dof = q.shape
+        if self.kernel is None:
+            T = self.pose.expand(Bn, 4, 4).clone()
+            J = q.new_zeros(Bn, 6, dof) if want_jac else None
+            return T, J
+        if self.identity:
+            return self.kernel.fk_and_jacobian(q, want_jac)
+        th = q.index_select(-1, self.coord)
+        if not self.plain:
+            th = torch.addcmul(self.offset, th, self.scale)
+        T, J = self.kernel.fk_and_jacobian(th, want_jac)
+        return T, (None if J is None else torch.matmul(J, self.S))
 
 
 @dataclass(frozen=True, eq=False)
 class Robot:
-    """A serial chain from ``base`` to ``ee``. Immutable; ``to()`` returns a new one.
+    """A robot: the chain from ``base`` to ``ee``, or a whole tree. Immutable; ``to()`` returns a
+    new one.
 
     Attributes:
         name: robot name.
-        spec: the float64 chain description (:class:`difik.urdf.ChainSpec`).
+        tree: the float64 description (:class:`difik.urdf.TreeSpec`): joints, frames, mimic.
         urdf: the URDF text it came from (for ``difik.reference`` and checkpoints).
         dtype, device: of every tensor it returns.
         lower, upper: ``(dof,)`` joint limits [rad or m]; continuous joints: [-pi, pi].
         continuous: ``(dof,)`` bool, joints without limits (sampled and wrapped in [-pi, pi]).
+        chain_spec: the base-to-ee :class:`difik.urdf.ChainSpec` when loaded as a chain, else None.
     """
 
-    spec: ChainSpec
+    tree: TreeSpec
     urdf: str
     name: str = "robot"
     dtype: torch.dtype = torch.float64
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    chain_spec: ChainSpec | None = None
 
     def __post_init__(self):
         if self.dtype not in (torch.float32, torch.float64):
             raise InputTypeError(f"dtype must be torch.float32 or torch.float64, not {self.dtype}")
         object.__setattr__(self, "device", torch.device(self.device))
-        object.__setattr__(self, "_kernel", Kernel(self.spec, self.dtype, self.device))
+        object.__setattr__(self, "_tree_kernel", TreeKernel(self.tree, self.dtype, self.device))
+        object.__setattr__(self, "_frame_kernels", {})
+        object.__setattr__(self, "_frame_index",
+                           {name: i for i, name in enumerate(self.tree.frame_names)})
         kw = dict(dtype=self.dtype, device=self.device)
-        object.__setattr__(self, "lower", torch.as_tensor(self.spec.lower, **kw))
-        object.__setattr__(self, "upper", torch.as_tensor(self.spec.upper, **kw))
+        object.__setattr__(self, "lower", torch.as_tensor(self.tree.lower, **kw))
+        object.__setattr__(self, "upper", torch.as_tensor(self.tree.upper, **kw))
         object.__setattr__(self, "continuous",
-                           torch.as_tensor(self.spec.is_continuous, device=self.device))
+                           torch.as_tensor(self.tree.is_continuous, device=self.device))
 
     # ------------------------------------------------------------------ description
 
     @property
     def dof(self) -> int:
-        """Number of movable joints on the chain."""
-        return self.spec.dof
+        """Number of coordinates: movable joints that are not mimic joints."""
+        return self.tree.dof
 
     @property
     def joint_names(self) -> list[str]:
-        return list(self.spec.joint_names)
+        """The coordinates of ``q``, in order."""
+        return list(self.tree.coord_names)
 
     @property
     def joint_types(self) -> list[str]:
-        """"revolute", "continuous" or "prismatic", per joint."""
-        return list(self.spec.joint_types)
+        """"revolute", "continuous" or "prismatic", per coordinate."""
+        return list(self.tree.coord_types)
+
+    @property
+    def frames(self) -> list[str]:
+        """Every link reachable from the base (the rows of ``frame_poses``): base first, then depth
+        first in URDF order (each link's subtree right after it)."""
+        return list(self.tree.frame_names)
+
+    @property
+    def leaves(self) -> list[str]:
+        """The frames without children (a hand's fingertips, a humanoid's hands and feet...)."""
+        parents = set(int(i) for i in self.tree.frame_parent)
+        return [f for i, f in enumerate(self.tree.frame_names) if i not in parents]
+
+    @property
+    def mimic(self) -> list[MimicJoint]:
+        """The mimic joints: ``joint`` follows ``multiplier * q[master] + offset``."""
+        return list(self.tree.mimic)
+
+    @property
+    def is_chain(self) -> bool:
+        """Loaded as the chain from ``base`` to ``ee`` (else a whole tree)."""
+        return self.chain_spec is not None
+
+    @property
+    def spec(self) -> ChainSpec:
+        """The base-to-ee :class:`ChainSpec` whose joints are exactly ``q``'s coordinates (what the
+        CasADi kinematics read). Raises for a tree or a chain with mimic joints: use
+        :meth:`chain`."""
+        ch = self.chain(self.ee) if self.ee is not None else None
+        if ch is None or not ch.identity or len(ch.coord) != self.dof:
+            raise InvalidArgumentError(
+                f"robot {self.name!r} is not a serial chain whose joints are its coordinates "
+                f"(a tree, or a chain with mimic joints): use robot.chain(frame)")
+        return ch.spec
+
+    def chain(self, frame: str) -> FrameChain:
+        """The serial chain from the base to ``frame`` in the robot's coordinates."""
+        fi = self.frame_index(frame)
+        spec, path = self.tree.chain(fi)
+        t = self.tree
+        return FrameChain(spec, t.joint_coord[path].copy(), t.joint_scale[path].copy(),
+                          t.joint_offset[path].copy())
 
     @property
     def link_names(self) -> list[str]:
-        """Every link on the chain, base to end effector (the rows of ``link_poses``)."""
-        return list(self.spec.link_names)
+        """Every link on the base-to-ee chain, base first (the rows of ``link_poses``)."""
+        if self.ee is None:
+            raise InvalidArgumentError(
+                f"robot {self.name!r} is a tree without a single end effector: use robot.frames")
+        if self.chain_spec is not None:
+            return list(self.chain_spec.link_names)
+        path = []
+        f = self.frame_index(self.ee)
+        while f >= 0:
+            path.append(self.tree.frame_names[f])
+            f = int(self.tree.frame_parent[f])
+        return path[::-1]
 
     @property
     def base(self) -> str:
-        return self.spec.base
+        return self.tree.base
 
     @property
-    def ee(self) -> str:
-        return self.spec.ee
+    def ee(self) -> str | None:
+        """The default frame of ``fk``/``jacobian``: the end effector, or None for a tree with
+        several leaves (then ``frame=`` is needed)."""
+        return self.tree.ee
 
     @property
     def fingerprint(self) -> str:
-        """A hash of the chain (structure, constants, limits): equal for the same kinematics."""
+        """A hash of the kinematics (structure, constants, limits): equal for the same robot."""
         h = hashlib.sha256()
-        h.update(repr((self.spec.base, self.spec.ee, self.spec.joint_names,
-                       self.spec.joint_types)).encode())
-        for arr in (self.spec.P, self.spec.lower, self.spec.upper):
+        spec = self.chain_spec
+        if spec is not None and spec.joint_names == self.tree.coord_names:
+            # a chain without mimic joints: the hash of earlier releases, so checkpoints still load
+            h.update(repr((spec.base, spec.ee, spec.joint_names, spec.joint_types)).encode())
+            arrays = (spec.P, spec.lower, spec.upper)
+        else:
+            t = self.tree
+            h.update(repr(("tree", t.base, t.ee, t.coord_names, t.joint_names, t.joint_types,
+                           t.frame_names, tuple(t.joint_parent), tuple(t.joint_coord))).encode())
+            arrays = (t.joint_P, t.frame_offset, t.joint_scale, t.joint_offset, t.lower, t.upper)
+        for arr in arrays:
             h.update(np.round(np.asarray(arr, dtype=np.float64), 12).tobytes())
         return h.hexdigest()[:16]
 
     def __repr__(self) -> str:
-        return (f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}, "
+        kind = "" if self.is_chain else f", tree with {len(self.frames)} frames"
+        return (f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}{kind}, "
                 f"dtype={self.dtype}, device={self.device})")
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> "Robot":
-        """A new Robot with the same chain in another dtype and/or device."""
-        return Robot(spec=self.spec, urdf=self.urdf, name=self.name,
-                     dtype=dtype or self.dtype, device=torch.device(device or self.device))
+        """A new Robot with the same kinematics in another dtype and/or device."""
+        return Robot(tree=self.tree, urdf=self.urdf, name=self.name,
+                     dtype=dtype or self.dtype, device=torch.device(device or self.device),
+                     chain_spec=self.chain_spec)
 
     # ------------------------------------------------------------------ inputs
 
@@ -151,51 +306,119 @@ class Robot:
         if t.dtype == torch.bool or t.is_complex():
             raise InputTypeError(f"{name} must be real numeric, got dtype {t.dtype}")
         if t.dim() == 0 or t.shape[-1] != self.dof:
+            names = ", ".join(self.joint_names)
+            if len(names) > 300:
+                names = names[:300] + ", ..."
             raise ShapeError(name, tuple(t.shape), f"(*batch, {self.dof}): the last dimension is "
-                             f"the robot's dof = {self.dof} ({', '.join(self.joint_names)})")
+                             f"the robot's dof = {self.dof} ({names})")
         return t.to(dtype=self.dtype, device=self.device)
+
+    def frame_index(self, frame: str) -> int:
+        """The row of ``frame`` in ``frames``; an unknown name lists the frames, closest first."""
+        if not isinstance(frame, str):
+            raise InputTypeError(f"a frame is a link name (str), got {type(frame).__name__}")
+        i = self._frame_index.get(frame)
+        if i is None:
+            close = difflib.get_close_matches(frame, self.tree.frame_names, n=5, cutoff=0.5)
+            rest = [f for f in self.tree.frame_names if f not in close]
+            raise UnknownLinkError(frame, close + rest, what="frame")
+        return i
+
+    def _frames_arg(self, frame):
+        """-> (single: bool, indices tuple)."""
+        if frame is None:
+            if self.ee is None:
+                raise AmbiguousEndEffectorError(self.leaves, self.tree.frame_names)
+            return True, (self.frame_index(self.ee),)
+        if isinstance(frame, str):
+            return True, (self.frame_index(frame),)
+        if isinstance(frame, (list, tuple)) and len(frame) > 0:
+            return False, tuple(self.frame_index(f) for f in frame)
+        raise InputTypeError(f"frame must be a link name or a non-empty list of link names, got "
+                             f"{frame!r}")
+
+    def _points_arg(self, point, n_frames: int, single: bool):
+        if point is None:
+            return None
+        try:
+            p = torch.as_tensor(np.asarray(point.detach().cpu() if isinstance(point, torch.Tensor)
+                                           else point, dtype=np.float64))
+        except Exception as exc:
+            raise InputTypeError(f"point must be numeric, got {type(point).__name__}") from exc
+        if isinstance(point, torch.Tensor):  # keep its graph
+            p = point
+        if p.shape == (3,):
+            p = p.expand(n_frames, 3)
+        elif single or p.shape != (n_frames, 3):
+            raise ShapeError("point", tuple(p.shape),
+                             "(3,)" + ("" if single else f" or ({n_frames}, 3), one per frame") +
+                             ": coordinates in the frame [m]")
+        if not bool(torch.isfinite(p).all()):
+            raise InvalidArgumentError("point contains NaN or inf")
+        return p.to(dtype=self.dtype, device=self.device)
 
     # ------------------------------------------------------------------ kinematics
 
-    def fk(self, q) -> torch.Tensor:
-        """``T_base_ee``: ``q (*batch, dof)`` -> ``(*batch, 4, 4)`` end-effector pose."""
-        return self._run(q, want_jac=False)[0]
+    def fk(self, q, frame=None) -> torch.Tensor:
+        """``T_base_frame``: ``q (*batch, dof)`` -> ``(*batch, 4, 4)`` (``frame`` a name, default
+        the end effector) or ``(*batch, F, 4, 4)`` (``frame`` a list of F names)."""
+        return self._run(q, frame, None, want_jac=False)[0]
 
-    def jacobian(self, q) -> torch.Tensor:
-        """``J_base_ee``: ``q (*batch, dof)`` -> ``(*batch, 6, dof)``, rows [v; w], base-aligned at
-        the end-effector origin (LOCAL_WORLD_ALIGNED). Large batches without autograd return a
-        strided view (no transposing copy); ``.contiguous()`` makes it dense."""
-        return self._run(q, want_jac=True)[1]
+    def jacobian(self, q, frame=None, point=None) -> torch.Tensor:
+        """``J_base_frame``: ``q (*batch, dof)`` -> ``(*batch, 6, dof)``, rows [v; w],
+        base-aligned, at ``point`` (``(3,)`` in the frame's coordinates [m]; default its origin);
+        ``frame`` a list of F names -> ``(*batch, F, 6, dof)`` with ``point`` ``(3,)`` or
+        ``(F, 3)``. Large batches without autograd may return a strided view (no transposing
+        copy); ``.contiguous()`` makes it dense."""
+        return self._run(q, frame, point, want_jac=True)[1]
 
-    def fk_and_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
-        """Both from one pass: ``(*batch, 4, 4)`` and ``(*batch, 6, dof)``."""
-        return self._run(q, want_jac=True)
+    def fk_and_jacobian(self, q, frame=None, point=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both from one pass: the frame's pose (its origin's, whatever ``point``) and the
+        Jacobian at ``point``; shapes as :meth:`fk` and :meth:`jacobian`."""
+        return self._run(q, frame, point, want_jac=True)
+
+    def frame_poses(self, q) -> torch.Tensor:
+        """Every frame's pose in the base frame: ``(*batch, len(frames), 4, 4)``."""
+        return self.fk(q, frame=self.tree.frame_names)
 
     def link_poses(self, q) -> torch.Tensor:
-        """Every chain link's pose in the base frame: ``(*batch, len(link_names), 4, 4)``."""
-        q = self.as_q(q)
-        batch = q.shape[:-1]
-        out = self._kernel.link_poses(q.reshape(-1, self.dof))
-        return out.reshape(*batch, *out.shape[1:])
+        """Every link on the base-to-ee chain: ``(*batch, len(link_names), 4, 4)``."""
+        return self.fk(q, frame=self.link_names)
 
-    def _run(self, q, want_jac):
+    def _frame_kernel(self, fi: int) -> _FrameKernel:
+        k = self._frame_kernels.get(fi)
+        if k is None:
+            spec, path = self.tree.chain(fi)
+            t = self.tree
+            ch = FrameChain(spec, t.joint_coord[path], t.joint_scale[path], t.joint_offset[path])
+            k = _FrameKernel(ch, self.dof, self.dtype, self.device, t.frame_offset[fi])
+            self._frame_kernels[fi] = k
+        return k
+
+    def _run(self, q, frame, point, want_jac):
+        single, idx = self._frames_arg(frame)
+        pts = self._points_arg(point, len(idx), single) if want_jac else None
         q = self.as_q(q)
-        if q.dim() == 2 and q.shape[0] > 0:  # the common case, without reshapes
-            return self._kernel.fk_and_jacobian(q, want_jac)
-        if q.dim() == 1:
-            T, J = self._kernel.fk_and_jacobian(q.unsqueeze(0), want_jac)
-            return T[0], (None if J is None else J[0])
-        batch = q.shape[:-1]
-        qf = q.reshape(-1, self.dof)
+        flat = q.dim() == 2 and q.shape[0] > 0  # the common case, without reshapes
+        qf = q if flat else q.reshape(-1, self.dof)
         if qf.shape[0] == 0:
-            T = torch.empty(0, 4, 4, dtype=self.dtype, device=self.device)
-            J = torch.empty(0, 6, self.dof, dtype=self.dtype, device=self.device)
+            head = () if single else (len(idx),)
+            T = torch.empty(0, *head, 4, 4, dtype=self.dtype, device=self.device)
+            J = torch.empty(0, *head, 6, self.dof, dtype=self.dtype, device=self.device)
+        elif single:
+            T, J = self._frame_kernel(idx[0]).run(qf, want_jac)
+            if pts is not None:
+                J = _shift_jacobian(J, T, pts[0])
         else:
-            T, J = self._kernel.fk_and_jacobian(qf, want_jac)
-        T = T.reshape(*batch, 4, 4)
+            plan = self._tree_kernel.plan(idx)
+            T, J = self._tree_kernel.frames(qf, plan, want_jac, pts)
+        if flat:
+            return T, J
+        batch = q.shape[:-1]
+        T = T.reshape(*batch, *T.shape[1:])
         if J is not None:
-            J = J.reshape(*batch, 6, self.dof)
-        return T, J
+            J = J.reshape(*batch, *J.shape[1:])
+        return T, (J if want_jac else None)
 
     # ------------------------------------------------------------------ sampling
 
@@ -220,3 +443,14 @@ class Robot:
         """``(*batch,)`` bool: every joint inside ``[lower - tol, upper + tol]``."""
         ok = (q >= self.lower - tol) & (q <= self.upper + tol)
         return ok.all(-1)
+
+
+def _shift_jacobian(J, T, point):
+    """The Jacobian at ``point`` (frame coordinates) from the one at the frame origin:
+    ``v_point = v + w x (R point)`` (``J (B, 6, dof)``, ``T (B, 4, 4)``)."""
+    d = torch.matmul(T[:, :3, :3], point)  # (B, 3)
+    w = J[:, 3:]
+    dx, dy, dz = d[:, 0, None], d[:, 1, None], d[:, 2, None]
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+    v = J[:, :3] + torch.stack([wy * dz - wz * dy, wz * dx - wx * dz, wx * dy - wy * dx], 1)
+    return torch.cat([v, w], 1)

@@ -18,6 +18,7 @@ maps z onto the joint's (normalised) axis.
 from __future__ import annotations
 
 import contextlib
+import difflib
 import io
 import math
 import os
@@ -32,6 +33,7 @@ import numpy as np
 
 from .errors import (
     AmbiguousEndEffectorError,
+    InvalidArgumentError,
     RobotFileNotFoundError,
     UnknownLinkError,
     UnknownRobotError,
@@ -39,20 +41,30 @@ from .errors import (
     URDFParseError,
 )
 
-# name -> (file under example-robot-data's robots/ folder, base link or None for the root, ee link)
+# name -> (file under example-robot-data's robots/ folder, base link or None for the root, ee link
+# or None, whole tree?). A whole-tree robot has every movable joint as a coordinate; the others
+# are the chain from base to ee.
 EXAMPLE_ROBOT_DATA = {
-    "panda": ("panda_description/urdf/panda.urdf", None, "panda_hand"),
-    "ur3": ("ur_description/urdf/ur3_robot.urdf", None, "tool0"),
-    "ur5": ("ur_description/urdf/ur5_robot.urdf", None, "tool0"),
-    "ur10": ("ur_description/urdf/ur10_robot.urdf", None, "tool0"),
-    "kinova": ("kinova_description/robots/kinova.urdf", None, "j2s6s200_end_effector"),
-    "xarm7": ("xarm_description/urdf/xarm7.urdf", None, "link_eef"),
-    "z1": ("z1_description/urdf/z1.urdf", None, "gripperStator"),
-    "so100": ("so_arm_description/urdf/so100.urdf", None, "gripper"),
-    "so101": ("so_arm_description/urdf/so101.urdf", None, "gripper_frame_link"),
-    "talos_left_arm": ("talos_data/robots/talos_left_arm.urdf", None, "gripper_left_base_link"),
-    "tiago": ("tiago_description/robots/tiago.urdf", None, "arm_tool_link"),
-    "baxter_left": ("baxter_description/urdf/baxter.urdf", None, "left_gripper"),
+    "panda": ("panda_description/urdf/panda.urdf", None, "panda_hand", False),
+    "ur3": ("ur_description/urdf/ur3_robot.urdf", None, "tool0", False),
+    "ur5": ("ur_description/urdf/ur5_robot.urdf", None, "tool0", False),
+    "ur10": ("ur_description/urdf/ur10_robot.urdf", None, "tool0", False),
+    "kinova": ("kinova_description/robots/kinova.urdf", None, "j2s6s200_end_effector", False),
+    "xarm7": ("xarm_description/urdf/xarm7.urdf", None, "link_eef", False),
+    "z1": ("z1_description/urdf/z1.urdf", None, "gripperStator", False),
+    "so100": ("so_arm_description/urdf/so100.urdf", None, "gripper", False),
+    "so101": ("so_arm_description/urdf/so101.urdf", None, "gripper_frame_link", False),
+    "talos_left_arm": ("talos_data/robots/talos_left_arm.urdf", None, "gripper_left_base_link", False),
+    "tiago": ("tiago_description/robots/tiago.urdf", None, "arm_tool_link", False),
+    "baxter_left": ("baxter_description/urdf/baxter.urdf", None, "left_gripper", False),
+    "baxter_right": ("baxter_description/urdf/baxter.urdf", None, "right_gripper", False),
+    "baxter": ("baxter_description/urdf/baxter.urdf", None, None, True),
+    "panda_full": ("panda_description/urdf/panda.urdf", None, "panda_hand", True),
+    "tiago_dual": ("tiago_description/robots/tiago_dual.urdf", None, None, True),
+    "talos": ("talos_data/robots/talos_full_v2.urdf", None, None, True),
+    "g1": ("g1_description/urdf/g1_29dof_with_hand_rev_1_0.urdf", None, None, True),
+    "allegro_right": ("allegro_hand_description/urdf/allegro_right_hand.urdf", None, None, True),
+    "allegro_left": ("allegro_hand_description/urdf/allegro_left_hand.urdf", None, None, True),
 }
 
 SUPPORTED_JOINTS = ("revolute", "continuous", "prismatic", "fixed")
@@ -102,6 +114,7 @@ class URDFSource:
     path: str | None = None
     default_base: str | None = None
     default_ee: str | None = None
+    whole: bool = False
 
 
 def resolve_source(source) -> URDFSource:
@@ -117,9 +130,9 @@ def resolve_source(source) -> URDFSource:
     if source in bundled_names():
         return _read_file(bundled_dir() / f"{source}.urdf", name=source)
     if source in EXAMPLE_ROBOT_DATA:
-        rel, base, ee = EXAMPLE_ROBOT_DATA[source]
+        rel, base, ee, whole = EXAMPLE_ROBOT_DATA[source]
         src = _read_file(example_robot_data_dir() / rel, name=source)
-        return URDFSource(src.text, source, src.path, base, ee)
+        return URDFSource(src.text, source, src.path, base, ee, whole)
     looks_like_path = source.endswith((".urdf", ".xml")) or os.sep in source or "/" in source
     if os.path.isfile(source) or looks_like_path:
         return _read_file(Path(source))
@@ -390,3 +403,286 @@ def _limits(j) -> tuple[float, float]:
     if not lo <= hi:
         raise URDFParseError(f"joint {j.name!r} has lower limit {lo} > upper limit {hi}")
     return float(lo), float(hi)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole tree
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MimicJoint:
+    """A URDF ``<mimic>``: ``joint`` follows ``multiplier * q[master] + offset`` (after resolving a
+    mimic of a mimic, ``master`` is a coordinate of ``q``)."""
+
+    joint: str
+    master: str
+    multiplier: float
+    offset: float
+
+
+@dataclass(frozen=True, eq=False)
+class TreeSpec:
+    """The kinematic tree below ``base``, in float64 (numpy), independent of torch.
+
+    Movable joints (mimic ones included) are stored level by level (level = number of movable
+    joints from the base to the joint, itself included), so that every joint's parent comes from
+    the level before::
+
+        T_base_j(q) = T_base_parent(j) · P[j] · Z_j(theta_j),      theta_j = scale[j] q[coord[j]] + offset[j]
+
+    (``T_base_parent = I`` for a joint without a movable ancestor), with ``Z_j`` a rotation about or
+    translation along the local z axis, like the chain (:class:`ChainSpec`). Frame ``f`` (a link)
+    has pose ``T_base_joint(f) · frame_offset[f]`` (``frame_joint[f] = -1``: the base).
+
+    Attributes:
+        base, ee: link names (``ee`` None when the tree has several leaves).
+        coord_names, coord_types: ``(dof,)`` the coordinates of ``q``: every movable joint that is
+            not a mimic joint, depth first in URDF order.
+        lower, upper: ``(dof,)`` limits [rad or m]; continuous joints get [-pi, pi].
+        joint_names, joint_types: ``(n_joints,)`` every movable joint, level by level.
+        joint_parent: ``(n_joints,)`` index of the parent joint, -1 for the base.
+        joint_level: ``(n_joints,)`` >= 1, non-decreasing.
+        joint_P: ``(n_joints, 4, 4)``.
+        joint_coord, joint_scale, joint_offset: ``(n_joints,)`` the coordinate each joint follows.
+        frame_names: ``(F,)`` every link reachable from the base, base first, depth first in URDF
+            order (a link's subtree follows it, children in the order their joints appear).
+        frame_parent: ``(F,)`` index of the parent link's frame, -1 for the base.
+        frame_joint: ``(F,)`` int; frame_offset: ``(F, 4, 4)``.
+        mimic: the mimic joints.
+    """
+
+    base: str
+    ee: str | None
+    coord_names: tuple
+    coord_types: tuple
+    lower: np.ndarray
+    upper: np.ndarray
+    joint_names: tuple
+    joint_types: tuple
+    joint_parent: np.ndarray
+    joint_level: np.ndarray
+    joint_P: np.ndarray
+    joint_coord: np.ndarray
+    joint_scale: np.ndarray
+    joint_offset: np.ndarray
+    frame_names: tuple
+    frame_parent: np.ndarray
+    frame_joint: np.ndarray
+    frame_offset: np.ndarray
+    mimic: tuple
+
+    @property
+    def dof(self) -> int:
+        return len(self.coord_names)
+
+    @property
+    def is_continuous(self) -> np.ndarray:
+        return np.array([t == "continuous" for t in self.coord_types], dtype=bool)
+
+    def joint_path(self, frame: int) -> list[int]:
+        """Indices of the movable joints from the base to frame ``frame``, base side first."""
+        path = []
+        j = int(self.frame_joint[frame])
+        while j >= 0:
+            path.append(j)
+            j = int(self.joint_parent[j])
+        return path[::-1]
+
+    def chain(self, frame: int) -> tuple["ChainSpec | None", list[int]]:
+        """The serial chain from the base to frame ``frame``: its :class:`ChainSpec` (None when no
+        movable joint moves the frame) and the tree-joint index of each chain joint."""
+        path = self.joint_path(frame)
+        if not path:
+            return None, path
+        P = np.concatenate([self.joint_P[path], self.frame_offset[frame][None]])
+        coord = self.joint_coord[path]
+        spec = ChainSpec(
+            base=self.base, ee=self.frame_names[frame],
+            joint_names=tuple(self.joint_names[j] for j in path),
+            joint_types=tuple(self.joint_types[j] for j in path),
+            lower=self.lower[coord], upper=self.upper[coord], P=P,
+            link_names=(self.base, self.frame_names[frame]),
+            link_index=np.array([0, len(path)], dtype=np.int64),
+            link_offset=np.stack([np.eye(4), self.frame_offset[frame]]))
+        return spec, path
+
+
+def _tree_structure(model):
+    """Children and parent joints per link; refuses joints naming missing links, links with two
+    parents, and cycles."""
+    link_names = [link.name for link in model.links]
+    known = set(link_names)
+    children: dict[str, list] = {name: [] for name in link_names}
+    parent_joint: dict[str, object] = {}
+    for j in model.joints:
+        for role, link in (("parent", j.parent), ("child", j.child)):
+            if link not in known:
+                raise URDFParseError(
+                    f"joint {j.name!r} names {role} link {link!r}, which is not a <link> of the "
+                    f"URDF; the links are: {', '.join(link_names)}")
+        if j.child in parent_joint:
+            raise URDFParseError(
+                f"link {j.child!r} has two parent joints ({parent_joint[j.child].name!r} and "
+                f"{j.name!r}): a URDF must be a tree (closed loops are not supported)")
+        parent_joint[j.child] = j
+        children[j.parent].append(j)
+    for name in link_names:  # walking up from any link must end at a root
+        seen = {name}
+        link = name
+        while link in parent_joint:
+            link = parent_joint[link].parent
+            if link in seen:
+                raise URDFParseError(f"the URDF's joints form a cycle through link {link!r}: a "
+                                     "URDF must be a tree")
+            seen.add(link)
+    return link_names, children, parent_joint
+
+
+def _mimic_of(j):
+    m = getattr(j, "mimic", None)
+    if m is None or getattr(m, "joint", None) is None:
+        return None
+    a = 1.0 if m.multiplier is None else float(m.multiplier)
+    b = 0.0 if m.offset is None else float(m.offset)
+    return str(m.joint), a, b
+
+
+def build_tree_spec(model, base: str | None = None, ee: str | None = None,
+                    only_joints=None, missing_mimic: str = "error") -> TreeSpec:
+    """The tree below ``base`` (default: the root link).
+
+    Args:
+        ee: the default end effector (None: the single leaf if there is one, else None).
+        only_joints: None for every movable joint of the tree, or the names of the movable joints
+            that may move (a chain); links behind any other movable joint are left out.
+        missing_mimic: a ``<mimic joint=...>`` naming a joint the URDF does not have is an error
+            (``"error"``), or the mimic joint becomes an independent coordinate
+            (``"independent"``, with a warning).
+    """
+    if missing_mimic not in ("error", "independent"):
+        raise InvalidArgumentError(f"missing_mimic must be 'error' or 'independent', got "
+                                   f"{missing_mimic!r}")
+    link_names, children, parent_joint = _tree_structure(model)
+    if base is None:
+        base = root_link(model)
+    elif base not in children:
+        raise UnknownLinkError(base, link_names, what="base link")
+    joints_by_name = {j.name: j for j in model.joints}
+
+    # Depth-first walk (URDF order): frames, and movable joints with their constants.
+    # ``acc`` is the link's constant offset from its owner joint's frame (the frame after
+    # Z_j, whose z is the joint axis): a movable joint's child starts at Q^T, since the URDF
+    # joint is T_child = T_parent O Q Rz(q) Q^T.
+    frames, frame_joint_name, frame_off, has_child, frame_parent = [], [], [], set(), []
+    movable = []  # (name, type, owner: parent movable joint name or None, P)
+
+    def visit(link, owner, acc, parent=-1):
+        me = len(frames)
+        frame_parent.append(parent)
+        frames.append(link)
+        frame_joint_name.append(owner)
+        frame_off.append(acc)
+        for j in children[link]:
+            if j.type not in SUPPORTED_JOINTS:
+                raise UnsupportedJointError(j.name, j.type)
+            O = origin_matrix(j.origin)
+            if j.type == "fixed":
+                has_child.add(link)
+                visit(j.child, owner, acc @ O, me)
+                continue
+            if only_joints is not None and j.name not in only_joints:
+                continue
+            has_child.add(link)
+            axis = np.array([1.0, 0.0, 0.0] if j.axis is None else [float(v) for v in j.axis])
+            norm = float(np.linalg.norm(axis))
+            if not norm > 0:
+                raise URDFParseError(f"joint {j.name!r} has a zero axis")
+            Q = z_to_axis(axis / norm)
+            movable.append((j.name, j.type, owner, acc @ O @ Q))
+            visit(j.child, j.name, Q.T.copy(), me)
+
+    visit(base, None, np.eye(4))
+    if not movable:
+        raise URDFParseError(f"the tree below {base!r} has no movable joint")
+
+    # Mimic joints follow a master; the other movable joints are the coordinates (walk order).
+    names = [m[0] for m in movable]
+    present = set(names)
+    raw_mimic = {}
+    for name in names:
+        mm = _mimic_of(joints_by_name[name])
+        if mm is None:
+            continue
+        master = mm[0]
+        if master not in joints_by_name:
+            close = difflib.get_close_matches(master, list(joints_by_name), n=3, cutoff=0.5)
+            msg = (f"joint {name!r} mimics joint {master!r}, which is not a joint of the URDF"
+                   + (f" (did you mean {', '.join(map(repr, close))}?)" if close else "")
+                   + f"; the joints are: {', '.join(joints_by_name)}")
+            if missing_mimic == "error":
+                raise URDFParseError(msg + "; difik.load(..., missing_mimic='independent') "
+                                     "loads it as an independent joint")
+            warnings.warn(msg + "; it is loaded as an independent joint", stacklevel=3)
+            continue
+        if joints_by_name[master].type == "fixed":
+            raise URDFParseError(f"joint {name!r} mimics joint {master!r}, which is fixed")
+        if master in present:  # a master outside this robot leaves the joint a coordinate
+            raw_mimic[name] = mm
+    resolved = {}
+
+    def resolve(name, seen):
+        if name not in raw_mimic:
+            return name, 1.0, 0.0
+        if name in seen:
+            raise URDFParseError(f"mimic joints form a cycle through joint {name!r}")
+        master, a, b = raw_mimic[name]
+        root, a2, b2 = resolve(master, seen | {name})
+        return root, a * a2, a * b2 + b
+
+    for name in raw_mimic:
+        resolved[name] = resolve(name, frozenset())
+    coords = [n for n in names if n not in resolved]
+    coord_index = {n: i for i, n in enumerate(coords)}
+    lower, upper = [], []
+    for n in coords:
+        lo, hi = _limits(joints_by_name[n])
+        lower.append(lo)
+        upper.append(hi)
+
+    # Joints level by level (stable: walk order within a level).
+    level = {}
+    for name, _t, owner, _P in movable:
+        level[name] = 1 if owner is None else level[owner] + 1
+    order = sorted(range(len(movable)), key=lambda i: (level[movable[i][0]], i))
+    pos = {movable[i][0]: k for k, i in enumerate(order)}
+    jn, jt, jp, jl, jP, jc, js, jo = [], [], [], [], [], [], [], []
+    for i in order:
+        name, jtype, owner, P = movable[i]
+        jn.append(name)
+        jt.append(jtype)
+        jp.append(-1 if owner is None else pos[owner])
+        jl.append(level[name])
+        jP.append(P)
+        root, a, b = resolved.get(name, (name, 1.0, 0.0))
+        jc.append(coord_index[root])
+        js.append(a)
+        jo.append(b)
+    if ee is None:
+        lv = [f for f in frames if f not in has_child]
+        ee = lv[0] if len(lv) == 1 else None
+    elif ee not in frames:
+        raise UnknownLinkError(ee, frames, what="end-effector link")
+    mimic = tuple(MimicJoint(n, *resolved[n]) for n in names if n in resolved)
+    return TreeSpec(
+        base=base, ee=ee, coord_names=tuple(coords),
+        coord_types=tuple(joints_by_name[n].type for n in coords),
+        lower=np.array(lower, dtype=np.float64), upper=np.array(upper, dtype=np.float64),
+        joint_names=tuple(jn), joint_types=tuple(jt),
+        joint_parent=np.array(jp, dtype=np.int64), joint_level=np.array(jl, dtype=np.int64),
+        joint_P=np.stack(jP), joint_coord=np.array(jc, dtype=np.int64),
+        joint_scale=np.array(js, dtype=np.float64), joint_offset=np.array(jo, dtype=np.float64),
+        frame_names=tuple(frames), frame_parent=np.array(frame_parent, dtype=np.int64),
+        frame_joint=np.array([-1 if o is None else pos[o] for o in frame_joint_name],
+                             dtype=np.int64),
+        frame_offset=np.stack(frame_off), mimic=mimic)

@@ -2,6 +2,7 @@
 joint) agrees with Pinocchio to 1e-12 in float64. This is the "URDFs from the wild" test."""
 
 import glob
+import warnings
 
 import pytest
 import torch
@@ -32,7 +33,10 @@ def test_every_chain_matches_pinocchio(path):
     checked = 0
     for ee in leaves(model):
         try:
-            robot = difik.load(text, ee=ee)
+            # alex_psyonic_hands.urdf: mimic joints name masters that do not exist (tests/test_tree.py)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                robot = difik.load(text, ee=ee, missing_mimic="independent")
         except difik.URDFParseError as exc:  # a sensor frame bolted to the root
             assert "no movable joint" in str(exc)
             continue

@@ -135,10 +135,15 @@ def test_base_not_ancestor_lists_ancestors():
     assert "panda_link0" in str(ei.value)
 
 
-def test_ambiguous_ee_lists_leaves():
+def test_several_leaves_load_the_whole_tree_and_fk_asks_for_a_frame():
+    robot = difik.load(random_urdf(0, n_movable=3))  # tool + side branch
+    assert robot.ee is None and not robot.is_chain
+    assert set(robot.leaves) >= {"tool"} and len(robot.leaves) == 2
     with pytest.raises(errors.AmbiguousEndEffectorError) as ei:
-        difik.load(random_urdf(0, n_movable=3))  # tool + side branch
-    assert set(ei.value.candidates) >= {"tool"} and len(ei.value.candidates) == 2
+        robot.fk(robot.sample(2))
+    assert isinstance(ei.value, ValueError)
+    assert set(ei.value.candidates) == set(robot.leaves) and "frame=" in str(ei.value)
+    assert robot.fk(robot.sample(2), frame="tool").shape == (2, 4, 4)
 
 
 def test_unsupported_joint_on_chain():
