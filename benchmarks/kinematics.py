@@ -1,11 +1,18 @@
 """Kinematics speed: difik vs pytorch-kinematics vs a Pinocchio loop, side by side.
 
     python benchmarks/kinematics.py [--robot panda] [--batches 1 1000 100000] [--threads N]
+                                    [--section chain|tree|all] [--trees allegro_right baxter ...]
 
 Prints configurations per second for FK and the Jacobian, float32 and float64, and difik's speed-up
 over each peer measured in the same run. The Pinocchio loop (float64, its only precision) calls
 Pinocchio once per configuration from Python and stores each result into a batch array, on 20k
 configurations (its rate does not depend on the batch). Timings are the best of repeated runs.
+
+The tree section times whole robots: every frame's pose (difik ``frame_poses`` against
+pytorch-kinematics' ``Chain.forward_kinematics``, its whole-tree FK, and a Pinocchio
+``framesForwardKinematics`` loop), and the Jacobians of several frames at once (difik
+``jacobian(q, frame=[...])`` against one pytorch-kinematics ``SerialChain.jacobian`` per frame,
+and a Pinocchio ``computeJointJacobians`` + ``getFrameJacobian`` loop), at batch 1, 1000, 10000.
 """
 
 from __future__ import annotations
@@ -64,23 +71,116 @@ def pinocchio_rates(robot, n: int) -> tuple[float, float]:
     return rate(fk, n, min_time=0.3, max_reps=5), rate(jac, n, min_time=0.3, max_reps=5)
 
 
+#: The frames whose Jacobians the tree section asks for: end effectors, fingertips, feet.
+TREE_FRAMES = {
+    "allegro_right": ["link_3.0_tip", "link_7.0_tip", "link_11.0_tip", "link_15.0_tip"],
+    "baxter": ["left_gripper", "right_gripper"],
+    "talos": ["gripper_left_base_link", "gripper_right_base_link", "left_sole_link",
+              "right_sole_link"],
+    "g1": ["left_hand_palm_link", "right_hand_palm_link", "left_ankle_roll_link",
+           "right_ankle_roll_link"],
+}
+
+
+def pinocchio_tree_rates(robot, frames, n: int) -> tuple[float, float]:
+    import pinocchio as pin
+
+    ref = Reference(robot)
+    qs = [ref.q_pin(q) for q in robot.sample(n, torch.Generator().manual_seed(0)).numpy()]
+    m, d = ref.model, ref.data
+    fids = [ref._body_frame(f) for f in frames]
+    J_out = np.empty((n, len(fids), 6, m.nv))
+
+    def fk():  # every frame's placement
+        for q in qs:
+            pin.framesForwardKinematics(m, d, q)
+
+    def jac():
+        for i, q in enumerate(qs):
+            pin.computeJointJacobians(m, d, q)
+            pin.updateFramePlacements(m, d)
+            for k, fid in enumerate(fids):
+                J_out[i, k] = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
+
+    return rate(fk, n, min_time=0.3, max_reps=5), rate(jac, n, min_time=0.3, max_reps=5)
+
+
+def tree_section(names, batches):
+    import pytorch_kinematics as pk
+
+    print("\n## Whole robots: every frame's pose, and several frames' Jacobians\n")
+    print("| robot | dof | frames | dtype | batch | difik FK /s | pk FK /s | FK vs pk "
+          "| FK vs Pinocchio | batch-1 FK [us] difik / pk | difik J /s | pk J /s | J vs pk "
+          "| J vs Pinocchio |")
+    print("|---|---:|---:|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|")
+    for name in names:
+        base = difik.load(name)
+        frames = TREE_FRAMES[name]
+        pin_fk, pin_jac = pinocchio_tree_rates(base, frames, 5000)
+        for dtype in (torch.float32, torch.float64):
+            robot = base.to(dtype=dtype)
+            with quiet():
+                tree = pk.build_chain_from_urdf(base.urdf.encode()).to(dtype=dtype)
+                serial = [pk.build_serial_chain_from_urdf(base.urdf.encode(), f, base.base)
+                          .to(dtype=dtype) for f in frames]
+            n_pk = len(tree.get_joint_parameter_names())
+            for B in batches:
+                q = robot.sample(B, torch.Generator().manual_seed(1))
+                q_pk = torch.rand(B, n_pk, generator=torch.Generator().manual_seed(1), dtype=dtype)
+                q_ser = [torch.rand(B, len(c.get_joint_parameter_names()), dtype=dtype)
+                         for c in serial]
+                with torch.no_grad():
+                    d_fk = rate(lambda: robot.frame_poses(q), B)
+                    p_fk = rate(lambda: tree.forward_kinematics(q_pk), B)
+                    d_j = rate(lambda: robot.jacobian(q, frame=frames), B)
+                    p_j = rate(lambda: [c.jacobian(x) for c, x in zip(serial, q_ser)], B)
+                call = f"{1e6 / d_fk:.0f} / {1e6 / p_fk:.0f}" if B == 1 else ""
+                print(f"| {name} | {base.dof} | {len(base.frames)} | "
+                      f"{str(dtype).replace('torch.', '')} | {B} | {d_fk:.3g} | {p_fk:.3g} | "
+                      f"{d_fk / p_fk:.1f}x | {d_fk / pin_fk:.2g}x | {call} | {d_j:.3g} | "
+                      f"{p_j:.3g} | {d_j / p_j:.1f}x | {d_j / pin_jac:.2g}x |", flush=True)
+        print(f"| {name}: Pinocchio loop (float64) | | | | | {pin_fk:.3g} | | | | | {pin_jac:.3g} "
+              f"({len(frames)} frames) | | | |")
+    # Accuracy: every frame and the Jacobians against Pinocchio, float64
+    print("\nmax abs error against Pinocchio, float64, 200 configurations, every frame:")
+    for name in names:
+        robot = difik.load(name)
+        q = robot.sample(200, torch.Generator().manual_seed(2))
+        err = difik.reference.compare(robot, q, jacobian_frames=TREE_FRAMES[name])
+        print(f"  {name:14s} poses {max(err['fk_pos'], err['fk_rot']):.1e}   "
+              f"Jacobians {err['jacobian']:.1e}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="panda")
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 1000, 100000])
+    ap.add_argument("--batches", type=int, nargs="+", default=None,
+                    help="default: 1 1000 100000 (chain), 1 1000 10000 (trees)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    ap.add_argument("--section", choices=["chain", "tree", "all"], default="all")
+    ap.add_argument("--trees", nargs="+", default=list(TREE_FRAMES), choices=list(TREE_FRAMES))
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    base = difik.load(args.robot)
-    print(f"# {args.robot} ({base.dof} dof, {base.base} -> {base.ee}); {os.cpu_count()} CPU cores, "
+    if args.section in ("chain", "all"):
+        chain_section(args.robot, args.batches or [1, 1000, 100000])
+    if args.section in ("tree", "all"):
+        if args.section == "tree":
+            print(f"# {os.cpu_count()} CPU cores, torch {torch.__version__} with "
+                  f"{torch.get_num_threads()} threads")
+        tree_section(args.trees, args.batches or [1, 1000, 10000])
+
+
+def chain_section(robot_name, batches):
+    base = difik.load(robot_name)
+    print(f"# {robot_name} ({base.dof} dof, {base.base} -> {base.ee}); {os.cpu_count()} CPU cores, "
           f"torch {torch.__version__} with {torch.get_num_threads()} threads")
     pin_fk, pin_jac = pinocchio_rates(base, 20000)
     rows = []
     for dtype in (torch.float32, torch.float64):
         robot = base.to(dtype=dtype)
         chain = pk_chain(base, dtype)
-        for B in args.batches:
+        for B in batches:
             q = robot.sample(B, torch.Generator().manual_seed(1))
             with torch.no_grad():
                 d_fk = rate(lambda: robot.fk(q), B)

@@ -30,6 +30,8 @@ from .urdf import ChainSpec
 
 #: Batches at least this large use the structure-of-arrays path.
 SOA_MIN_BATCH = 256
+#: Working-set size of one chunk of the tree kernel's large-batch pass (about an L2 cache).
+CACHE_BYTES = 1 << 21
 
 
 def fold_joint_constants(P: torch.Tensor, rev: torch.Tensor):
@@ -381,15 +383,19 @@ class TreeKernel:
             prev = X
         return torch.cat(blocks, 0)
 
-    def _large(self, plan, th):
-        """th (n, B) -> X (1 + n, B, 3, 4): 3x4 blocks, constant offsets as batched GEMMs."""
+    def _large(self, plan, th, out=None):
+        """th (n, B) -> X (1 + n, B, 3, 4): 3x4 blocks, constant offsets as batched GEMMs; in
+        place into ``out`` when given (no autograd)."""
         Bn = th.shape[1]
         kw = dict(dtype=th.dtype, device=th.device)
-        inplace = not (torch.is_grad_enabled() and th.requires_grad)
-        c, s = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (n, B, 1)
+        inplace = out is not None
         if inplace:
-            X = torch.empty(1 + plan.n, Bn, 3, 4, **kw)
+            # A turn of columns 0, 1 by q about z is one complex product: (x0 + i x1) e^{-iq}.
+            e = torch.polar(torch.ones_like(th), -th)[..., None] if plan.n_rev else None
+            X = out
             X[0] = torch.eye(4, **kw)[:3]
+        else:
+            c, s = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (n, B, 1)
         blocks = [torch.eye(4, **kw)[:3].expand(1, Bn, 3, 4)]
         prev = None
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
@@ -404,12 +410,7 @@ class TreeKernel:
                     Xp = prev if idx is None else prev.index_select(0, idx)
                     torch.bmm(Xp.reshape(L, Bn * 3, 4), P, out=M.view(L, Bn * 3, 4))
                 if mid > lo:  # revolute: columns 0, 1 turn by q about z
-                    Mr = M[:mid - lo]
-                    cr, sr = c[lo:mid], s[lo:mid]
-                    t = Mr[..., 0] * cr
-                    t.addcmul_(Mr[..., 1], sr)
-                    Mr[..., 1].mul_(cr).addcmul_(Mr[..., 0], sr, value=-1.0)
-                    Mr[..., 0].copy_(t)
+                    torch.view_as_complex(M[:mid - lo, ..., 0:2]).mul_(e[lo:mid])
                 if hi > mid:  # prismatic: translate along z
                     Mp = M[mid - lo:]
                     Mp[..., 3].addcmul_(Mp[..., 2], th[mid:hi, :, None])
@@ -441,26 +442,47 @@ class TreeKernel:
 
     def frames(self, q, plan: _TreePlan, want_jac: bool = False, points=None):
         """q (B, dof) -> T (B, F, 4, 4) of the plan's frames, and J (B, F, 6, dof) or None at
-        ``points`` ((F, 3) in each frame's coordinates, or None for the origins)."""
+        ``points`` ((F, 3) in each frame's coordinates, or None for the origins).
+
+        Large batches without autograd run in chunks small enough for the CPU cache (a whole
+        humanoid's frames for 10k configurations are tens of MB): each chunk's joint poses,
+        frames and Jacobian are computed in place and written straight into the outputs."""
         Bn = q.shape[0]
         th = plan.theta(q)
-        large = Bn >= SOA_MIN_BATCH
-        X = self._large(plan, th) if large else self._small(plan, th)
-        rows = 3 if large else 4
+        if Bn < SOA_MIN_BATCH:
+            return self._finish(plan, self._small(plan, th), 4, want_jac, points)
+        if torch.is_grad_enabled() and (q.requires_grad or (points is not None and
+                                                            points.requires_grad)):
+            return self._finish(plan, self._large(plan, th), 3, want_jac, points)
+        F, kw = len(plan.frames), dict(dtype=q.dtype, device=q.device)
+        T = torch.empty(Bn, F, 4, 4, **kw)
+        T[:, :, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0], **kw)
+        J = torch.empty(Bn, F, 6, self.tree.dof, **kw) if want_jac else None
+        per_config = (1 + plan.n + 2 * F) * 12 * q.element_size()
+        chunk = max(SOA_MIN_BATCH, min(Bn, CACHE_BYTES // per_config))
+        X = torch.empty(1 + plan.n, chunk, 3, 4, **kw)
+        for b0 in range(0, Bn, chunk):
+            b1 = min(Bn, b0 + chunk)
+            Xc = self._large(plan, th[:, b0:b1], out=X[:, :b1 - b0])
+            Tf, Jc = self._finish(plan, Xc, 3, want_jac, points, frames_only=True)
+            T[b0:b1, :, :3].copy_(Tf.transpose(0, 1))
+            if want_jac:
+                J[b0:b1].copy_(Jc)
+        return T, J
+
+    def _finish(self, plan, X, rows, want_jac, points, frames_only=False):
+        """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians."""
+        Bn = X.shape[1]
         F = len(plan.frames)
         Xf = X.index_select(0, plan.frame_pos)
-        Tf = torch.bmm(Xf.reshape(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
-        if large:
-            T = torch.empty(Bn, F, 4, 4, dtype=q.dtype, device=q.device) if not (
-                torch.is_grad_enabled() and q.requires_grad) else None
-            if T is None:
-                bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device)
-                T = torch.cat([Tf.transpose(0, 1), bottom.expand(Bn, F, 1, 4)], 2)
-            else:
-                T[:, :, :3].copy_(Tf.transpose(0, 1))
-                T[:, :, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=q.dtype, device=q.device)
-        else:
+        Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
+        if frames_only:
+            T = Tf
+        elif rows == 4:
             T = Tf.transpose(0, 1)
+        else:
+            bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=X.dtype, device=X.device)
+            T = torch.cat([Tf.transpose(0, 1), bottom.expand(Bn, F, 1, 4)], 2)
         if not want_jac:
             return T, None
         z = X[1:, :, :3, 2]  # (n, B, 3) joint axes in the base frame

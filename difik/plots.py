@@ -154,3 +154,91 @@ def plot_ik_predictions(robot, model, targets, path=None, ax=None, plane: str = 
     _save(fig, path)
     fig.difik_mse = mse
     return fig
+
+
+def plot_robot_3d(robot, q, path=None, ax=None, title=None, axes_every: int = 1,
+                  highlight=None, elev: float = 20.0, azim: float = -60.0, color=None,
+                  axis_length: float | None = None):
+    """A 3D skeleton of a whole robot from ``robot.frame_poses(q)``: each link is a segment from
+    its parent frame's origin, each frame a small RGB triad (x, y, z).
+
+    Args:
+        q: ``(dof,)`` one configuration or ``(n, dof)`` several, drawn over each other.
+        path: save the figure there; ax: a 3D axes to draw into.
+        axes_every: draw the triad of every k-th frame (0: none).
+        highlight: frame names drawn as large dots (fingertips, grippers).
+        elev, azim: the view [deg]. axis_length: of the triads [m] (default: 4% of the size).
+
+    Returns the ``Figure``.
+    """
+    q = robot.as_q(q)
+    qs = q.reshape(-1, robot.dof)
+    with torch.no_grad():
+        P = robot.frame_poses(qs).double().cpu()  # (n, F, 4, 4)
+    parent = robot.tree.frame_parent
+    if ax is None:
+        fig, _ = _figure(figsize=(6.0, 6.0))
+        fig.clf()
+        ax = fig.add_subplot(projection="3d")
+    else:
+        fig = ax.figure
+    o = P[..., :3, 3]
+    span = float((o.reshape(-1, 3).amax(0) - o.reshape(-1, 3).amin(0)).max().clamp_min(1e-3))
+    L = axis_length if axis_length is not None else 0.04 * span
+    names = robot.frames
+    hl = [names.index(h) for h in (highlight or [])]
+    branch = _branch_colors(robot)
+    for k in range(P.shape[0]):
+        c = color or (f"C{k % 10}" if P.shape[0] > 1 else None)
+        for f in range(1, len(names)):
+            a, b = o[k, parent[f]], o[k, f]
+            ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], "-", color=c or branch[f], lw=1.8)
+        if axes_every:
+            for f in range(0, len(names), axes_every):
+                for i, rgb in enumerate(("r", "g", "b")):
+                    e = o[k, f] + L * P[k, f, :3, i]
+                    ax.plot([o[k, f, 0], e[0]], [o[k, f, 1], e[1]], [o[k, f, 2], e[2]], "-",
+                            color=rgb, lw=0.8)
+        if hl:
+            h = o[k, hl]
+            ax.scatter(h[:, 0], h[:, 1], h[:, 2], s=30, color=c or [branch[i] for i in hl],
+                       edgecolor="k", depthshade=False)
+    lo, hi = o.reshape(-1, 3).amin(0), o.reshape(-1, 3).amax(0)
+    mid, half = (lo + hi) / 2, span / 2 * 1.05
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.view_init(elev=elev, azim=azim)
+    if title:
+        ax.set_title(title)
+    _save(fig, path)
+    return fig
+
+
+def _branch_colors(robot) -> list:
+    """A color per frame: a new one where the tree branches into subtrees that move (the fingers
+    of a hand, the arms of a bimanual robot), the parent's otherwise."""
+    t = robot.tree
+    F = len(t.frame_names)
+    moves = [False] * F  # the frame's subtree holds a movable joint
+    for f in range(F - 1, 0, -1):
+        if t.frame_joint[f] != t.frame_joint[t.frame_parent[f]]:
+            moves[f] = True
+        if moves[f]:
+            moves[t.frame_parent[f]] = True
+    kids = [[] for _ in range(F)]
+    for f in range(1, F):
+        kids[t.frame_parent[f]].append(f)
+    color, n = ["0.35"] * F, 0
+    for f in range(1, F):
+        p = t.frame_parent[f]
+        if moves[f] and sum(moves[c] for c in kids[p]) > 1:
+            color[f] = f"C{n % 10}"
+            n += 1
+        else:
+            color[f] = color[p]
+    return color
