@@ -71,21 +71,20 @@ except Exception:  # pragma: no cover - other numpy layouts
         return np.linalg.solve(A, b[..., None])[..., 0]
 
 
+_VEE = np.array([7, 2, 3])  # (2,1), (0,2), (1,0) of a flattened 3x3
+
+
 class ChainFK:
     """FK and Jacobian of a serial chain in float64 numpy (the kernel's arithmetic, few ops)."""
 
-    def __init__(self, robot):
-        k = robot._kernel
-        dt = torch.float64
-        spec = robot.spec
+    def __init__(self, spec):
         from ..kinematics import Kernel
 
-        if k.A.dtype != dt:
-            k = Kernel(spec, dt, torch.device("cpu"))
-        self.A = k.A.cpu().numpy()
-        self.B = k.B.cpu().numpy()
-        self.C = k.C.cpu().numpy()
-        self.P_last = k.P_last.cpu().numpy()
+        k = Kernel(spec, torch.float64, torch.device("cpu"))
+        self.A = k.A.numpy()
+        self.B = k.B.numpy()
+        self.C = k.C.numpy()
+        self.P_last = k.P_last.numpy()
         self.rev = np.asarray(spec.is_revolute, dtype=bool)
         self.all_rev = bool(self.rev.all())
         self.n = spec.dof
@@ -154,23 +153,24 @@ class TorchFK:
 
 
 def fk_function(robot, frames=None):
-    """The fastest float64 numpy FK + Jacobian function for ``robot`` (cached on it)."""
-    key = "_difik_ik_fk" if frames is None else None
-    if key is not None:
-        fn = robot.__dict__.get(key)
-        if fn is not None:
-            return fn
-    if frames is None and hasattr(robot, "spec") and hasattr(robot.spec, "P") and hasattr(
-            robot, "_kernel") and hasattr(robot._kernel, "A"):
-        fn = ChainFK(robot)
-    else:
+    """The fastest float64 numpy FK + Jacobian function for ``robot`` (cached on it): the chain
+    kernel in numpy for a serial chain whose joints are the coordinates, else the robot's torch
+    kernel (trees, several frames, mimic joints)."""
+    key = ("_difik_ik_fk", None if frames is None else tuple(frames))
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    fn = cache.get(key)
+    if fn is not None:
+        return fn
+    fn = None
+    if frames is None:
+        try:
+            fn = ChainFK(robot.spec)
+        except Exception:  # a tree, or a chain with mimic joints: the torch kernel
+            fn = None
+    if fn is None:
         fn = TorchFK(robot, frames)
-    if key is not None:
-        object.__setattr__(robot, key, fn)
+    cache[key] = fn
     return fn
-
-
-_VEE = np.array([7, 2, 3])  # (2,1), (0,2), (1,0) of a flattened 3x3
 
 
 def sampler(robot, generator):
