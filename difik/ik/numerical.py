@@ -110,6 +110,12 @@ class IKOptions:
     candidates: int = 4
 
     def __post_init__(self):
+        if isinstance(self.rot_weight, (int, float)) and not isinstance(self.rot_weight, bool) \
+                and self.rot_weight == 0:
+            raise InvalidArgumentError(
+                "IKOptions.rot_weight must be > 0; for position first with the rotation as close "
+                "as the joints allow use solve(..., rotation='best_effort'); to ignore the "
+                "rotation pass the position target[..., :3, 3]")
         for name in ("pos_tol", "rot_tol", "rot_weight", "damping", "max_step"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or (
@@ -117,12 +123,6 @@ class IKOptions:
                 raise InvalidArgumentError(
                     f"IKOptions.{name} must be a finite number > 0"
                     f"{' (or inf)' if name == 'max_step' else ''}, got {v!r}")
-        if isinstance(self.rot_weight, (int, float)) and not isinstance(self.rot_weight, bool) \
-                and self.rot_weight == 0:
-            raise InvalidArgumentError(
-                "IKOptions.rot_weight must be > 0; for position first with the rotation as close "
-                "as the joints allow use solve(..., rotation='best_effort'); to ignore the "
-                "rotation pass the position target[..., :3, 3]")
         if isinstance(self.ref_gain, bool) or not isinstance(self.ref_gain, (int, float)) or \
                 not 0 < self.ref_gain <= 1:
             raise InvalidArgumentError(f"IKOptions.ref_gain must be in (0, 1], got "
@@ -308,6 +308,11 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
         kind_all = "frames"
         t_all = ts
     else:
+        if robot.ee is None:
+            raise InvalidArgumentError(
+                f"robot {robot.name!r} is a tree without a single end effector: pass the targets "
+                "as a dict {frame: pose (*batch, 4, 4) or position (*batch, 3)}, frames from "
+                "robot.frames (e.g. its leaves: " + ", ".join(robot.leaves[:4]) + ")")
         if weights is not None:
             raise InvalidArgumentError("weights= is for several frames (a dict target); for one "
                                        "frame use rot_weight")

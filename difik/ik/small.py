@@ -48,8 +48,10 @@ _NEAR_REJECTS = 6
 #: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
 #: many times the tolerances, so that its curvature can move the primary error a little.
 _BAND = 100.0
-#: The secondary objective a primary correction may cost, per unit of primary error removed.
-_NU = 100.0
+#: The merit's weight of the primary error [objective / m]: above the multipliers of the
+#: secondary problems (|q - q_ref|^2 over a few radians, rotation errors of a few degrees).
+_NU = 10.0
+
 _TINY = np.finfo(np.float64).tiny
 _FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
 
@@ -350,17 +352,19 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             out = np.where(cont, np.remainder(q + math.pi, 2 * math.pi) - math.pi, out)
         return out
 
-    def near_of(e):
-        """(R,) bool: every frame inside its tolerances (rotation only where judged)."""
+    def near_of(e, frac=1.0):
+        """(R,) bool: every frame inside ``frac`` times its tolerances (rotation only where
+        judged)."""
+        p2, r2 = ptol2 * frac * frac, rtol2 * frac * frac
         if F == 1:
-            ok = (e[:, :3] ** 2).sum(-1) <= ptol2
+            ok = (e[:, :3] ** 2).sum(-1) <= p2
             if any_judged:
-                ok &= (e[:, 3:] ** 2).sum(-1) <= rtol2
+                ok &= (e[:, 3:] ** 2).sum(-1) <= r2
             return ok
         ee = (e.reshape(-1, F, 2, 3) ** 2).sum(-1)
-        ok = (ee[..., 0] <= ptol2).all(-1)
+        ok = (ee[..., 0] <= p2).all(-1)
         if any_judged:
-            ok &= (ee[:, judged, 1] <= rtol2).all(-1)
+            ok &= (ee[:, judged, 1] <= r2).all(-1)
         return ok
 
     bp2, br2 = ptol2 * _BAND ** 2, rtol2 * _BAND ** 2
@@ -417,8 +421,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     iters_out = np.zeros(N, dtype=np.int64)
     best_rank = np.full(N, np.inf)  # keep_best's order: (near) -1 / (1 + h) < (far) 1 + cost
     evaluations = 0
-    names = ("q", "pid", "pt", "Rt", "e", "J", "cost", "h", "near", "band", "mu", "nu", "mu_r",
-             "gn",
+    names = ("q", "pid", "pt", "Rt", "e", "J", "cost", "h", "near", "band", "polish", "mu", "nu",
+             "mu_r", "gn",
              "it", "slow", "fresh")
 
     def new_rows(q, pid):
@@ -426,7 +430,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         pt, Rt = prob.targets(pid)
         return dict(q=q, pid=pid, pt=pt, Rt=Rt, e=np.zeros((k, 6 * F)),
                     J=np.zeros((k, 6 * F, dof)), cost=np.full(k, np.inf), h=np.full(k, np.inf),
-                    near=np.zeros(k, bool), band=np.zeros(k, bool), mu=np.full(k, opt.damping), nu=np.full(k, 2.0),
+                    near=np.zeros(k, bool), band=np.zeros(k, bool), polish=np.zeros(k, bool),
+                    mu=np.full(k, opt.damping), nu=np.full(k, 2.0),
                     mu_r=np.full(k, opt.damping), gn=np.full(k, gain),
                     it=np.zeros(k, np.int64), slow=np.zeros(k, np.int64),
                     fresh=np.ones(k, bool))
@@ -487,6 +492,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 st.cost = np.where(again, np.inf, st.cost)
                 st.near = np.where(again, False, st.near)
                 st.band = np.where(again, False, st.band)
+                st.polish = np.where(again, False, st.polish)
                 st.h = np.where(again, np.inf, st.h)
                 st.fresh = st.fresh | again
             select(~solved[st.pid])
@@ -516,7 +522,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 es = e[:, prob.sec] * prob.w_sec
                 g = g + (Js.transpose(0, 2, 1) @ es[..., None])[..., 0]
             if has_ref:
-                dref = refd(q, st.pid) * (st.gn * band)[:, None]
+                dref = refd(q, st.pid) * (st.gn * (band & ~st.polish))[:, None]
                 g = g + dref
             # Held joints: on a bound, with the descent direction pointing outward.
             at = (q <= lower) | (q >= upper)
@@ -529,6 +535,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 if has_ref:
                     dref = np.where(held, 0.0, dref)
             lam = st.mu * np.where(np.isfinite(cost), cost, 0.0) + _FLOOR
+            if modes:  # the secondary phase: undamped, so that its null-space term stays there
+                lam = np.where(band & ~st.polish, _FLOOR, lam)
             if not has_sec:
                 rhs = ep if not has_ref else ep - (Jp @ dref[..., None])[..., 0]
                 dq = _dls(Jp, rhs, lam)
@@ -543,7 +551,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 Jh = Js @ Np
                 r2 = es - (Js @ dq1[..., None])[..., 0]
                 lam_r = st.mu_r * (es * es).sum(-1) + _FLOOR
-                dq = dq1 + _dls(Jh, r2, lam_r)
+                dq = dq1 + _dls(Jh, r2, lam_r) * ~st.polish[:, None]
                 if has_ref:
                     dq = dq + _null(Jh, (Np @ dref[..., None])[..., 0])
             if max_step is not None:
@@ -566,23 +574,19 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         band_c = band_of(e_c) if modes else near_c
         if modes:
             h_c = secondary(e_c, q_c, st.pid)
-            # Inside the tolerances: stay inside and lower the secondary objective.
-            # In the band: stay in it, and lower the secondary objective (or the primary cost
-            # at no real loss of the secondary: the position's own correction).
-            # The merit h + nu |e| (an exact penalty) lets a step trade a little of the
-            # secondary objective for the primary error near the end.
-            # In the band: lower the secondary objective without raising the primary error
-            # (or inside the tolerances), or lower the primary error at a bounded cost in the
-            # secondary one (the position's own correction near the end).
-            acc = np.where(band, ((h_c < st.h) & ((cost_c <= cost) | near_c)) | (
-                (cost_c < cost) & (h_c <= st.h + _NU * (np.sqrt(cost) - np.sqrt(cost_c)))),
-                cost_c < cost)
+            # In the band: lower the merit of the secondary objective and the primary error; a
+            # row that can lower it no further polishes the primary task alone.
+            sec = band & ~st.polish
+            # The merit h + nu |e|: an exact penalty for nu above the multipliers, so its
+            # minimisers on the band are the constrained ones.
+            acc = np.where(sec, band_c & (h_c + _NU * np.sqrt(cost_c) < st.h + _NU * np.sqrt(cost)),
+                           cost_c < cost)
         else:
             acc = cost_c < cost  # NaN is never accepted, a fresh row (cost inf) always is
         if pred is not None:
             rho = (cost - cost_c) / np.maximum(pred, tiny)
             shrink = np.maximum(1 - (2 * np.clip(rho, -1.0, 2.0) - 1) ** 3, 1 / 3)
-            upd = ~band  # the primary damping follows the primary task only
+            upd = ~sec if modes else None  # the primary damping follows the primary task
             mu = np.where(acc, st.mu * shrink, st.mu * st.nu)
             nu = np.where(acc, 2.0, st.nu * 2)
             if modes:
@@ -592,12 +596,15 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             st.slow = np.where(progress, 0, st.slow + 1)
             st.it = st.it + 1
             if modes:
-                ok_n, bad_n = band & acc, band & ~acc
+                ok_n, bad_n = sec & acc, sec & ~acc
                 st.mu_r = np.where(ok_n, np.maximum(st.mu_r / 3, _MU_MIN),
                                    np.where(bad_n, st.mu_r * 4, st.mu_r))
                 st.gn = np.where(ok_n, np.minimum(st.gn * 2, gain),
                                  np.where(bad_n, st.gn * 0.5, st.gn))
-                stat = ok_n & (np.abs(st.h - h_c) <= stationary * st.h + 1e-30)
+                # stationary: |q - q_ref| changes by < 1e-6 of itself, the rotation error by
+                # < 1e-7 rad (h = theta^2: dh = 2 theta dtheta)
+                stat = ok_n & (np.abs(st.h - h_c) <= stationary * st.h + (
+                    2e-7 * np.sqrt(st.h) if has_sec else 0.0) + 1e-30)
                 st.slow = np.where(ok_n, 0, st.slow)
             if any_fresh:
                 for k_, v in (("mu", opt.damping), ("nu", 2.0), ("mu_r", opt.damping),
@@ -621,7 +628,11 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             if pred is None:
                 done = np.zeros(R, bool)
             else:
-                done = st.near & (stat | (was_band & (st.slow >= _NEAR_REJECTS)))
+                stuck = was_band & ~st.polish & (st.slow >= _NEAR_REJECTS)
+                done = st.near & (stat | stuck | st.polish)
+                # The secondary objective can go no further: polish the primary task alone.
+                st.polish = st.polish | (stuck & ~st.near)
+                st.slow = np.where(stuck & ~st.near, 0, st.slow)
             if has_sec and not has_ref:
                 es_now = (st.e[:, prob.sec] * prob.w_sec).reshape(R, -1, 3)
                 done |= st.near & ((es_now ** 2).sum(-1) <= rtol2).all(-1)
@@ -639,8 +650,9 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             stall = ~st.fresh & ~st.band & (
                 (st.slow >= _PATIENCE) | (st.mu >= _MU_MAX) | (st.it >= opt.seed_iterations)
                 | ~np.isfinite(st.cost))
-            if modes:  # stuck in the band without meeting the tolerances
-                stall |= ~st.fresh & st.band & ~st.near & (st.slow >= 2 * _NEAR_REJECTS)
+            if modes:  # best effort: stuck in the band without meeting the tolerances
+                if not has_ref:
+                    stall |= ~st.fresh & st.band & ~st.near & (st.slow >= 2 * _NEAR_REJECTS)
             if loop and stall.any():
                 keep_best(stall)
                 k = int(stall.sum())
@@ -651,14 +663,18 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 st.h = np.where(stall, np.inf, st.h)
                 st.near = st.near & ~stall
                 st.band = st.band & ~stall
+                st.polish = st.polish & ~stall
                 st.fresh = st.fresh | stall
             # ---- 5. seeds join: after the warm start's iterations, and as targets take long
             if warm and loop >= warm_iterations:
                 warm = False
             if not warm and loop >= _GROW_AFTER:
-                open_ = np.nonzero(~solved)[0]
+                want = ~solved
+                if modes:  # a target with a row in the band keeps its (warm) rows alone
+                    want &= np.bincount(st.pid, weights=st.band, minlength=N) == 0
+                open_ = np.nonzero(want)[0]
                 have = np.bincount(st.pid, minlength=N)[open_]
-                cap = min(opt.max_seeds, max(opt.num_seeds, _TAIL_ROWS // len(open_)))
+                cap = min(opt.max_seeds, max(opt.num_seeds, _TAIL_ROWS // max(len(open_), 1)))
                 add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
                 k = int(add.sum())
                 if k:

@@ -1,0 +1,316 @@
+"""difik.ik.solve for real use: q_ref and tracking, best-effort rotation, several frames, inputs,
+and the lean small-batch path."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import difik
+from difik import ik
+from difik.errors import InvalidArgumentError, InvalidTargetError, ShapeError, UnknownLinkError
+from difik.geometry import skew
+
+POS_TOL, ROT_TOL = 1e-5, 1e-4
+
+
+def gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def smooth_trajectory(robot, steps, seed=0, amplitude=0.5):
+    """A smooth joint trajectory inside the limits: three sines per joint."""
+    g = gen(seed)
+    mid, span = (robot.lower + robot.upper) / 2, (robot.upper - robot.lower) / 2
+    t = torch.linspace(0, 1, steps, dtype=torch.float64)[:, None]
+    phase = torch.rand(3, robot.dof, generator=g, dtype=torch.float64) * 2 * math.pi
+    q = mid + amplitude * span * sum(a * torch.sin(2 * math.pi * f * t + phase[i]) for i, (a, f)
+                                     in enumerate(((0.5, 1.0), (0.25, 2.0), (0.12, 3.0))))
+    return robot.clamp(q)
+
+
+def perturb_rotation(T, angle, g):
+    axis = torch.randn(T.shape[0], 3, generator=g, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True) * angle
+    out = T.clone()
+    out[:, :3, :3] = T[:, :3, :3] @ torch.linalg.matrix_exp(skew(axis))
+    return out
+
+
+def null_projection(robot, q, d, rows=slice(None)):
+    """``d`` projected onto the null space of the Jacobian (its ``rows``) at ``q``."""
+    J = robot.jacobian(q)[..., rows, :]
+    return d - (torch.linalg.pinv(J) @ (J @ d.unsqueeze(-1))).squeeze(-1)
+
+
+# ------------------------------------------------------------------------------------------------
+# q_ref and tracking
+# ------------------------------------------------------------------------------------------------
+
+
+def test_tracking_is_continuous(robots):
+    robot = robots("panda")
+    q_traj = smooth_trajectory(robot, 40, seed=1)
+    T = robot.fk(q_traj)
+    q_prev, out = q_traj[0], []
+    for k in range(len(T)):
+        res = ik.solve(robot, T[k], q0=q_prev, q_ref=q_prev)
+        assert bool(res.success)
+        assert int(res.extra["seeds_used"]) == 1  # the warm start alone
+        q_prev = res.q
+        out.append(res.q)
+    out = torch.stack(out)
+    jump = (out[1:] - out[:-1]).abs().max()
+    assert jump <= 1.5 * (q_traj[1:] - q_traj[:-1]).abs().max()
+
+
+def test_trajectory_batch_with_per_row_q0_and_q_ref(robots):
+    # The whole trajectory as one batch, each row warm-started from (and kept near) the
+    # previous original configuration: as continuous as the step-by-step replay.
+    robot = robots("so101")
+    q_traj = smooth_trajectory(robot, 60, seed=2)
+    p = robot.fk(q_traj)[:, :3, 3]
+    prev = torch.cat([q_traj[:1], q_traj[:-1]])
+    res = ik.solve(robot, p, q0=prev, q_ref=prev)
+    assert bool(res.success.all())
+    assert (res.q[1:] - res.q[:-1]).abs().max() <= 1.5 * (q_traj[1:] - q_traj[:-1]).abs().max()
+
+
+def test_warm_start_takes_few_iterations_of_one_seed(robots):
+    robot = robots("panda")
+    q = robot.sample(5, gen(3))
+    T = robot.fk(q)
+    res = ik.solve(robot, T, q0=robot.clamp(q + 0.02))
+    assert bool(res.success.all())
+    assert res.extra["loop_iterations"] <= 6
+    assert bool((res.extra["seeds_used"] == 1).all())
+
+
+def test_q_ref_is_preferred_at_no_cost_in_accuracy(robots):
+    robot = robots("panda")  # 7 joints for a 6D pose: a 1D family of solutions per target
+    q_true = robot.sample(6, gen(4))
+    T = robot.fk(q_true)
+    q_ref = robot.clamp(q_true + 0.3 * torch.randn(6, 7, generator=gen(5), dtype=torch.float64))
+    free = ik.solve(robot, T, generator=gen(6))
+    near = ik.solve(robot, T, q0=q_true, q_ref=q_ref)
+    assert bool(free.success.all() and near.success.all())
+    assert bool((near.pos_err <= POS_TOL).all() and (near.rot_err <= ROT_TOL).all())
+    d_near = (near.q - q_ref).norm(dim=-1)
+    assert bool((d_near <= (free.q - q_ref).norm(dim=-1) + 1e-9).all())
+    assert bool((d_near <= (q_true - q_ref).norm(dim=-1) + 1e-9).all())
+    # A local minimiser of 1/2 |q - q_ref|^2 on the solutions: q - q_ref has no component left in
+    # the Jacobian's null space (where a joint is not on a limit).
+    inside = ((near.q > robot.lower + 1e-6) & (near.q < robot.upper - 1e-6)).all(-1)
+    r = null_projection(robot, near.q, near.q - q_ref)
+    assert bool((r.norm(dim=-1)[inside] <= 1e-3 * d_near[inside] + 1e-6).all())
+
+
+def test_q_ref_matches_casadi_closest_solution_locally(robots):
+    pytest.importorskip("casadi")
+    robot = robots("panda")
+    q_true = robot.sample(3, gen(7))
+    T = robot.fk(q_true)
+    q_ref = robot.clamp(q_true + 0.1)
+    ours = ik.solve(robot, T, q0=q_true, q_ref=q_ref)
+    cas = ik.solve_casadi(robot, T, q0=q_true, q_ref=q_ref,
+                          options=ik.CasadiOptions(pos_tol=POS_TOL, rot_tol=ROT_TOL))
+    assert bool(ours.success.all() and cas.success.all())
+    d_ours = (ours.q - q_ref).norm(dim=-1)
+    d_cas = cas.extra["q_ref_distance"]
+    # the same local problem from a nearby start: the same minimiser, to the tolerances
+    torch.testing.assert_close(d_ours, d_cas, atol=1e-3, rtol=1e-3)
+
+
+def test_q_ref_shapes_and_errors(robots):
+    robot = robots("panda")
+    T = robot.fk(robot.sample(4, gen(8)))
+    res = ik.solve(robot, T, q_ref=torch.zeros(7, dtype=torch.float64), generator=gen(9))
+    assert res.q.shape == (4, 7) and bool(res.success.all())
+    with pytest.raises(ShapeError):
+        ik.solve(robot, T, q_ref=torch.zeros(3, 7))
+    with pytest.raises(InvalidArgumentError, match="q_ref"):
+        ik.solve(robot, T, q_ref=torch.full((7,), float("nan")))
+    with pytest.raises(InvalidArgumentError, match="ref_gain"):
+        ik.solve(robot, T, q_ref=torch.zeros(7), ref_gain=0.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# Best effort
+# ------------------------------------------------------------------------------------------------
+
+
+def so101_off_targets(robot, n, seed):
+    q = robot.sample(n, gen(seed))
+    return perturb_rotation(robot.fk(q), 0.05, gen(seed + 1))
+
+
+def test_best_effort_reaches_the_position_and_reports_the_rotation(robots):
+    robot = robots("so101")  # 5 joints: most 6D poses are out of reach
+    T = so101_off_targets(robot, 8, 10)
+    full = ik.solve(robot, T, generator=gen(12), max_iterations=30)
+    assert not bool(full.success.any())  # the full pose is not reachable
+    res = ik.solve(robot, T, rotation="best_effort", generator=gen(12))
+    assert bool(res.success.all())
+    assert bool((res.pos_err <= POS_TOL).all())
+    assert bool((res.rot_err > ROT_TOL).all())  # what remains, reported
+    assert bool(robot.within_limits(res.q).all())
+    # honest: recomputed from q
+    pos, rot, _ = ik.evaluate(robot, T, "pose", res.q, POS_TOL, ROT_TOL)
+    torch.testing.assert_close(res.rot_err, rot)
+
+
+def test_best_effort_matches_casadi_optimum(robots):
+    pytest.importorskip("casadi")
+    robot = robots("so101")
+    T = so101_off_targets(robot, 6, 40)
+    ours = ik.solve(robot, T, rotation="best_effort", generator=gen(14))
+    cas = ik.solve_casadi(robot, T, rotation="best_effort",
+                          options=ik.CasadiOptions(pos_tol=POS_TOL))
+    assert bool(ours.success.all() and cas.success.all())
+    # A local method over a few seeds: the optimum on most targets (a target whose best branch
+    # few random seeds reach may end on another one; benchmarks/ik.py measures the rate).
+    assert int((ours.rot_err <= cas.rot_err + 1e-4).sum()) >= 4
+
+
+def test_best_effort_on_a_reachable_pose_is_the_full_solution(robots):
+    robot = robots("panda")
+    T = robot.fk(robot.sample(4, gen(15)))
+    res = ik.solve(robot, T, rotation="best_effort", generator=gen(16))
+    assert bool(res.success.all()) and bool((res.rot_err <= ROT_TOL).all())
+
+
+def test_rot_weight_zero_says_what_to_use(robots):
+    robot = robots("so101")
+    T = robot.fk(robot.sample(1, gen(17)))
+    with pytest.raises(InvalidArgumentError, match="best_effort"):
+        ik.solve(robot, T, rot_weight=0.0)
+    with pytest.raises(InvalidArgumentError, match="rotation"):
+        ik.solve(robot, T, rotation="some")
+
+
+# ------------------------------------------------------------------------------------------------
+# Inputs
+# ------------------------------------------------------------------------------------------------
+
+
+def test_ambiguous_3x3_target_needs_kind(robots):
+    robot = robots("panda")
+    p = robot.fk(robot.sample(3, gen(18)))[:, :3, 3]  # (3, 3): three positions, or a rotation?
+    with pytest.raises(ShapeError, match="kind='position'"):
+        ik.solve(robot, p)
+    res = ik.solve(robot, p, kind="position", generator=gen(19))
+    assert res.q.shape == (3, 7) and bool(res.success.all())
+    with pytest.raises(ShapeError, match="kind='pose'"):
+        ik.solve(robot, p, kind="pose")
+    with pytest.raises(InvalidArgumentError, match="kind"):
+        ik.solve(robot, p, kind="rotation")
+
+
+def test_nan_target_names_its_batch_index(robots):
+    robot = robots("panda")
+    T = robot.fk(robot.sample(6, gen(20))).reshape(2, 3, 4, 4)
+    T[1, 2, 0, 3] = float("nan")
+    with pytest.raises(InvalidTargetError, match=r"\(1, 2\)"):
+        ik.solve(robot, T)
+    p = torch.zeros(4, 3, dtype=torch.float64)
+    p[3, 1] = float("inf")
+    with pytest.raises(InvalidTargetError, match=r"\(3,\)"):
+        ik.solve(robot, p)
+
+
+# ------------------------------------------------------------------------------------------------
+# Several frames
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def baxter():
+    return difik.load("baxter")
+
+
+def test_two_grippers_at_once(baxter):
+    frames = ["left_gripper", "right_gripper"]
+    q = baxter.sample(4, gen(21))
+    T = baxter.fk(q, frame=frames)
+    res = ik.solve(baxter, {f: T[:, i] for i, f in enumerate(frames)}, generator=gen(22))
+    assert res.pos_err.shape == (4, 2) and res.rot_err.shape == (4, 2)
+    assert bool(res.success.all())
+    T_got = baxter.fk(res.q, frame=frames)
+    assert float((T_got[..., :3, 3] - T[..., :3, 3]).norm(dim=-1).max()) <= POS_TOL
+
+
+def test_fingertip_positions(robots):
+    hand = difik.load("allegro_right")
+    tips = hand.leaves
+    P = hand.fk(hand.sample(4, gen(23)), frame=tips)[..., :3, 3]
+    res = ik.solve(hand, {f: P[:, i] for i, f in enumerate(tips)}, generator=gen(24))
+    assert res.pos_err.shape == (4, 4)
+    assert bool(res.success.all()) and bool((res.rot_err == 0).all())
+
+
+def test_several_frames_flags_are_honest_per_frame(baxter):
+    frames = ["left_gripper", "right_gripper"]
+    T = baxter.fk(baxter.sample(2, gen(25)), frame=frames)
+    far = T[:, 1].clone()
+    far[:, :3, 3] += torch.tensor([5.0, 0.0, 0.0], dtype=torch.float64)  # out of reach
+    res = ik.solve(baxter, {"left_gripper": T[:, 0], "right_gripper": far}, generator=gen(26),
+                   max_iterations=40)
+    assert not bool(res.success.any())
+    assert bool((res.pos_err[:, 1] > 1.0).all())
+    # the reachable frame is still reached as well as the joints shared with the other allow
+    assert float(res.pos_err[:, 0].max()) < float(res.pos_err[:, 1].min())
+
+
+def test_several_frames_best_effort_and_weights(baxter):
+    frames = ["left_gripper", "right_gripper"]
+    T = baxter.fk(baxter.sample(2, gen(27)), frame=frames)
+    target = {"left_gripper": T[:, 0], "right_gripper": perturb_rotation(T[:, 1], 0.05, gen(28))}
+    res = ik.solve(baxter, target, rotation={"right_gripper": "best_effort"},
+                   weights={"left_gripper": 2.0}, generator=gen(29))
+    assert bool(res.success.all())
+    assert bool((res.rot_err[:, 0] <= ROT_TOL).all())  # judged
+    assert bool((res.pos_err <= POS_TOL).all())
+
+
+def test_several_frames_input_errors(baxter):
+    T = baxter.fk(baxter.sample(1, gen(30)), frame="left_gripper")
+    with pytest.raises(UnknownLinkError):
+        ik.solve(baxter, {"no_such_link": T})
+    with pytest.raises(InvalidArgumentError, match="frame"):
+        ik.solve(baxter, {"left_gripper": T}, rotation={"right_gripper": "best_effort"})
+    with pytest.raises(InvalidArgumentError, match="dict"):
+        ik.solve(baxter, T)  # a tree without one end effector
+
+
+# ------------------------------------------------------------------------------------------------
+# The lean path
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["panda", "tiago", "so101"])  # tiago: a prismatic torso joint
+def test_lean_chain_kinematics_match_the_kernel(robots, name):
+    from difik.ik import small
+
+    robot = robots(name)
+    fk = small.fk_function(robot)
+    assert isinstance(fk, small.ChainFK)
+    q = robot.sample(5, gen(31))
+    T, J = fk(q.numpy())
+    T_ref, J_ref = robot.fk_and_jacobian(q)
+    np.testing.assert_allclose(T, T_ref.numpy(), atol=1e-14)
+    np.testing.assert_allclose(J, J_ref.numpy(), atol=1e-14)
+    np.testing.assert_allclose(fk.fk(q.numpy()), T_ref.numpy(), atol=1e-14)
+
+
+def test_lean_and_batched_paths_both_succeed(robots):
+    from difik.ik import numerical
+
+    robot = robots("panda")
+    T = robot.fk(robot.sample(numerical.LEAN_MAX_TARGETS + 1, gen(32)))
+    big = ik.solve(robot, T, generator=gen(33))
+    small = ik.solve(robot, T[:8], generator=gen(33))
+    assert big.extra["path"] == "batched" and small.extra["path"] == "lean"
+    assert bool(big.success.all() and small.success.all())
+    one = ik.solve(robot, T[0], generator=gen(34))
+    assert one.q.shape == (7,) and one.success.shape == () and bool(one.success)
