@@ -1,8 +1,29 @@
-"""Numerical IK benchmark: difik.ik.solve against pytorch-kinematics on the same Panda targets.
+"""Numerical IK benchmark: difik.ik.solve against Pinocchio, pytorch-kinematics and CasADi.
 
-    python benchmarks/ik.py [--n 1000] [--trac-n 10000] [--quick] [--threads N]
+    python benchmarks/ik.py [--sections single tracking best-effort frames batch casadi trac]
+                            [--n 1000] [--trac-n 10000] [--quick] [--threads N]
                             [--solvers difik pytorch-kinematics pytorch-kinematics-readme]
-                            [--sequential 100] [--json out.json]
+                            [--sequential 100] [--single-n 300] [--json out.json]
+
+Sections (``--sections``, default all; e.g. ``--sections single tracking`` for a quick look):
+
+- ``single``: one Panda pose target per call, cold start (random reachable targets, 1e-5 m /
+  1e-4 rad): difik against a damped-least-squares loop in Python over Pinocchio (log3 error,
+  frame Jacobian, clamping, a random restart every 50 iterations) and pytorch-kinematics'
+  ``PseudoInverseIK`` called per target; success, median and mean wall time per call and the
+  median thread CPU time per call (the machine is shared: CPU time is the steadier figure), and
+  difik's one-per-call figures at TRAC-IK's tolerance (1e-5 m and rad) on Panda and UR5 beside
+  TRAC-IK's published ones.
+- ``tracking``: the end-effector poses (Panda) and positions (SO-101) of a smooth 300-step joint
+  trajectory replayed one call per step, ``solve(T_k, q0=q_prev, q_ref=q_prev)``: success, the
+  largest joint jump between consecutive answers against the original trajectory's, time per
+  call; and the same trajectory as one batch with per-row ``q0 = q_ref`` (the previous original
+  configuration).
+- ``best-effort``: SO-101 pose targets 0.05 rad off a reachable one, ``rotation="best_effort"``:
+  position success and the rotation error against CasADi/IPOPT's optimum (min rotation error
+  subject to the position, hard limits).
+- ``frames``: Baxter's two grippers (pose pairs) and the Allegro hand's four fingertips
+  (positions), each solved as one several-frame IK.
 
 1. *Side by side*: ``--n`` random reachable pose targets (FK of uniform configurations inside the
    limits, fixed seed, float64, CPU), the same for every solver. Each solver's answers are verified
@@ -15,7 +36,7 @@
    below both tolerances), once with its constructor defaults and once with its README settings.
    Every solver runs on ``--threads`` intra-op threads (default 1, see ``--help``).
 2. *TRAC-IK protocol*: ``--trac-n`` random reachable targets, tolerance 1e-5 (m and rad), solve
-   rate and mean time per target. TRAC-IK's published Panda figure is 99.7% at 0.38 ms, solving
+   rate and mean time per target. TRAC-IK's published Panda figure is 99.88% at 0.37 ms, solving
    one target per call; difik's figure is amortised over a batch, and ``--sequential`` targets are
    also solved one per call for the latency.
 
@@ -221,6 +242,211 @@ def trac_ik_protocol(robot, n: int, seed: int, sequential: int) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------------------------
+# One target per call, tracking, best effort, several frames
+# ------------------------------------------------------------------------------------------------
+
+TRAC_IK = {"panda": (99.88, 0.37), "ur5": (99.17, 0.37)}  # published: solve rate %, ms per call
+
+
+def pinocchio_dls(ref, T_t, rng, pos_tol=TIGHT[0], rot_tol=TIGHT[1], max_iter=400, restart=50,
+                  damping=1e-6):
+    """One target by a damped-least-squares loop in Python over Pinocchio: log3 error, the frame
+    Jacobian (LOCAL_WORLD_ALIGNED), clamping to the limits, a random restart every ``restart``
+    iterations. Returns ``(q, success)``."""
+    import numpy as np
+    import pinocchio as pin
+
+    m, d = ref.model, ref.data
+    lo, hi = ref.robot.lower.double().numpy(), ref.robot.upper.double().numpy()
+    q = lo + rng.random(len(lo)) * (hi - lo)
+    p_t, R_t = T_t[:3, 3], T_t[:3, :3]
+    eye = np.eye(6)
+    for it in range(max_iter):
+        if it and it % restart == 0:
+            q = lo + rng.random(len(lo)) * (hi - lo)
+        qp = ref.q_pin(q)
+        pin.framesForwardKinematics(m, d, qp)
+        M = d.oMf[ref.ee_id]
+        e = np.concatenate([p_t - M.translation, pin.log3(R_t @ M.rotation.T)])
+        if np.linalg.norm(e[:3]) <= pos_tol and np.linalg.norm(e[3:]) <= rot_tol:
+            return q, True
+        J = pin.computeFrameJacobian(m, d, qp, ref.ee_id, pin.LOCAL_WORLD_ALIGNED)[:, ref.idx_v]
+        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + damping * eye, e), lo, hi)
+    return q, False
+
+
+def _per_call(fn, items):
+    """Run ``fn(item) -> bool`` per item: (success rate, median / mean wall ms, median CPU ms)."""
+    import numpy as np
+
+    wall, cpu, ok = [], [], 0
+    for it in items:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        ok += bool(fn(it))
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return {"n": len(items), "success": ok / max(len(items), 1),
+            "ms_median": 1e3 * float(np.median(wall)), "ms_mean": 1e3 * float(np.mean(wall)),
+            "cpu_ms_median": 1e3 * float(np.median(cpu))}
+
+
+def single_call(robot, n: int, seed: int, pk_n: int) -> dict:
+    """One target per call, cold start: difik, the Pinocchio loop, pytorch-kinematics."""
+    import numpy as np
+
+    from difik.reference import Reference
+
+    _, targets = random_targets(robot, n, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    ik.solve(robot, targets[0], generator=g)  # warm-up
+    out = {"difik": _per_call(lambda T: ik.solve(robot, T, generator=g).success, targets)}
+    ref = Reference(robot)
+    rng = np.random.default_rng(seed)
+    T_np = targets.double().numpy()
+    out["pinocchio DLS loop (Python)"] = _per_call(lambda T: pinocchio_dls(ref, T, rng)[1], T_np)
+    if pk_n:
+        import pytorch_kinematics as pk
+
+        chain = _pk_chain(robot)
+        lim = torch.tensor(chain.get_joint_limits(), dtype=torch.float64)
+        solver = pk.PseudoInverseIK(chain, pos_tolerance=TIGHT[0], rot_tolerance=TIGHT[1],
+                                    num_retries=10, joint_limits=lim.T,
+                                    early_stopping_any_converged=True)
+
+        def pk_one(T):
+            sol = solver.solve(pk.Transform3d(matrix=T[None].double(), dtype=torch.float64))
+            err = torch.where(sol.converged, -1.0, sol.err_pos + sol.err_rot)
+            q = sol.solutions[0, err[0].argmin()]
+            return bool(verify(robot, T[None], q[None].to(robot.dtype))["success_tight"] == 1.0)
+
+        out["pytorch-kinematics PseudoInverseIK"] = _per_call(pk_one, targets[:pk_n])
+    return out
+
+
+def single_call_trac(name: str, n: int, seed: int) -> dict:
+    """difik one target per call at TRAC-IK's tolerance (1e-5 m and rad)."""
+    robot = difik.load(name, dtype=torch.float64)
+    _, targets = random_targets(robot, n, seed)
+    g = torch.Generator().manual_seed(seed + 1)
+    ik.solve(robot, targets[0], generator=g, rot_tol=1e-5)
+    return _per_call(lambda T: ik.solve(robot, T, generator=g, rot_tol=1e-5).success, targets)
+
+
+def smooth_trajectory(robot, steps: int, seed: int = 0, amplitude: float = 0.6):
+    """A smooth joint trajectory inside the limits: three sines per joint (periods 1, 1/2, 1/3
+    of the whole), centred in the joint ranges."""
+    g = torch.Generator().manual_seed(seed)
+    mid, span = (robot.lower + robot.upper) / 2, (robot.upper - robot.lower) / 2
+    t = torch.linspace(0, 1, steps, dtype=torch.float64)[:, None]
+    phase = torch.rand(3, robot.dof, generator=g, dtype=torch.float64) * 2 * torch.pi
+    q = mid + amplitude * span * sum(a * torch.sin(2 * torch.pi * f * t + phase[i]) for i, (a, f)
+                                     in enumerate(((0.5, 1.0), (0.25, 2.0), (0.12, 3.0))))
+    return robot.clamp(q)
+
+
+def tracking(name: str, steps: int, seed: int, rotation: str = "full") -> dict:
+    """Replay a smooth trajectory's end-effector targets one call per step (q0 = q_ref = the
+    previous answer), and as one batch with per-row q0 = q_ref."""
+    import numpy as np
+
+    robot = difik.load(name, dtype=torch.float64)
+    q_traj = smooth_trajectory(robot, steps, seed)
+    T = robot.fk(q_traj)
+    target = T if robot.dof >= 6 else T[..., :3, 3]
+    q_prev, out, cpu, wall, ok = q_traj[0], [], [], [], 0
+    ik.solve(robot, target[0], q0=q_prev, q_ref=q_prev, rotation=rotation)  # warm-up
+    for k in range(steps):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        res = ik.solve(robot, target[k], q0=q_prev, q_ref=q_prev, rotation=rotation)
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+        ok += int(res.success)
+        q_prev = res.q
+        out.append(res.q)
+    out = torch.stack(out)
+    jump_orig = float((q_traj[1:] - q_traj[:-1]).abs().max())
+    prev = torch.cat([q_traj[:1], q_traj[:-1]])
+    t0 = time.perf_counter()
+    batch = ik.solve(robot, target, q0=prev, q_ref=prev, rotation=rotation)
+    t_batch = time.perf_counter() - t0
+    return {"robot": name, "kind": "pose" if robot.dof >= 6 else "position", "steps": steps,
+            "success": ok / steps, "max_jump": float((out[1:] - out[:-1]).abs().max()),
+            "max_jump_original": jump_orig,
+            "max_deviation_from_original": float((out - q_traj).abs().max()),
+            "ms_median": 1e3 * float(np.median(wall)), "cpu_ms_median": 1e3 * float(np.median(cpu)),
+            "batch_success": float(batch.success.float().mean()),
+            "batch_max_jump": float((batch.q[1:] - batch.q[:-1]).abs().max()),
+            "batch_ms_per_step": 1e3 * t_batch / steps}
+
+
+def rotated(T, angle: float, seed: int):
+    """Poses with their rotation turned by ``angle`` [rad] about random axes."""
+    from difik.geometry import skew
+
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.randn(T.shape[0], 3, generator=g, dtype=torch.float64)
+    axis = axis / axis.norm(dim=-1, keepdim=True) * angle
+    out = T.clone()
+    out[:, :3, :3] = T[:, :3, :3] @ torch.linalg.matrix_exp(skew(axis))
+    return out
+
+
+def best_effort(n: int, seed: int, casadi_n: int) -> dict:
+    """SO-101 targets 0.05 rad off a reachable pose: position first, rotation best effort."""
+    robot = difik.load("so101", dtype=torch.float64)
+    _, T = random_targets(robot, n, seed)
+    T = rotated(T, 0.05, seed + 1)
+    t0 = time.perf_counter()
+    res = ik.solve(robot, T, rotation="best_effort", generator=torch.Generator().manual_seed(seed))
+    dt = time.perf_counter() - t0
+    full = ik.solve(robot, T, generator=torch.Generator().manual_seed(seed), max_iterations=50)
+    out = {"n": n, "position_success": res.success_rate, "ms_per_target": 1e3 * dt / n,
+           "rot_err_median": float(res.rot_err.median()),
+           "full_pose_success": full.success_rate}
+    if casadi_n:
+        k = min(casadi_n, n)
+        t0 = time.perf_counter()
+        cas = ik.solve_casadi(robot, T[:k], rotation="best_effort",
+                              options=ik.CasadiOptions(pos_tol=TIGHT[0]))
+        out["casadi_ms_per_target"] = 1e3 * (time.perf_counter() - t0) / k
+        out["casadi_n"] = k
+        out["casadi_position_success"] = cas.success_rate
+        d = res.rot_err[:k] - cas.rot_err
+        both = res.success[:k] & cas.success
+        out["within_1e-4_of_casadi"] = float(((d <= 1e-4) & both).float().mean())
+        out["better_than_casadi_by_more_than_1e-6"] = float((d < -1e-6).float().mean())
+        out["max_excess_over_casadi"] = float(d.max())
+    return out
+
+
+def several_frames(n: int, seed: int) -> dict:
+    out = {}
+    baxter = difik.load("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    q = baxter.sample(n, torch.Generator().manual_seed(seed))
+    T = baxter.fk(q, frame=frames)
+    t0 = time.perf_counter()
+    res = ik.solve(baxter, {f: T[:, i] for i, f in enumerate(frames)},
+                   generator=torch.Generator().manual_seed(seed + 1))
+    out["baxter two grippers (poses)"] = {
+        "n": n, "success": res.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / n,
+        "max_pos_err": float(res.pos_err.max()), "max_rot_err": float(res.rot_err.max())}
+    hand = difik.load("allegro_right")
+    tips = hand.leaves
+    P = hand.fk(hand.sample(n, torch.Generator().manual_seed(seed + 2)), frame=tips)[..., :3, 3]
+    t0 = time.perf_counter()
+    res = ik.solve(hand, {f: P[:, i] for i, f in enumerate(tips)},
+                   generator=torch.Generator().manual_seed(seed + 3))
+    out["allegro four fingertips (positions)"] = {
+        "n": n, "success": res.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / n,
+        "max_pos_err": float(res.pos_err.max()), "max_rot_err": 0.0}
+    return out
+
+
+SECTIONS = ("single", "tracking", "best-effort", "frames", "batch", "casadi", "trac")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="panda")
@@ -239,11 +465,20 @@ def main(argv=None):
                     help="CasADi/IPOPT on the first N of the same targets, with the optimality "
                          "table (0: skip)")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ap.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=list(SECTIONS),
+                    help="which parts to run (default: all)")
+    ap.add_argument("--single-n", type=int, default=300,
+                    help="targets of the one-per-call comparison (pytorch-kinematics: 1/10)")
+    ap.add_argument("--steps", type=int, default=300, help="steps of the tracking replays")
+    ap.add_argument("--best-n", type=int, default=100, help="SO-101 best-effort targets")
+    ap.add_argument("--frames-n", type=int, default=100, help="Baxter / Allegro targets")
     args = ap.parse_args(argv)
     if args.quick:
         args.n, args.trac_n, args.sequential = min(args.n, 200), min(args.trac_n, 1000), \
             min(args.sequential, 20)
         args.casadi_n = min(args.casadi_n, 20)
+        args.single_n, args.steps = min(args.single_n, 50), min(args.steps, 100)
+        args.best_n, args.frames_n = min(args.best_n, 20), min(args.frames_n, 20)
     torch.set_num_threads(args.threads)
 
     robot = difik.load(args.robot, dtype=torch.float64)
@@ -254,7 +489,95 @@ def main(argv=None):
           f"{load[0]:.2f} at the start")
     report = {"robot": args.robot, "threads": torch.get_num_threads(), "load_average": load,
               "side_by_side": {}, "trac_ik": None}
+    run_sections(args, robot, report)
+    print(f"\n(load average at the end: {os.getloadavg()[0]:.2f})")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2, default=str)
+        print(f"wrote {args.json}")
 
+
+def run_sections(args, robot, report):
+    sec = set(args.sections)
+    if "single" in sec:
+        k = args.single_n
+        print(f"\n## One {args.robot} pose target per call, cold start: {k} random reachable "
+              f"targets, 1e-5 m / 1e-4 rad\n")
+        r = single_call(robot, k, args.seed + 300, max(k // 10, 5))
+        report["single"] = r
+        ref = r["pinocchio DLS loop (Python)"]
+        rows = [[name, v["n"], f"{100 * v['success']:.1f}%", f"{v['ms_median']:.2f}",
+                 f"{v['ms_mean']:.2f}", f"{v['cpu_ms_median']:.2f}",
+                 f"{v['cpu_ms_median'] / ref['cpu_ms_median']:.2f}x"] for name, v in r.items()]
+        print(markdown_table(["solver", "targets", "success", "ms/call median", "ms/call mean",
+                              "CPU ms/call median", "CPU time vs the Pinocchio loop"], rows))
+        rows = []
+        for name in ("panda", "ur5"):
+            t = single_call_trac(name, k, args.seed + 400)
+            report.setdefault("single_trac", {})[name] = t
+            rate, ms = TRAC_IK[name]
+            rows.append([name, f"{100 * t['success']:.2f}%", f"{t['ms_median']:.2f}",
+                         f"{t['ms_mean']:.2f}", f"{rate}%", f"{ms}"])
+        print(f"\nOne target per call at TRAC-IK's tolerance (1e-5 m and 1e-5 rad), {k} targets:\n")
+        print(markdown_table(["robot", "difik success", "difik ms/call median",
+                              "difik ms/call mean", "TRAC-IK (published)",
+                              "TRAC-IK ms (published)"], rows))
+    if "tracking" in sec:
+        print(f"\n## Tracking: a smooth {args.steps}-step joint trajectory's end-effector targets, "
+              "one call per step, q0 = q_ref = the previous answer\n")
+        rows = []
+        for name in ("panda", "so101"):
+            t = tracking(name, args.steps, args.seed + 500)
+            report.setdefault("tracking", {})[name] = t
+            rows.append([name, t["kind"], f"{100 * t['success']:.1f}%",
+                         f"{t['max_jump']:.4f} / {t['max_jump_original']:.4f}",
+                         f"{t['max_jump'] / t['max_jump_original']:.2f}",
+                         f"{t['ms_median']:.2f}", f"{t['cpu_ms_median']:.2f}",
+                         f"{100 * t['batch_success']:.1f}%",
+                         f"{t['batch_max_jump'] / t['max_jump_original']:.2f}",
+                         f"{t['batch_ms_per_step']:.3f}"])
+        print(markdown_table(["robot", "targets", "success", "max jump / original's [rad]",
+                              "ratio", "ms/call median", "CPU ms/call median",
+                              "one batch: success", "one batch: jump ratio",
+                              "one batch: ms/step"], rows))
+    if "best-effort" in sec:
+        print(f"\n## Best effort: {args.best_n} SO-101 pose targets 0.05 rad off a reachable "
+              "one, rotation='best_effort', against CasADi/IPOPT's optimum\n")
+        b = best_effort(args.best_n, args.seed + 600, args.best_n)
+        report["best_effort"] = b
+        rows = [["difik, rotation='best_effort'", f"{100 * b['position_success']:.1f}%",
+                 f"{b['rot_err_median']:.4f}",
+                 f"{100 * b.get('within_1e-4_of_casadi', float('nan')):.1f}%",
+                 f"{b['ms_per_target']:.2f}"]]
+        if "casadi_n" in b:
+            rows.append([f"CasADi/IPOPT (min rotation s.t. position), {b['casadi_n']} targets",
+                         f"{100 * b['casadi_position_success']:.1f}%", "", "",
+                         f"{b['casadi_ms_per_target']:.1f}"])
+        print(markdown_table(["solver", "position reached (1e-5 m)", "rot err median [rad]",
+                              "rot err within 1e-4 rad of CasADi's", "ms/target (batch)"], rows))
+        print(f"\n(the full pose with rotation='full': {100 * b['full_pose_success']:.0f}% reached; "
+              f"difik below CasADi's rotation error by > 1e-6 rad on "
+              f"{100 * b.get('better_than_casadi_by_more_than_1e-6', 0):.0f}%, largest excess "
+              f"{b.get('max_excess_over_casadi', float('nan')):.2e} rad)")
+    if "frames" in sec:
+        print(f"\n## Several frames at once: {args.frames_n} random reachable targets each, "
+              "1e-5 m / 1e-4 rad\n")
+        f = several_frames(args.frames_n, args.seed + 700)
+        report["frames"] = f
+        rows = [[k, v["n"], f"{100 * v['success']:.1f}%", f"{v['max_pos_err']:.1e}",
+                 f"{v['max_rot_err']:.1e}", f"{v['ms_per_target']:.2f}"] for k, v in f.items()]
+        print(markdown_table(["robot, frames", "targets", "success (every frame)",
+                              "max pos err [m]", "max rot err [rad]", "ms/target (batch)"],
+                             rows))
+    if "batch" in sec:
+        batch_section(args, robot, report)
+    if "casadi" in sec and args.casadi_n:
+        casadi_section(args, robot, report)
+    if "trac" in sec and args.trac_n:
+        trac_section(args, robot, report)
+
+
+def batch_section(args, robot, report):
     _, targets = random_targets(robot, args.n, args.seed)
     print(f"\n## {args.n} random reachable pose targets (seed {args.seed}), verified by difik FK\n")
     for name in args.solvers:
@@ -269,33 +592,31 @@ def main(argv=None):
     print()
     print(side_by_side_table(report["side_by_side"]))
 
-    if args.casadi_n:
-        import ik_casadi
 
-        k = min(args.casadi_n, args.n)
-        print(f"\n## CasADi/IPOPT on the first {k} of the same targets, tolerance "
-              f"{ik_casadi.POS_TOL:g} m / {ik_casadi.ROT_TOL:g} rad\n")
-        q_ref = robot.sample(k, generator=torch.Generator().manual_seed(args.seed + 2000))
-        ik_casadi.compare_on_targets(robot, targets[:k], q_ref, args.seed)
+def casadi_section(args, robot, report):
+    import ik_casadi
 
-    if args.trac_n:
-        print(f"\n## TRAC-IK protocol: {args.trac_n} random reachable targets, tolerance 1e-5 m "
-              "and 1e-5 rad\n")
-        t = trac_ik_protocol(robot, args.trac_n, args.seed + 100, args.sequential)
-        report["trac_ik"] = t
-        rows = [["difik, one batch", f"{100 * t['solve_rate']:.2f}%",
-                 f"{t['ms_per_target_batched']:.3f}"]]
-        if "sequential_n" in t:
-            rows.append([f"difik, one target per call ({t['sequential_n']} targets)",
-                         f"{100 * t['sequential_solve_rate']:.2f}%",
-                         f"{t['ms_per_target_sequential']:.3f}"])
-        rows.append(["TRAC-IK (published, one target per call)", "99.7%", "0.38"])
-        print(markdown_table(["solver", "solve rate", "ms/target"], rows))
-    print(f"\n(load average at the end: {os.getloadavg()[0]:.2f})")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(report, f, indent=2, default=str)
-        print(f"wrote {args.json}")
+    _, targets = random_targets(robot, args.n, args.seed)
+    k = min(args.casadi_n, args.n)
+    print(f"\n## CasADi/IPOPT on the first {k} of the same targets, tolerance "
+          f"{ik_casadi.POS_TOL:g} m / {ik_casadi.ROT_TOL:g} rad\n")
+    q_ref = robot.sample(k, generator=torch.Generator().manual_seed(args.seed + 2000))
+    ik_casadi.compare_on_targets(robot, targets[:k], q_ref, args.seed)
+
+
+def trac_section(args, robot, report):
+    print(f"\n## TRAC-IK protocol: {args.trac_n} random reachable targets, tolerance 1e-5 m "
+          "and 1e-5 rad\n")
+    t = trac_ik_protocol(robot, args.trac_n, args.seed + 100, args.sequential)
+    report["trac_ik"] = t
+    rows = [["difik, one batch", f"{100 * t['solve_rate']:.2f}%",
+             f"{t['ms_per_target_batched']:.3f}"]]
+    if "sequential_n" in t:
+        rows.append([f"difik, one target per call ({t['sequential_n']} targets)",
+                     f"{100 * t['sequential_solve_rate']:.2f}%",
+                     f"{t['ms_per_target_sequential']:.3f}"])
+    rows.append(["TRAC-IK (published, Panda, one target per call)", "99.88%", "0.37"])
+    print(markdown_table(["solver", "solve rate", "ms/target"], rows))
 
 
 if __name__ == "__main__":
