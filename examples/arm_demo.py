@@ -137,11 +137,11 @@ def _run(name: str, args) -> int:
     print(f"\n{args.targets} random reachable {kind} targets")
 
     rows = []
-    res = difik.ik.solve(robot, targets, generator=torch.Generator().manual_seed(2))
+    res = difik.ik.solve(robot, targets, generator=torch.Generator().manual_seed(2), kind=kind)
     rows.append(row("numerical IK (random seeds)", res))
 
     k = min(args.casadi_targets, args.targets)
-    cas = difik.ik.solve_casadi(robot, targets[:k])
+    cas = difik.ik.solve_casadi(robot, targets[:k], kind=kind)
     rows.append(row("CasADi/IPOPT (hard bounds)", cas))
 
     print(f"\ntraining a learned IK for {args.train_seconds:g} s ...")
