@@ -231,10 +231,13 @@ def _as_seeds(robot, value, name, batch, n, per_row_extra_axis=True):
     else:
         want = f"(*batch, {dof})" + (f" or (*batch, seeds, {dof})" if per_row_extra_axis else "")
         raise ShapeError(name, tuple(q.shape), f"{want} with batch = {batch}")
-    try:
-        shape = torch.broadcast_shapes(tuple(lead), batch)
-    except RuntimeError:
-        shape = None
+    if tuple(lead) == batch:  # the common case, without broadcasting's cost
+        shape = batch
+    else:
+        try:
+            shape = torch.broadcast_shapes(tuple(lead), batch)
+        except RuntimeError:
+            shape = None
     if shape != batch:
         want = f"(*batch, {dof})" + (f" or (*batch, seeds, {dof})" if per_row_extra_axis else "")
         raise ShapeError(name, tuple(q.shape),
