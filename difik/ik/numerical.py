@@ -39,6 +39,14 @@ The returned ``q`` is the converged row's, or the lowest-cost row seen for a tar
 converge: finite and inside the limits, so an unreachable target fails honestly, without an
 exception. ``success`` and the errors are recomputed from that ``q`` by
 :func:`difik.ik.result.evaluate`.
+
+Two loops implement this method. The PyTorch loop below runs large plain batches (one frame,
+rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets), where its
+structure-of-arrays kernel streams over thousands of rows. Everything else (single targets and
+small batches, ``q_ref`` and tracking, ``rotation="best_effort"``, several frames) runs the lean
+float64 numpy loop of :mod:`difik.ik.small`, whose iterations cost a few dozen small array ops
+instead of ~80 eager torch ops; it adds the null-space step towards ``q_ref`` and the
+position-first (prioritised) step of best effort. ``extra["path"]`` says which ran.
 """
 
 from __future__ import annotations
@@ -84,8 +92,10 @@ class IKOptions:
             seeds join a target still open (a warm start converges in a few).
         candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
             (each a local minimum of the rotation error over the position's solutions) compared
-            before the least rotation error is returned; 1: the first answer. With ``q0`` the
-            answer reached from ``q0`` is kept (continuity when tracking).
+            before the least rotation error is returned; 1: the first answer (measured on 100
+            SO-101 targets 0.05 rad off a reachable pose: within 1e-4 rad of CasADi's optimum
+            on 92% / 94% / 96% with 4 / 8 / 16, at 1 / 1.4 / 3.2 times the time). With ``q0``
+            the answer reached from ``q0`` is kept (continuity when tracking).
         damping: initial LM damping factor ``mu`` of a seed: ``lambda = mu * cost + floor``.
         max_step: the largest change of one joint in one step [rad or m] (``inf``: no cap).
         threads: torch's intra-op threads during the solve (restored afterwards), or None to keep
@@ -107,7 +117,7 @@ class IKOptions:
     threads: int | None = 1
     ref_gain: float = 1.0
     warm_iterations: int = 8
-    candidates: int = 4
+    candidates: int = 16
 
     def __post_init__(self):
         if isinstance(self.rot_weight, (int, float)) and not isinstance(self.rot_weight, bool) \
