@@ -88,6 +88,11 @@ class IKOptions:
             projected step, ``dq = J^+ e + (I - J^+ J)(q_ref - q)``). It costs no accuracy: the
             answer still meets the tolerances and is a local minimiser of ``1/2 |q - q_ref|^2``
             over the solutions; a smaller gain only takes more iterations.
+        seed_table: small cold-start problems (no ``q0``) start half their ``num_seeds`` seeds
+            from the configurations of a fixed 16384-entry table (built once per robot) whose
+            poses are nearest the target, the other half random: fewer iterations (Panda, one
+            target per call: median 4 instead of 8), other branches still tried; restarts are
+            random.
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
             seeds join a target still open (a warm start converges in a few).
         candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
@@ -117,6 +122,7 @@ class IKOptions:
     threads: int | None = 1
     ref_gain: float = 1.0
     warm_iterations: int = 8
+    seed_table: bool = True
     candidates: int = 16
 
     def __post_init__(self):
@@ -146,6 +152,9 @@ class IKOptions:
                                          not isinstance(self.threads, int) or self.threads < 1):
             raise InvalidArgumentError(f"IKOptions.threads must be None or an int >= 1, got "
                                        f"{self.threads!r}")
+        if not isinstance(self.seed_table, bool):
+            raise InvalidArgumentError(f"IKOptions.seed_table must be a bool, got "
+                                       f"{self.seed_table!r}")
         if not isinstance(self.restarts, bool):
             raise InvalidArgumentError(f"IKOptions.restarts must be a bool, got {self.restarts!r}")
 
@@ -455,9 +464,11 @@ def _solve(robot, problem, opt, generator):
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
     if problem.plain and isinstance(prob.fk, small.ChainFK):
+        table = small.seed_table(robot, prob.fk) if opt.seed_table else None
         q, it, extra = small.plain_loop(prob.fk, prob.p_t[:, 0],
                                         None if prob.R_t is None else prob.R_t[:, 0], seeds,
-                                        prob.lower, prob.upper, prob.cont, opt, sample)
+                                        prob.lower, prob.upper, prob.cont, opt, sample,
+                                        table=table)
     else:
         q, it, extra = small.solve_rows(prob, seeds, q_ref, opt, sample,
                                         warm_iterations=opt.warm_iterations)

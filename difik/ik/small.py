@@ -698,14 +698,54 @@ _GROW_AFTER = 8
 
 
 
-def plain_loop(*args):
+def plain_loop(*args, **kw):
     """:func:`_plain_loop` with numpy's floating-point warnings off (a fresh row's cost is inf;
     its gain ratio is discarded)."""
     with np.errstate(all="ignore"):
-        return _plain_loop(*args)
+        return _plain_loop(*args, **kw)
 
 
-def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample):
+class SeedTable:
+    """Configurations with their end-effector poses, for the first seeds of cold starts: the
+    table's ``k`` nearest poses to a target (position distance plus ``w^2 / 2`` times the squared
+    Frobenius distance of the rotations) start closer than random configurations, so a target
+    converges in fewer iterations. Built once per robot from a fixed-seed draw (results do not
+    depend on the caller's generator through it); restarts stay random."""
+
+    SIZE = 16384
+
+    def __init__(self, robot, fkc: ChainFK):
+        g = torch.Generator().manual_seed(0x5EED)
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        u = torch.rand(self.SIZE, robot.dof, generator=g, dtype=torch.float64).numpy()
+        self.q = lo + u * (hi - lo)
+        T = fkc.fk(self.q)
+        self.p = T[:, :3, 3].copy()
+        self.R = T[:, :3, :3].reshape(-1, 9).copy()
+        self.pp = (self.p * self.p).sum(-1)
+
+    def nearest(self, p_t, R_t, k, w=1.0):
+        """``(N, k, dof)``: the k nearest configurations of each target."""
+        # |p - p_t|^2 + w^2/2 |R - R_t|^2 = const - 2 p.p_t + |p|^2 - w^2 R:R_t  (|R|^2 = 3)
+        d = self.pp[:, None] - 2.0 * (self.p @ p_t.T)
+        if R_t is not None:
+            d -= (w * w) * (self.R @ R_t.reshape(-1, 9).T)
+        k = min(k, self.SIZE)
+        idx = np.argpartition(d, k - 1, axis=0)[:k].T  # (N, k)
+        return self.q[idx]
+
+
+def seed_table(robot, fkc):
+    """The robot's :class:`SeedTable` (cached on it)."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    t = cache.get("seed_table")
+    if t is None:
+        t = cache["seed_table"] = SeedTable(robot, fkc)
+    return t
+
+
+def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample, table=None):
     """The plain case (one chain frame, pose in full or position, no ``q_ref``) in as few array
     ops per iteration as the method allows.
 
@@ -785,6 +825,14 @@ def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample)
         q = seeds0.reshape(N * S0, dof).copy()
         pid = np.repeat(np.arange(N), S0)
         warm = True
+    elif table is not None:
+        # half the seeds from the table (near the target), half random (other branches)
+        k = (opt.num_seeds + 1) // 2
+        q = np.concatenate([table.nearest(p_t, R_t, k, w),
+                            sample(N * (opt.num_seeds - k)).reshape(N, -1, dof)], 1)
+        q = q.reshape(N * opt.num_seeds, dof)
+        pid = np.repeat(np.arange(N), opt.num_seeds)
+        warm = False
     else:
         q = sample(N * opt.num_seeds)
         pid = np.repeat(np.arange(N), opt.num_seeds)
