@@ -555,8 +555,8 @@ def run_sections(args, robot, report):
                          f"{b['casadi_ms_per_target']:.1f}"])
         print(markdown_table(["solver", "position reached (1e-5 m)", "rot err median [rad]",
                               "rot err within 1e-4 rad of CasADi's", "ms/target (batch)"], rows))
-        print(f"\n(the full pose with rotation='full': {100 * b['full_pose_success']:.0f}% reached; "
-              f"difik below CasADi's rotation error by > 1e-6 rad on "
+        print(f"\n(the full pose with rotation='full': {100 * b['full_pose_success']:.0f}% "
+              f"reached; difik below CasADi's rotation error by > 1e-6 rad on "
               f"{100 * b.get('better_than_casadi_by_more_than_1e-6', 0):.0f}%, largest excess "
               f"{b.get('max_excess_over_casadi', float('nan')):.2e} rad)")
     if "frames" in sec:

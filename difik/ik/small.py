@@ -21,11 +21,13 @@ One row is one seed of one target. At ``q`` with task error ``e`` and Jacobian `
   space of the position task (task priority, Siciliano-Slotine), so it never trades position for
   rotation; ``q_ref`` comes third, projected into the null space of both.
 
-A step is accepted when it lowers the primary cost ``|e|^2``; once a row meets its tolerances,
-when it still meets them and lowers the secondary objective (``|q - q_ref|^2``, or the rotation
-cost in best-effort mode). A row is done when it meets its tolerances and, in those modes, its
-secondary objective has stopped decreasing (relative change below ``1e-6``, ``1e-9`` in best-effort mode or three rejected
-steps in a row).
+A step is accepted when it lowers the primary cost ``|e|^2``. Within 100 times the tolerances
+(the band) a row's steps must lower the merit ``h + 10 |e|`` (``h`` the secondary objective:
+``|q - q_ref|^2``, or the rotation cost in best-effort mode; an exact penalty), and the primary
+step runs undamped so that the null-space term stays in the null space. A row is done when it
+meets its tolerances and ``h`` has stopped changing (relative ``1e-6``; in best-effort mode
+``1e-9`` or 1e-7 rad), or after six rejected steps; a row that can lower the merit no further
+outside the tolerances polishes the primary task alone.
 """
 
 from __future__ import annotations
