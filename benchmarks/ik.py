@@ -432,6 +432,13 @@ def several_frames(n: int, seed: int) -> dict:
     out["baxter two grippers (poses)"] = {
         "n": n, "success": res.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / n,
         "max_pos_err": float(res.pos_err.max()), "max_rot_err": float(res.rot_err.max())}
+    k = min(10, n)
+    t0 = time.perf_counter()
+    cas = ik.solve_casadi(baxter, {f: T[:k, i] for i, f in enumerate(frames)},
+                          options=ik.CasadiOptions(pos_tol=TIGHT[0], rot_tol=TIGHT[1]))
+    out[f"baxter two grippers, CasADi/IPOPT (first {k})"] = {
+        "n": k, "success": cas.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / k,
+        "max_pos_err": float(cas.pos_err.max()), "max_rot_err": float(cas.rot_err.max())}
     hand = difik.load("allegro_right")
     tips = hand.leaves
     P = hand.fk(hand.sample(n, torch.Generator().manual_seed(seed + 2)), frame=tips)[..., :3, 3]

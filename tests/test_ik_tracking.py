@@ -314,3 +314,19 @@ def test_lean_and_batched_paths_both_succeed(robots):
     assert bool(big.success.all() and small.success.all())
     one = ik.solve(robot, T[0], generator=gen(34))
     assert one.q.shape == (7,) and one.success.shape == () and bool(one.success)
+
+
+def test_casadi_several_frames(baxter):
+    pytest.importorskip("casadi")
+    frames = ["left_gripper", "right_gripper"]
+    T = baxter.fk(baxter.sample(2, gen(35)), frame=frames)
+    res = ik.solve_casadi(baxter, {f: T[:, i] for i, f in enumerate(frames)},
+                          options=ik.CasadiOptions(pos_tol=POS_TOL, rot_tol=ROT_TOL))
+    assert res.pos_err.shape == (2, 2) and bool(res.success.all())
+    hand = difik.load("allegro_right")
+    P = hand.fk(hand.sample(3, gen(36)), frame=hand.leaves)[..., :3, 3]  # (3, 3) per frame
+    res = ik.solve_casadi(hand, {f: P[:, i] for i, f in enumerate(hand.leaves)}, kind="position",
+                          options=ik.CasadiOptions(pos_tol=POS_TOL))
+    assert res.pos_err.shape == (3, 4) and bool(res.success.all())
+    with pytest.raises(InvalidArgumentError, match="single-frame"):
+        ik.solve_casadi(baxter, {"left_gripper": T[:, 0]}, q_ref=torch.zeros(baxter.dof))

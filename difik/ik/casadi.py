@@ -484,6 +484,10 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             outside the limits, e.g. an all-zero configuration).
         options: :class:`CasadiOptions` (defaults: 1e-6 m, 1e-5 rad, up to 32 starts).
         kind: "pose" or "position" (needed for a ``(..., 3, 3)`` target of positions).
+            Several frames: ``target`` a dict ``{frame: pose or position}`` (as
+            :func:`difik.ik.solve`), solved by minimising the sum of the frames' pose costs over
+            the starts (the first start that meets every frame's tolerances wins); ``q_ref`` and
+            ``rotation="best_effort"`` are single-frame only there.
         rotation: "full", or "best_effort" (pose targets): the optimal baseline of
             ``difik.ik.solve(..., rotation="best_effort")``: ``min 1/2 |R(q) - R_t|_F^2`` (the
             rotation angle, monotonically) subject to ``p(q) = p_t`` and the hard limits, over
@@ -517,6 +521,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     opt = options if options is not None else CasadiOptions()
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")
+    if isinstance(target, dict):
+        return _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
 
     if rotation not in ("full", "best_effort"):
         raise InvalidArgumentError(f"rotation must be 'full' or 'best_effort', got {rotation!r}")
@@ -715,3 +721,154 @@ def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, 
     if best is None:
         return best_fail[1], best_fail[2], best_fail[3], len(starts), solves
     return best[1], best[2], best[3], k + 1, solves
+
+
+# ------------------------------------------------------------------------------------------------
+# Several frames
+# ------------------------------------------------------------------------------------------------
+
+
+class CasadiFramesIK:
+    """The pose-error NLP of several frames of one robot: ``min sum_f |p_f - p_t,f|^2 +
+    w^2 / 2 |R_f - R_t,f|_F^2`` (position frames: the first term), inside the hard limits.
+
+    Each frame's symbolic FK is its own base-to-frame chain (:meth:`difik.Robot.chain`, read from
+    the robot's constants), fed with ``scale * q[coord] + offset`` (mimic joints follow their
+    masters); joints shared by several frames are one variable."""
+
+    def __init__(self, robot, frames, kinds, options: CasadiOptions):
+        from ..casadi_kinematics import symbolic_kinematics as sym_fk
+
+        ca = import_casadi()
+        self._ca = ca
+        self.frames, self.kinds, self.options = list(frames), list(kinds), options
+        dof = robot.dof
+        cont = np.asarray(robot.continuous.cpu().numpy(), dtype=bool)
+        self.lbx = np.where(cont, -np.inf, robot.lower.detach().cpu().double().numpy())
+        self.ubx = np.where(cont, np.inf, robot.upper.detach().cpu().double().numpy())
+        q = ca.SX.sym("q", dof)
+        cost, params, outs = 0, [], []
+        for i, (f, k) in enumerate(zip(frames, kinds)):
+            ch = robot.chain(f)
+            if ch.spec is None or len(ch.coord) == 0:
+                T0 = robot.fk(torch.zeros(dof, dtype=torch.float64), frame=f).cpu().numpy()
+                p_f, R_f = ca.DM(T0[:3, 3]), ca.DM(T0[:3, :3])
+            else:
+                sk = sym_fk(ch.spec, name=f"frame_{i}")
+                fk_f = ca.Function(f"difik_fk_{i}", [sk.q], [sk.p, sk.R])
+                th = ca.vertcat(*[float(ch.scale[j]) * q[int(ch.coord[j])] + float(ch.offset[j])
+                                  for j in range(len(ch.coord))])
+                p_f, R_f = fk_f(th)
+            p_t = ca.SX.sym(f"p_t{i}", 3)
+            params.append(p_t)
+            cost = cost + ca.sumsqr(p_f - p_t)
+            if k == "pose":
+                r_t = ca.SX.sym(f"R_t{i}", 9)
+                params.append(r_t)
+                cost = cost + 0.5 * options.rot_weight ** 2 * ca.sumsqr(R_f - ca.reshape(r_t, 3, 3))
+            outs += [p_f, R_f]
+        self._fk = ca.Function("difik_fk_frames", [q], outs)
+        self._solver = ca.nlpsol("difik_ik_frames", "ipopt",
+                                 {"x": q, "p": ca.vertcat(*params), "f": cost},
+                                 _ipopt_options(options))
+
+    def params(self, rows) -> np.ndarray:
+        """Parameters of one target: ``rows`` the per-frame ``(4, 4)`` / ``(3,)`` arrays."""
+        out = []
+        for k, t in zip(self.kinds, rows):
+            if k == "pose":
+                out += [t[:3, 3], t[:3, :3].reshape(-1, order="F")]
+            else:
+                out.append(np.asarray(t).reshape(3))
+        return np.concatenate(out)
+
+    def errors(self, q, rows):
+        """(max position error [m], max rotation error [rad]) over the frames at ``q``."""
+        vals = self._fk(q)
+        pe, re = 0.0, 0.0
+        for i, (k, t) in enumerate(zip(self.kinds, rows)):
+            T = np.eye(4)
+            T[:3, 3] = np.asarray(vals[2 * i]).reshape(3)
+            T[:3, :3] = np.asarray(vals[2 * i + 1])
+            p, r = _errors_np(T, t, k)
+            pe, re = max(pe, p), max(re, r)
+        return pe, re
+
+    def solve(self, x0, p):
+        sol = self._solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        stats = self._solver.stats()
+        return (np.asarray(sol["x"], dtype=np.float64).reshape(-1),
+                str(stats.get("return_status", "unknown")), int(stats.get("iter_count", 0)))
+
+
+def _ipopt_options(o: CasadiOptions) -> dict:
+    opts = {"print_time": bool(o.verbose), "error_on_fail": False,
+            "ipopt.print_level": 5 if o.verbose else 0, "ipopt.tol": float(o.tol),
+            "ipopt.max_iter": int(o.max_iter), "ipopt.mu_strategy": "adaptive",
+            "ipopt.bound_relax_factor": 0.0, "ipopt.acceptable_tol": float(o.acceptable_tol),
+            "ipopt.acceptable_iter": int(o.acceptable_iter)}
+    if not o.verbose:
+        opts["ipopt.sb"] = "yes"
+    for k, v in o.ipopt:
+        opts[k if k.startswith("ipopt.") else f"ipopt.{k}"] = v
+    return opts
+
+
+def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start):
+    """solve_casadi for a dict of frame targets (pose-error minimisation over the starts)."""
+    from .numerical import build_problem
+
+    if q_ref is not None or rotation != "full":
+        raise InvalidArgumentError("solve_casadi with several frames minimises the pose error: "
+                                   "q_ref and rotation='best_effort' are single-frame options "
+                                   "there (difik.ik.solve takes both with several frames)")
+    problem = build_problem(robot, target, q0, kind=kind)
+    batch, n, dof = problem.batch, problem.n, robot.dof
+    frames, kinds = problem.frames, problem.kinds
+    rows = [[problem.target[f].reshape(n, *((4, 4) if k == "pose" else (3,)))[b]
+             .detach().cpu().double().numpy() for f, k in zip(frames, kinds)] for b in range(n)]
+    key = (robot.fingerprint, tuple(frames), tuple(kinds), opt._nlp_key(), "frames")
+    prob = _CACHE.get(key)
+    if prob is None:
+        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, opt)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    lower = robot.lower.detach().cpu().double().numpy()
+    upper = robot.upper.detach().cpu().double().numpy()
+    cont = robot.continuous.cpu().numpy()
+    gen = torch.Generator().manual_seed(int(opt.seed))
+    u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
+    starts_all = lower + u * (upper - lower)
+    seeds = problem.seeds.detach().cpu().double().numpy()
+    q_out = np.zeros((n, dof))
+    status, iterations = [], np.zeros(n, dtype=np.int64)
+    n_used = np.zeros(n, dtype=np.int64)
+
+    def project(q):
+        return np.where(cont, _wrap(q), np.clip(q, lower, upper))
+
+    for b in range(n):
+        p = prob.params(rows[b])
+        starts = list(seeds[b]) + list(starts_all[b, :opt.n_starts - seeds.shape[1]])
+        best = None
+        for k, x0 in enumerate(starts):
+            q, st, it = prob.solve(x0, p)
+            q = project(q)
+            pe, re = prob.errors(q, rows[b])
+            cost = pe * pe + re * re
+            if best is None or cost < best[0]:
+                best = (cost, q, st, it)
+            if pe <= opt.pos_tol and re <= opt.rot_tol:
+                break
+        q_out[b], status_b, iterations[b] = best[1], best[2], best[3]
+        status.append(status_b)
+        n_used[b] = k + 1
+    q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
+    q = q.reshape(*batch, dof)
+    pos_err, rot_err, success = evaluate(robot, problem.target, "frames", q, opt.pos_tol,
+                                         opt.rot_tol, frames=frames, kinds=kinds,
+                                         best=problem.best)
+    return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
+                    iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
+                    extra={"starts": torch.as_tensor(n_used).reshape(batch)})
