@@ -3,6 +3,8 @@
     difik robots                 list the robots difik.load knows, with dof, base and end effector
     difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
     difik fk ROBOT Q1 Q2 ...     the end-effector pose at one configuration [rad, m]
+    difik view ROBOT [--port P] [--host H] [--target FRAME ...]
+                                 serve the browser viewer (extra `viz`) and print its URL
 """
 
 from __future__ import annotations
@@ -28,6 +30,14 @@ def main(argv=None) -> int:
     f.add_argument("robot")
     f.add_argument("q", type=float, nargs="+")
     f.add_argument("--ee", default=None)
+    v = sub.add_parser("view", help="serve the 3D viewer in the browser (pip install \"difik[viz]\")")
+    v.add_argument("robot", help="a known name, a URDF path or URDF text")
+    v.add_argument("--port", type=int, default=8080, help="0: any free port (default 8080)")
+    v.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    v.add_argument("--target", action="append", default=None, metavar="FRAME",
+                   help="a frame that gets an IK target (repeat for several); default: the end "
+                        "effector")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "robots":
@@ -42,6 +52,8 @@ def main(argv=None) -> int:
                   f"position {err['fk_pos']:.1e} m, rotation {err['fk_rot']:.1e}, "
                   f"Jacobian {err['jacobian']:.1e}")
             return 0 if max(err.values()) < 1e-12 else 1
+        if args.cmd == "view":
+            return _view(args)
         robot = difik.load(args.robot, ee=args.ee)
         T = robot.fk(torch.tensor(args.q, dtype=torch.float64))
         print(T.numpy())
@@ -49,6 +61,17 @@ def main(argv=None) -> int:
     except difik.DifikError as exc:
         print(f"difik: {exc}", file=sys.stderr)
         return 2
+
+
+def _view(args) -> int:
+    from . import viz
+
+    viewer = viz.view(args.robot, host=args.host, port=args.port, targets=args.target)
+    for f in viewer.missing_meshes:
+        print(f"difik: mesh file not found, drawn as a simple shape: {f}", file=sys.stderr)
+    print(f"difik view {viewer.robot.name}: {viewer.url}  (Ctrl-C to stop)", flush=True)
+    viewer.wait()
+    return 0
 
 
 if __name__ == "__main__":

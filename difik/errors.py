@@ -105,3 +105,28 @@ class InvalidTargetError(DifikError, ValueError):
 
 class CheckpointError(DifikError, ValueError):
     """A checkpoint file that is corrupt or belongs to another robot."""
+
+
+class MissingExtraError(DifikError, ImportError):
+    """An optional dependency that is not installed; the message names the pip command."""
+
+    def __init__(self, extra: str, module: str | None, command: str):
+        self.extra = extra
+        self.module = module
+        self.command = command
+        super().__init__(f"the {extra!r} extra is needed here (module {module!r} is missing); "
+                         f"install it with: {command}")
+
+
+class PortInUseError(DifikError, OSError):
+    """A server port that another process already listens on."""
+
+    def __init__(self, host: str, port: int, free_port: int | None):
+        self.host = host
+        self.port = port
+        self.free_port = free_port
+        hint = f"; port {free_port} is free: try --port {free_port}" if free_port else ""
+        super().__init__(f"port {port} on {host} is already in use{hint}")
+
+    def __str__(self) -> str:  # OSError would format (errno, strerror)
+        return self.args[0]
