@@ -35,6 +35,7 @@ def main(argv=None) -> int:
     v.add_argument("--port", type=int, default=8080, help="0: any free port (default 8080)")
     v.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    v.add_argument("--ee", default=None, help="the end effector (a URDF with several leaves)")
     v.add_argument("--target", action="append", default=None, metavar="FRAME",
                    help="a frame that gets an IK target (repeat for several); default: the end "
                         "effector")
@@ -66,7 +67,8 @@ def main(argv=None) -> int:
 def _view(args) -> int:
     from . import viz
 
-    viewer = viz.view(args.robot, host=args.host, port=args.port, targets=args.target)
+    viewer = viz.view(args.robot, host=args.host, port=args.port, targets=args.target,
+                      ee=args.ee)
     for f in viewer.missing_meshes:
         print(f"difik: mesh file not found, drawn as a simple shape: {f}", file=sys.stderr)
     print(f"difik view {viewer.robot.name}: {viewer.url}  (Ctrl-C to stop)", flush=True)

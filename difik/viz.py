@@ -162,7 +162,8 @@ def frame_poses(robot, q) -> np.ndarray:
 
 
 def _load_parts(robot, urdf_dir, yourdfpy, trimesh):
-    """Every visual mesh of the URDF as a part of a drawn frame, and the missing mesh files."""
+    """Every visual mesh of the URDF as a part of a drawn frame, the missing mesh files, and
+    the links drawn as simple shapes instead."""
     frames = _drawn_frames(robot)
     drawn = set(frames)
     missing: list[str] = []
@@ -199,6 +200,7 @@ def _load_parts(robot, urdf_dir, yourdfpy, trimesh):
 
     # Links whose visual meshes are all missing: a ball and a rod to each child joint.
     missing_set = set(missing)
+    shape_links: list[str] = []
     children: dict[str, list[np.ndarray]] = {}
     for j in model.robot.joints:
         xyz = np.zeros(3) if j.origin is None else np.asarray(j.origin)[:3, 3]
@@ -217,7 +219,8 @@ def _load_parts(robot, urdf_dir, yourdfpy, trimesh):
         a = anchor(link.name)
         m.apply_transform(model.get_transform(link.name, a))
         parts.append(_Part(a, f"{link.name}/shape", m))
-    return frames, parts, sorted(set(missing))
+        shape_links.append(link.name)
+    return frames, parts, sorted(set(missing)), shape_links
 
 
 def _wxyz(R: np.ndarray) -> np.ndarray:
@@ -279,7 +282,8 @@ class Viewer:
         server: the ``viser.ViserServer``.
         url: ``http://host:port`` of the page.
         frames: the posed frames (``robot.frames`` or ``robot.link_names``).
-        missing_meshes: URDF mesh filenames that could not be found (drawn as shapes).
+        missing_meshes: URDF mesh filenames that could not be found.
+        shape_links: the links drawn as simple shapes because their mesh files are missing.
         q: ``(dof,)`` float64 numpy copy of the configuration shown [rad or m].
         sliders: one viser slider per coordinate (``robot.joint_names`` order), or empty.
         targets: frame name -> :class:`TargetState`.
@@ -310,7 +314,8 @@ class Viewer:
         if self.q.ndim != 1:
             raise ShapeError("q", self.q.shape, f"({robot.dof},) for one configuration")
 
-        self.frames, parts, self.missing_meshes = _load_parts(robot, urdf_dir, yourdfpy, trimesh)
+        self.frames, parts, self.missing_meshes, self.shape_links = _load_parts(
+            robot, urdf_dir, yourdfpy, trimesh)
         if targets is None:
             ee = getattr(robot, "ee", None)
             targets = [ee] if ee is not None and trajectory is None else []
@@ -344,16 +349,15 @@ class Viewer:
             self._frame_handles[f] = sc.add_frame(
                 f"/robot/{_node(f)}", show_axes=False, axes_length=0.08, axes_radius=0.004,
                 wxyz=_wxyz(poses[i, :3, :3]), position=poses[i, :3, 3])
-        corners = []
+        points = [poses[:, :3, 3]]
         for k, part in enumerate(parts):
             sc.add_mesh_trimesh(f"/robot/{_node(part.frame)}/m{k}", part.mesh)
             T = poses[self.frames.index(part.frame)]
-            b = part.mesh.bounds
-            box = np.array([[x, y, z] for x in b[:, 0] for y in b[:, 1] for z in b[:, 2]])
-            corners.append(box @ T[:3, :3].T + T[:3, 3])
-        corners.append(poses[:, :3, 3])
-        pts = np.concatenate(corners)
-        self.bounds = np.stack([pts.min(0), pts.max(0)])
+            v = np.asarray(part.mesh.vertices)
+            v = v[:: max(1, len(v) // 500)]  # a few hundred vertices per mesh frame it well
+            points.append(v @ T[:3, :3].T + T[:3, 3])
+        self._points = np.concatenate(points)
+        self.bounds = np.stack([self._points.min(0), self._points.max(0)])
         size = float(np.linalg.norm(self.bounds[1] - self.bounds[0]))
         sc.add_grid("/grid", width=max(2.0, 2 * size), height=max(2.0, 2 * size),
                     cell_size=0.1, section_size=0.5,
@@ -390,24 +394,33 @@ class Viewer:
     def frame_camera(self) -> None:
         """Aim the camera at the robot's bounding box so that it fills most of the view: the
         initial camera of new pages and "reset view", and the camera of pages already open."""
-        lo, hi = self.bounds
-        center = (lo + hi) / 2
-        radius = max(float(np.linalg.norm(hi - lo)) / 2, 0.05)
-        fov = 50.0 * math.pi / 180
-        dist = radius / math.sin(fov / 2) * 1.05
-        direction = np.array([1.0, 0.85, 0.55])
-        direction /= np.linalg.norm(direction)
-        # Look a little to the right of the robot, so that the GUI panel (top right) covers less.
-        right = np.cross(-direction, [0.0, 0.0, 1.0])
-        center = center + 0.35 * radius * right / np.linalg.norm(right)
-        position = center + dist * direction
         cam = self.server.initial_camera
-        cam.fov = fov
+        fov = float(cam.fov)  # vertical [rad]; the page's default (75 deg)
+        direction = np.array([1.0, 0.85, 0.55])
+        direction /= np.linalg.norm(direction)  # from the robot towards the camera
+        right = np.cross(-direction, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, -direction)
+        # Centre the drawn points across the view, then back off to the nearest distance at
+        # which every one of them is inside 80% of the field of view (the page is wider than
+        # tall, so the vertical angle is the binding one; horizontally it is used as well).
+        p = self._points
+        axes = np.stack([right, up, direction])
+        coords = p @ axes.T
+        center = ((coords.min(0) + coords.max(0)) / 2) @ axes
+        rel = p - center
+        tan = 0.8 * math.tan(fov / 2)
+        dist = float(np.max(rel @ direction + np.maximum(np.abs(rel @ up),
+                                                         np.abs(rel @ right)) / tan))
+        dist = max(dist, 0.1)
+        # Look a little to the right of the robot, so that the GUI panel (top right) covers less.
+        radius = float(np.abs(rel @ right).max())
+        center = center + 0.3 * radius * right
+        position = center + dist * direction
         cam.look_at = tuple(center)
         cam.position = tuple(position)
         cam.up = (0.0, 0.0, 1.0)
         for client in self.server.get_clients().values():
-            client.camera.fov = fov
             client.camera.look_at = tuple(center)
             client.camera.position = tuple(position)
         self._camera = (position, center, fov)
@@ -473,9 +486,10 @@ class Viewer:
 
         T = poses[self.frames.index(frame)]
         control = self.server.scene.add_transform_controls(
-            f"/targets/{_node(frame)}", scale=max(0.12, 0.15 * size),
+            f"/targets/{_node(frame)}", scale=max(0.1, 0.12 * size),
             wxyz=_wxyz(T[:3, :3]), position=T[:3, 3])
-        status = self.server.gui.add_text(f"IK {frame}", "drag the target", disabled=True)
+        status = self.server.gui.add_text(f"IK {frame}", "drag the target", multiline=True,
+                                          disabled=True)
         self.targets[frame] = TargetState(frame, chain, columns, control, status)
         control.on_update(lambda _, f=frame: self._target_moved(f))
         # One solve now, at the pose shown: the first one pays torch's warm-up (about 1 s).
@@ -516,9 +530,9 @@ class Viewer:
             t.result = res
             self.q[t.columns] = res.q.detach().to(torch.float64).cpu().numpy()
             ok = bool(res.success)
-            t.status.value = (f"{'solved' if ok else 'NOT solved'} | pos err "
-                              f"{float(res.pos_err):.1e} m | rot err {float(res.rot_err):.1e} rad"
-                              f" | {ms:.0f} ms")
+            t.status.value = (f"{'solved' if ok else 'NOT solved'} in {ms:.0f} ms\n"
+                              f"pos err {float(res.pos_err):.1e} m\n"
+                              f"rot err {float(res.rot_err):.1e} rad")
             self._draw(move_targets=True, skip_target=frame)
         return res
 
@@ -583,7 +597,7 @@ class Viewer:
         self.close()
 
 
-def _robot_and_dir(robot):
+def _robot_and_dir(robot, ee=None):
     """A Robot (loaded when given as a source) and the folder of its URDF, if known."""
     import difik
     from .urdf import resolve_source
@@ -595,11 +609,11 @@ def _robot_and_dir(robot):
             path = None
         return robot, (Path(path).parent if path else None)
     src = resolve_source(robot)
-    return difik.load(robot), (Path(src.path).parent if src.path else None)
+    return difik.load(robot, ee=ee), (Path(src.path).parent if src.path else None)
 
 
 def view(robot, *, host: str = "127.0.0.1", port: int = 8080, q=None, targets=None,
-         block: bool = False) -> Viewer:
+         ee: str | None = None, block: bool = False) -> Viewer:
     """Serve the interactive viewer of ``robot`` (a :class:`difik.Robot` or anything
     :func:`difik.load` takes): meshes, a slider per coordinate, frames on demand, and an IK
     target on each frame of ``targets`` (default: the end effector, when the robot has one).
@@ -609,12 +623,13 @@ def view(robot, *, host: str = "127.0.0.1", port: int = 8080, q=None, targets=No
             :class:`difik.errors.PortInUseError`, which names a free one.
         q: ``(dof,)`` the configuration shown first (default: zeros, clamped to the limits).
         targets: a frame name or a list of them.
+        ee: the end effector, when ``robot`` is a source for :func:`difik.load`.
         block: serve until Ctrl-C before returning.
 
     Returns:
         the :class:`Viewer` (keep it referenced; ``viewer.close()`` stops it).
     """
-    robot, urdf_dir = _robot_and_dir(robot)
+    robot, urdf_dir = _robot_and_dir(robot, ee)
     v = Viewer(robot, q, host=host, port=port, targets=targets, urdf_dir=urdf_dir)
     if block:
         v.wait()

@@ -6,6 +6,7 @@
 4. The CasADi/IPOPT baseline (``difik.ik.solve_casadi``) on the first few.
 5. A small learned IK (``difik.learn.train_ik``), alone and refined by the numerical IK.
 6. One comparison table, ``summary.json`` and ``ik_errors.png`` in ``--out``.
+7. With ``--view``: the numerical IK's answers played in the browser viewer (``difik.viz``).
 """
 
 from __future__ import annotations
@@ -111,6 +112,10 @@ def run(name: str, argv=None, description: str = "") -> int:
     ap.add_argument("--casadi-targets", type=int, default=20)
     ap.add_argument("--train-seconds", type=float, default=90.0,
                     help="time budget of the learned IK's training")
+    ap.add_argument("--view", action="store_true",
+                    help="afterwards, play the numerical IK's answers in the browser viewer "
+                         "(pip install \"difik[viz]\") until Ctrl-C")
+    ap.add_argument("--port", type=int, default=8080, help="the viewer's port (with --view)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: these small tensors gain nothing from more, "
                          "and a shared machine makes more much slower)")
@@ -169,4 +174,16 @@ def _run(name: str, args) -> int:
     print(f"\nwrote {os.path.join(args.out, 'summary.json')}" + (f" and {png}" if png else "")
           + f" ({summary['wall_time_s']:.0f} s)")
     ok = max(err.values()) < 1e-12 and inside and rows[0]["success"] > 0.95
+    if args.view:
+        view_answers(robot, res.q[:100], args.port)
     return 0 if ok else 1
+
+
+def view_answers(robot, q, port: int) -> None:
+    """Play configurations ``q (T, dof)`` on the browser viewer's timeline until Ctrl-C."""
+    import difik.viz
+
+    viewer = difik.viz.show(robot, q, port=port, fps=2.0)
+    print(f"\nthe first {len(q)} numerical IK answers, one per step: {viewer.url}  (Ctrl-C to stop)",
+          flush=True)
+    viewer.wait()

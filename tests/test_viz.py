@@ -1,0 +1,249 @@
+"""The browser viewer (difik.viz, `difik view`), checked in a real headless Chromium.
+
+The page is loaded in Chromium (WebGL in software), screenshots are taken over the DevTools
+protocol, and the robot counts as drawn when a clear share of the pixels differs from the same
+page with the robot hidden. The joint values and the IK status are read back from the page's own
+input fields. Set DIFIK_VIZ_SCREENSHOTS=<folder> to keep the screenshots (the README's come from
+this test).
+"""
+
+import io
+import os
+import re
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import difik
+from difik.cli import main
+
+viz = pytest.importorskip("difik.viz")
+pytest.importorskip("viser", reason='the viz extra is not installed: pip install "difik[viz]"')
+
+from headless_chromium import Chromium, find_chromium  # noqa: E402
+
+WIDTH, HEIGHT = 1000, 640
+PANEL_LEFT = WIDTH - 340  # viser's GUI panel covers the top right; robot pixels are judged left of it
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if find_chromium() is None:
+        pytest.skip("no Chromium: install the Debian package `chromium` (.ci/run does) or set "
+                    "DIFIK_CHROMIUM to a Chrome/Chromium executable")
+    with Chromium(WIDTH, HEIGHT, timeout=60) as b:
+        yield b
+
+
+def _image(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(np.int16)
+
+
+def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pixels whose colour differs by more than a little (antialiasing, JPEG-free PNG)."""
+    return np.abs(a - b).sum(-1) > 40
+
+
+def _dismiss_notifications(browser) -> None:
+    # "Software WebGL rendering detected": true here, and it covers part of the scene.
+    browser.call("Runtime.evaluate", expression=(
+        "document.querySelectorAll('.mantine-Notification-closeButton')"
+        ".forEach(b => b.click())"))
+
+
+def _settled(browser, tries: int = 8) -> np.ndarray:
+    """A screenshot once two in a row agree (the websocket scene has arrived and rendered)."""
+    _dismiss_notifications(browser)
+    last = _image(browser.png())
+    for _ in range(tries):
+        time.sleep(0.5)
+        _dismiss_notifications(browser)
+        img = _image(browser.png())
+        if _changed(img, last).mean() < 1e-3:
+            return img
+        last = img
+    return last
+
+
+def _after_change(browser, ref: np.ndarray, tries: int = 10) -> np.ndarray:
+    """The first screenshot that differs from ``ref`` in more than 1% of the scene's pixels (a
+    scene update arrives as one message, so the first changed frame is the whole change)."""
+    for _ in range(tries):
+        _dismiss_notifications(browser)
+        img = _image(browser.png())
+        if _changed(img, ref)[:, :PANEL_LEFT].mean() > 0.01:
+            return img
+        time.sleep(0.3)
+    return img
+
+
+def _open(browser, viewer) -> None:
+    browser.goto(viewer.url)
+    t_end = time.monotonic() + 60
+    while not viewer.server.get_clients():
+        assert time.monotonic() < t_end, "the page never connected to the viser server"
+        time.sleep(0.1)
+
+
+def _page_inputs(browser) -> list[str]:
+    res = browser.call("Runtime.evaluate", returnByValue=True, expression=(
+        "Array.from(document.querySelectorAll('input, textarea')).map(i => i.value)"))
+    return res["result"]["value"]
+
+
+def _wait_for_inputs(browser, predicate, timeout: float = 20.0) -> list[str]:
+    t_end = time.monotonic() + timeout
+    while True:
+        vals = _page_inputs(browser)
+        if predicate(vals) or time.monotonic() > t_end:
+            return vals
+        time.sleep(0.2)
+
+
+def _keep(img: np.ndarray, name: str) -> None:
+    folder = os.environ.get("DIFIK_VIZ_SCREENSHOTS")
+    if folder:
+        from PIL import Image
+
+        os.makedirs(folder, exist_ok=True)
+        Image.fromarray(img.astype(np.uint8)).save(os.path.join(folder, name), optimize=True)
+
+
+def _robot_drawn(browser, viewer, name: str) -> tuple[np.ndarray, dict]:
+    """Screenshots with and without the robot; the share of robot pixels and their extent."""
+    with_robot = _settled(browser)
+    viewer.root.visible = False
+    for t in viewer.targets.values():
+        t.control.visible = False
+    empty = _after_change(browser, with_robot)
+    viewer.root.visible = True
+    for t in viewer.targets.values():
+        t.control.visible = True
+    robot = _changed(with_robot, empty)[:, :PANEL_LEFT]
+    rows = np.flatnonzero(robot.any(1))
+    cols = np.flatnonzero(robot.any(0))
+    stats = {"share": float(robot.mean()),
+             "height": (rows[-1] - rows[0] + 1) / HEIGHT if len(rows) else 0.0,
+             "width": (cols[-1] - cols[0] + 1) / PANEL_LEFT if len(cols) else 0.0}
+    print(f"{name}: robot pixels {100 * stats['share']:.1f}% of the scene area, "
+          f"spanning {100 * stats['height']:.0f}% of its height and "
+          f"{100 * stats['width']:.0f}% of its width")
+    return with_robot, stats
+
+
+def _drag_and_check(browser, viewer, frame: str, dq: float):
+    """Move ``frame``'s target to a reachable pose and check the answer in Python and in the page."""
+    chain = viewer.targets[frame].chain
+    cols = viewer.targets[frame].columns
+    q_before = viewer.q.copy()
+    q_goal = torch.as_tensor(q_before[cols]) + dq
+    q_goal = torch.minimum(torch.maximum(q_goal, chain.lower), chain.upper)
+    T = chain.fk(q_goal).numpy()
+    res = viewer.move_target(frame, T)
+    assert bool(res.success), (float(res.pos_err), float(res.rot_err))
+    # The configuration shown moved to the IK answer, whose FK reaches the target.
+    assert np.abs(viewer.q - q_before).max() > 0.05
+    p = chain.fk(torch.as_tensor(viewer.q[cols]))[:3, 3].numpy()
+    assert np.linalg.norm(p - T[:3, 3]) < 1e-5
+    assert [s.value for s in viewer.sliders] == pytest.approx(viewer.q.tolist(), abs=1e-9)
+    status = viewer.targets[frame].status.value
+    assert status.startswith("solved") and f"pos err {float(res.pos_err):.1e} m" in status
+    # ... and the page shows the new joint values and the error.
+    vals = _wait_for_inputs(browser, lambda v: status in v)
+    assert status in vals, vals
+    shown = [float(x) for x in vals if re.fullmatch(r"-?\d+(\.\d+)?", x)]
+    moved = int(np.argmax(np.abs(viewer.q - q_before)))
+    assert any(abs(x - viewer.q[moved]) < 2e-3 for x in shown), (shown, viewer.q[moved])
+    return res
+
+
+def test_panda_page_draws_the_robot_framed_and_the_target_moves_it(browser):
+    t0 = time.perf_counter()
+    with viz.view("panda", port=0) as viewer:
+        assert viewer.missing_meshes == [] and viewer.shape_links == []
+        _open(browser, viewer)
+        img, stats = _robot_drawn(browser, viewer, "panda")
+        _keep(img, "viewer_panda.png")
+        assert stats["share"] > 0.05  # the robot, not a speck
+        assert stats["height"] > 0.4  # framed: the camera fits the robot's bounding box
+        _drag_and_check(browser, viewer, "panda_hand", dq=0.3)
+        moved = _after_change(browser, img)
+        _keep(moved, "viewer_panda_moved.png")
+        share = float(_changed(moved, img)[:, :PANEL_LEFT].mean())
+        print(f"panda: {100 * share:.1f}% of the scene's pixels changed after the target moved")
+        assert share > 0.01
+    print(f"panda page test: {time.perf_counter() - t0:.1f} s")
+
+
+def test_tree_page_draws_every_link_and_targets_move_it(browser):
+    try:
+        robot = difik.load("allegro_right")
+    except difik.DifikError as exc:
+        pytest.skip(f"whole trees are not loadable here yet (difik.load('allegro_right'): {exc})")
+    tips = [f for f in robot.frames if "tip" in f][:2]
+    assert len(tips) == 2, robot.frames
+    with viz.view(robot, port=0, targets=tips) as viewer:
+        assert viewer.frames == list(robot.frames) and viewer.missing_meshes == []
+        _open(browser, viewer)
+        img, stats = _robot_drawn(browser, viewer, "allegro_right")
+        _keep(img, "viewer_allegro_right.png")
+        assert stats["share"] > 0.05 and stats["height"] > 0.4
+        for tip in tips:
+            _drag_and_check(browser, viewer, tip, dq=0.25)
+
+
+def test_show_plays_a_trajectory():
+    robot = difik.load("panda")
+    q = torch.linspace(0, 1, 5)[:, None] * (robot.upper - robot.lower) + robot.lower
+    with viz.show(robot, q, port=0) as viewer:
+        assert viewer.timeline.max == 4 and viewer.targets == {}
+        viewer._playing.value = False
+        viewer.timeline.value = 3
+        assert viewer.q == pytest.approx(q[3].numpy(), abs=1e-12)
+        np.testing.assert_allclose(viewer._frame_handles["panda_hand"].position,
+                                   robot.fk(q[3])[:3, 3].numpy(), atol=1e-6)
+    with viz.show(robot, q[2], port=0) as viewer:  # one configuration: sliders at it
+        assert [s.value for s in viewer.sliders] == pytest.approx(q[2].tolist(), abs=1e-9)
+
+
+def test_missing_meshes_are_drawn_as_shapes_and_named(capsys):
+    robot = difik.load("panda")
+    gone = "package://example-robot-data/robots/panda_description/meshes/visual/link3.dae"
+    assert gone in robot.urdf
+    text = robot.urdf.replace(gone, "package://nowhere/link3.dae")
+    with viz.view(text, ee="panda_hand", port=0) as viewer:
+        assert viewer.missing_meshes == ["package://nowhere/link3.dae"]
+        assert viewer.shape_links == ["panda_link3"]
+
+
+def test_port_in_use_names_a_free_one(capsys):
+    with viz.view("panda", port=0, targets=[]) as viewer:
+        port = viewer.server.get_port()
+        with pytest.raises(difik.errors.PortInUseError) as info:
+            viz.view("panda", port=port)
+        free = info.value.free_port
+        assert free != port and viz.port_is_free("127.0.0.1", free)
+        assert f"--port {free}" in str(info.value)
+        assert main(["view", "panda", "--port", str(port)]) == 2
+        assert "already in use" in capsys.readouterr().err
+
+
+def test_cli_unknown_robot_and_target_are_clear(capsys):
+    assert main(["view", "no_such_robot", "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown robot 'no_such_robot'" in err and "panda" in err
+    assert main(["view", "panda", "--port", "0", "--target", "nope"]) == 2
+    assert "panda_hand" in capsys.readouterr().err
+
+
+def test_missing_extra_names_the_install_command(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "viser", None)  # import viser -> ImportError
+    with pytest.raises(difik.errors.MissingExtraError, match=r'pip install "difik\[viz\]"'):
+        viz.view("panda", port=0)
+    assert main(["view", "panda", "--port", "0"]) == 2
+    assert 'pip install "difik[viz]"' in capsys.readouterr().err
