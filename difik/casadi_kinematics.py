@@ -113,18 +113,46 @@ class SymbolicKinematics:
         return int(self.q.numel())
 
 
-def symbolic_kinematics(robot_or_spec, name: str = "chain") -> SymbolicKinematics:
+def symbolic_kinematics(robot_or_spec, name: str = "chain", frame: str | None = None
+                        ) -> SymbolicKinematics:
     """Build the symbolic FK and Jacobians of a ``Robot`` (or its ``ChainSpec``).
 
     Every joint type difik supports is handled: revolute and continuous joints rotate about their
     local z axis (a continuous joint is a plain angle here, unbounded), prismatic joints translate
     along it; fixed joints are already folded into the constants ``P``.
+
+    ``frame``: any frame of a ``Robot`` (a tree's link): the chain from the base to it, from the
+    same :class:`difik.urdf.TreeSpec` constants as the torch kernel, as a function of all of the
+    robot's coordinates (mimic joints follow their masters; other joints get zero columns).
     """
     ca = import_casadi()
-    spec = _spec_of(robot_or_spec)
-    n = spec.dof
+    if frame is None:
+        spec = _spec_of(robot_or_spec)
+        n = spec.dof
+        q = ca.SX.sym("q", n)
+        theta, S = [q[i] for i in range(n)], None
+    else:
+        if not hasattr(robot_or_spec, "chain"):
+            raise TypeError("frame= needs a difik Robot, got " + type(robot_or_spec).__name__)
+        ch = robot_or_spec.chain(frame)
+        q = ca.SX.sym("q", robot_or_spec.dof)
+        if ch.spec is None:  # no joint moves the frame: a constant pose
+            T = ca.DM(robot_or_spec.tree.frame_offset[robot_or_spec.frame_index(frame)])
+            J = ca.SX.zeros(6, robot_or_spec.dof)
+            Tsx = ca.SX(T)
+            return SymbolicKinematics(
+                q=q, R=Tsx[:3, :3], p=Tsx[:3, 3], T=Tsx, J=J, J_autodiff=J,
+                fk=ca.Function(f"{name}_fk", [q], [Tsx], ["q"], ["T"]),
+                jacobian=ca.Function(f"{name}_jacobian", [q], [J], ["q"], ["J"]),
+                jacobian_autodiff=ca.Function(f"{name}_jacobian_autodiff", [q], [J], ["q"],
+                                              ["J"]))
+        spec = ch.spec
+        n = spec.dof
+        theta = [q[int(c)] * float(a) + float(b) if (a, b) != (1.0, 0.0) else q[int(c)]
+                 for c, a, b in zip(ch.coord, ch.scale, ch.offset)]
+        S = np.zeros((n, robot_or_spec.dof))
+        S[np.arange(n), ch.coord] = ch.scale
     P = np.asarray(spec.P, dtype=np.float64)
-    q = ca.SX.sym("q", n)
     # Start from P[0].
     R = [[float(P[0, r, c]) for c in range(3)] for r in range(3)]
     p = [float(P[0, r, 3]) for r in range(3)]
@@ -134,9 +162,9 @@ def symbolic_kinematics(robot_or_spec, name: str = "chain") -> SymbolicKinematic
         axes.append([R[r][2] for r in range(3)])
         origins.append(list(p))
         if spec.joint_types[i] == "prismatic":
-            p = [p[r] + q[i] * R[r][2] for r in range(3)]
+            p = [p[r] + theta[i] * R[r][2] for r in range(3)]
         else:  # revolute or continuous: R <- R Rz(q_i)
-            c, s = ca.cos(q[i]), ca.sin(q[i])
+            c, s = ca.cos(theta[i]), ca.sin(theta[i])
             R = [[R[r][0] * c + R[r][1] * s, R[r][1] * c - R[r][0] * s, R[r][2]]
                  for r in range(3)]
         R, p = _apply_const(R, p, P[i + 1])
@@ -157,12 +185,14 @@ def symbolic_kinematics(robot_or_spec, name: str = "chain") -> SymbolicKinematic
         else:
             cols.append(ca.vertcat(ca.cross(z, p_sx - ca.vertcat(*origins[i])), z))
     J = ca.horzcat(*cols)
+    if S is not None:  # chain joints -> the robot's coordinates
+        J = ca.mtimes(J, ca.DM(S))
 
     # The same Jacobian by symbolic differentiation: v = dp/dq, [w_i]_x = (dR/dq_i) R^T.
     Jv = ca.jacobian(p_sx, q)
     JR = ca.jacobian(ca.vec(R_sx), q)  # (9, n), column-major vec
     wcols = []
-    for i in range(n):
+    for i in range(q.numel()):
         dR = ca.reshape(JR[:, i], 3, 3)
         W = ca.mtimes(dR, R_sx.T)
         # vee of the skew part (W is skew for an exact rotation; average for symmetry)

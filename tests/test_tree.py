@@ -330,3 +330,22 @@ def test_floating_joint_in_a_tree_is_refused():
     text = _urdf(_joint("j1", "a", "b") + _joint("free", "a", "c", jtype="floating"))
     with pytest.raises(errors.UnsupportedJointError, match="floating"):
         difik.load(text)
+
+
+@pytest.mark.parametrize("name,frame", [("baxter", "right_gripper"),
+                                        ("panda_full", "panda_rightfinger"),
+                                        ("talos", "gripper_left_fingertip_3_link"),
+                                        ("baxter", "base")])
+def test_casadi_kinematics_of_tree_frames_match_pinocchio(robots, name, frame):
+    from difik import casadi_kinematics as ck
+
+    robot = robots(name)
+    q = robot.sample(3, generator=torch.Generator().manual_seed(0)).numpy()
+    sk = ck.symbolic_kinematics(robot, frame=frame)
+    ref = Reference(robot)
+    T_ref = ref.frame_poses(q, [frame])[:, 0]
+    J_ref = ref.frame_jacobian(q, frame)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.fk, q), T_ref, atol=TOL64, rtol=0)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian, q), J_ref, atol=TOL64, rtol=0)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian_autodiff, q), J_ref, atol=1e-11,
+                               rtol=0)
