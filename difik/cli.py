@@ -2,7 +2,7 @@
 
     difik robots                 list the robots difik.load knows, with dof, base and end effector
     difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
-    difik fk ROBOT Q1 Q2 ...     the end-effector pose at one configuration [rad, m]
+    difik fk ROBOT Q1 Q2 ...     the end-effector pose (or --frame LINK's) at one configuration
 """
 
 from __future__ import annotations
@@ -28,12 +28,16 @@ def main(argv=None) -> int:
     f.add_argument("robot")
     f.add_argument("q", type=float, nargs="+")
     f.add_argument("--ee", default=None)
+    f.add_argument("--frame", default=None, help="a frame (link) of the robot; default: its ee")
     args = ap.parse_args(argv)
     try:
         if args.cmd == "robots":
             for name in difik.known_robots():
                 r = difik.load(name)
-                print(f"{name:16s} dof={r.dof:<2d} {r.base} -> {r.ee}")
+                what = f"{r.base} -> {r.ee}" if r.is_chain else (
+                    f"whole tree from {r.base}, {len(r.frames)} frames, {len(r.mimic)} mimic joints"
+                    + (f", default frame {r.ee}" if r.ee else ""))
+                print(f"{name:16s} dof={r.dof:<3d} {what}")
             return 0
         if args.cmd == "check":
             robot = difik.load(args.robot, ee=args.ee, base=args.base)
@@ -43,7 +47,7 @@ def main(argv=None) -> int:
                   f"Jacobian {err['jacobian']:.1e}")
             return 0 if max(err.values()) < 1e-12 else 1
         robot = difik.load(args.robot, ee=args.ee)
-        T = robot.fk(torch.tensor(args.q, dtype=torch.float64))
+        T = robot.fk(torch.tensor(args.q, dtype=torch.float64), frame=args.frame)
         print(T.numpy())
         return 0
     except difik.DifikError as exc:
