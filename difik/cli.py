@@ -31,7 +31,8 @@ def main(argv=None) -> int:
     f.add_argument("q", type=float, nargs="+")
     f.add_argument("--ee", default=None)
     f.add_argument("--frame", default=None, help="a frame (link) of the robot; default: its ee")
-    v = sub.add_parser("view", help="serve the 3D viewer in the browser (pip install \"difik[viz]\")")
+    v = sub.add_parser("view",
+                       help='serve the 3D viewer in the browser (pip install "difik[viz]")')
     v.add_argument("robot", help="a known name, a URDF path or URDF text")
     v.add_argument("--port", type=int, default=8080, help="0: any free port (default 8080)")
     v.add_argument("--host", default="127.0.0.1",

@@ -82,7 +82,7 @@ def port_is_free(host: str, port: int) -> bool:
 
 
 def free_port(host: str = "127.0.0.1", start: int | None = None, tries: int = 50) -> int:
-    """A port that is free on ``host``: the first free one after ``start``, else one the OS picks."""
+    """A free port on ``host``: the first free one after ``start``, else one the OS picks."""
     if start is not None:
         for p in range(start + 1, min(start + 1 + tries, 65536)):
             if port_is_free(host, p):
@@ -479,6 +479,11 @@ class Viewer:
         else:  # the chain from the base to this frame, solved on its own joints
             chain = difik.load(r.urdf, ee=frame, base=r.base, dtype=r.dtype, device=r.device)
         names = r.joint_names
+        outside = [n for n in chain.joint_names if n not in names]
+        if outside:  # e.g. a mimic joint, folded into its master in the whole robot
+            raise InvalidArgumentError(
+                f"the chain to target frame {frame!r} moves joints that are not coordinates of "
+                f"{r.name!r} ({', '.join(outside)}); choose another frame")
         return chain, [names.index(n) for n in chain.joint_names]
 
     def _add_target(self, frame: str, chain, columns, poses, size: float) -> None:
@@ -486,7 +491,7 @@ class Viewer:
 
         T = poses[self.frames.index(frame)]
         control = self.server.scene.add_transform_controls(
-            f"/targets/{_node(frame)}", scale=max(0.1, 0.12 * size),
+            f"/targets/{_node(frame)}", scale=max(0.03, 0.12 * size),
             wxyz=_wxyz(T[:3, :3]), position=T[:3, 3])
         status = self.server.gui.add_text(f"IK {frame}", "drag the target", multiline=True,
                                           disabled=True)

@@ -1,6 +1,7 @@
 """Allegro hand (16 joints, 4 fingers): fingertip positions and Jacobians of a whole tree.
 
     python examples/allegro.py [--quick] [--n 1000] [--out examples/out/allegro]
+                               [--view [--port 8080]]
 
 Loads the right Allegro hand as a whole robot (every joint a coordinate), computes the four
 fingertip positions of a batch of hand configurations and their Jacobians (``(n, 4, 6, 16)``,
@@ -28,6 +29,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="a small batch (the smoke test)")
     ap.add_argument("--n", type=int, default=1000, help="hand configurations")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "allegro"))
+    ap.add_argument("--view", action="store_true",
+                    help="afterwards, open the browser viewer (pip install \"difik[viz]\") until "
+                         "Ctrl-C")
+    ap.add_argument("--port", type=int, default=8080, help="the viewer's port (with --view)")
     args = ap.parse_args(argv)
     n = 64 if args.quick else args.n
     robot = difik.load("allegro_right")
@@ -87,7 +92,15 @@ def main(argv=None):
                "batch": n, "ms": dt * 1e3, "pinocchio_max_error": err, "fd_max_error": fd_err}
     with open(os.path.join(args.out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
-    return 0 if worst < 1e-12 and fd_err < 1e-7 else 1
+    ok = worst < 1e-12 and fd_err < 1e-7
+    if args.view:
+        import difik.viz
+
+        viewer = difik.viz.view(robot, port=args.port, targets=TIPS)
+        print(f"\nthe hand, an IK target on each fingertip: {viewer.url}  (Ctrl-C to stop)",
+              flush=True)
+        viewer.wait()
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

@@ -184,6 +184,6 @@ def view_answers(robot, q, port: int) -> None:
     import difik.viz
 
     viewer = difik.viz.show(robot, q, port=port, fps=2.0)
-    print(f"\nthe first {len(q)} numerical IK answers, one per step: {viewer.url}  (Ctrl-C to stop)",
-          flush=True)
+    print(f"\nthe first {len(q)} numerical IK answers, one per step: {viewer.url}  "
+          "(Ctrl-C to stop)", flush=True)
     viewer.wait()

@@ -1,6 +1,7 @@
 """Baxter (two 7-joint arms, a head, two grippers): a whole bimanual robot in one call.
 
     python examples/baxter.py [--quick] [--n 1000] [--out examples/out/baxter]
+                              [--view [--port 8080]]
 
 Loads Baxter as a whole robot (17 coordinates: head pan, both arms, both grippers; each
 gripper's second finger is a mimic joint), computes both grippers' poses and their Jacobians in
@@ -28,6 +29,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="a small batch (the smoke test)")
     ap.add_argument("--n", type=int, default=1000, help="configurations")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "out", "baxter"))
+    ap.add_argument("--view", action="store_true",
+                    help="afterwards, open the browser viewer (pip install \"difik[viz]\") until "
+                         "Ctrl-C")
+    ap.add_argument("--port", type=int, default=8080, help="the viewer's port (with --view)")
     args = ap.parse_args(argv)
     n = 64 if args.quick else args.n
     robot = difik.load("baxter")
@@ -79,7 +84,15 @@ def main(argv=None):
                "ms": dt * 1e3, "pinocchio_max_error": err, "cross_talk": cross_talk}
     with open(os.path.join(args.out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
-    return 0 if worst < 1e-12 and max(cross_talk.values()) == 0 else 1
+    ok = worst < 1e-12 and max(cross_talk.values()) == 0
+    if args.view:
+        import difik.viz
+
+        viewer = difik.viz.view(robot, port=args.port, targets=["left_gripper", "right_gripper"])
+        print(f"\nthe whole robot, an IK target on each gripper: {viewer.url}  (Ctrl-C to stop)",
+              flush=True)
+        viewer.wait()
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

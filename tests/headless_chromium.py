@@ -41,6 +41,7 @@ class Chromium:
              "--enable-unsafe-swiftshader", "--disable-background-networking",
              "--disable-component-update", "--disable-sync", "--no-first-run",
              "--no-default-browser-check", "--disable-extensions", "--mute-audio",
+             "--disable-breakpad",
              f"--user-data-dir={self._dir}", f"--window-size={width},{height}",
              "--remote-debugging-port=0", "--remote-allow-origins=*", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

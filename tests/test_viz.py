@@ -26,7 +26,7 @@ pytest.importorskip("viser", reason='the viz extra is not installed: pip install
 from headless_chromium import Chromium, find_chromium  # noqa: E402
 
 WIDTH, HEIGHT = 1000, 640
-PANEL_LEFT = WIDTH - 340  # viser's GUI panel covers the top right; robot pixels are judged left of it
+PANEL_LEFT = WIDTH - 340  # viser's GUI panel is at the top right: judge left of it
 
 
 @pytest.fixture(scope="module")
@@ -70,13 +70,13 @@ def _settled(browser, tries: int = 8) -> np.ndarray:
     return last
 
 
-def _after_change(browser, ref: np.ndarray, tries: int = 10) -> np.ndarray:
-    """The first screenshot that differs from ``ref`` in more than 1% of the scene's pixels (a
-    scene update arrives as one message, so the first changed frame is the whole change)."""
+def _after_change(browser, ref: np.ndarray, least: float = 0.01, tries: int = 10) -> np.ndarray:
+    """The first screenshot that differs from ``ref`` in more than ``least`` of the scene's pixels
+    (a scene update arrives as one message, so the first changed frame is the whole change)."""
     for _ in range(tries):
         _dismiss_notifications(browser)
         img = _image(browser.png())
-        if _changed(img, ref)[:, :PANEL_LEFT].mean() > 0.01:
+        if _changed(img, ref)[:, :PANEL_LEFT].mean() > least:
             return img
         time.sleep(0.3)
     return img
@@ -115,11 +115,13 @@ def _keep(img: np.ndarray, name: str) -> None:
 
 
 def _robot_drawn(browser, viewer, name: str) -> tuple[np.ndarray, dict]:
-    """Screenshots with and without the robot; the share of robot pixels and their extent."""
-    with_robot = _settled(browser)
-    viewer.root.visible = False
-    for t in viewer.targets.values():
+    """Screenshots with and without the robot (targets hidden in both); the share of the scene's
+    pixels that the robot covers and their extent."""
+    shown = _settled(browser)  # the page as it opens (the README's picture)
+    for t in viewer.targets.values():  # the targets' gizmos are not the robot
         t.control.visible = False
+    with_robot = _after_change(browser, shown, least=1e-3) if viewer.targets else shown
+    viewer.root.visible = False
     empty = _after_change(browser, with_robot)
     viewer.root.visible = True
     for t in viewer.targets.values():
@@ -133,11 +135,11 @@ def _robot_drawn(browser, viewer, name: str) -> tuple[np.ndarray, dict]:
     print(f"{name}: robot pixels {100 * stats['share']:.1f}% of the scene area, "
           f"spanning {100 * stats['height']:.0f}% of its height and "
           f"{100 * stats['width']:.0f}% of its width")
-    return with_robot, stats
+    return shown, stats
 
 
 def _drag_and_check(browser, viewer, frame: str, dq: float):
-    """Move ``frame``'s target to a reachable pose and check the answer in Python and in the page."""
+    """Move ``frame``'s target to a reachable pose; check the answer in Python and in the page."""
     chain = viewer.targets[frame].chain
     cols = viewer.targets[frame].columns
     q_before = viewer.q.copy()
