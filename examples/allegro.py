@@ -94,9 +94,9 @@ def main(argv=None):
         json.dump(summary, fh, indent=2)
     ok = worst < 1e-12 and fd_err < 1e-7
     if args.view:
-        import difik.viz
+        from difik import viz  # the viz extra, only when asked for
 
-        viewer = difik.viz.view(robot, port=args.port, targets=TIPS)
+        viewer = viz.view(robot, port=args.port, targets=TIPS)
         print(f"\nthe hand, an IK target on each fingertip: {viewer.url}  (Ctrl-C to stop)",
               flush=True)
         viewer.wait()

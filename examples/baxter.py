@@ -86,9 +86,9 @@ def main(argv=None):
         json.dump(summary, fh, indent=2)
     ok = worst < 1e-12 and max(cross_talk.values()) == 0
     if args.view:
-        import difik.viz
+        from difik import viz  # the viz extra, only when asked for
 
-        viewer = difik.viz.view(robot, port=args.port, targets=["left_gripper", "right_gripper"])
+        viewer = viz.view(robot, port=args.port, targets=["left_gripper", "right_gripper"])
         print(f"\nthe whole robot, an IK target on each gripper: {viewer.url}  (Ctrl-C to stop)",
               flush=True)
         viewer.wait()
