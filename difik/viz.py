@@ -14,7 +14,8 @@ The meshes come from the URDF's ``<visual>`` elements, loaded by yourdfpy and tr
 (``.dae`` through pycollada); ``package://`` paths are resolved against the installed
 example-robot-data and the URDF's own folder. A link whose mesh files cannot be found is drawn
 as simple shapes (a ball at its origin, a rod to each child joint) and the missing files are
-listed in :attr:`Viewer.missing_meshes`, printed, and shown in the page.
+listed in :attr:`Viewer.missing_meshes`, printed, and shown in the page; a URDF without any
+visual (the bundled planar arms) is drawn entirely that way.
 
 A target (viser transform control) on a frame runs :func:`difik.ik.solve` from the configuration
 shown every time it moves (``q0`` = current configuration, and ``q_ref`` where the solver takes
@@ -198,22 +199,28 @@ def _load_parts(robot, urdf_dir, yourdfpy, trimesh):
         parts.append(_Part(a, f"{link}/{gname}", m))
         links_with_mesh.add(link)
 
-    # Links whose visual meshes are all missing: a ball and a rod to each child joint.
+    # Links whose visual meshes are all missing, or every link of a URDF without any visual:
+    # a ball at the link's origin and a rod to each child joint, sized to the robot.
     missing_set = set(missing)
+    no_visuals = not parts
     shape_links: list[str] = []
     children: dict[str, list[np.ndarray]] = {}
     for j in model.robot.joints:
         xyz = np.zeros(3) if j.origin is None else np.asarray(j.origin)[:3, 3]
         children.setdefault(j.parent, []).append(xyz)
+    reach = sum(float(np.linalg.norm(x)) for xs in children.values() for x in xs)
+    radius = min(max(reach / 60, 0.004), 0.025)
     for link in model.robot.links:
         files = [v.geometry.mesh.filename for v in link.visuals
                  if v.geometry is not None and v.geometry.mesh is not None]
-        if link.name in links_with_mesh or not any(f in missing_set for f in files):
+        if link.name in links_with_mesh or not (
+                no_visuals or any(f in missing_set for f in files)):
             continue
-        pieces = [trimesh.creation.icosphere(subdivisions=2, radius=0.025)]
+        pieces = [trimesh.creation.icosphere(subdivisions=2, radius=radius)]
         for xyz in children.get(link.name, []):
             if np.linalg.norm(xyz) > 1e-6:
-                pieces.append(trimesh.creation.cylinder(radius=0.012, segment=[np.zeros(3), xyz]))
+                pieces.append(trimesh.creation.cylinder(radius=0.5 * radius,
+                                                        segment=[np.zeros(3), xyz]))
         m = trimesh.util.concatenate(pieces)
         m.visual.face_colors = (*FALLBACK_RGB, 255)
         a = anchor(link.name)
@@ -283,7 +290,7 @@ class Viewer:
         url: ``http://host:port`` of the page.
         frames: the posed frames (``robot.frames`` or ``robot.link_names``).
         missing_meshes: URDF mesh filenames that could not be found.
-        shape_links: the links drawn as simple shapes because their mesh files are missing.
+        shape_links: the links drawn as simple shapes (mesh files missing, or no visuals at all).
         q: ``(dof,)`` float64 numpy copy of the configuration shown [rad or m].
         sliders: one viser slider per coordinate (``robot.joint_names`` order), or empty.
         targets: frame name -> :class:`TargetState`.

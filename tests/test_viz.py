@@ -211,6 +211,29 @@ def test_show_plays_a_trajectory():
                                    robot.fk(q[3])[:3, 3].numpy(), atol=1e-6)
     with viz.show(robot, q[2], port=0) as viewer:  # one configuration: sliders at it
         assert [s.value for s in viewer.sliders] == pytest.approx(q[2].tolist(), abs=1e-9)
+        frames = list(viewer._frame_handles.values())
+        assert not any(h.show_axes for h in frames)
+        viewer._show_frames.value = True  # the "Show frames" checkbox
+        assert all(h.show_axes for h in frames)
+
+
+def test_cli_serves_the_page_and_prints_its_url():
+    import subprocess
+    import urllib.request
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [os.path.dirname(os.path.dirname(difik.__file__)), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "difik", "view", "planar_3link", "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"(http://127\.0\.0\.1:\d+)", line)
+        assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
+        with urllib.request.urlopen(m.group(1), timeout=30) as r:
+            assert r.status == 200 and b"<html" in r.read(2000).lower()
+    finally:
+        proc.terminate()
+        proc.wait(30)
 
 
 def test_missing_meshes_are_drawn_as_shapes_and_named(capsys):
@@ -221,6 +244,8 @@ def test_missing_meshes_are_drawn_as_shapes_and_named(capsys):
     with viz.view(text, ee="panda_hand", port=0) as viewer:
         assert viewer.missing_meshes == ["package://nowhere/link3.dae"]
         assert viewer.shape_links == ["panda_link3"]
+    with viz.view("planar_3link", port=0) as viewer:  # a URDF without any visual
+        assert viewer.missing_meshes == [] and viewer.shape_links == viewer.frames
 
 
 def test_port_in_use_names_a_free_one(capsys):
