@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+import threading
 import time
 import urllib.request
 
@@ -30,8 +31,7 @@ class Chromium:
     """One headless browser with one page; ``with Chromium() as b: b.goto(url); b.png()``."""
 
     def __init__(self, width: int = 1200, height: int = 800, timeout: float = 30.0):
-        from websockets.sync.client import connect
-
+        self._ws = None
         exe = find_chromium()
         if exe is None:
             raise FileNotFoundError("no chromium executable on PATH")
@@ -45,6 +45,15 @@ class Chromium:
              f"--user-data-dir={self._dir}", f"--window-size={width},{height}",
              "--remote-debugging-port=0", "--remote-allow-origins=*", "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            self._connect(timeout, width, height)
+        except BaseException:
+            self.close()
+            raise
+
+    def _connect(self, timeout: float, width: int, height: int) -> None:
+        from websockets.sync.client import connect
+
         port = None
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:  # "DevTools listening on ws://127.0.0.1:PORT/..."
@@ -56,11 +65,8 @@ class Chromium:
                 port = int(m.group(1))
                 break
         if port is None:
-            self.close()
             raise RuntimeError("chromium did not open its DevTools port")
         # Keep reading stderr so that the pipe never fills up.
-        import threading
-
         threading.Thread(target=lambda: [None for _ in self.proc.stderr], daemon=True).start()
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=timeout) as r:
             pages = [t for t in json.load(r) if t["type"] == "page"]
@@ -90,10 +96,8 @@ class Chromium:
         return base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
 
     def close(self) -> None:
-        try:
+        if self._ws is not None:
             self._ws.close()
-        except Exception:
-            pass
         if self.proc.poll() is None:
             self.proc.terminate()
             try:

@@ -34,7 +34,14 @@ def browser():
     if find_chromium() is None:
         pytest.skip("no Chromium: install the Debian package `chromium` (.ci/run does) or set "
                     "DIFIK_CHROMIUM to a Chrome/Chromium executable")
-    with Chromium(WIDTH, HEIGHT, timeout=60) as b:
+    for attempt in range(3):  # a browser that fails to start once gets two more tries
+        try:
+            b = Chromium(WIDTH, HEIGHT, timeout=60)
+            break
+        except (RuntimeError, OSError, TimeoutError):
+            if attempt == 2:
+                raise
+    with b:
         yield b
 
 
@@ -49,6 +56,16 @@ def _changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(a - b).sum(-1) > 40
 
 
+def _shot(browser, tries: int = 3) -> np.ndarray:
+    """A screenshot; a software-rendered frame can take long on a loaded machine, so retry."""
+    for k in range(tries):
+        try:
+            return _image(browser.png())
+        except TimeoutError:
+            if k == tries - 1:
+                raise
+
+
 def _dismiss_notifications(browser) -> None:
     # "Software WebGL rendering detected": true here, and it covers part of the scene.
     browser.call("Runtime.evaluate", expression=(
@@ -59,11 +76,11 @@ def _dismiss_notifications(browser) -> None:
 def _settled(browser, tries: int = 8) -> np.ndarray:
     """A screenshot once two in a row agree (the websocket scene has arrived and rendered)."""
     _dismiss_notifications(browser)
-    last = _image(browser.png())
+    last = _shot(browser)
     for _ in range(tries):
         time.sleep(0.5)
         _dismiss_notifications(browser)
-        img = _image(browser.png())
+        img = _shot(browser)
         if _changed(img, last).mean() < 1e-3:
             return img
         last = img
@@ -75,7 +92,7 @@ def _after_change(browser, ref: np.ndarray, least: float = 0.01, tries: int = 10
     (a scene update arrives as one message, so the first changed frame is the whole change)."""
     for _ in range(tries):
         _dismiss_notifications(browser)
-        img = _image(browser.png())
+        img = _shot(browser)
         if _changed(img, ref)[:, :PANEL_LEFT].mean() > least:
             return img
         time.sleep(0.3)
@@ -115,12 +132,11 @@ def _keep(img: np.ndarray, name: str) -> None:
 
 
 def _robot_drawn(browser, viewer, name: str) -> tuple[np.ndarray, dict]:
-    """Screenshots with and without the robot (targets hidden in both); the share of the scene's
-    pixels that the robot covers and their extent."""
-    shown = _settled(browser)  # the page as it opens (the README's picture)
-    for t in viewer.targets.values():  # the targets' gizmos are not the robot
+    """Screenshots with and without the robot (the targets' gizmos hidden in both); the share of
+    the scene's pixels that the robot covers and their extent."""
+    for t in viewer.targets.values():
         t.control.visible = False
-    with_robot = _after_change(browser, shown, least=1e-3) if viewer.targets else shown
+    with_robot = _settled(browser)
     viewer.root.visible = False
     empty = _after_change(browser, with_robot)
     viewer.root.visible = True
@@ -135,15 +151,15 @@ def _robot_drawn(browser, viewer, name: str) -> tuple[np.ndarray, dict]:
     print(f"{name}: robot pixels {100 * stats['share']:.1f}% of the scene area, "
           f"spanning {100 * stats['height']:.0f}% of its height and "
           f"{100 * stats['width']:.0f}% of its width")
-    return shown, stats
+    return with_robot, stats
 
 
-def _drag_and_check(browser, viewer, frame: str, dq: float):
+def _drag_and_check(browser, viewer, frame: str, dq):
     """Move ``frame``'s target to a reachable pose; check the answer in Python and in the page."""
     chain = viewer.targets[frame].chain
     cols = viewer.targets[frame].columns
     q_before = viewer.q.copy()
-    q_goal = torch.as_tensor(q_before[cols]) + dq
+    q_goal = torch.as_tensor(q_before[cols]) + torch.as_tensor(dq, dtype=torch.float64)
     q_goal = torch.minimum(torch.maximum(q_goal, chain.lower), chain.upper)
     T = chain.fk(q_goal).numpy()
     res = viewer.move_target(frame, T)
@@ -170,12 +186,12 @@ def test_panda_page_draws_the_robot_framed_and_the_target_moves_it(browser):
         assert viewer.missing_meshes == [] and viewer.shape_links == []
         _open(browser, viewer)
         img, stats = _robot_drawn(browser, viewer, "panda")
-        _keep(img, "viewer_panda.png")
         assert stats["share"] > 0.05  # the robot, not a speck
         assert stats["height"] > 0.4  # framed: the camera fits the robot's bounding box
-        _drag_and_check(browser, viewer, "panda_hand", dq=0.3)
+        # The base turns by -0.6 rad and the shoulder leans: the hand swings away to the left.
+        _drag_and_check(browser, viewer, "panda_hand", dq=[-0.6, 0.15, 0, 0, 0, 0, 0])
         moved = _after_change(browser, img)
-        _keep(moved, "viewer_panda_moved.png")
+        _keep(moved, "panda.png")  # the README's picture
         share = float(_changed(moved, img)[:, :PANEL_LEFT].mean())
         print(f"panda: {100 * share:.1f}% of the scene's pixels changed after the target moved")
         assert share > 0.01
@@ -193,10 +209,10 @@ def test_tree_page_draws_every_link_and_targets_move_it(browser):
         assert viewer.frames == list(robot.frames) and viewer.missing_meshes == []
         _open(browser, viewer)
         img, stats = _robot_drawn(browser, viewer, "allegro_right")
-        _keep(img, "viewer_allegro_right.png")
         assert stats["share"] > 0.05 and stats["height"] > 0.4
         for tip in tips:
             _drag_and_check(browser, viewer, tip, dq=0.25)
+        _keep(_after_change(browser, img), "allegro_right.png")
 
 
 def test_show_plays_a_trajectory():
@@ -217,23 +233,20 @@ def test_show_plays_a_trajectory():
         assert all(h.show_axes for h in frames)
 
 
-def test_cli_serves_the_page_and_prints_its_url():
-    import subprocess
+def test_cli_serves_the_page_and_prints_its_url(monkeypatch, capsys):
     import urllib.request
 
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [os.path.dirname(os.path.dirname(difik.__file__)), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen([sys.executable, "-m", "difik", "view", "planar_3link", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    try:
-        line = proc.stdout.readline()
-        m = re.search(r"(http://127\.0\.0\.1:\d+)", line)
-        assert m, (line, proc.stderr.read() if proc.poll() is not None else "")
-        with urllib.request.urlopen(m.group(1), timeout=30) as r:
-            assert r.status == 200 and b"<html" in r.read(2000).lower()
-    finally:
-        proc.terminate()
-        proc.wait(30)
+    served = []
+
+    def wait(viewer):  # instead of serving until Ctrl-C: fetch the page, then stop
+        with urllib.request.urlopen(viewer.url, timeout=30) as r:
+            served.append((r.status, b"<html" in r.read(2000).lower()))
+        viewer.close()
+
+    monkeypatch.setattr(viz.Viewer, "wait", wait)
+    assert main(["view", "planar_3link", "--port", "0"]) == 0
+    assert re.search(r"difik view planar_3link: http://127\.0\.0\.1:\d+", capsys.readouterr().out)
+    assert served == [(200, True)]
 
 
 def test_missing_meshes_are_drawn_as_shapes_and_named(capsys):
