@@ -541,11 +541,11 @@ class Viewer:
             ms = 1e3 * (time.perf_counter() - t0)
             t.result = res
             self.q[t.columns] = res.q.detach().to(torch.float64).cpu().numpy()
+            self._draw(move_targets=True, skip_target=frame)
             ok = bool(res.success)
             t.status.value = (f"{'solved' if ok else 'NOT solved'} in {ms:.0f} ms\n"
                               f"pos err {float(res.pos_err):.1e} m\n"
                               f"rot err {float(res.rot_err):.1e} rad")
-            self._draw(move_targets=True, skip_target=frame)
         return res
 
     # ---------------------------------------------------------------------------- timeline

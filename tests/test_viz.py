@@ -172,11 +172,16 @@ def _drag_and_check(browser, viewer, frame: str, dq):
     status = viewer.targets[frame].status.value
     assert status.startswith("solved") and f"pos err {float(res.pos_err):.1e} m" in status
     # ... and the page shows the new joint values and the error.
-    vals = _wait_for_inputs(browser, lambda v: status in v)
-    assert status in vals, vals
-    shown = [float(x) for x in vals if re.fullmatch(r"-?\d+(\.\d+)?", x)]
     moved = int(np.argmax(np.abs(viewer.q - q_before)))
-    assert any(abs(x - viewer.q[moved]) < 2e-3 for x in shown), (shown, viewer.q[moved])
+
+    def numbers(vals):
+        return [float(x) for x in vals if re.fullmatch(r"-?\d+(\.\d+)?", x)]
+
+    def shows_answer(vals):
+        return status in vals and any(abs(x - viewer.q[moved]) < 2e-3 for x in numbers(vals))
+
+    vals = _wait_for_inputs(browser, shows_answer)
+    assert shows_answer(vals), (status, viewer.q[moved], vals)
     return res
 
 
