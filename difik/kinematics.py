@@ -302,12 +302,26 @@ class _TreePlan:
             for j in tree.joint_path(f):
                 anc[i, pos[j] - 1] = 1.0
         self.anc = anc.to(dev)
+        self._gathers = {}
 
     def _prev_len(self, k):
         if k == 0:
             return 1
         lo, _, hi, _ = self.levels[k - 1]
         return hi - lo
+
+    def gathers(self, Bn: int) -> list:
+        """Per level, the parents' rows in the previous level's flat ``(L * B, 4, 4)`` block
+        (None: the block itself), cached per batch size."""
+        g = self._gathers.get(Bn)
+        if g is None:
+            g = [None if idx is None else
+                 (idx[:, None] * Bn + torch.arange(Bn, device=idx.device)).reshape(-1)
+                 for idx in self.par_index]
+            if len(self._gathers) > 32:
+                self._gathers.clear()
+            self._gathers[Bn] = g
+        return g
 
     def theta(self, q):
         """q (B, dof) -> (n, B): every planned joint's value (mimic joints from their masters)."""
@@ -343,6 +357,7 @@ class TreeKernel:
         S = torch.zeros(n, tree.dof, dtype=torch.float64)
         S[torch.arange(n), torch.as_tensor(tree.joint_coord)] = torch.as_tensor(tree.joint_scale)
         self.S = S.to(**kw)
+        self.eye = torch.eye(4, **kw)
         self._plans: dict = {}
 
     def plan(self, frames: tuple) -> _TreePlan:
@@ -358,7 +373,10 @@ class TreeKernel:
     # ---------------------------------------------------------------- joint poses
 
     def _small(self, plan, th):
-        """th (n, B) -> X (1 + n, B, 4, 4)."""
+        """th (n, B) -> X (1 + n, B, 4, 4).
+
+        Every joint transform at once, then one gather and one ``bmm`` per level on flat
+        ``(joints * B, 4, 4)`` views (joint-major): per-op overhead is what small batches pay."""
         Bn = th.shape[1]
         if plan.all_rev:
             f, g = torch.cos(th), torch.sin(th)
@@ -367,21 +385,19 @@ class TreeKernel:
             f = torch.where(r, torch.cos(th), th)
             g = torch.where(r, torch.sin(th), torch.zeros_like(th))
         G = torch.addcmul(plan.A[:, None], f[..., None, None], plan.B[:, None])
-        G = torch.addcmul(G, g[..., None, None], plan.C[:, None])  # (n, B, 4, 4)
-        eye = torch.eye(4, dtype=th.dtype, device=th.device).expand(1, Bn, 4, 4)
-        blocks = [eye]
+        G = torch.addcmul(G, g[..., None, None], plan.C[:, None]).view(-1, 4, 4)  # (n B, 4, 4)
+        blocks = [self.eye.expand(Bn, 4, 4)]
         prev = None
-        for k, (lo, _mid, hi, _par) in enumerate(plan.levels):
-            Gl = G[lo:hi]
+        gathers = plan.gathers(Bn)
+        for (lo, _mid, hi, _par), idx in zip(plan.levels, gathers):
+            Gl = G[lo * Bn:hi * Bn]
             if prev is None:
                 X = Gl
             else:
-                idx = plan.par_index[k]
-                Xp = prev if idx is None else prev.index_select(0, idx)
-                X = torch.matmul(Xp, Gl)
+                X = torch.bmm(prev if idx is None else prev.index_select(0, idx), Gl)
             blocks.append(X)
             prev = X
-        return torch.cat(blocks, 0)
+        return torch.cat(blocks, 0).view(1 + plan.n, Bn, 4, 4)
 
     def _large(self, plan, th, out=None):
         """th (n, B) -> X (1 + n, B, 3, 4): 3x4 blocks, constant offsets as batched GEMMs; in

@@ -167,6 +167,7 @@ class Robot:
         object.__setattr__(self, "device", torch.device(self.device))
         object.__setattr__(self, "_tree_kernel", TreeKernel(self.tree, self.dtype, self.device))
         object.__setattr__(self, "_frame_kernels", {})
+        object.__setattr__(self, "_frame_lists", {})
         object.__setattr__(self, "_frame_index",
                            {name: i for i, name in enumerate(self.tree.frame_names)})
         kw = dict(dtype=self.dtype, device=self.device)
@@ -333,7 +334,17 @@ class Robot:
         if isinstance(frame, str):
             return True, (self.frame_index(frame),)
         if isinstance(frame, (list, tuple)) and len(frame) > 0:
-            return False, tuple(self.frame_index(f) for f in frame)
+            key = tuple(frame)
+            try:
+                hit = self._frame_lists.get(key)
+            except TypeError:  # unhashable entries
+                hit = None
+            if hit is None:
+                hit = tuple(self.frame_index(f) for f in frame)
+                if len(self._frame_lists) > 64:
+                    self._frame_lists.clear()
+                self._frame_lists[key] = hit
+            return False, hit
         raise InputTypeError(f"frame must be a link name or a non-empty list of link names, got "
                              f"{frame!r}")
 
