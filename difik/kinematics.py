@@ -407,7 +407,7 @@ class TreeKernel:
         inplace = out is not None
         if inplace:
             # A turn of columns 0, 1 by q about z is one complex product: (x0 + i x1) e^{-iq}.
-            e = torch.polar(torch.ones_like(th), -th)[..., None] if plan.n_rev else None
+            e = torch.complex(torch.cos(th), -torch.sin(th))[..., None] if plan.n_rev else None
             X = out
             X[0] = torch.eye(4, **kw)[:3]
         else:
