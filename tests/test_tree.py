@@ -349,3 +349,18 @@ def test_casadi_kinematics_of_tree_frames_match_pinocchio(robots, name, frame):
     np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian, q), J_ref, atol=TOL64, rtol=0)
     np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian_autodiff, q), J_ref, atol=1e-11,
                                rtol=0)
+
+
+def test_chunked_large_batch_pass_matches_the_small_batch_pass(robots, monkeypatch):
+    robot = robots("talos")
+    q = robot.sample(kinematics.SOA_MIN_BATCH * 3 + 7, generator=torch.Generator().manual_seed(4))
+    frames = ["gripper_left_fingertip_3_link", "left_sole_link", "rgbd_optical_frame"]
+    monkeypatch.setattr(kinematics, "CACHE_BYTES", 1)  # chunks of SOA_MIN_BATCH: 4 of them
+    T, J = robot.fk_and_jacobian(q, frame=frames, point=[0.01, 0.02, 0.03])
+    P = robot.frame_poses(q)
+    for b0 in range(0, len(q), 100):
+        sl = slice(b0, b0 + 100)
+        Ts, Js = robot.fk_and_jacobian(q[sl], frame=frames, point=[0.01, 0.02, 0.03])
+        torch.testing.assert_close(T[sl], Ts, atol=1e-14, rtol=0)
+        torch.testing.assert_close(J[sl], Js, atol=1e-14, rtol=0)
+        torch.testing.assert_close(P[sl], robot.frame_poses(q[sl]), atol=1e-14, rtol=0)
