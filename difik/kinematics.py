@@ -31,7 +31,7 @@ from .urdf import ChainSpec
 #: Batches at least this large use the structure-of-arrays path.
 SOA_MIN_BATCH = 256
 #: Working-set size of one chunk of the tree kernel's large-batch pass (about an L2 cache).
-CACHE_BYTES = 1 << 21
+CACHE_BYTES = 1 << 22
 
 
 def fold_joint_constants(P: torch.Tensor, rev: torch.Tensor):

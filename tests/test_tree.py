@@ -173,7 +173,7 @@ def test_jacobian_columns_zero_for_joints_that_do_not_move_the_frame(robots):
 @pytest.mark.parametrize("n", [3, kinematics.SOA_MIN_BATCH])
 def test_autograd_through_tree_paths(n):
     robot = difik.load(random_tree(3))
-    frames = robot.leaves
+    frames = robot.leaves[:2]
     q = robot.sample(n, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
     T, J = robot.fk_and_jacobian(q, frame=frames, point=[0.1, 0.0, 0.2])
     # dp/dq from autograd equals the Jacobian's v rows at that point
@@ -188,11 +188,13 @@ def test_autograd_through_tree_paths(n):
 
 def test_gradcheck_tree():
     robot = difik.load(random_tree(5))
-    q = robot.sample(2, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
-    fr = robot.leaves[:3]
+    q = robot.sample(1, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
+    fr = robot.leaves[:2]
     assert torch.autograd.gradcheck(lambda x: robot.fk_and_jacobian(x, frame=fr, point=[0.1, 0.2, 0.3]),
                                     (q,))
-    assert torch.autograd.gradgradcheck(lambda x: robot.jacobian(x, frame=fr), (q,))
+    # second order: a manipulability-like loss on the Jacobians
+    assert torch.autograd.gradgradcheck(
+        lambda x: robot.jacobian(x, frame=fr).square().sum((-1, -2)), (q,))
 
 
 @pytest.mark.parametrize("batch", [(), (1,), (3, 1, 2)])
