@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError,
-                     URDFParseError)
+from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError,
+                     UnknownLinkError)
 from .kinematics import Kernel, TreeKernel
 from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree_spec, leaves,
-                   parse_urdf, resolve_source)
+                   parse_urdf, resolve_source, root_link, tree_structure)
 
 
 def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dtype = torch.float64,
@@ -72,10 +72,9 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
     if ee is None and src.default_ee is not None and not src.whole:
         ee = src.default_ee
     if ee is None and not src.whole:
-        from .urdf import _tree_structure, root_link
-        _tree_structure(model)  # clear errors for broken trees before anything else
+        tree_structure(model)  # clear errors for broken trees before anything else
         lv = leaves(model) if base is None or base == root_link(model) else []
-        if len(lv) == 1:
+        if len(lv) == 1:  # a single leaf: the chain to it, as before trees existed
             ee = lv[0]
     if ee is not None:
         chain_spec = build_chain_spec(model, base, ee)

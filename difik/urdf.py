@@ -508,7 +508,7 @@ class TreeSpec:
         return spec, path
 
 
-def _tree_structure(model):
+def tree_structure(model):
     """Children and parent joints per link; refuses joints naming missing links, links with two
     parents, and cycles."""
     link_names = [link.name for link in model.links]
@@ -563,7 +563,7 @@ def build_tree_spec(model, base: str | None = None, ee: str | None = None,
     if missing_mimic not in ("error", "independent"):
         raise InvalidArgumentError(f"missing_mimic must be 'error' or 'independent', got "
                                    f"{missing_mimic!r}")
-    link_names, children, parent_joint = _tree_structure(model)
+    link_names, children, parent_joint = tree_structure(model)
     if base is None:
         base = root_link(model)
     elif base not in children:
