@@ -325,7 +325,8 @@ class _TreePlan:
 
     def theta(self, q):
         """q (B, dof) -> (n, B): every planned joint's value (mimic joints from their masters)."""
-        th = q.t().index_select(0, self.coord)
+        # rows of a contiguous q^T: a gather of whole rows (one of q's transposed columns is slow)
+        th = q.t().contiguous().index_select(0, self.coord)
         if self.plain:
             return th
         return torch.addcmul(self.offset[:, None], th, self.scale[:, None])
@@ -399,60 +400,38 @@ class TreeKernel:
             prev = X
         return torch.cat(blocks, 0).view(1 + plan.n, Bn, 4, 4)
 
-    def _large(self, plan, th, out=None):
-        """th (n, B) -> X (1 + n, B, 3, 4): 3x4 blocks, constant offsets as batched GEMMs; in
-        place into ``out`` when given (no autograd)."""
+    def _large(self, plan, th):
+        """th (n, B) -> X (1 + n, B, 3, 4) with autograd: 3x4 blocks, each level's constant
+        offsets as one batched GEMM, the joint turns as multiply-adds on columns."""
         Bn = th.shape[1]
         kw = dict(dtype=th.dtype, device=th.device)
-        inplace = out is not None
-        if inplace:
-            # A turn of columns 0, 1 by q about z is one complex product: (x0 + i x1) e^{-iq}.
-            e = torch.complex(torch.cos(th), -torch.sin(th))[..., None] if plan.n_rev else None
-            X = out
-            X[0] = torch.eye(4, **kw)[:3]
-        else:
-            c, s = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (n, B, 1)
+        c, s = torch.cos(th)[..., None], torch.sin(th)[..., None]  # (n, B, 1)
         blocks = [torch.eye(4, **kw)[:3].expand(1, Bn, 3, 4)]
         prev = None
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
             L = hi - lo
             P = plan.P[lo:hi]
-            if inplace:
-                M = X[1 + lo:1 + hi]
-                if prev is None:
-                    M.copy_(P[:, None, :3, :].expand(L, Bn, 3, 4))
-                else:
-                    idx = plan.par_index[k]
-                    Xp = prev if idx is None else prev.index_select(0, idx)
-                    torch.bmm(Xp.reshape(L, Bn * 3, 4), P, out=M.view(L, Bn * 3, 4))
-                if mid > lo:  # revolute: columns 0, 1 turn by q about z
-                    torch.view_as_complex(M[:mid - lo, ..., 0:2]).mul_(e[lo:mid])
-                if hi > mid:  # prismatic: translate along z
-                    Mp = M[mid - lo:]
-                    Mp[..., 3].addcmul_(Mp[..., 2], th[mid:hi, :, None])
-                prev = M
+            if prev is None:
+                M = P[:, None, :3, :].expand(L, Bn, 3, 4)
             else:
-                if prev is None:
-                    M = P[:, None, :3, :].expand(L, Bn, 3, 4)
-                else:
-                    idx = plan.par_index[k]
-                    Xp = prev if idx is None else prev.index_select(0, idx)
-                    M = torch.bmm(Xp.reshape(L, Bn * 3, 4), P).view(L, Bn, 3, 4)
-                parts = []
-                if mid > lo:
-                    Mr = M[:mid - lo]
-                    cr, sr = c[lo:mid], s[lo:mid]
-                    parts.append(torch.stack([Mr[..., 0] * cr + Mr[..., 1] * sr,
-                                              Mr[..., 1] * cr - Mr[..., 0] * sr,
-                                              Mr[..., 2], Mr[..., 3]], -1))
-                if hi > mid:
-                    Mp = M[mid - lo:]
-                    parts.append(torch.stack([Mp[..., 0], Mp[..., 1], Mp[..., 2],
-                                              Mp[..., 3] + Mp[..., 2] * th[mid:hi, :, None]], -1))
-                X_l = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
-                blocks.append(X_l)
-                prev = X_l
-        return X if inplace else torch.cat(blocks, 0)
+                idx = plan.par_index[k]
+                Xp = prev if idx is None else prev.index_select(0, idx)
+                M = torch.bmm(Xp.reshape(L, Bn * 3, 4), P).view(L, Bn, 3, 4)
+            parts = []
+            if mid > lo:
+                Mr = M[:mid - lo]
+                cr, sr = c[lo:mid], s[lo:mid]
+                parts.append(torch.stack([Mr[..., 0] * cr + Mr[..., 1] * sr,
+                                          Mr[..., 1] * cr - Mr[..., 0] * sr,
+                                          Mr[..., 2], Mr[..., 3]], -1))
+            if hi > mid:
+                Mp = M[mid - lo:]
+                parts.append(torch.stack([Mp[..., 0], Mp[..., 1], Mp[..., 2],
+                                          Mp[..., 3] + Mp[..., 2] * th[mid:hi, :, None]], -1))
+            X_l = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+            blocks.append(X_l)
+            prev = X_l
+        return torch.cat(blocks, 0)
 
     # ---------------------------------------------------------------- public
 
@@ -471,27 +450,37 @@ class TreeKernel:
                                                             points.requires_grad)):
             return self._finish(plan, self._large(plan, th), 3, want_jac, points)
         F, kw = len(plan.frames), dict(dtype=q.dtype, device=q.device)
-        T = torch.empty(Bn, F, 4, 4, **kw)
-        T[:, :, 3] = torch.tensor([0.0, 0.0, 0.0, 1.0], **kw)
+        # Frame-major output, returned as a (B, F, 4, 4) view: each frame's (B, 4, 4) block is
+        # contiguous and written by one copy per chunk (a batch-first buffer would need a
+        # transposing copy of 48-byte pieces, as slow as the rest of the pass).
+        T = torch.empty(F, Bn, 4, 4, **kw)
         J = torch.empty(Bn, F, 6, self.tree.dof, **kw) if want_jac else None
-        per_config = (1 + plan.n + 2 * F) * 12 * q.element_size()
+        per_config = (1 + plan.n + 2 * F) * 16 * q.element_size()
         chunk = max(SOA_MIN_BATCH, min(Bn, CACHE_BYTES // per_config))
-        X = torch.empty(1 + plan.n, chunk, 3, 4, **kw)
+        passes = {}
         for b0 in range(0, Bn, chunk):
             b1 = min(Bn, b0 + chunk)
-            Xc = self._large(plan, th[:, b0:b1], out=X[:, :b1 - b0])
-            Tf, Jc = self._finish(plan, Xc, 3, want_jac, points, frames_only=True)
-            T[b0:b1, :, :3].copy_(Tf.transpose(0, 1))
+            cp = passes.get(b1 - b0)
+            if cp is None:
+                cp = passes[b1 - b0] = _ChunkPass(plan, b1 - b0, q.dtype, q.device)
+            Xc = cp.run(th[:, b0:b1])
+            Tf, _ = self._finish(plan, Xc, 4, False, None, frames_only=True, frame_out=cp.Tf)
+            T[:, b0:b1].copy_(Tf)
             if want_jac:
-                J[b0:b1].copy_(Jc)
-        return T, J
+                self._finish_jacobian(plan, Xc, Tf, points, J[b0:b1])
+        return T.transpose(0, 1), J
 
-    def _finish(self, plan, X, rows, want_jac, points, frames_only=False):
-        """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians."""
+    def _finish(self, plan, X, rows, want_jac, points, frames_only=False, frame_out=None):
+        """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians (the
+        frames' poses into ``frame_out (F, B, rows, 4)`` when given)."""
         Bn = X.shape[1]
         F = len(plan.frames)
         Xf = X.index_select(0, plan.frame_pos)
-        Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
+        if frame_out is None:
+            Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
+        else:
+            Tf = frame_out
+            torch.bmm(Xf.view(F, Bn * rows, 4), plan.O, out=Tf.view(F, Bn * rows, 4))
         if frames_only:
             T = Tf
         elif rows == 4:
@@ -501,6 +490,10 @@ class TreeKernel:
             T = torch.cat([Tf.transpose(0, 1), bottom.expand(Bn, F, 1, 4)], 2)
         if not want_jac:
             return T, None
+        return T, self._finish_jacobian(plan, X, Tf, points)
+
+    def _finish_jacobian(self, plan, X, Tf, points, out=None):
+        """``(B, F, 6, dof)`` from the joint poses X and the frames' poses Tf (joint-major)."""
         z = X[1:, :, :3, 2]  # (n, B, 3) joint axes in the base frame
         p = X[1:, :, :3, 3]  # joint origins
         pf = Tf[:, :, :3, 3]  # (F, B, 3)
@@ -517,5 +510,66 @@ class TreeKernel:
             w = torch.where(r, zz, torch.zeros_like(zz))
         a = plan.anc[:, :, None, None]
         Jj = torch.cat([v * a, w * a], -1)  # (F, n, B, 6)
-        J = torch.matmul(Jj.permute(2, 0, 3, 1), plan.S)  # (B, F, 6, dof)
-        return T, J
+        if out is not None:
+            return torch.matmul(Jj.permute(2, 0, 3, 1), plan.S, out=out)
+        return torch.matmul(Jj.permute(2, 0, 3, 1), plan.S)  # (B, F, 6, dof)
+
+
+class _ChunkPass:
+    """The in-place large-batch pass of one plan over chunks of ``C`` configurations.
+
+    Buffers (cache-sized) and the views every step reads and writes are made once, so a chunk
+    costs a few C++ calls per level: the parents' gather, the batched GEMM by the level's
+    constant offsets, and the joints' turn as one complex product (columns 0 and 1 of each pose
+    as ``x0 + i x1``, times ``e^{-i q}``). Poses are 4x4 blocks (the bottom row rides along, so
+    the frames' GEMM writes whole output blocks)."""
+
+    def __init__(self, plan, C: int, dtype, device):
+        kw = dict(dtype=dtype, device=device)
+        n, F = plan.n, len(plan.frames)
+        self.plan, self.C = plan, C
+        self.X = torch.empty(1 + n, C, 4, 4, **kw)
+        self.X[0] = torch.eye(4, **kw)
+        self.Er = torch.empty(n, C, 1, 2, **kw)  # (cos q, -sin q): e^{-iq} as a complex view
+        self.E = torch.view_as_complex(self.Er)
+        self.Tf = torch.empty(F, C, 4, 4, **kw)
+        self.steps = []
+        prev = None
+        for k, (lo, mid, hi, _par) in enumerate(plan.levels):
+            L = hi - lo
+            M = self.X[1 + lo:1 + hi]
+            step = {"M": M, "Mv": M.view(L, C * 4, 4), "P": plan.P[lo:hi]}
+            if prev is None:
+                step["first"] = plan.P[lo:hi, None].expand(L, C, 4, 4)
+            else:
+                idx = plan.par_index[k]
+                step["idx"] = idx
+                step["src"] = prev
+                step["gather"] = None if idx is None else torch.empty(L, C, 4, 4, **kw)
+            step["rot"] = (torch.view_as_complex(M[:mid - lo, ..., 0:2]), self.E[lo:mid]) \
+                if mid > lo else None
+            step["pri"] = (M[mid - lo:, ..., 3], M[mid - lo:, ..., 2], mid, hi) if hi > mid else None
+            self.steps.append(step)
+            prev = M
+
+    def run(self, th):
+        """th (n, C) -> the joint poses X (1 + n, C, 4, 4) (the pass's own buffer)."""
+        if self.plan.n_rev:
+            torch.cos(th, out=self.Er[..., 0, 0])
+            torch.sin(th, out=self.Er[..., 0, 1]).neg_()
+        C = self.C
+        for st in self.steps:
+            if "first" in st:
+                st["M"].copy_(st["first"])
+            else:
+                src = st["src"]
+                if st["idx"] is not None:
+                    torch.index_select(src, 0, st["idx"], out=st["gather"])
+                    src = st["gather"]
+                torch.bmm(src.view(-1, C * 4, 4), st["P"], out=st["Mv"])
+            if st["rot"] is not None:
+                st["rot"][0].mul_(st["rot"][1])
+            if st["pri"] is not None:
+                t, z, mid, hi = st["pri"]
+                t.addcmul_(z, th[mid:hi, :, None])
+        return self.X
