@@ -371,7 +371,9 @@ class Robot:
 
     def fk(self, q, frame=None) -> torch.Tensor:
         """``T_base_frame``: ``q (*batch, dof)`` -> ``(*batch, 4, 4)`` (``frame`` a name, default
-        the end effector) or ``(*batch, F, 4, 4)`` (``frame`` a list of F names)."""
+        the end effector) or ``(*batch, F, 4, 4)`` (``frame`` a list of F names). For a list and a
+        large batch without autograd, the result is a ``(B, F, 4, 4)`` view of a frame-major
+        buffer (each frame's ``(B, 4, 4)`` contiguous); ``.contiguous()`` makes it dense."""
         return self._run(q, frame, None, want_jac=False)[0]
 
     def jacobian(self, q, frame=None, point=None) -> torch.Tensor:
