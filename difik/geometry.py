@@ -98,11 +98,11 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target"):
     if not bool(torch.isfinite(t).all()):
         raise InvalidTargetError(f"{name} contains NaN or inf")
     if kind == "pose":
-        R = t[..., :3, :3].double()
+        R = t[..., :3, :3].detach().double()  # checks only: keep no graph (and no warning)
         eye = torch.eye(3, dtype=torch.float64, device=R.device)
         dev = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
         det = torch.linalg.det(R)
-        bottom = t[..., 3, :].double() - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64,
+        bottom = t[..., 3, :].detach().double() - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64,
                                                       device=R.device)
         if dev.numel() and float(dev.max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(

@@ -84,6 +84,7 @@ import torch
 from ..casadi_kinematics import import_casadi, symbolic_kinematics
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target
+from . import implicit
 from .result import IKResult, evaluate
 
 
@@ -460,7 +461,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     t64, kind = as_target(target, torch.float64, "cpu")
     batch = tuple(t64.shape[:-2]) if kind == "pose" else tuple(t64.shape[:-1])
     n = math.prod(batch)
-    targets = t64.reshape(n, 4, 4).numpy() if kind == "pose" else t64.reshape(n, 3).numpy()
+    t_np = t64.detach()  # the solve itself is not differentiated (the gradient: implicit.py)
+    targets = t_np.reshape(n, 4, 4).numpy() if kind == "pose" else t_np.reshape(n, 3).numpy()
     q0_np = _broadcast_q(robot, q0, "q0", batch, n)
     q_ref_np = _broadcast_q(robot, q_ref, "q_ref", batch, n)
 
@@ -518,6 +520,10 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     if q_ref_np is not None:
         extra["q_ref_distance"] = joint_distance(
             robot, q, torch.as_tensor(q_ref_np, dtype=torch.float64).reshape(*batch, dof))
+    grad_ref = isinstance(q_ref, torch.Tensor) and q_ref.requires_grad
+    if torch.is_grad_enabled() and (t_eval.requires_grad or grad_ref):  # implicit.py
+        q = implicit.attach(robot, q, [(None, kind, t_eval, (1.0, opt.rot_weight))], success,
+                            q_ref=q_ref if q_ref_np is not None else None, residual="chordal")
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,

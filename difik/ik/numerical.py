@@ -54,6 +54,7 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
+from . import implicit
 from .result import IKResult, evaluate
 
 
@@ -247,7 +248,11 @@ def solve(robot, target, q0=None, options: IKOptions | None = None,
     if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
         raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
     with torch_threads(opt.threads):
-        return _solve(robot, problem, opt, generator, t_start)
+        result = _solve(robot, problem, opt, generator, t_start)
+    if torch.is_grad_enabled() and problem.target.requires_grad:  # implicit gradient (implicit.py)
+        result.q = implicit.attach(robot, result.q, [(None, problem.kind, problem.target,
+                                                      (1.0, opt.rot_weight))], result.success)
+    return result
 
 
 def _solve(robot, problem, opt, generator, t_start):
