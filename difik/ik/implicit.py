@@ -12,12 +12,14 @@ The residual of a term (one frame's target) is the solvers' own error, in the ba
 
 so ``de/dq = -J`` (the geometric Jacobian, rows ``[v; w]``). A change of the target's rotation
 ``dR_t = [dw]_x R_t`` (``dw`` in the base frame) changes ``e`` by ``dw``; a change of its position
-by ``dp``. Gradients are returned for the 4x4 entries of the target by differentiating ``e`` with
-respect to them (autograd through ``log``): on tangent perturbations (``R_t + dR_t`` still a
-rotation) this is exactly the chain rule; on the other directions of the 16 entries, which are
-not independent, it is the first-order extension of ``log`` (``dw = vee(asym(dR_t R^T))`` at a
-reached target). A composed function whose target is a rotation of a parameter (a twist, a
-quaternion, a network's 6D output) therefore gets the exact derivative.
+by ``dp``. Gradients are returned for the 4x4 entries of the target through the map
+``dT -> dx = (dp, dw)`` with ``[dw]_x = asym(dR_t R_t^T)`` (the derivative of ``log(R_t' R_t^T)`` at
+``R_t' = R_t``; for an unreached target, the derivative of the actual residual): on tangent
+perturbations (``R_t + dR_t`` still a rotation) this is exactly the chain rule; the 16 entries are
+not independent, and on the other directions it is the first-order extension of ``log``. A
+composed function whose target is built from a parameter (a twist, a quaternion, a network's 6D
+output) therefore gets the exact derivative. A reached target's answer is treated as an exact
+solution: the rule does not depend on the residual left inside the tolerances.
 
 Let ``F`` be the free joints at the answer: continuous joints, and bounded joints not on a bound
 (within ``active_tol``). Joints on a bound are held: their gradient is zero (the active set of the
@@ -311,8 +313,24 @@ def _min_norm_backward(plan, q, targets, free, g):
     Jw = _jacobian(plan, q) * free.unsqueeze(-2).to(q.dtype)
     y = (torch.linalg.pinv(Jw).transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)  # (R, M)
     leaves = _leaves(targets)
-    e = _residual(plan, q, leaves)
-    return torch.autograd.grad(e, leaves, y, allow_unused=True)
+    return torch.autograd.grad(_target_change(plan, leaves), leaves, y, allow_unused=True)
+
+
+def _target_change(plan, leaves):
+    """``W dx (R, M)`` as a function of the targets' entries, around their values: ``dx = (dp, dw)``
+    with ``[dw]_x = asym(dR_t R_t^T)``, the derivative of ``log(R_t' R_t^T)`` at ``R_t' = R_t``.
+
+    This is ``de/dT`` at a zero residual: it treats the answer as an exact solution, so the
+    derivative does not depend on the residual left within the tolerances."""
+    parts = []
+    for term, t in zip(plan.terms, leaves):
+        wp, wr = term.weight
+        if term.kind == "position":
+            parts.append(wp * t)
+            continue
+        R0 = t[:, :3, :3].detach()
+        parts += [wp * t[:, :3, 3], wr * log_so3(t[:, :3, :3] @ R0.transpose(-1, -2))]
+    return torch.cat(parts, -1)
 
 
 def _hessian(G, q):
