@@ -333,3 +333,25 @@ def test_numerical_q_ref_matches_finite_differences(robots):
         Fr = _central_differences(lambda y: f(torch.zeros(6, dtype=torch.float64), y), q_ref, 1e-5)
     assert float((Dx - Fx).norm() / Fx.norm()) <= 1e-4
     assert float((Dr - Fr).norm() / Fr.norm()) <= 1e-4
+
+
+# ------------------------------------------------------------------------------------------------
+# The example that needs it
+# ------------------------------------------------------------------------------------------------
+
+
+def test_placement_example_quick(tmp_path):
+    import json
+    import os
+
+    from conftest import load_example, numbers
+
+    path = os.path.join(os.path.dirname(__file__), "..", "examples", "placement.py")
+    module = load_example(path, "placement_example")
+    assert module.main(["--quick", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert all(math.isfinite(v) for v in numbers(summary))
+    # Every accepted step raised the objective: the gradient through the IK points uphill.
+    assert summary["after"]["f"] > summary["before"]["f"]
+    assert (tmp_path / "placement.png").stat().st_size > 10_000
+    assert (tmp_path / "objective.png").stat().st_size > 5_000
