@@ -33,8 +33,8 @@ solver's cost (``W``: the rotation rows by ``rot_weight``), ``Jw = W J``.
 
    For a redundant arm the solutions near ``q*`` form a manifold; this picks the smallest joint
    change (the first-order step of a warm-started re-solve). With more rows than free joints it is
-   the weighted least-squares change. ``Jw_F^+`` is an SVD pseudo-inverse (rank-deficient
-   Jacobians included).
+   the weighted least-squares change. ``Jw_F^+`` is ``Jw_F^T (Jw_F Jw_F^T)^-1`` where that exists,
+   else the SVD pseudo-inverse (rank-deficient Jacobians included).
 
 2. *Target not reached* (no ``q_ref``, or ``q_ref`` with an unreached target: both solvers then
    return a least-squares answer): the derivative of the least-squares answer by the implicit
@@ -59,7 +59,8 @@ solver's cost (``W``: the rotation rows by ``rot_weight``), ``Jw = W J``.
    The backward solves the (symmetric) transposed system ``K [u; v] = [g; 0]`` for the incoming
    gradient ``g``: ``dL/dq_ref = u`` and ``dL/dT = -d/dT (u^T A^T lam + v^T e)``.
 
-Cost of the backward: case 1 is one ``fk_and_jacobian`` pass and one batched pseudo-inverse;
+Cost of the backward: case 1 is one ``fk_and_jacobian`` pass and one batched M x M Cholesky solve
+(an SVD pseudo-inverse where the Jacobian is rank-deficient, and in float32);
 cases 2 and 3 add ``dof`` double-backward passes through the FK for the Hessian. Nothing runs in
 the forward pass, and the solvers only call :func:`attach` when something requires grad.
 
@@ -285,9 +286,36 @@ def _residual(plan, q, targets, chordal=False, weighted=True):
         if chordal:
             er = (wr * math.sqrt(0.5)) * (t[:, :3, :3] - T[:, :3, :3]).reshape(-1, 9)
         else:
-            er = wr * log_so3(t[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
+            er = wr * _log_twice_differentiable(t[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
         parts += [ep, er]
     return torch.cat(parts, -1)
+
+
+#: Below this rotation angle [rad] the log is evaluated by its series (see below).
+_SERIES_ANGLE = 1e-4
+
+
+def _log_twice_differentiable(M):
+    """``log_so3(M) (R, 3)`` with finite first and second derivatives at ``M = I`` too.
+
+    ``log_so3`` goes through ``|vee(M - M^T)|``, whose autograd Hessian is 0/0 = NaN at the
+    identity, where reached targets sit. Near it (angle below ``_SERIES_ANGLE``) the series
+    ``log = (1 + |a|^2 / 6 + 3 |a|^4 / 40) a`` of ``a = vee(M - M^T) / 2 = sin(theta) axis`` is used
+    (error ~theta^7, polynomial in the entries); elsewhere ``log_so3`` on inputs that keep the other
+    branch finite (``torch.where`` would propagate a NaN of the branch it does not select)."""
+    a = 0.5 * torch.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0],
+                           M[:, 1, 0] - M[:, 0, 1]], -1)
+    a2 = (a * a).sum(-1, keepdim=True)
+    series = a * (1 + a2 / 6 + 0.075 * a2 * a2)
+    with torch.no_grad():
+        trace = M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2]
+        small = (a2.squeeze(-1) < _SERIES_ANGLE ** 2) & (trace > 1.0)
+    if not bool(small.any()):
+        return log_so3(M)
+    far = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=M.dtype,
+                       device=M.device)  # 90 degrees about x: a safe input for the other branch
+    M_safe = torch.where(small[:, None, None], far, M)
+    return torch.where(small[:, None], series, log_so3(M_safe))
 
 
 def _jacobian(plan, q, weighted=True):
@@ -311,9 +339,36 @@ def _leaves(targets):
 def _min_norm_backward(plan, q, targets, free, g):
     """Rule 1: ``dq_F = Jw_F^+ W de``, so ``dL/dT = (dWe/dT)^T (Jw_F^+)^T g``."""
     Jw = _jacobian(plan, q) * free.unsqueeze(-2).to(q.dtype)
-    y = (torch.linalg.pinv(Jw).transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)  # (R, M)
+    y = _pinv_transpose_times(Jw, g, free)
     leaves = _leaves(targets)
     return torch.autograd.grad(_target_change(plan, leaves), leaves, y, allow_unused=True)
+
+
+def _pinv_transpose_times(Jw, g, free):
+    """``(Jw^+)^T g (R, M)`` for ``Jw (R, M, dof)`` (held columns zero) and ``g (R, dof)``.
+
+    In float64, rows with at least M free joints use ``(Jw Jw^T)^-1 Jw g`` by Cholesky (exact when
+    ``Jw`` has full row rank; ~10x faster than a batched SVD); the others, those whose Cholesky
+    fails (rank-deficient), and float32 (where squaring the condition number costs too much)
+    use the SVD pseudo-inverse."""
+    M = Jw.shape[-2]
+    Jg = (Jw @ g.unsqueeze(-1))  # (R, M, 1)
+    if Jw.dtype == torch.float64:
+        L, info = torch.linalg.cholesky_ex(Jw @ Jw.transpose(-1, -2))
+        y = torch.cholesky_solve(Jg, L).squeeze(-1)
+        d = L.diagonal(dim1=-2, dim2=-1).abs()
+        # The Gram matrix squares the condition number: ill-conditioned rows (cond(Jw) above
+        # ~1e3 by the Cholesky diagonal) go to the SVD, keeping the relative error near 1e-10.
+        bad = (info != 0) | (free.sum(-1) < M) | ~torch.isfinite(y).all(-1) | (
+            d.amin(-1) < 1e-3 * d.amax(-1))
+    else:
+        y = torch.empty(Jw.shape[:-1], dtype=Jw.dtype, device=Jw.device)
+        bad = torch.ones(Jw.shape[0], dtype=torch.bool, device=Jw.device)
+    if bool(bad.any()):
+        idx = bad.nonzero().squeeze(-1)
+        P = torch.linalg.pinv(Jw[idx])  # (k, dof, M)
+        y[idx] = (P.transpose(-1, -2) @ g[idx].unsqueeze(-1)).squeeze(-1)
+    return y
 
 
 def _target_change(plan, leaves):
