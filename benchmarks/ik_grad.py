@@ -1,6 +1,6 @@
 """Backward cost of the differentiable IK: implicit gradient against autograd through unrolled LM.
 
-    python benchmarks/ik_grad.py [--n 1000] [--unrolled 30 60] [--repeat 3] [--quick]
+    python benchmarks/ik_grad.py [--n 1000] [--unrolled 30 60] [--warm 10] [--repeat 3] [--quick]
                                  [--threads N] [--json out.json]
 
 On ``--n`` random reachable Panda pose targets (FK of uniform configurations inside the limits,
@@ -14,8 +14,10 @@ random ``w``):
 3. the backward of the KKT rule (the ``q_ref`` mode: ``dof`` double-backward passes for the
    Hessian and a 13 x 13 solve per target), timed on the same answers with ``q_ref`` 0.3 rad
    away (timing only: those answers are not the q_ref solutions);
-4. a plain LM loop (one random seed per target, damping ``1e-6 + 1e-2 |e|^2``, clamped to the
-   limits, ``--unrolled`` iterations), run with autograd on and differentiated through all its
+4. a plain LM loop (damping ``1e-6 + 1e-2 |e|^2``, clamped to the limits), from one random seed
+   per target for ``--unrolled`` iterations, and from the solver's answers perturbed by 0.1 rad
+   for ``--warm`` iterations (the accuracy of the solve at a fraction of the iterations, the
+   cheapest an unrolled gradient can be), run with autograd on and differentiated through all its
    iterations: forward and backward time, its success at 1e-5 m / 1e-4 rad, and how far its
    gradient is from the implicit rule's at its own answers (targets it solved, no joint on a
    bound).
@@ -64,12 +66,17 @@ def unrolled_lm(robot, T, q, iterations):
     return q
 
 
-def run(n, unrolled, repeat, seed):
+def run(n, unrolled, warm, repeat, seed):
     robot = difik.load("panda")
     g = torch.Generator().manual_seed(seed)
     T = robot.fk(robot.sample(n, g))
     w = torch.randn(robot.dof, generator=g, dtype=torch.float64)
     rows = []
+    # Warm-up: the first call of a few LAPACK paths costs ~1 s of one-time initialisation.
+    Tw = T[:8].clone().requires_grad_(True)
+    qw = difik.ik.solve(robot, Tw).q
+    (qw.sum() + implicit.attach(robot, qw.detach(), [(None, "pose", Tw, 1.0)], torch.ones(8),
+                                q_ref=qw.detach()).sum()).backward()
 
     def solve_plain():
         return difik.ik.solve(robot, T, generator=torch.Generator().manual_seed(seed))
@@ -105,8 +112,12 @@ def run(n, unrolled, repeat, seed):
     rows.append(("implicit backward, minimum-norm rule", t_bwd, "", ""))
     rows.append(("implicit backward, KKT rule (q_ref)", t_kkt, "", ""))
 
-    seeds = robot.sample(n, torch.Generator().manual_seed(seed + 1))
-    for k in unrolled:
+    random_seeds = robot.sample(n, torch.Generator().manual_seed(seed + 1))
+    noise = 0.1 * torch.randn(n, robot.dof, generator=g, dtype=torch.float64)
+    near = robot.clamp(sol.q + noise)
+    cases = [(k, random_seeds, "random seed") for k in unrolled] + \
+        [(k, near, "answer + 0.1 rad noise") for k in warm]
+    for k, seeds, start in cases:
         def fwd():
             Tu = T.clone().requires_grad_(True)
             return Tu, unrolled_lm(robot, Tu, seeds, k)
@@ -128,9 +139,9 @@ def run(n, unrolled, repeat, seed):
                 Ti.grad.flatten(1).norm(dim=1).clamp_min(1e-300))[use]
         note = (f"median rel. diff to implicit {float(diff.median()):.1e}, max "
                 f"{float(diff.max()):.1e} ({int(use.sum())} targets)") if use.any() else ""
-        rows.append((f"unrolled LM, {k} iterations: forward with graph", t_f,
+        rows.append((f"unrolled LM from {start}, {k} iterations: forward with graph", t_f,
                      f"{float(ok.double().mean()):.1%}", ""))
-        rows.append((f"unrolled LM, {k} iterations: backward", t_b, "", note))
+        rows.append((f"unrolled LM from {start}, {k} iterations: backward", t_b, "", note))
     return rows, t_fwd
 
 
@@ -138,7 +149,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--unrolled", type=int, nargs="+", default=[30, 60],
-                    help="iterations of the unrolled LM loop")
+                    help="iterations of the unrolled LM loop from random seeds")
+    ap.add_argument("--warm", type=int, nargs="+", default=[10],
+                    help="iterations of the unrolled LM loop started near the solver's answers")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -147,7 +160,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     n, repeat = (100, 1) if args.quick else (args.n, args.repeat)
     with torch_threads(args.threads):
-        rows, t_fwd = run(n, args.unrolled, repeat, args.seed)
+        rows, t_fwd = run(n, args.unrolled, args.warm, repeat, args.seed)
     print(f"Panda, {n} reachable pose targets, float64, {args.threads} thread(s), "
           f"{platform.processor() or platform.machine()}; median of {repeat}")
     print("| step | ms/target | vs solve forward | success @1e-5 m/1e-4 rad | note |")
