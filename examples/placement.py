@@ -12,7 +12,12 @@ with ``q_k`` the IK answer for target ``B T_k``, ``manipulability = sqrt(det(J J
 ``d_kj`` the distance of joint j to its nearer limit as a fraction of its range; a placement
 whose targets are not all reached scores ``-1 - total error``. Gradient ascent on
 ``(x, y, z, yaw)`` differentiates ``f`` through ``difik.ik.solve`` (the implicit gradient: no
-unrolled iterations), warm-starting every solve at the previous answers, with a backtracking step.
+unrolled iterations), warm-starting every solve at the previous answers, with a backtracking step;
+it starts from the best of ``--starts`` random placements (8; they count as solves: the IK branch
+matters on a redundant arm, so one start is a lottery) and, when its step collapses, re-solves the
+current placement from random seeds and keeps the better branch; when that fails too, the basin
+is done and a new local run starts from the best of 4 random placements (the best over all runs
+is the answer).
 Random search draws placements uniformly in the same box and solves each one from random seeds,
 with the same number of IK solves (one solve = one batched call for all targets).
 
@@ -38,9 +43,13 @@ from difik.threads import torch_threads
 #: The search box of the placement: x, y, z [m], yaw [rad] (base frame of the robot).
 BOX_LO = (0.25, -0.45, 0.0, -math.pi)
 BOX_HI = (0.75, 0.45, 0.45, math.pi)
-#: The gradient path's start: the workpiece off to the side, turned away.
-START = (0.4, 0.2, 0.0, 2.0)
 MARGIN, LIMIT_WEIGHT = 0.1, 5.0
+#: Below this step (in units of 5 cm / 0.2 rad) the gradient path tries a new IK branch.
+MIN_STEP = 0.02
+#: Temperature of the smooth minimum whose gradient the path follows.
+SOFTMIN = 0.003
+#: Random placements a new local run starts from the best of, once a basin is exhausted.
+RESTART_STARTS = 4
 
 
 def rot_z(a):
@@ -88,16 +97,20 @@ def objective(robot, q, reached, pos_err, rot_err):
     d = torch.minimum(q - robot.lower, robot.upper - q) / span
     penalty = LIMIT_WEIGHT * torch.relu(MARGIN - d).pow(2).sum()
     f = manip.min() - penalty
+    # The gradient is taken of a smooth minimum (the hard one has a kink where two targets tie,
+    # and its gradient then zig-zags between them); steps are accepted on the hard objective.
+    smooth = -SOFTMIN * torch.logsumexp(-manip / SOFTMIN, 0) - penalty
     if not bool(reached.all()):  # a placement that does not reach every target loses
         f = -1.0 - (pos_err.sum() + rot_err.sum()).detach() + 0.0 * f
-    return f, manip.detach(), penalty.detach()
+        smooth = 0.0 * smooth
+    return f, smooth, manip.detach(), penalty.detach()
 
 
 def solve(robot, targets, generator, q0=None, num_seeds=8):
     return difik.ik.solve(robot, targets, q0=q0, num_seeds=num_seeds, generator=generator)
 
 
-def gradient_path(robot, local, start, max_solves, generator, log):
+def gradient_path(robot, local, starts, max_solves, generator, log):
     """Backtracking gradient ascent through the IK; returns the history and the final state."""
     scale = torch.tensor([0.05, 0.05, 0.05, 0.2], dtype=torch.float64)  # step units [m, m, m, rad]
     lo, hi = torch.tensor(BOX_LO, dtype=torch.float64), torch.tensor(BOX_HI, dtype=torch.float64)
@@ -106,36 +119,66 @@ def gradient_path(robot, local, start, max_solves, generator, log):
         th = theta.clone().requires_grad_(True)
         T = placement_pose(th) @ local
         sol = solve(robot, T, generator, q0=q0, num_seeds=8 if q0 is None else 2)
-        f, manip, pen = objective(robot, sol.q, sol.success, sol.pos_err, sol.rot_err)
-        grad = torch.autograd.grad(f, th, allow_unused=True)[0] if f.requires_grad else None
+        f, smooth, manip, pen = objective(robot, sol.q, sol.success, sol.pos_err, sol.rot_err)
+        grad = torch.autograd.grad(smooth, th, allow_unused=True)[0]
         return float(f.detach()), (torch.zeros(4, dtype=theta.dtype) if grad is None else grad), \
             sol.q.detach(), manip, pen
 
-    theta = torch.tensor(start, dtype=torch.float64)
-    f, grad, q, manip, pen = evaluate(theta, None)
-    first = dict(theta=theta.tolist(), f=f, q=q, manip=manip, penalty=float(pen))
-    solves, step, it = 1, 1.0, 0
-    history = [(solves, f)]
+    def random_start(k):
+        """The best of ``k`` random placements, each solved from random seeds."""
+        best = None
+        for _ in range(k):
+            theta_s = lo + torch.rand(4, generator=generator, dtype=torch.float64) * (hi - lo)
+            state = (theta_s, *evaluate(theta_s, None))
+            if best is None or state[1] > best[1]:
+                best = state
+        return best
+
+    # The start: the best of `starts` random placements (the IK answer of a redundant arm is one
+    # point of a self-motion manifold, and the objective depends on the branch it lands on, so a
+    # single start is a lottery).
+    solves = min(starts, max_solves)
+    cur = best = random_start(solves)
+    first = cur
+    step, it, rebranched, runs = 1.0, 0, False, 1
+    history = [(solves, best[1])]
     while solves < max_solves:
         it += 1
-        direction = grad * scale  # a scaled gradient step, at most `step` units
-        norm = float((direction / scale).norm())
-        if norm == 0.0:
-            break
-        cand = torch.minimum(torch.maximum(theta + step * direction / norm * scale, lo), hi)
-        f_c, g_c, q_c, m_c, p_c = evaluate(cand, q)
+        theta, f, grad, q = cur[:4]
+        if step < MIN_STEP or float(grad.norm()) == 0.0:
+            if rebranched:
+                # This basin is done: a new local run from the best of a few random placements.
+                k = min(RESTART_STARTS, max_solves - solves)
+                cur, step, rebranched, runs = random_start(k), 1.0, False, runs + 1
+                solves += k
+                best = cur if cur[1] > best[1] else best
+                history.append((solves, best[1]))
+                continue
+            # The step collapsed (a local optimum of this branch, or a kink of the min): re-solve
+            # the placement from random seeds and keep the better branch.
+            cand, rebranched, step = (theta, *evaluate(theta, None)), True, 1.0
+        else:
+            direction = grad * scale * scale  # gradient in the scaled coordinates theta / scale
+            th = theta + step * direction / float((direction / scale).norm())
+            th = torch.minimum(torch.maximum(th, lo), hi)
+            cand = (th, *evaluate(th, q))
         solves += 1
-        if f_c > f:
-            theta, f, grad, q, manip, pen = cand, f_c, g_c, q_c, m_c, p_c
-            step = min(step * 1.5, 2.0)
+        if cand[1] > f:
+            cur, step, rebranched = cand, min(step * 1.5, 2.0), False
         else:
             step *= 0.5
-        history.append((solves, f))
+        best = cur if cur[1] > best[1] else best
+        history.append((solves, best[1]))
         if log and (it % 5 == 0 or solves >= max_solves):
-            print(f"  iteration {it:3d}  solves {solves:3d}  f {f:.5f}  step {step:.3f}  "
-                  f"theta {[round(v, 3) for v in theta.tolist()]}")
-    last = dict(theta=theta.tolist(), f=f, q=q, manip=manip, penalty=float(pen))
-    return history, first, last, it
+            print(f"  iteration {it:3d}  solves {solves:3d}  local run {runs}  f {cur[1]:.5f}  "
+                  f"best {best[1]:.5f}  step {step:.3f}  "
+                  f"theta {[round(v, 3) for v in cur[0].tolist()]}")
+
+    def as_dict(state):
+        theta, f, _, q, manip, pen = state
+        return dict(theta=theta.tolist(), f=f, q=q, manip=manip, penalty=float(pen))
+
+    return history, as_dict(first), as_dict(best), it, runs
 
 
 def random_search(robot, local, n_solves, generator):
@@ -145,7 +188,7 @@ def random_search(robot, local, n_solves, generator):
         for k in range(n_solves):
             theta = lo + torch.rand(4, generator=generator, dtype=torch.float64) * (hi - lo)
             sol = solve(robot, placement_pose(theta) @ local, generator)
-            f, manip, pen = objective(robot, sol.q, sol.success, sol.pos_err, sol.rot_err)
+            f, _, manip, pen = objective(robot, sol.q, sol.success, sol.pos_err, sol.rot_err)
             if best is None or float(f) > best["f"]:
                 best = dict(theta=theta.tolist(), f=float(f), q=sol.q, manip=manip,
                             penalty=float(pen))
@@ -192,7 +235,7 @@ def plot_history(gd, rs, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(*zip(*gd), "-", label="gradient through the IK (accepted)")
+    ax.plot(*zip(*gd), "-", label="gradient through the IK (best so far)")
     ax.plot(*zip(*rs), "-", label="random search (best so far)")
     ax.set_xlabel("IK solves (one batched call for all targets)")
     ax.set_ylabel("objective f")
@@ -208,19 +251,21 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="few solves: a smoke test")
     ap.add_argument("--solves", type=int, default=60, help="IK solves of each method")
+    ap.add_argument("--starts", type=int, default=8,
+                    help="random placements the gradient path starts from the best of")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=os.path.join("examples", "out", "placement"))
     ap.add_argument("--threads", type=int, default=1, help="torch threads (restored afterwards)")
     args = ap.parse_args(argv)
-    n_solves = 6 if args.quick else args.solves
+    n_solves, starts = (6, 2) if args.quick else (args.solves, args.starts)
     os.makedirs(args.out, exist_ok=True)
     with torch_threads(args.threads):
         robot = difik.load("panda")
         local = workpiece_targets()
         t0 = time.perf_counter()
         print(f"gradient ascent through difik.ik.solve, {n_solves} IK solves "
-              f"({local.shape[0]} targets each), start {list(START)}")
-        gd, first, last, iters = gradient_path(robot, local, START, n_solves,
+              f"({local.shape[0]} targets each), from the best of {starts} random placements")
+        gd, first, last, iters, runs = gradient_path(robot, local, starts, n_solves,
                                                torch.Generator().manual_seed(args.seed), True)
         t_gd = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -232,17 +277,17 @@ def main(argv=None):
           f"{float(first['manip'].min()):.5f}, limit penalty {first['penalty']:.5f})")
     print(f"objective after  {last['f']:.5f} (min manipulability "
           f"{float(last['manip'].min()):.5f}, limit penalty {last['penalty']:.5f}), "
-          f"{iters} iterations, {gd[-1][0]} IK solves, {t_gd:.1f} s")
+          f"{iters} iterations, {runs} local run(s), {gd[-1][0]} IK solves, {t_gd:.1f} s")
     print(f"random search    {best['f']:.5f} (best of {n_solves} placements, {t_rs:.1f} s)")
     rel = gain / abs(best["f"]) if best["f"] != 0 else float("inf")
     print(f"gradient path - random search = {gain:+.5f} ({100 * rel:+.1f}% of random search's "
           f"objective)")
     png = os.path.join(args.out, "placement.png")
-    draw(robot, local, [("before (start)", first), ("after gradient ascent", last),
+    draw(robot, local, [("before (best random start)", first), ("after gradient ascent", last),
                         ("best random placement", best)], png)
     plot_history(gd, rs, os.path.join(args.out, "objective.png"))
     summary = {
-        "solves": n_solves, "iterations": iters, "targets": int(local.shape[0]),
+        "solves": n_solves, "iterations": iters, "local_runs": runs, "targets": int(local.shape[0]),
         "before": {"theta": first["theta"], "f": first["f"],
                    "min_manipulability": float(first["manip"].min())},
         "after": {"theta": last["theta"], "f": last["f"],
