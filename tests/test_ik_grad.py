@@ -5,6 +5,7 @@ re-solves."""
 import inspect
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -355,3 +356,22 @@ def test_placement_example_quick(tmp_path):
     assert summary["after"]["f"] > summary["before"]["f"]
     assert (tmp_path / "placement.png").stat().st_size > 10_000
     assert (tmp_path / "objective.png").stat().st_size > 5_000
+
+
+def test_several_frames_stack_into_one_rule(robots):
+    """Baxter (a tree, 17 joints), both grippers' targets as two terms: the derivative is the
+    pseudo-inverse of the two frames' stacked Pinocchio Jacobians."""
+    robot = robots("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    q = robot.sample(1, torch.Generator().manual_seed(0))[0]
+    q = 0.5 * (robot.lower + robot.upper) + 0.5 * (q - 0.5 * (robot.lower + robot.upper))
+    T0 = robot.fk(q, frame=frames)  # (2, 4, 4)
+    xi = torch.zeros(2, 6, dtype=torch.float64, requires_grad=True)
+    T = moved(T0, xi)
+    terms = [(f, "pose", T[k], 1.0) for k, f in enumerate(frames)]
+    q_out = implicit.attach(robot, q, terms, torch.tensor(True))
+    D = jacobian_rows(q_out, xi)[0]  # (17, 12): columns (left dp, dw, right dp, dw)
+    ref = reference.Reference(robot)
+    J = torch.as_tensor(np.concatenate([ref.frame_jacobian(q.numpy(), f) for f in frames], 0))
+    P = torch.linalg.pinv(J)
+    assert float((D - P).norm() / P.norm()) <= 1e-9

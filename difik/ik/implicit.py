@@ -70,7 +70,6 @@ rule is the same with ``J`` the stacked Jacobian.
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass
 
@@ -129,17 +128,10 @@ def _as_term(t) -> Term:
 
 
 def _fk_and_jacobian(robot, q, frame):
-    if frame is None:
-        return robot.fk_and_jacobian(q)
-    if "frame" not in inspect.signature(robot.fk_and_jacobian).parameters:
-        raise InvalidArgumentError(f"frame {frame!r}: this Robot has only its end effector "
-                                   "(frame=None)")
     return robot.fk_and_jacobian(q, frame=frame)
 
 
 def _fk(robot, q, frame):
-    if frame is None:
-        return robot.fk(q)
     return robot.fk(q, frame=frame)
 
 
