@@ -47,8 +47,9 @@ solver's cost (``W``: the rotation rows by ``rot_weight``), ``Jw = W J``.
    answers form a manifold too, the minimum-norm change is returned. For the CasADi solver the
    cost is its own (``residual="chordal"``: ``|p - p_t|^2 + w^2 / 2 |R - R_t|_F^2``).
 
-3. *With* ``q_ref``, *reached*: the answer is (a local) ``argmin 1/2 |q - q_ref|^2 s.t. e(q, T) = 0``
-   (``solve_casadi(..., q_ref=)``, and the tracking mode of the numerical solve). Its derivative is
+3. *With* ``q_ref``, *reached*: the answer is (a local)
+   ``argmin 1/2 |q - q_ref|^2 s.t. e(q, T) = 0`` (``solve_casadi(..., q_ref=)``, and the tracking
+   mode of the numerical solve). Its derivative is
    the KKT sensitivity, curvature included. The multiplier is estimated at the returned ``q`` by
    least squares from stationarity, ``d_F + A_F^T lam = 0`` with ``d = q - q_ref`` (continuous
    joints wrapped) and ``A = de/dq = -J``; then, over the free joints::
