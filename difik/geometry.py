@@ -102,8 +102,8 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target"):
         eye = torch.eye(3, dtype=torch.float64, device=R.device)
         dev = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
         det = torch.linalg.det(R)
-        bottom = t[..., 3, :].detach().double() - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64,
-                                                      device=R.device)
+        bottom = t[..., 3, :].detach().double() - torch.tensor([0.0, 0.0, 0.0, 1.0],
+                                                               dtype=torch.float64, device=R.device)
         if dev.numel() and float(dev.max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(
                 f"{name} rotation is not orthonormal: max |R^T R - I| = {float(dev.max()):.2e} > "
