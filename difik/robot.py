@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError,
-                     URDFParseError)
+from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError,
+                     UnknownLinkError)
 from .kinematics import Kernel, TreeKernel
 from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree_spec, leaves,
-                   parse_urdf, resolve_source)
+                   parse_urdf, resolve_source, root_link, tree_structure)
 
 
 def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dtype = torch.float64,
@@ -72,10 +72,9 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
     if ee is None and src.default_ee is not None and not src.whole:
         ee = src.default_ee
     if ee is None and not src.whole:
-        from .urdf import _tree_structure, root_link
-        _tree_structure(model)  # clear errors for broken trees before anything else
+        tree_structure(model)  # clear errors for broken trees before anything else
         lv = leaves(model) if base is None or base == root_link(model) else []
-        if len(lv) == 1:
+        if len(lv) == 1:  # a single leaf: the chain to it, as before trees existed
             ee = lv[0]
     if ee is not None:
         chain_spec = build_chain_spec(model, base, ee)
@@ -167,6 +166,7 @@ class Robot:
         object.__setattr__(self, "device", torch.device(self.device))
         object.__setattr__(self, "_tree_kernel", TreeKernel(self.tree, self.dtype, self.device))
         object.__setattr__(self, "_frame_kernels", {})
+        object.__setattr__(self, "_frame_lists", {})
         object.__setattr__(self, "_frame_index",
                            {name: i for i, name in enumerate(self.tree.frame_names)})
         kw = dict(dtype=self.dtype, device=self.device)
@@ -333,7 +333,17 @@ class Robot:
         if isinstance(frame, str):
             return True, (self.frame_index(frame),)
         if isinstance(frame, (list, tuple)) and len(frame) > 0:
-            return False, tuple(self.frame_index(f) for f in frame)
+            key = tuple(frame)
+            try:
+                hit = self._frame_lists.get(key)
+            except TypeError:  # unhashable entries
+                hit = None
+            if hit is None:
+                hit = tuple(self.frame_index(f) for f in frame)
+                if len(self._frame_lists) > 64:
+                    self._frame_lists.clear()
+                self._frame_lists[key] = hit
+            return False, hit
         raise InputTypeError(f"frame must be a link name or a non-empty list of link names, got "
                              f"{frame!r}")
 
@@ -361,7 +371,9 @@ class Robot:
 
     def fk(self, q, frame=None) -> torch.Tensor:
         """``T_base_frame``: ``q (*batch, dof)`` -> ``(*batch, 4, 4)`` (``frame`` a name, default
-        the end effector) or ``(*batch, F, 4, 4)`` (``frame`` a list of F names)."""
+        the end effector) or ``(*batch, F, 4, 4)`` (``frame`` a list of F names). For a list and a
+        large batch without autograd, the result is a ``(B, F, 4, 4)`` view of a frame-major
+        buffer (each frame's ``(B, 4, 4)`` contiguous); ``.contiguous()`` makes it dense."""
         return self._run(q, frame, None, want_jac=False)[0]
 
     def jacobian(self, q, frame=None, point=None) -> torch.Tensor:
