@@ -132,12 +132,12 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target", kind: st
                                  f"{_first_bad(bad, batch)} ({int(bad.sum())} of "
                                  f"{max(bad.numel(), 1)} targets); every target must be finite")
     if kind == "pose":
-        R = t[..., :3, :3].double()
+        R = t[..., :3, :3].detach().double()  # checks only: keep no graph (and no warning)
         eye = torch.eye(3, dtype=torch.float64, device=R.device)
         dev = (R.transpose(-1, -2) @ R - eye).abs().amax(dim=(-1, -2))
         det = torch.linalg.det(R)
-        bottom = t[..., 3, :].double() - torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64,
-                                                      device=R.device)
+        bottom = t[..., 3, :].detach().double() - torch.tensor([0.0, 0.0, 0.0, 1.0],
+                                                               dtype=torch.float64, device=R.device)
         if dev.numel() and float(dev.max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(
                 f"{name} rotation is not orthonormal: max |R^T R - I| = {float(dev.max()):.2e} > "

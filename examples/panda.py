@@ -1,12 +1,13 @@
 """Franka Emika Panda (7 dof): FK and Jacobian against Pinocchio, numerical IK, CasADi IK, learned IK, tracking.
 
-    python examples/panda.py [--quick] [--out examples/out/panda]
+    python examples/panda.py [--quick] [--out examples/out/panda] [--view [--port 8080]]
 
 Prints one comparison table (success, errors, time per target) and writes
-examples/out/panda/summary.json and ik_errors.png (the workflow is in examples/arm_demo.py).
-Then replays the end-effector poses of a smooth 300-step joint trajectory one IK call per step in
-the tracking mode (``solve(T_k, q0=q_prev, q_ref=q_prev)``) and plots the joint angles, original
-against replayed, to tracking.png (the summary's "tracking" entry).
+examples/out/panda/summary.json and ik_errors.png; --view then plays the IK answers in the browser
+viewer (the workflow is in examples/arm_demo.py). Then replays the end-effector poses of a smooth
+300-step joint trajectory one IK call per step in the tracking mode
+(``solve(T_k, q0=q_prev, q_ref=q_prev)``) and plots the joint angles, original against replayed,
+to tracking.png (the summary's "tracking" entry).
 """
 
 import argparse

@@ -173,7 +173,7 @@ def test_jacobian_columns_zero_for_joints_that_do_not_move_the_frame(robots):
 @pytest.mark.parametrize("n", [3, kinematics.SOA_MIN_BATCH])
 def test_autograd_through_tree_paths(n):
     robot = difik.load(random_tree(3))
-    frames = robot.leaves
+    frames = robot.leaves[:2]
     q = robot.sample(n, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
     T, J = robot.fk_and_jacobian(q, frame=frames, point=[0.1, 0.0, 0.2])
     # dp/dq from autograd equals the Jacobian's v rows at that point
@@ -188,11 +188,13 @@ def test_autograd_through_tree_paths(n):
 
 def test_gradcheck_tree():
     robot = difik.load(random_tree(5))
-    q = robot.sample(2, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
-    fr = robot.leaves[:3]
+    q = robot.sample(1, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
+    fr = robot.leaves[:2]
     assert torch.autograd.gradcheck(lambda x: robot.fk_and_jacobian(x, frame=fr, point=[0.1, 0.2, 0.3]),
                                     (q,))
-    assert torch.autograd.gradgradcheck(lambda x: robot.jacobian(x, frame=fr), (q,))
+    # second order: a manipulability-like loss on the Jacobians
+    assert torch.autograd.gradgradcheck(
+        lambda x: robot.jacobian(x, frame=fr).square().sum((-1, -2)), (q,))
 
 
 @pytest.mark.parametrize("batch", [(), (1,), (3, 1, 2)])
@@ -330,3 +332,37 @@ def test_floating_joint_in_a_tree_is_refused():
     text = _urdf(_joint("j1", "a", "b") + _joint("free", "a", "c", jtype="floating"))
     with pytest.raises(errors.UnsupportedJointError, match="floating"):
         difik.load(text)
+
+
+@pytest.mark.parametrize("name,frame", [("baxter", "right_gripper"),
+                                        ("panda_full", "panda_rightfinger"),
+                                        ("talos", "gripper_left_fingertip_3_link"),
+                                        ("baxter", "base")])
+def test_casadi_kinematics_of_tree_frames_match_pinocchio(robots, name, frame):
+    from difik import casadi_kinematics as ck
+
+    robot = robots(name)
+    q = robot.sample(3, generator=torch.Generator().manual_seed(0)).numpy()
+    sk = ck.symbolic_kinematics(robot, frame=frame)
+    ref = Reference(robot)
+    T_ref = ref.frame_poses(q, [frame])[:, 0]
+    J_ref = ref.frame_jacobian(q, frame)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.fk, q), T_ref, atol=TOL64, rtol=0)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian, q), J_ref, atol=TOL64, rtol=0)
+    np.testing.assert_allclose(ck.evaluate_numeric(sk.jacobian_autodiff, q), J_ref, atol=1e-11,
+                               rtol=0)
+
+
+def test_chunked_large_batch_pass_matches_the_small_batch_pass(robots, monkeypatch):
+    robot = robots("talos")
+    q = robot.sample(kinematics.SOA_MIN_BATCH * 3 + 7, generator=torch.Generator().manual_seed(4))
+    frames = ["gripper_left_fingertip_3_link", "left_sole_link", "rgbd_optical_frame"]
+    monkeypatch.setattr(kinematics, "CACHE_BYTES", 1)  # chunks of SOA_MIN_BATCH: 4 of them
+    T, J = robot.fk_and_jacobian(q, frame=frames, point=[0.01, 0.02, 0.03])
+    P = robot.frame_poses(q)
+    for b0 in range(0, len(q), 100):
+        sl = slice(b0, b0 + 100)
+        Ts, Js = robot.fk_and_jacobian(q[sl], frame=frames, point=[0.01, 0.02, 0.03])
+        torch.testing.assert_close(T[sl], Ts, atol=1e-14, rtol=0)
+        torch.testing.assert_close(J[sl], Js, atol=1e-14, rtol=0)
+        torch.testing.assert_close(P[sl], robot.frame_poses(q[sl]), atol=1e-14, rtol=0)

@@ -62,6 +62,7 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
+from . import implicit
 from .result import IKResult, evaluate
 
 
@@ -437,7 +438,27 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
     with torch_threads(opt.threads), torch.no_grad():
         q, iterations, extra = _solve(robot, problem, opt, generator)
-    return _result(robot, problem, opt, q, iterations, extra, t_start)
+    result = _result(robot, problem, opt, q, iterations, extra, t_start)
+    terms, q_ref_t = _gradient_inputs(problem, opt)
+    if torch.is_grad_enabled() and (any(t[2].requires_grad for t in terms) or (
+            q_ref_t is not None and q_ref_t.requires_grad)):  # implicit gradient (implicit.py)
+        if any(problem.best):
+            raise InvalidArgumentError("gradients through rotation='best_effort' are not "
+                                       "implemented: pass targets that do not require grad")
+        result.q = implicit.attach(robot, result.q, terms, result.success, q_ref=q_ref_t)
+    return result
+
+
+def _gradient_inputs(problem, opt):
+    """The implicit gradient's terms (one per frame, weighted like the solver's rows) and
+    ``q_ref`` ``(*batch, dof)`` (or None)."""
+    if problem.frames is None:
+        terms = [(None, problem.kind, problem.target, (1.0, opt.rot_weight))]
+    else:
+        terms = [(f, k, problem.target[f], (w, w * opt.rot_weight))
+                 for f, k, w in zip(problem.frames, problem.kinds, problem.weights)]
+    q_ref = None if problem.q_ref is None else problem.q_ref.reshape(*problem.batch, -1)
+    return terms, q_ref
 
 
 #: Problems with at most this many targets (or any with q_ref, best effort or several frames)

@@ -25,8 +25,8 @@ A step is accepted when it lowers the primary cost ``|e|^2``. Within 100 times t
 (the band) a row's steps must lower the merit ``h + 10 |e|`` (``h`` the secondary objective:
 ``|q - q_ref|^2``, or the rotation cost in best-effort mode; an exact penalty), and the primary
 step runs undamped so that the null-space term stays in the null space. A row is done when it
-meets its tolerances and ``h`` has stopped changing (relative ``1e-6``; in best-effort mode
-``1e-9`` or 1e-7 rad), or after six rejected steps; a row that can lower the merit no further
+meets its tolerances and ``h`` has stopped changing (relative ``1e-6``, in best-effort mode
+``1e-9`` or 1e-7 rad; at most ``pos_tol / 10`` [m] relative), or after six rejected steps; a row that can lower the merit no further
 outside the tolerances polishes the primary task alone.
 """
 
@@ -50,6 +50,8 @@ _NEAR_REJECTS = 6
 #: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
 #: many times the tolerances, so that its curvature can move the primary error a little.
 _BAND = 100.0
+#: ... and at least this wide [m, rad], so that very tight tolerances still leave room.
+_BAND_MIN = (1e-4, 1e-3)
 #: The merit's weight of the primary error [objective / m]: above the multipliers of the
 #: secondary problems (|q - q_ref|^2 over a few radians, rotation errors of a few degrees).
 _NU = 10.0
@@ -342,7 +344,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     has_sec = prob.sec.size > 0
     modes = has_ref or has_sec
     # Best effort: the rotation's optimum to ~1e-5 rad; q_ref: a relative 1e-6 of the distance.
-    stationary = _STATIONARY_ROT if has_sec else _STATIONARY
+    # (tighter with tighter tolerances: the answer's precision follows what was asked)
+    stationary = min(_STATIONARY_ROT if has_sec else _STATIONARY, 0.1 * opt.pos_tol)
     judged = prob.judged
     any_judged = bool(judged.any())
     tiny = np.finfo(float).tiny
@@ -369,7 +372,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             ok &= (ee[:, judged, 1] <= r2).all(-1)
         return ok
 
-    bp2, br2 = ptol2 * _BAND ** 2, rtol2 * _BAND ** 2
+    bp2 = max(ptol2 * _BAND ** 2, _BAND_MIN[0] ** 2)
+    br2 = max(rtol2 * _BAND ** 2, _BAND_MIN[1] ** 2)
 
     def band_of(e):
         """(R,) bool: every frame within _BAND times its tolerances (the secondary phase)."""
@@ -695,6 +699,7 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
 #: ``_GROW_AFTER`` iterations: more seeds in parallel cost little at these sizes.
 _TAIL_ROWS = 64
 _GROW_AFTER = 8
+_LONG_AFTER, _LONG_ROWS = 20, 512
 
 
 
@@ -954,10 +959,15 @@ def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample,
         # more seeds: after the warm start's iterations, and as targets take long
         if warm and loop + 1 >= opt.warm_iterations:
             warm = False
+        if loop + 1 == _LONG_AFTER and opt.restarts:
+            full_rows = max(full_rows, _LONG_ROWS)
         if not warm and loop + 1 >= _GROW_AFTER and len(X) < full_rows:
             open_ = np.nonzero(~solved)[0]
             have = np.bincount(pid, minlength=N)[open_]
-            cap = min(opt.max_seeds, max(opt.num_seeds, _TAIL_ROWS // len(open_)))
+            # targets still open after many iterations (hard or unreachable ones) get the
+            # batched loop's tail of many seeds: the best of them is the answer
+            rows_cap = _TAIL_ROWS if loop + 1 < _LONG_AFTER else _LONG_ROWS
+            cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap // len(open_)))
             add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
             k = int(add.sum())
             if k:
