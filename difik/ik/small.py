@@ -57,6 +57,7 @@ _BAND_MIN = (1e-4, 1e-3)
 _NU = 10.0
 
 _TINY = np.finfo(np.float64).tiny
+_EPS64 = float(np.finfo(np.float64).eps)
 _FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
 
 
@@ -585,8 +586,9 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             sec = band & ~st.polish
             # The merit h + nu |e|: an exact penalty for nu above the multipliers, so its
             # minimisers on the band are the constrained ones.
-            acc = np.where(sec, band_c & (h_c + _NU * np.sqrt(cost_c) < st.h + _NU * np.sqrt(cost)),
-                           cost_c < cost)
+            # (equal within rounding counts: near the end the decrease of h is below eps h)
+            acc = np.where(sec, band_c & (h_c + _NU * np.sqrt(cost_c) <= st.h + _NU * np.sqrt(
+                cost) + 8 * _EPS64 * st.h), cost_c < cost)
         else:
             acc = cost_c < cost  # NaN is never accepted, a fresh row (cost inf) always is
         if pred is not None:
@@ -611,6 +613,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 # < 1e-7 rad (h = theta^2: dh = 2 theta dtheta)
                 stat = ok_n & (np.abs(st.h - h_c) <= stationary * st.h + (
                     2e-7 * np.sqrt(st.h) if has_sec else 0.0) + 1e-30)
+                if has_ref and not has_sec:  # and the step itself has vanished
+                    stat &= np.abs(dq_p).max(-1) <= max(opt.pos_tol, 1e-12)
                 st.slow = np.where(ok_n, 0, st.slow)
             if any_fresh:
                 for k_, v in (("mu", opt.damping), ("nu", 2.0), ("mu_r", opt.damping),
