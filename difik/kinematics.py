@@ -302,6 +302,19 @@ class _TreePlan:
             for j in tree.joint_path(f):
                 anc[i, pos[j] - 1] = 1.0
         self.anc = anc.to(dev)
+        # (frame, ancestor joint) pairs of the Jacobians: the joint's plan index, the frame, the
+        # row of the (F * dof) Jacobian buffer it adds into, its multiplier
+        pf, pj = [], []
+        for i, f in enumerate(frames):
+            for j in tree.joint_path(f):
+                pf.append(i)
+                pj.append(pos[j] - 1)
+        self.pair_f = torch.as_tensor(pf, dtype=torch.long, device=dev)
+        self.pair_j = torch.as_tensor(pj, dtype=torch.long, device=dev)
+        self.pair_dst = self.pair_f * tree.dof + self.coord.index_select(0, self.pair_j)
+        self.pair_scale = self.scale.index_select(0, self.pair_j)
+        self.pair_rev = self.rev.index_select(0, self.pair_j)
+        self.pair_all_rev = bool(self.pair_rev.all()) if pf else True
         self._gathers = {}
 
     def _prev_len(self, k):
@@ -454,7 +467,8 @@ class TreeKernel:
         # contiguous and written by one copy per chunk (a batch-first buffer would need a
         # transposing copy of 48-byte pieces, as slow as the rest of the pass).
         T = torch.empty(F, Bn, 4, 4, **kw)
-        J = torch.empty(Bn, F, 6, self.tree.dof, **kw) if want_jac else None
+        dof = self.tree.dof
+        J = torch.zeros(F, dof, Bn, 6, **kw) if want_jac else None  # returned as a (B, F, 6, dof) view
         per_config = (1 + plan.n + 2 * F) * 16 * q.element_size()
         chunk = max(SOA_MIN_BATCH, min(Bn, CACHE_BYTES // per_config))
         passes = {}
@@ -467,8 +481,9 @@ class TreeKernel:
             Tf, _ = self._finish(plan, Xc, 4, False, None, frames_only=True, frame_out=cp.Tf)
             T[:, b0:b1].copy_(Tf)
             if want_jac:
-                self._finish_jacobian(plan, Xc, Tf, points, J[b0:b1])
-        return T.transpose(0, 1), J
+                self._finish_jacobian(plan, Xc, Tf, points,
+                                      J[:, :, b0:b1].view(F * dof, b1 - b0, 6))
+        return T.transpose(0, 1), (None if J is None else J.permute(2, 0, 3, 1))
 
     def _finish(self, plan, X, rows, want_jac, points, frames_only=False, frame_out=None):
         """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians (the
@@ -493,26 +508,34 @@ class TreeKernel:
         return T, self._finish_jacobian(plan, X, Tf, points)
 
     def _finish_jacobian(self, plan, X, Tf, points, out=None):
-        """``(B, F, 6, dof)`` from the joint poses X and the frames' poses Tf (joint-major)."""
-        z = X[1:, :, :3, 2]  # (n, B, 3) joint axes in the base frame
-        p = X[1:, :, :3, 3]  # joint origins
+        """The frames' Jacobians from the joint poses X and the frames' poses Tf (joint-major):
+        a ``(B, F, 6, dof)`` view of a ``(F, dof, B, 6)`` buffer (``out``: that buffer's rows
+        for this batch, viewed ``(F * dof, B, 6)``, added into).
+
+        Only the (frame, ancestor joint) pairs are computed: ``[z_j x (p_f - p_j); z_j]``
+        (prismatic: ``[z_j; 0]``), times the joint's multiplier, added into the column of the
+        coordinate it follows (a mimic joint into its master's)."""
+        Bn = X.shape[1]
+        F, dof = len(plan.frames), self.tree.dof
+        zP = X[1:, :, :3, 2].index_select(0, plan.pair_j)  # (P, B, 3) axes in the base frame
+        pP = X[1:, :, :3, 3].index_select(0, plan.pair_j)  # joint origins
         pf = Tf[:, :, :3, 3]  # (F, B, 3)
         if points is not None:
             pf = pf + torch.einsum("fbij,fj->fbi", Tf[:, :, :3, :3], points)
-        d = pf[:, None] - p[None]  # (F, n, B, 3)
-        zz = z[None].expand_as(d)
-        v = torch.linalg.cross(zz, d, dim=-1)
-        if plan.all_rev:
-            w = zz
+        d = pf.index_select(0, plan.pair_f) - pP
+        v = torch.linalg.cross(zP, d, dim=-1)
+        if plan.pair_all_rev:
+            src = torch.cat([v, zP], -1)  # (P, B, 6)
         else:
-            r = plan.rev[None, :, None, None]
-            v = torch.where(r, v, zz)
-            w = torch.where(r, zz, torch.zeros_like(zz))
-        a = plan.anc[:, :, None, None]
-        Jj = torch.cat([v * a, w * a], -1)  # (F, n, B, 6)
+            r = plan.pair_rev[:, None, None]
+            src = torch.cat([torch.where(r, v, zP), torch.where(r, zP, torch.zeros_like(zP))], -1)
+        if not plan.plain:
+            src = src * plan.pair_scale[:, None, None]
         if out is not None:
-            return torch.matmul(Jj.permute(2, 0, 3, 1), plan.S, out=out)
-        return torch.matmul(Jj.permute(2, 0, 3, 1), plan.S)  # (B, F, 6, dof)
+            out.index_add_(0, plan.pair_dst, src)
+            return out
+        J = src.new_zeros(F * dof, Bn, 6).index_add(0, plan.pair_dst, src)
+        return J.view(F, dof, Bn, 6).permute(2, 0, 3, 1)
 
 
 class _ChunkPass:

@@ -36,7 +36,7 @@ import torch
 
 from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError,
                      UnknownLinkError)
-from .kinematics import Kernel, TreeKernel
+from .kinematics import SOA_MIN_BATCH, Kernel, TreeKernel
 from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree_spec, leaves,
                    parse_urdf, resolve_source, root_link, tree_structure)
 
@@ -135,7 +135,33 @@ class _FrameKernel:
         if not self.plain:
             th = torch.addcmul(self.offset, th, self.scale)
         T, J = self.kernel.fk_and_jacobian(th, want_jac)
-        return T, (None if J is None else torch.matmul(J, self.S))
+        if J is None:
+            return T, None
+        if Bn < 64:  # one small matmul is the fewest ops
+            return T, torch.matmul(J, self.S)
+        # columns added into the coordinates they follow, joint-major (the kernel's own
+        # layout at large batches), returned as a (B, 6, dof) view like the chain's Jacobian
+        Jt = J.permute(2, 1, 0)
+        if not self.plain:
+            Jt = Jt * self.scale[:, None, None]
+        out = Jt.new_zeros(dof, 6, Bn).index_add(0, self.coord, Jt)
+        return T, out.permute(2, 1, 0)
+
+    def add_jacobian_into(self, q, J_out):
+        """Large batches without autograd: the frame's pose ``(B, 4, 4)``, its Jacobian added
+        into ``J_out (dof, 6, B)`` (joint-major, the chain kernel's own layout)."""
+        Bn = q.shape[0]
+        if self.kernel is None:
+            return self.pose.expand(Bn, 4, 4).clone()
+        th = q if self.identity else q.index_select(-1, self.coord)
+        if not self.plain:
+            th = torch.addcmul(self.offset, th, self.scale)
+        T, J = self.kernel.fk_and_jacobian(th, True)
+        Jt = J.permute(2, 1, 0)
+        if not self.plain:
+            Jt = Jt * self.scale[:, None, None]
+        J_out.index_add_(0, self.coord, Jt)
+        return T
 
 
 @dataclass(frozen=True, eq=False)
@@ -421,6 +447,13 @@ class Robot:
             T, J = self._frame_kernel(idx[0]).run(qf, want_jac)
             if pts is not None:
                 J = _shift_jacobian(J, T, pts[0])
+        elif want_jac and qf.shape[0] >= SOA_MIN_BATCH and not (
+                torch.is_grad_enabled() and (qf.requires_grad or (pts is not None and
+                                                                  pts.requires_grad))):
+            # Jacobians of a few frames at large batches: each frame's chain in the fast
+            # in-place chain kernel, added into one joint-major buffer (the tree pass would
+            # compute every (frame, ancestor) pair in a batch-middle layout, measured slower)
+            T, J = self._frames_by_chain(qf, idx, pts)
         else:
             plan = self._tree_kernel.plan(idx)
             T, J = self._tree_kernel.frames(qf, plan, want_jac, pts)
@@ -431,6 +464,24 @@ class Robot:
         if J is not None:
             J = J.reshape(*batch, *J.shape[1:])
         return T, (J if want_jac else None)
+
+    def _frames_by_chain(self, q, idx, pts):
+        """q (B, dof) -> T (B, F, 4, 4) and J (B, F, 6, dof), both views of frame-major
+        buffers, one chain pass per frame."""
+        Bn, F = q.shape[0], len(idx)
+        kw = dict(dtype=self.dtype, device=self.device)
+        T = torch.empty(F, Bn, 4, 4, **kw)
+        J = torch.zeros(F, self.dof, 6, Bn, **kw)
+        for k, fi in enumerate(idx):
+            T[k] = self._frame_kernel(fi).add_jacobian_into(q, J[k])
+            if pts is not None:  # v += w x (R point), in the (dof, 6, B) layout
+                d = torch.matmul(T[k, :, :3, :3], pts[k]).t()  # (3, B)
+                w = J[k, :, 3:]
+                v = J[k, :, :3]
+                v[:, 0].addcmul_(w[:, 1], d[2]).addcmul_(w[:, 2], d[1], value=-1.0)
+                v[:, 1].addcmul_(w[:, 2], d[0]).addcmul_(w[:, 0], d[2], value=-1.0)
+                v[:, 2].addcmul_(w[:, 0], d[1]).addcmul_(w[:, 1], d[0], value=-1.0)
+        return T.transpose(0, 1), J.permute(3, 0, 2, 1)
 
     # ------------------------------------------------------------------ sampling
 

@@ -366,3 +366,19 @@ def test_chunked_large_batch_pass_matches_the_small_batch_pass(robots, monkeypat
         torch.testing.assert_close(T[sl], Ts, atol=1e-14, rtol=0)
         torch.testing.assert_close(J[sl], Js, atol=1e-14, rtol=0)
         torch.testing.assert_close(P[sl], robot.frame_poses(q[sl]), atol=1e-14, rtol=0)
+
+
+def test_tree_kernel_chunked_jacobians_match_the_chain_path(robots, monkeypatch):
+    # Robot.jacobian runs a few frames' Jacobians at large batches through their chains; the
+    # tree kernel's own chunked Jacobian pass must agree with it.
+    robot = robots("baxter")
+    monkeypatch.setattr(kinematics, "CACHE_BYTES", 1)
+    q = robot.sample(kinematics.SOA_MIN_BATCH * 2 + 5, generator=torch.Generator().manual_seed(5))
+    frames = ["left_gripper", "right_gripper", "head"]
+    idx = tuple(robot.frame_index(f) for f in frames)
+    pts = torch.tensor([[0.0, 0.0, 0.1], [0.01, 0.0, 0.0], [0.0, 0.02, 0.0]], dtype=q.dtype)
+    with torch.no_grad():
+        T, J = robot._tree_kernel.frames(q, robot._tree_kernel.plan(idx), True, pts)
+        T2, J2 = robot.fk_and_jacobian(q, frame=frames, point=pts)
+    torch.testing.assert_close(T, T2, atol=1e-14, rtol=0)
+    torch.testing.assert_close(J, J2, atol=1e-14, rtol=0)
