@@ -3,6 +3,11 @@
     difik robots                 list the robots difik.load knows, with dof, base and end effector
     difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
     difik fk ROBOT Q1 Q2 ...     the end-effector pose at one configuration [rad, m]
+    difik train ik|fk ROBOT --minutes M --out PATH [--resume PATH] ...
+                                 train a learned IK or FK net on a time budget (fresh samples
+                                 every step, learning rate on a cosine over the budget, periodic
+                                 checkpoints), then print its held-out figures; under
+                                 ``torchrun --nproc_per_node=N -m difik train ...`` with DDP
 """
 
 from __future__ import annotations
@@ -28,8 +33,11 @@ def main(argv=None) -> int:
     f.add_argument("robot")
     f.add_argument("q", type=float, nargs="+")
     f.add_argument("--ee", default=None)
+    _train_parser(sub)
     args = ap.parse_args(argv)
     try:
+        if args.cmd == "train":
+            return _train(args)
         if args.cmd == "robots":
             for name in difik.known_robots():
                 r = difik.load(name)
@@ -49,6 +57,95 @@ def main(argv=None) -> int:
     except difik.DifikError as exc:
         print(f"difik: {exc}", file=sys.stderr)
         return 2
+
+
+def _train_parser(sub) -> None:
+    from .learn.budget import FitConfig
+
+    d = FitConfig()
+    t = sub.add_parser(
+        "train", help="train a learned IK or FK net on a time budget (DDP under torchrun)",
+        description="Train a learned IK or FK net on fresh samples for --minutes, with a "
+                    "learning rate on a cosine over that budget, checkpoints every "
+                    "--checkpoint-every seconds, and the held-out figures at the end. Under "
+                    "torchrun (WORLD_SIZE > 1) it trains with DistributedDataParallel: gloo on "
+                    "CPU, NCCL with --device cuda.")
+    t.add_argument("kind", choices=["ik", "fk"])
+    t.add_argument("robot", help="a known name, a URDF path or URDF text")
+    t.add_argument("--ee", default=None)
+    t.add_argument("--minutes", type=float, required=True,
+                   help="training budget [min] (in total, when resuming)")
+    t.add_argument("--out", required=True, help="checkpoint path (rewritten periodically)")
+    t.add_argument("--resume", default=None, help="continue from this checkpoint of difik train")
+    t.add_argument("--hidden", type=int, nargs="+", default=None,
+                   help="hidden-layer widths (default: 4 x 384 for IK, 4 x 512 for FK)")
+    t.add_argument("--activation", default=d.activation)
+    t.add_argument("--batch-size", type=int, default=d.batch_size, help="per rank")
+    t.add_argument("--lr", type=float, default=d.lr)
+    t.add_argument("--lr-final", type=float, default=d.lr_final,
+                   help="final learning rate, a fraction of --lr")
+    t.add_argument("--warmup", type=float, default=d.warmup, help="fraction of the budget")
+    t.add_argument("--hypotheses", type=int, default=d.n_hypotheses, help="IK: K")
+    t.add_argument("--refine-steps", type=int, default=d.refine_steps,
+                   help="IK: Gauss-Newton steps built into the model (0: the net alone)")
+    t.add_argument("--target", choices=["pose", "position"], default=None, help="IK target kind")
+    t.add_argument("--output", choices=["pose", "position"], default=None, help="FK output kind")
+    t.add_argument("--seed", type=int, default=d.seed)
+    t.add_argument("--checkpoint-every", type=float, default=d.checkpoint_every_s,
+                   help="[s] between checkpoints")
+    t.add_argument("--eval", type=int, default=2000,
+                   help="held-out samples for the final figures (0: none)")
+    t.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    t.add_argument("--device", default=None, help="cpu, cuda (each rank its LOCAL_RANK GPU)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--report", default=None, help="also write the figures to this JSON file")
+    t.add_argument("--hash-dir", default=None,
+                   help="write each rank's final weights hash to DIR/rank<R>.sha256 (checks "
+                        "that the DDP ranks agree)")
+
+
+def _train(args) -> int:
+    import json
+    import os
+
+    import difik
+    from .learn import budget
+
+    torch.set_num_threads(max(1, args.threads))
+    device = args.device
+    if device == "cuda":
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    distributed = budget.init_distributed(device)
+    try:
+        robot = difik.load(args.robot, ee=args.ee)
+        if device is not None:
+            robot = robot.to(device=device)
+        cfg = budget.FitConfig(
+            minutes=args.minutes, hidden=None if args.hidden is None else tuple(args.hidden),
+            activation=args.activation, batch_size=args.batch_size, lr=args.lr,
+            lr_final=args.lr_final, warmup=args.warmup, n_hypotheses=args.hypotheses,
+            refine_steps=args.refine_steps, target=args.target, output=args.output,
+            seed=args.seed, checkpoint_every_s=args.checkpoint_every)
+        model, hist = budget.fit(robot, args.kind, cfg, out=args.out, resume=args.resume,
+                                 progress=not args.no_progress)
+        rank = int(os.environ.get("RANK", "0")) if distributed else 0
+        if args.hash_dir:
+            os.makedirs(args.hash_dir, exist_ok=True)
+            with open(os.path.join(args.hash_dir, f"rank{rank}.sha256"), "w") as fh:
+                fh.write(budget.weights_hash(model) + "\n")
+        if rank == 0 and args.eval > 0:
+            rep = budget.held_out_report(model, robot.to(dtype=torch.float64), n=args.eval)
+            print(budget.format_report(rep, args.kind))
+            if args.report:
+                with open(args.report, "w") as fh:
+                    json.dump({"held_out": rep, "train": hist.config,
+                               "train_time_s": hist.train_time_s}, fh, indent=1)
+        return 0
+    finally:
+        if distributed:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
 
 
 if __name__ == "__main__":

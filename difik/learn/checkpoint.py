@@ -26,17 +26,27 @@ VERSION = 1
 _CLASSES = {"fk": FKNet, "ik": IKNet}
 
 
-def save(model, path) -> None:
-    """Write ``model`` (an :class:`FKNet` or :class:`IKNet`) to ``path``."""
+def save(model, path, extra: dict | None = None) -> None:
+    """Write ``model`` (an :class:`FKNet` or :class:`IKNet`) to ``path``.
+
+    ``extra``: more plain entries stored beside the model (``difik train`` keeps its optimiser
+    state there, under ``"train_state"``); :func:`load_model` ignores them. The file is written
+    to a temporary name and renamed, so a reader never sees half a checkpoint.
+    """
     if not isinstance(model, (FKNet, IKNet)):
         raise InputTypeError(f"save() takes an FKNet or IKNet, got {type(model).__name__}")
     dtype = next(model.parameters()).dtype
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    torch.save({"format": FORMAT, "version": VERSION, "kind": model.kind,
-                "config": model.config, "state_dict": state,
-                "robot": {"name": model.robot_name, "fingerprint": model.fingerprint,
-                          "dof": model.dof},
-                "dtype": str(dtype).replace("torch.", "")}, os.fspath(path))
+    ckpt = dict(extra or {})
+    ckpt.update({"format": FORMAT, "version": VERSION, "kind": model.kind,
+                 "config": model.config, "state_dict": state,
+                 "robot": {"name": model.robot_name, "fingerprint": model.fingerprint,
+                           "dof": model.dof},
+                 "dtype": str(dtype).replace("torch.", "")})
+    path = os.fspath(path)
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
 
 
 def _error(path, message, **fields) -> CheckpointError:
@@ -47,19 +57,9 @@ def _error(path, message, **fields) -> CheckpointError:
     return err
 
 
-def load_model(path, robot, device=None):
-    """Read a checkpoint written by :func:`save` for ``robot``.
-
-    Returns the :class:`FKNet` or :class:`IKNet` in eval mode, in its saved dtype, on ``device``
-    (default: the robot's); an IK net gets ``robot`` attached.
-
-    Raises:
-        CheckpointError (ValueError): the file is not a difik checkpoint (corrupt, truncated,
-            another format, a missing field), or it was trained for another robot (the message
-            names both robots and fingerprints; the error has ``path``, ``expected`` and
-            ``found`` fields).
-        FileNotFoundError: no file at ``path``.
-    """
+def load_checkpoint_dict(path, robot) -> dict:
+    """The checked content of a checkpoint for ``robot`` (the dict :func:`save` wrote); raises
+    as :func:`load_model`."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -86,10 +86,28 @@ def load_model(path, robot, device=None):
                   f"dof {info.get('dof')}), not for robot {robot.name!r} (fingerprint "
                   f"{robot.fingerprint}, dof {robot.dof}): the kinematics or limits differ",
             expected=expected, found=dict(info))
-    cls = _CLASSES.get(ckpt["kind"])
-    if cls is None:
+    if ckpt["kind"] not in _CLASSES:
         raise _error(path, f"unknown model kind {ckpt['kind']!r}; expected one of "
                            f"{', '.join(_CLASSES)}")
+    return ckpt
+
+
+def load_model(path, robot, device=None):
+    """Read a checkpoint written by :func:`save` for ``robot``.
+
+    Returns the :class:`FKNet` or :class:`IKNet` in eval mode, in its saved dtype, on ``device``
+    (default: the robot's); an IK net gets ``robot`` attached.
+
+    Raises:
+        CheckpointError (ValueError): the file is not a difik checkpoint (corrupt, truncated,
+            another format, a missing field), or it was trained for another robot (the message
+            names both robots and fingerprints; the error has ``path``, ``expected`` and
+            ``found`` fields).
+        FileNotFoundError: no file at ``path``.
+    """
+    path = os.fspath(path)
+    ckpt = load_checkpoint_dict(path, robot)
+    cls = _CLASSES[ckpt["kind"]]
     dtype = {"float32": torch.float32, "float64": torch.float64}.get(ckpt["dtype"])
     if dtype is None:
         raise _error(path, f"unknown dtype {ckpt['dtype']!r}")

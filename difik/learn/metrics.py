@@ -209,3 +209,60 @@ def evaluate_ik(model, robot, targets: torch.Tensor | None = None, n: int = 1000
         rot_median=float(rot.median()), rot_mean=float(rot.mean()),
         rot_p95=float(torch.quantile(rot, 0.95)), within_limits=float(inside.double().mean()),
         within_10mm_2deg=float(good.double().mean()))
+
+
+def hypothesis_report(model, robot, targets: torch.Tensor, steps: int | None = None,
+                      good_pos: float = 0.010, good_rot: float = math.radians(2.0)) -> dict:
+    """Figures of an IK net's answers *and* of all its hypotheses for ``targets``.
+
+    ``steps``: the built-in Gauss-Newton steps to use (None: the model's ``refine_steps``).
+    Returns a dict: the answer's (best of K by FK) ``pos_{mean,median,p90}_mm``,
+    ``rot_{mean,median,p90}_deg``, ``inside_limits`` and ``within_10mm_2deg`` fractions; over
+    all K hypotheses ``all_pos_mean_mm``, ``all_rot_mean_deg``, ``all_inside_limits``; the mean
+    number of hypotheses per target within ``good_pos`` [m] and ``good_rot`` [rad]
+    (``good_per_target``), and the diversity ``diversity_rad``: the mean pairwise Euclidean
+    joint distance [rad] between those good hypotheses, over the targets with at least two
+    (NaN when none has two).
+    """
+    steps = model.refine_steps if steps is None else int(steps)
+    with torch.no_grad():
+        hyp = model.hypotheses(targets, steps=steps).to(dtype=robot.dtype, device=robot.device)
+        q = model(targets, steps=steps).to(dtype=robot.dtype, device=robot.device)
+        T = robot.fk(q)
+        Th = robot.fk(hyp)
+    tg = targets.to(dtype=T.dtype, device=T.device)
+    pose = tg.shape[-2:] == (4, 4)
+
+    def errs(TT, t):
+        if pose:
+            return ((TT[..., :3, 3] - t[..., :3, 3]).norm(dim=-1),
+                    rotation_error(t[..., :3, :3], TT[..., :3, :3]))
+        p = (TT[..., :3, 3] - t).norm(dim=-1)
+        return p, torch.zeros_like(p)
+
+    pos, rot = errs(T, tg)
+    hp, hr = errs(Th, tg[:, None] if pose else tg[:, None, :])
+    good = (hp <= good_pos) & (hr <= good_rot)  # (N, K)
+    d = torch.cdist(hyp, hyp)  # (N, K, K)
+    pair = good[:, :, None] & good[:, None, :]
+    pair = pair & ~torch.eye(hyp.shape[1], dtype=torch.bool, device=hyp.device)
+    n_pair = pair.sum((1, 2))
+    has = n_pair > 0
+    div = ((d * pair).sum((1, 2))[has] / n_pair[has]).mean() if bool(has.any()) else \
+        torch.tensor(float("nan"))
+    pos, rot = pos.double(), rot.double()
+    deg = 180.0 / math.pi
+    return {
+        "n": int(pos.numel()), "steps": steps, "K": int(hyp.shape[1]),
+        "pos_mean_mm": 1e3 * float(pos.mean()), "pos_median_mm": 1e3 * float(pos.median()),
+        "pos_p90_mm": 1e3 * float(torch.quantile(pos, 0.9)),
+        "rot_mean_deg": deg * float(rot.mean()), "rot_median_deg": deg * float(rot.median()),
+        "rot_p90_deg": deg * float(torch.quantile(rot, 0.9)),
+        "inside_limits": float(robot.within_limits(q).double().mean()),
+        "within_10mm_2deg": float(((pos <= good_pos) & (rot <= good_rot)).double().mean()),
+        "all_pos_mean_mm": 1e3 * float(hp.double().mean()),
+        "all_rot_mean_deg": deg * float(hr.double().mean()),
+        "all_inside_limits": float(robot.within_limits(hyp).double().mean()),
+        "good_per_target": float(good.double().sum(-1).mean()),
+        "diversity_rad": float(div),
+    }

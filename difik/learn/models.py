@@ -312,7 +312,12 @@ class IKNet(nn.Module):
         pos_offset, pos_scale: ``(3,)`` [m] input normalisation.
         max_angle: [rad] or None. n_hypotheses: K >= 1.
         rot_scale: [m] how much a rotation error weighs against a position error when selecting
-            the best hypothesis (the training loss, see :class:`difik.learn.IKConfig`).
+            the best hypothesis (the training loss, see :class:`difik.learn.IKConfig`) and in the
+            built-in Gauss-Newton steps.
+        refine_steps: damped Gauss-Newton steps on the robot's exact FK applied to every
+            hypothesis inside ``hypotheses``/``forward`` (0: the network alone); part of the
+            model, so they need the robot attached (:meth:`gauss_newton`).
+        refine_damping: their initial relative damping.
         robot_name, fingerprint: the robot it was trained for.
     """
 
@@ -324,13 +329,17 @@ class IKNet(nn.Module):
                  pos_offset: Sequence[float] = (0.0, 0.0, 0.0),
                  pos_scale: Sequence[float] = (1.0, 1.0, 1.0), max_angle: float | None = None,
                  n_hypotheses: int = 1, rot_scale: float = 0.2, robot_name: str = "robot",
-                 fingerprint: str = ""):
+                 fingerprint: str = "", refine_steps: int = 0, refine_damping: float = 1e-3):
         super().__init__()
         if target not in ("pose", "position"):
             raise InvalidArgumentError(f"target must be 'pose' or 'position', got {target!r}")
         if int(n_hypotheses) != n_hypotheses or n_hypotheses < 1:
             raise InvalidArgumentError(f"n_hypotheses must be an integer >= 1, got {n_hypotheses}")
         axes = _check_axes(axes)
+        if isinstance(refine_steps, bool) or int(refine_steps) != refine_steps or refine_steps < 0:
+            raise InvalidArgumentError(f"refine_steps must be an integer >= 0, got {refine_steps!r}")
+        if not (refine_damping > 0 and math.isfinite(refine_damping)):
+            raise InvalidArgumentError(f"refine_damping must be > 0, got {refine_damping!r}")
         lo, hi, bounded = joint_bounds(joint_types, lower, upper, max_angle)
         self.config = dict(joint_types=list(joint_types), lower=[float(v) for v in lower],
                            upper=[float(v) for v in upper], hidden=check_hidden(hidden),
@@ -339,9 +348,11 @@ class IKNet(nn.Module):
                            pos_scale=[float(v) for v in pos_scale],
                            max_angle=None if max_angle is None else float(max_angle),
                            n_hypotheses=int(n_hypotheses), rot_scale=float(rot_scale),
-                           robot_name=str(robot_name), fingerprint=str(fingerprint))
+                           robot_name=str(robot_name), fingerprint=str(fingerprint),
+                           refine_steps=int(refine_steps), refine_damping=float(refine_damping))
         self.dof = len(joint_types)
         self.target = target
+        self.refine_steps = int(refine_steps)
         self.n_hypotheses = int(n_hypotheses)
         n_in = len(axes) + (9 if target == "pose" else 0)
         self.net = mlp(n_in, self.config["hidden"], self.n_hypotheses * self.dof, activation)
@@ -394,8 +405,8 @@ class IKNet(nn.Module):
             x = torch.cat([x, target[..., :3, :3].flatten(-2)], -1)
         return x
 
-    def hypotheses(self, target: torch.Tensor) -> torch.Tensor:
-        """``(*batch, K, dof)`` joint configurations, every one inside the output bounds."""
+    def raw_hypotheses(self, target: torch.Tensor) -> torch.Tensor:
+        """``(*batch, K, dof)``: the network's own outputs (no built-in steps), inside the bounds."""
         raw = self.net(self.features(target))
         raw = raw.reshape(*raw.shape[:-1], self.n_hypotheses, self.dof)
         bounded_q = self.out_mid + self.out_half * torch.tanh(raw)
@@ -404,17 +415,99 @@ class IKNet(nn.Module):
         q = torch.where(self.bounded, bounded_q, wrapped)
         return torch.clamp(q, self.out_lo, self.out_hi)
 
-    def forward(self, target: torch.Tensor) -> torch.Tensor:
-        """``(*batch, dof)``: the (best) configuration for each target."""
-        hyp = self.hypotheses(target)
-        if self.n_hypotheses == 1:
-            return hyp[..., 0, :]
+    def hypotheses(self, target: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """``(*batch, K, dof)`` joint configurations, every one inside the output bounds.
+
+        ``steps`` built-in Gauss-Newton steps (default: the model's ``refine_steps``; 0: the raw
+        network) are applied to every hypothesis (:meth:`gauss_newton`).
+        """
+        steps = self.refine_steps if steps is None else int(steps)
+        q = self.raw_hypotheses(target)
+        if steps > 0:
+            t = self._check_target(target)
+            tail = (4, 4) if self.target == "pose" else (3,)
+            t = t.reshape(*t.shape[:-len(tail)], 1, *tail).expand(*q.shape[:-1], *tail)
+            q = self.gauss_newton(q, t, steps)
+        return q
+
+    def _require_robot(self, why: str):
         if self.robot is None:
             raise InvalidArgumentError(
-                "an IKNet with several hypotheses needs the robot to pick the best one: "
-                "call model.attach(robot), or use model.hypotheses(target)")
+                f"an IKNet needs its robot {why}: call model.attach(robot) (training and "
+                f"difik.learn.load_model attach it), or use model.raw_hypotheses(target)")
+        return self.robot
+
+    def gauss_newton(self, q: torch.Tensor, target: torch.Tensor, steps: int) -> torch.Tensor:
+        """``steps`` damped Gauss-Newton (Levenberg-Marquardt) steps on the robot's exact FK.
+
+        ``q (*batch, dof)`` and ``target (*batch, 4, 4)`` poses or ``(*batch, 3)`` positions. The
+        residual is ``[p_t - p; rot_scale * log(R_t R^T)]`` (active position axes only; no
+        rotation rows for position targets) against the Jacobian rows ``[J_v; rot_scale * J_w]``
+        (difik's base-aligned convention), the step ``dq = J^T (J J^T + lambda I)^-1 r`` with a
+        per-row damping ``lambda`` (starting at ``refine_damping * (1 + |r|^2)``, times 10 after
+        a step that does not lower the error, which is then undone; divided by 3 after one that
+        does), each step's joint move capped at 0.5 rad and the result clamped to the output
+        bounds, so the answer stays inside the limits. Runs in the robot's dtype, returns the
+        network's; differentiable (plain torch operations).
+        """
+        from ..geometry import log_so3  # noqa: PLC0415
+
+        robot = self._require_robot("for its Gauss-Newton steps")
+        out_dtype = q.dtype
+        batch = q.shape[:-1]
+        qf = q.reshape(-1, self.dof).to(dtype=robot.dtype, device=robot.device)
+        pose = self.target == "pose"
+        tf = target.reshape(-1, 4, 4) if pose else target.reshape(-1, 3)
+        tf = tf.to(dtype=robot.dtype, device=robot.device)
+        idx = torch.as_tensor(self.config["axes"], device=robot.device)
+        s = self.config["rot_scale"]
+        lo = self.out_lo.to(dtype=robot.dtype, device=robot.device)
+        hi = self.out_hi.to(dtype=robot.dtype, device=robot.device)
+        bounded = self.bounded.to(robot.device)
+
+        def residual(qq):
+            T, J = robot.fk_and_jacobian(qq)
+            if pose:
+                r = torch.cat([(tf[:, :3, 3] - T[:, :3, 3]).index_select(-1, idx),
+                               s * log_so3(tf[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))], -1)
+                Jr = torch.cat([J[:, :3].index_select(1, idx), s * J[:, 3:]], 1)
+            else:
+                r = (tf - T[:, :3, 3]).index_select(-1, idx)
+                Jr = J[:, :3].index_select(1, idx)
+            return r, Jr
+
+        r, Jr = residual(qf)
+        cost = (r * r).sum(-1)
+        lam = self.config["refine_damping"] * (1.0 + cost)
+        eye = torch.eye(r.shape[-1], dtype=robot.dtype, device=robot.device)
+        for _ in range(int(steps)):
+            A = Jr @ Jr.transpose(1, 2) + lam[:, None, None] * eye
+            dq = (Jr.transpose(1, 2) @ torch.linalg.solve(A, r[..., None])).squeeze(-1)
+            dq = dq * (0.5 / dq.abs().amax(-1).clamp_min(0.5))[:, None]
+            q_new = qf + dq
+            wrapped = torch.remainder(q_new + math.pi, 2 * math.pi) - math.pi
+            q_new = torch.where(bounded, torch.minimum(torch.maximum(q_new, lo), hi), wrapped)
+            r_new, J_new = residual(q_new)
+            cost_new = (r_new * r_new).sum(-1)
+            better = cost_new < cost
+            b = better[:, None]
+            qf = torch.where(b, q_new, qf)
+            r = torch.where(b, r_new, r)
+            Jr = torch.where(b[..., None], J_new, Jr)
+            cost = torch.where(better, cost_new, cost)
+            lam = torch.where(better, lam / 3.0, lam * 10.0)
+        q = qf.reshape(*batch, self.dof).to(out_dtype)
+        return torch.clamp(q, self.out_lo.to(out_dtype), self.out_hi.to(out_dtype))
+
+    def forward(self, target: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+        """``(*batch, dof)``: the (best) configuration for each target, after ``steps`` built-in
+        Gauss-Newton steps (default: the model's ``refine_steps``)."""
+        hyp = self.hypotheses(target, steps)
+        if self.n_hypotheses == 1:
+            return hyp[..., 0, :]
+        robot = self._require_robot("to pick the best of several hypotheses")
         with torch.no_grad():
-            err = target_error(self.robot, hyp, self._check_target(target)[..., None, :, :]
+            err = target_error(robot, hyp, self._check_target(target)[..., None, :, :]
                                if self.target == "pose" else
                                self._check_target(target)[..., None, :],
                                self.config["axes"], self.config["rot_scale"])
@@ -424,7 +517,8 @@ class IKNet(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"robot={self.robot_name!r}, dof={self.dof}, target={self.target!r}, "
-                f"K={self.n_hypotheses}, max_angle={self.config['max_angle']}")
+                f"K={self.n_hypotheses}, max_angle={self.config['max_angle']}, "
+                f"refine_steps={self.refine_steps}")
 
 
 def target_error(robot, q: torch.Tensor, target: torch.Tensor, axes: Sequence[int],
