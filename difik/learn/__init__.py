@@ -7,10 +7,15 @@
 - :func:`evaluate_fk`, :func:`evaluate_ik` and the error helpers in :mod:`difik.learn.metrics`.
 - :func:`save`, :func:`load_model`: checkpoints tied to the robot's fingerprint.
 - :func:`refine`: the network's answer as the seed of ``difik.ik.solve``.
+- :func:`fit`: training on a time budget with fresh samples (single process or DDP), what
+  ``difik train ik|fk ROBOT --minutes M`` runs; :func:`held_out_report` its final figures.
+- :func:`pretrained`: the models shipped with difik (``pretrained("panda")``,
+  ``pretrained("panda", kind="fk")``).
 
 Shapes and units follow :mod:`difik.robot`.
 """
 
+from .budget import EVAL_SEED, FitConfig, fit, held_out_report, lr_factor
 from .checkpoint import load_model, save
 from .data import FKData, fk_data, ik_targets, sample_configurations, split_indices
 from .metrics import (
@@ -20,6 +25,7 @@ from .metrics import (
     evaluate_ik,
     jacobian_errors,
     model_jacobian,
+    hypothesis_report,
     position_errors,
 )
 from .models import (
@@ -30,11 +36,14 @@ from .models import (
     matrix_to_rotation_6d,
     rotation_6d_to_matrix,
 )
+from .pretrained import pretrained
 from .refine import refine
 from .train import FKConfig, History, IKConfig, train_fk, train_ik
 
 __all__ = [
     "ACTIVATIONS",
+    "EVAL_SEED",
+    "FitConfig",
     "FKConfig",
     "FKData",
     "FKMetrics",
@@ -46,13 +55,18 @@ __all__ = [
     "JointEncoding",
     "evaluate_fk",
     "evaluate_ik",
+    "fit",
     "fk_data",
+    "held_out_report",
+    "hypothesis_report",
     "ik_targets",
     "jacobian_errors",
     "load_model",
+    "lr_factor",
     "matrix_to_rotation_6d",
     "model_jacobian",
     "position_errors",
+    "pretrained",
     "refine",
     "rotation_6d_to_matrix",
     "sample_configurations",

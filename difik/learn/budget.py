@@ -369,7 +369,7 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
                desc=f"train {kind} {robot.name}", disable=not progress or rank != 0,
                dynamic_ncols=True, leave=True)
     t0 = time.perf_counter() - elapsed0
-    last_ckpt = last_log = time.perf_counter()
+    last_ckpt = last_log = last_print = time.perf_counter()
     run_loss, run_n = 0.0, 0
     flag = torch.zeros(2, dtype=torch.float64, device=dev)
     model.train()
@@ -400,6 +400,10 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
             history.lr.append(lr)
             history.epoch_time_s.append(now - t0)
             bar.set_postfix(loss=f"{run_loss / run_n:.3g}", lr=f"{lr:.2g}", step=step)
+            if not progress and now - last_print >= 60.0:  # a log file's progress lines
+                say(f"  {now - t0:6.0f} s  step {step}  loss {run_loss / run_n:.3g}  "
+                    f"lr {lr:.2g}", flush=True)
+                last_print = now
             run_loss, run_n, last_log = 0.0, 0, now
         bar.update(max(0, min(round(now - t0), round(budget)) - bar.n))
         if now - last_ckpt >= cfg.checkpoint_every_s:

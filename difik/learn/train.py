@@ -1,7 +1,7 @@
 """Training the learned FK and IK models against the robot's chain.
 
 Both use the same loop: Adam, an ``ExponentialLR`` decay of the learning rate by ``gamma`` per
-epoch, mini-batches of a fixed dataset (``batch_size=None``: full batch), the training and
+epoch (with ``max_time_s``: a cosine over that time budget instead, see ``_fit``), mini-batches of a fixed dataset (``batch_size=None``: full batch), the training and
 validation loss recorded every epoch in a :class:`History`, and a tqdm bar (``progress=False``
 turns it off).
 
@@ -69,7 +69,9 @@ class FKConfig:
         rot_scale: [m] weight of rotation against position errors (module docstring).
         seed: data, split, initialisation and shuffling.
         dtype: of the network and the training kinematics.
-        max_time_s: stop after the epoch that passes this wall time [s] (None: run every epoch).
+        max_time_s: the training's wall-time budget [s]: the learning rate then follows a
+            cosine over it (from ``lr`` to ``lr * gamma ** epochs``), and the run stops after
+            the epoch that passes it (None: run every epoch, ``gamma`` per epoch).
     """
 
     output: str | None = None
@@ -216,35 +218,56 @@ def _jsonable(cfg) -> dict:
 
 def _fit(model, batch_loss, evaluate, n_train: int, cfg, progress: bool, desc: str,
          metric: str, history: History) -> History:
-    """Adam + ExponentialLR over mini-batches of ``range(n_train)``.
+    """Adam over mini-batches of ``range(n_train)``.
+
+    The learning rate: without ``max_time_s``, ``ExponentialLR`` by ``gamma`` per epoch. With
+    ``max_time_s``, it follows the *time* budget instead, at every step: a cosine from ``lr``
+    at the start to ``lr * gamma ** epochs`` (the exponential schedule's final value) when
+    ``max_time_s`` or the last epoch is reached, whichever comes first (progress =
+    ``max(elapsed / max_time_s, steps / total_steps)``), so a short budget still ends with a
+    small learning rate instead of stopping at a large one.
 
     ``batch_loss(idx) -> (objective, data_loss)``; ``evaluate() -> (val_loss, val_metric)``.
     """
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.gamma)
+    timed = cfg.max_time_s is not None
+    sched = None if timed else torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.gamma)
+    final = float(cfg.gamma) ** int(cfg.epochs)
     shuffle = generator(cfg.seed + 2)
     bs = n_train if cfg.batch_size is None else min(int(cfg.batch_size), n_train)
+    steps_per_epoch = -(-n_train // bs)
+    total_steps = steps_per_epoch * int(cfg.epochs)
     history.metric = metric
     t0 = time.perf_counter()
     model.eval()
     with torch.no_grad():
         history.initial_val_loss = evaluate()[0]
+    t0 = time.perf_counter()  # the budget is the training's, not the first evaluation's
     bar = tqdm(range(int(cfg.epochs)), desc=desc, disable=not progress, leave=False,
                dynamic_ncols=True)
+    step = 0
     for _ in bar:
         model.train()
         perm = torch.randperm(n_train, generator=shuffle) if bs < n_train else torch.arange(n_train)
         total, count = 0.0, 0
         lr = opt.param_groups[0]["lr"]
         for s in range(0, n_train, bs):
+            if timed:
+                prog = max((time.perf_counter() - t0) / cfg.max_time_s, step / total_steps)
+                lr = cfg.lr * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi *
+                                                                         min(prog, 1.0))))
+                for g in opt.param_groups:
+                    g["lr"] = lr
             idx = perm[s:s + bs]
             objective, data_loss = batch_loss(idx)
             opt.zero_grad(set_to_none=True)
             objective.backward()
             opt.step()
+            step += 1
             total += float(data_loss) * len(idx)
             count += len(idx)
-        sched.step()
+        if sched is not None:
+            sched.step()
         model.eval()
         with torch.no_grad():
             val_loss, val_metric = evaluate()
@@ -255,7 +278,7 @@ def _fit(model, batch_loss, evaluate, n_train: int, cfg, progress: bool, desc: s
         history.epoch_time_s.append(time.perf_counter() - t0)
         bar.set_postfix(train=f"{total / count:.3g}", val=f"{val_loss:.3g}",
                         **{metric.replace("_m", ""): f"{val_metric:.3g}"})
-        if cfg.max_time_s is not None and time.perf_counter() - t0 > cfg.max_time_s:
+        if timed and time.perf_counter() - t0 > cfg.max_time_s:
             history.stopped_early = len(history) < cfg.epochs
             break
     bar.close()
