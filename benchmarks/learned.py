@@ -1,21 +1,29 @@
-"""Learned FK and IK against the chain: accuracy, Jacobians, refinement, training time.
+"""Learned FK and IK against the chain: the shipped Panda models beside IKFlow, refinement,
+training time; optionally difik's library defaults retrained.
 
-    python benchmarks/learned.py [--quick] [--robots panda planar_2r ...] [--json out.json]
+    python benchmarks/learned.py [--quick] [--n 2000] [--refine-targets 1000] [--json out.json]
+    python benchmarks/learned.py --library-defaults [--robots panda planar_2r ...]
 
-Per robot, with difik's library defaults (``--quick``: tiny trainings, a smoke test):
+Default: the models shipped with difik (``difik.learn.pretrained("panda")`` and ``kind="fk"``),
+evaluated on held-out data (FK of uniform configurations drawn with ``difik.learn.EVAL_SEED``,
+a seed the training streams never use):
 
-- FK net, plain and Jacobian-supervised (``jacobian_weight=1``): held-out position MAE, rotation
-  error (pose nets), linear-Jacobian relative Frobenius error and MSE, training time.
-- IK net, single head and multi-hypothesis (K = 8, winner-takes-all): held-out median position
-  and rotation error, fraction within IKFlow's 10 mm / 2 degrees, fraction inside the limits.
-- Refinement: ``difik.ik.solve`` seeded by the IK net (``difik.learn.refine``) against the
-  solver's default random seeding, at 1e-5 m / 1e-4 rad: success, iterations of the winning seed,
-  FK+Jacobian evaluations per target, wall time.
+- IK: the answer (best of K hypotheses by FK) with and without the model's built-in
+  Gauss-Newton steps: mean, median and p90 position [mm] and rotation [deg] errors, inside-limits
+  fraction, fraction within 10 mm / 2 deg; the mean over all K hypotheses; the diversity (mean
+  pairwise joint distance among the hypotheses that each reach 10 mm / 2 deg). Beside it IKFlow's
+  published Panda figures (quoted, not run): full model 6.66 mm / 2.03 deg mean over its sampled
+  solutions, 0% outside the limits; lighter model 14.3 mm / 6.43 deg.
+- FK: position MAE, rotation error, linear/angular Jacobian relative error.
+- Refinement at 1e-5 m / 1e-4 rad: ``difik.ik.solve`` seeded by the net (``difik.learn.refine``)
+  against the solver's default random seeding: success, iterations, FK+Jacobian evaluations per
+  target, wall time.
+- The training time and command of each shipped model (stored in its checkpoint).
 
-Held-out data are drawn with seeds the trainings never use. IKFlow (Ames et al., ICRA 2022) is
-quoted, not run: its published Panda figure is solutions "within 10 millimeters and 2 degrees"
-of the target. All timings are wall time on this machine's CPU in this run; a shared machine makes
-them pessimistic.
+``--quick``: 500 held-out targets and 50 refinement targets (a smoke test of the same code).
+``--library-defaults``: the earlier table, retraining ``train_fk``/``train_ik`` with the library
+defaults per robot (slow: minutes per robot). All timings are wall time on this machine's CPU in
+this run; a shared machine makes them pessimistic.
 """
 
 from __future__ import annotations
@@ -32,6 +40,10 @@ import difik.ik
 import difik.learn as learn
 
 IKFLOW = "IKFlow (published, Panda): solutions within 10 mm and 2 deg"
+#: IKFlow's published Panda figures (Ames et al. 2022, its repository's model table): mean
+#: position [mm] and rotation [deg] error over its sampled solutions.
+IKFLOW_PANDA = {"IKFlow full Panda model (published)": (6.66, 2.03),
+                "IKFlow lighter Panda model (published)": (14.3, 6.43)}
 SMALL_ARMS = ("planar_2r", "planar_3r", "planar_3link", "spatial_5r")
 
 
@@ -133,33 +145,123 @@ def print_tables(fk: list[dict], ik: list[dict]):
     print(f"\nReference: {IKFLOW}.")
 
 
+def shipped(args) -> dict:
+    """The shipped Panda models on held-out data, IKFlow beside them, and the refinement."""
+    from difik.learn.checkpoint import load_checkpoint_dict  # noqa: PLC0415
+    from difik.learn.pretrained import pretrained_path  # noqa: PLC0415
+
+    robot = difik.load("panda")
+    n = args.n or (500 if args.quick else 2000)
+    n_ref = args.refine_targets or (50 if args.quick else 1000)
+    ik = learn.pretrained("panda")
+    fk = learn.pretrained("panda", kind="fk")
+    info = {k: load_checkpoint_dict(pretrained_path("panda", k), robot).get("training", {})
+            for k in ("ik", "fk")}
+    targets = learn.ik_targets(robot, n, seed=learn.EVAL_SEED)
+    t0 = time.perf_counter()
+    rows = {}
+    for steps in (0, ik.refine_steps):
+        t1 = time.perf_counter()
+        rows[steps] = learn.hypothesis_report(ik, robot, targets, steps=steps)
+        rows[steps]["time_s"] = time.perf_counter() - t1
+    fkm = learn.held_out_report(fk, robot, n=n)
+
+    print(f"\n### Learned IK, Panda: {n} held-out reachable targets (seed {learn.EVAL_SEED})\n")
+    print("| model | mean pos [mm] | median | p90 | mean rot [deg] | median | p90 | inside limits "
+          "| within 10 mm & 2 deg | all K: mean pos [mm] / rot [deg] | good hyp./target | "
+          "diversity [rad] | time [ms/target] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for steps, r in rows.items():
+        label = (f"difik net alone (K={r['K']}, best by FK)" if steps == 0 else
+                 f"difik net + {steps} built-in Gauss-Newton steps (K={r['K']})")
+        print(f"| {label} | {r['pos_mean_mm']:.3f} | {r['pos_median_mm']:.3f} | "
+              f"{r['pos_p90_mm']:.3f} | {r['rot_mean_deg']:.3f} | {r['rot_median_deg']:.3f} | "
+              f"{r['rot_p90_deg']:.3f} | {100 * r['inside_limits']:.1f}% | "
+              f"{100 * r['within_10mm_2deg']:.1f}% | {r['all_pos_mean_mm']:.2f} / "
+              f"{r['all_rot_mean_deg']:.2f} | {r['good_per_target']:.2f} | "
+              f"{r['diversity_rad']:.3f} | {1e3 * r['time_s'] / n:.3f} |")
+    for label, (p, rr) in IKFLOW_PANDA.items():
+        print(f"| {label} | {p} | - | - | {rr} | - | - | 100% | - | (its figures average all "
+              f"sampled solutions) | - | - | - |")
+    tr = info["ik"]
+    print(f"\nIK training: {tr.get('train_minutes', float('nan')):.1f} min, "
+          f"{tr.get('samples', '?')} samples, {tr.get('threads', '?')} thread(s) on "
+          f"{tr.get('machine', '?')}; command: `{tr.get('command', '?')}`")
+
+    print(f"\n### Learned FK, Panda: {fkm['n']} held-out configurations\n")
+    print("| model | pos MAE [mm] | median | max | rot mean [deg] | median | lin. Jacobian rel. "
+          "err | ang. Jacobian rel. err |")
+    print("|---|---|---|---|---|---|---|---|")
+    print(f"| difik FK net {fk.config['hidden']} | {fkm['pos_mae_mm']:.3f} | "
+          f"{fkm['pos_median_mm']:.3f} | {fkm['pos_max_mm']:.2f} | {fkm['rot_mean_deg']:.3f} | "
+          f"{fkm['rot_median_deg']:.3f} | {100 * fkm['jac_rel']:.2f}% | "
+          f"{100 * fkm['jac_rel_angular']:.2f}% |")
+    tr = info["fk"]
+    print(f"\nFK training: {tr.get('train_minutes', float('nan')):.1f} min, "
+          f"{tr.get('samples', '?')} samples; command: `{tr.get('command', '?')}`")
+
+    rt = learn.ik_targets(robot, n_ref, seed=learn.EVAL_SEED + 1)
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    ref_rows = []
+
+    def add(label, res):
+        ref_rows.append(dict(method=label, success=res.success_rate,
+                             iters_mean=float(res.iterations.float().mean()),
+                             evals=res.extra["evaluations"] / n_ref, time_s=res.time_s))
+
+    add("solver, default random seeding", difik.ik.solve(robot, rt, generator=gen()))
+    steps = ik.refine_steps
+    ik.refine_steps = 0
+    add("net alone as seed + solver", learn.refine(robot, ik, rt, generator=gen()))
+    ik.refine_steps = steps
+    add(f"net + {steps} GN steps as seed + solver", learn.refine(robot, ik, rt, generator=gen()))
+    print(f"\n### Refinement, Panda: {n_ref} targets, difik.ik.solve at 1e-5 m / 1e-4 rad\n")
+    print("| seeding | success | iterations (mean) | FK+J evals / target | time [s] |")
+    print("|---|---|---|---|---|")
+    for r in ref_rows:
+        print(f"| {r['method']} | {100 * r['success']:.1f}% | {r['iters_mean']:.2f} | "
+              f"{r['evals']:.1f} | {r['time_s']:.2f} |")
+    print(f"\n(evaluation {time.perf_counter() - t0:.0f} s)")
+    return {"ik": {str(k): v for k, v in rows.items()}, "fk": fkm, "refine": ref_rows,
+            "training": info, "ikflow_published": IKFLOW_PANDA}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="tiny trainings (a smoke test)")
-    ap.add_argument("--robots", nargs="+", default=["panda", *SMALL_ARMS])
+    ap.add_argument("--quick", action="store_true", help="fewer targets (a smoke test)")
+    ap.add_argument("--n", type=int, default=None, help="held-out targets (default 2000)")
+    ap.add_argument("--library-defaults", action="store_true",
+                    help="retrain train_fk/train_ik with the library defaults per robot")
+    ap.add_argument("--robots", nargs="+", default=["panda", *SMALL_ARMS],
+                    help="with --library-defaults")
     ap.add_argument("--refine-targets", type=int, default=None,
-                    help="targets for the refinement comparison (default 10000, quick 50)")
+                    help="targets for the refinement comparison (default 1000, quick 50; "
+                         "library defaults: 10000)")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on a machine shared with other jobs, two "
                          "OpenMP threads that wait on each other run many times slower than one)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    n_refine = args.refine_targets or (50 if args.quick else 10_000)
     t0 = time.perf_counter()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, difik "
           f"{difik.__version__}{', quick' if args.quick else ''}")
-    fk, ik = [], []
-    for name in args.robots:
-        robot = difik.load(name)
-        fk += fk_rows(robot, args.quick, seed_eval=1000)
-        ik += ik_rows(robot, args.quick, seed_eval=2000, n_refine=n_refine)
-        print(f"  {name} done ({time.perf_counter() - t0:.0f} s)", flush=True)
-    print_tables(fk, ik)
+    if not args.library_defaults:
+        out = shipped(args)
+    else:
+        n_refine = args.refine_targets or (50 if args.quick else 10_000)
+        fk, ik = [], []
+        for name in args.robots:
+            robot = difik.load(name)
+            fk += fk_rows(robot, args.quick, seed_eval=1000)
+            ik += ik_rows(robot, args.quick, seed_eval=2000, n_refine=n_refine)
+            print(f"  {name} done ({time.perf_counter() - t0:.0f} s)", flush=True)
+        print_tables(fk, ik)
+        out = {"fk": fk, "ik": ik}
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"fk": fk, "ik": ik}, f, indent=1)
+            json.dump(out, f, indent=1, default=str)
 
 
 if __name__ == "__main__":
