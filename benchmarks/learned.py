@@ -3,6 +3,7 @@ training time; optionally difik's library defaults retrained.
 
     python benchmarks/learned.py [--quick] [--n 2000] [--refine-targets 1000] [--json out.json]
     python benchmarks/learned.py --library-defaults [--robots panda planar_2r ...]
+    python benchmarks/learned.py --fk-study 4
 
 Default: the models shipped with difik (``difik.learn.pretrained("panda")`` and ``kind="fk"``),
 evaluated on held-out data (FK of uniform configurations drawn with ``difik.learn.EVAL_SEED``,
@@ -226,6 +227,39 @@ def shipped(args) -> dict:
             "training": info, "ikflow_published": IKFLOW_PANDA}
 
 
+def fk_study(minutes: float) -> dict:
+    """The learned-FK study's R3 and R5 (``examples/learned_fk_study.py``: the same arms, the same
+    2000 test configurations and the same "another seed" set) with ``difik.learn.fit``: fresh
+    samples every step and a cosine over ``minutes`` instead of the study's fixed 10,000
+    samples, a 3 x 256 SiLU position net."""
+    import importlib.util  # noqa: PLC0415
+    import os  # noqa: PLC0415
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "examples",
+                        "learned_fk_study.py")
+    spec = importlib.util.spec_from_file_location("learned_fk_study", path)
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    rows = {}
+    print(f"\n### Learned-FK study arms, difik.learn.fit for {minutes:g} min each\n")
+    print("| arm | original test MAE [m] | fit: test MAE [m] | another seed [m] | Jacobian MSE | "
+          "lin. Jacobian rel. err | fresh samples |")
+    print("|---|---|---|---|---|---|---|")
+    for key in ("r3", "r5"):
+        robot = difik.load(study.ROBOTS[key])
+        q_test = study.test_configurations(robot, 0)
+        model, hist = learn.fit(robot, "fk", minutes=minutes, hidden=(256, 256, 256),
+                                output="position", progress=False, log=None)
+        m = learn.evaluate_fk(model, robot, q=q_test)
+        o = learn.evaluate_fk(model, robot, n=10_000, seed=study.OTHER_TEST_SEED)
+        rows[key] = dict(test_mae=m.pos_mae, other_mae=o.pos_mae, jac_mse=m.jac_mse,
+                         jac_rel=m.jac_rel, samples=hist.config["samples"])
+        orig = study.ORIGINAL[key]["fk_test_mae_m"]
+        print(f"| {key.upper()} | {orig:.1e} | {m.pos_mae:.2e} | {o.pos_mae:.2e} | "
+              f"{m.jac_mse:.2e} | {100 * m.jac_rel:.2f}% | {hist.config['samples']} |")
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer targets (a smoke test)")
@@ -237,6 +271,8 @@ def main():
     ap.add_argument("--refine-targets", type=int, default=None,
                     help="targets for the refinement comparison (default 1000, quick 50; "
                          "library defaults: 10000)")
+    ap.add_argument("--fk-study", type=float, default=None, metavar="MINUTES",
+                    help="instead: the learned-FK study's R3/R5 with difik.learn.fit, MINUTES each")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: on a machine shared with other jobs, two "
@@ -246,7 +282,9 @@ def main():
     t0 = time.perf_counter()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, difik "
           f"{difik.__version__}{', quick' if args.quick else ''}")
-    if not args.library_defaults:
+    if args.fk_study is not None:
+        out = fk_study(args.fk_study)
+    elif not args.library_defaults:
         out = shipped(args)
     else:
         n_refine = args.refine_targets or (50 if args.quick else 10_000)
