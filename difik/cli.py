@@ -109,6 +109,7 @@ def _train(args) -> int:
     import os
 
     import difik
+
     from .learn import budget
 
     torch.set_num_threads(max(1, args.threads))

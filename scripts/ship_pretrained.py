@@ -48,7 +48,10 @@ def main():
     report = learn.held_out_report(learn.load_model(out, robot), robot, n=args.n)
     print(learn.budget.format_report(report, args.kind))
     fig_path = os.path.join(CHECKPOINT_DIR, "figures.json")
-    figures = json.load(open(fig_path)) if os.path.exists(fig_path) else {}
+    figures = {}
+    if os.path.exists(fig_path):
+        with open(fig_path) as fh:
+            figures = json.load(fh)
     figures[f"{args.robot}/{args.kind}"] = {
         "file": os.path.basename(out), "size_bytes": os.path.getsize(out),
         "held_out": report, "eval_seed": learn.EVAL_SEED, "training": training}

@@ -16,7 +16,6 @@ from difik import CheckpointError, InvalidArgumentError
 from difik.cli import main as cli_main
 from difik.learn import (
     EVAL_SEED,
-    FitConfig,
     IKNet,
     evaluate_fk,
     evaluate_ik,
@@ -147,7 +146,7 @@ def test_fit_ik_beats_an_untrained_net_and_resumes_the_same_schedule(tmp_path):
     robot = difik.load("planar_2r")
     out = tmp_path / "ik.pt"
     model, hist = fit(robot, "ik", minutes=0.04, out=out, progress=False, log=None, **TINY)
-    untrained = IKNet(**{**model.config}).attach(robot)  # fresh init, same architecture
+    untrained = IKNet(**model.config).attach(robot)  # fresh init, same architecture
     t = ik_targets(robot, 500, seed=EVAL_SEED, target="position")
     assert evaluate_ik(model, robot, targets=t).pos_mean < \
         0.5 * evaluate_ik(untrained, robot, targets=t).pos_mean
@@ -156,7 +155,7 @@ def test_fit_ik_beats_an_untrained_net_and_resumes_the_same_schedule(tmp_path):
     assert st["elapsed_s"] >= 0.04 * 60 and st["step"] == hist.config["steps"] > 0
     assert load_model(out, robot).config == model.config
     # resume: the same run continued to a longer total budget
-    model2, hist2 = fit(robot, "ik", minutes=0.06, resume=out, out=out, progress=False,
+    model2, _ = fit(robot, "ik", minutes=0.06, resume=out, out=out, progress=False,
                         log=None)
     st2 = load_checkpoint_dict(out, robot)["train_state"]
     assert st2["step"] > st["step"] and st2["elapsed_s"] >= 0.06 * 60

@@ -23,9 +23,9 @@ from .metrics import (
     IKMetrics,
     evaluate_fk,
     evaluate_ik,
+    hypothesis_report,
     jacobian_errors,
     model_jacobian,
-    hypothesis_report,
     position_errors,
 )
 from .models import (
@@ -43,11 +43,11 @@ from .train import FKConfig, History, IKConfig, train_fk, train_ik
 __all__ = [
     "ACTIVATIONS",
     "EVAL_SEED",
-    "FitConfig",
     "FKConfig",
     "FKData",
     "FKMetrics",
     "FKNet",
+    "FitConfig",
     "History",
     "IKConfig",
     "IKMetrics",

@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 from ..errors import CheckpointError, InvalidArgumentError
 from .checkpoint import load_checkpoint_dict, load_model, save
 from .data import generator, position_normalisation
-from .metrics import evaluate_fk, evaluate_ik
+from .metrics import evaluate_fk
 from .models import FKNet, IKNet, target_error
 from .train import History, _fk_sample_loss, _loss_unit
 
