@@ -228,7 +228,7 @@ def test_pretrained_panda_models_load_and_answer():
     m = evaluate_ik(ik, robot, targets=t)
     assert m.within_limits == 1.0 and m.pos_mean < 6.66e-3 and m.rot_mean < math.radians(2.03)
     fk = pretrained("panda", kind="fk")
-    assert evaluate_fk(fk, robot, n=200, seed=EVAL_SEED + 1).pos_mae < 5e-3
+    assert evaluate_fk(fk, robot, n=200, seed=EVAL_SEED + 1).pos_mae < 2e-3
 
 
 def test_pretrained_refuses_another_robot_and_unknown_names():
