@@ -1,4 +1,4 @@
-"""``python -m difik ...`` runs the ``difik`` command (:mod:`difik.cli`)."""
+"""``python -m difik ...``: the same as the ``difik`` command."""
 
 import sys
 

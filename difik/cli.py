@@ -2,7 +2,9 @@
 
     difik robots                 list the robots difik.load knows, with dof, base and end effector
     difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
-    difik fk ROBOT Q1 Q2 ...     the end-effector pose at one configuration [rad, m]
+    difik fk ROBOT Q1 Q2 ...     the end-effector pose (or --frame LINK's) at one configuration
+    difik view ROBOT [--port P] [--host H] [--target FRAME ...]
+                                 serve the browser viewer (extra `viz`) and print its URL
     difik train ik|fk ROBOT --minutes M --out PATH [--resume PATH] ...
                                  train a learned IK or FK net on a time budget (fresh samples
                                  every step, learning rate on a cosine over the budget, periodic
@@ -33,6 +35,17 @@ def main(argv=None) -> int:
     f.add_argument("robot")
     f.add_argument("q", type=float, nargs="+")
     f.add_argument("--ee", default=None)
+    f.add_argument("--frame", default=None, help="a frame (link) of the robot; default: its ee")
+    v = sub.add_parser("view",
+                       help='serve the 3D viewer in the browser (pip install "difik[viz]")')
+    v.add_argument("robot", help="a known name, a URDF path or URDF text")
+    v.add_argument("--port", type=int, default=8080, help="0: any free port (default 8080)")
+    v.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    v.add_argument("--ee", default=None, help="the end effector (a URDF with several leaves)")
+    v.add_argument("--target", action="append", default=None, metavar="FRAME",
+                   help="a frame that gets an IK target (repeat for several); default: the end "
+                        "effector")
     _train_parser(sub)
     args = ap.parse_args(argv)
     try:
@@ -41,7 +54,10 @@ def main(argv=None) -> int:
         if args.cmd == "robots":
             for name in difik.known_robots():
                 r = difik.load(name)
-                print(f"{name:16s} dof={r.dof:<2d} {r.base} -> {r.ee}")
+                what = f"{r.base} -> {r.ee}" if r.is_chain else (
+                    f"whole tree from {r.base}, {len(r.frames)} frames, {len(r.mimic)} mimic joints"
+                    + (f", default frame {r.ee}" if r.ee else ""))
+                print(f"{name:16s} dof={r.dof:<3d} {what}")
             return 0
         if args.cmd == "check":
             robot = difik.load(args.robot, ee=args.ee, base=args.base)
@@ -50,8 +66,10 @@ def main(argv=None) -> int:
                   f"position {err['fk_pos']:.1e} m, rotation {err['fk_rot']:.1e}, "
                   f"Jacobian {err['jacobian']:.1e}")
             return 0 if max(err.values()) < 1e-12 else 1
+        if args.cmd == "view":
+            return _view(args)
         robot = difik.load(args.robot, ee=args.ee)
-        T = robot.fk(torch.tensor(args.q, dtype=torch.float64))
+        T = robot.fk(torch.tensor(args.q, dtype=torch.float64), frame=args.frame)
         print(T.numpy())
         return 0
     except difik.DifikError as exc:
@@ -147,6 +165,18 @@ def _train(args) -> int:
             import torch.distributed as dist
 
             dist.destroy_process_group()
+
+
+def _view(args) -> int:
+    from . import viz
+
+    viewer = viz.view(args.robot, host=args.host, port=args.port, targets=args.target,
+                      ee=args.ee)
+    for f in viewer.missing_meshes:
+        print(f"difik: mesh file not found, drawn as a simple shape: {f}", file=sys.stderr)
+    print(f"difik view {viewer.robot.name}: {viewer.url}  (Ctrl-C to stop)", flush=True)
+    viewer.wait()
+    return 0
 
 
 if __name__ == "__main__":

@@ -57,7 +57,8 @@ class UnsupportedJointError(DifikError, ValueError):
 
 
 class UnknownLinkError(DifikError, KeyError):
-    """An end-effector or base link that is not in the robot (or not on a valid chain)."""
+    """An end-effector, base or frame link that is not in the robot (or not on a valid chain);
+    ``candidates`` lists the valid names, the closest first where they were ranked."""
 
     def __init__(self, link: str, candidates: Sequence[str], what: str = "link"):
         self.link = link
@@ -71,13 +72,16 @@ class UnknownLinkError(DifikError, KeyError):
 
 
 class AmbiguousEndEffectorError(DifikError, ValueError):
-    """``ee=None`` on a tree with several leaves."""
+    """A tree with several leaves asked for "the" end effector (``fk(q)`` without ``frame=``)."""
 
-    def __init__(self, candidates: Sequence[str]):
+    def __init__(self, candidates: Sequence[str], frames: Sequence[str] = ()):
         self.candidates = tuple(candidates)
+        self.frames = tuple(frames)
         super().__init__(
-            "the robot has several leaf links, so the end effector is ambiguous; pass ee= one of: "
-            + ", ".join(self.candidates)
+            "the robot is a tree with several leaf links, so there is no default end effector; "
+            "pass frame= a frame or a list of frames (or load the chain with difik.load(..., "
+            "ee=...)); its leaves: " + ", ".join(self.candidates)
+            + (f"; every frame: {', '.join(self.frames)}" if self.frames else "")
         )
 
 
@@ -105,3 +109,28 @@ class InvalidTargetError(DifikError, ValueError):
 
 class CheckpointError(DifikError, ValueError):
     """A checkpoint file that is corrupt or belongs to another robot."""
+
+
+class MissingExtraError(DifikError, ImportError):
+    """An optional dependency that is not installed; the message names the pip command."""
+
+    def __init__(self, extra: str, module: str | None, command: str):
+        self.extra = extra
+        self.module = module
+        self.command = command
+        super().__init__(f"the {extra!r} extra is needed here (module {module!r} is missing); "
+                         f"install it with: {command}")
+
+
+class PortInUseError(DifikError, OSError):
+    """A server port that another process already listens on."""
+
+    def __init__(self, host: str, port: int, free_port: int | None):
+        self.host = host
+        self.port = port
+        self.free_port = free_port
+        hint = f"; port {free_port} is free: try --port {free_port}" if free_port else ""
+        super().__init__(f"port {port} on {host} is already in use{hint}")
+
+    def __str__(self) -> str:  # OSError would format (errno, strerror)
+        return self.args[0]

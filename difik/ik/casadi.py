@@ -84,6 +84,7 @@ import torch
 from ..casadi_kinematics import import_casadi, symbolic_kinematics
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target
+from . import implicit
 from .result import IKResult, evaluate
 
 
@@ -100,7 +101,9 @@ class CasadiOptions:
             (one IPOPT solve succeeds from ~60% of random starts on Panda and UR5), a hard one
             may need 20+, and an unreachable one pays for all.
         q_ref_candidates: with ``q_ref``: how many starts that reach the target are refined
-            towards ``q_ref`` (more: closer to the global optimum, slower).
+            towards ``q_ref`` (more: closer to the global optimum, slower). With
+            ``rotation="best_effort"``: how many starts that reach the position are refined to
+            the least rotation error (the smallest is returned).
         seed: seed of the random starts (results are reproducible).
         rot_weight: ``w`` [m/rad] of the pose cost ``|dp|^2 + w^2 / 2 |R - R_t|_F^2``.
         penalty: weight [rad^2/m^2] of the pose cost against ``1/2 |q - q_ref|^2`` in the q_ref
@@ -280,6 +283,57 @@ class CasadiIK:
                                       {"x": sk.q, "p": p_ref, "f": dist, "g": g},
                                       self._ipopt(o.ref_tol, o.constr_viol_tol))
 
+    def _build_best(self):
+        """The best-effort NLPs of a pose target: (a) the position error alone, (b) the
+        rotation error subject to reaching the position exactly (both inside the bounds)."""
+        ca, sk, o = self._ca, self.kinematics, self.options
+        dp = sk.p - self._p_t
+        self._pos_only = ca.nlpsol("difik_ik_position_first", "ipopt",
+                                   {"x": sk.q, "p": self._p, "f": ca.sumsqr(dp)},
+                                   self._ipopt(o.tol, early_acceptable=True))
+        # 1/2 |R - R_t|_F^2 = 2 (1 - cos theta): monotone in the angle, as a sum of squares.
+        self._best = ca.nlpsol("difik_ik_best_effort", "ipopt",
+                               {"x": sk.q, "p": self._p, "f": 0.5 * ca.sumsqr(sk.R - self._R_t),
+                                "g": dp}, self._ipopt(o.ref_tol, o.constr_viol_tol))
+        self._pos_residual = ca.Function("difik_ik_pos_residual", [sk.q, self._p],
+                                         [dp, ca.jacobian(dp, sk.q)])
+
+    def solve_best_effort(self, x0, p, refine_iterations: int = 0):
+        """Position first from ``x0``: reach the position (a), then minimise the rotation error
+        on it (b); ``(q_a, q_b, status_b, iters)`` (``q_b`` None when (a) missed the position
+        by more than 1e-3 m)."""
+        if getattr(self, "_best", None) is None:
+            self._build_best()
+        qa, sta, ita = self._run(self._pos_only, x0, p)
+        if refine_iterations and np.all(np.isfinite(qa)):
+            qa = self.refine_position(qa, p, refine_iterations)
+        r = np.asarray(self._pos_residual(qa, p)[0]).reshape(-1)
+        if not (np.all(np.isfinite(qa)) and float(r @ r) < 1e-6):
+            return qa, None, sta, ita
+        qb, stb, itb = self._run(self._best, qa, p, lbg=np.zeros(3), ubg=np.zeros(3))
+        if refine_iterations and np.all(np.isfinite(qb)):
+            qb = self.refine_position(qb, p, refine_iterations)
+        return qa, qb, stb, ita + itb
+
+    def refine_position(self, q, p, iterations: int = 3):
+        """Minimum-norm Gauss-Newton steps on the position residual alone (they leave the
+        rotation where it is to first order), projected into the bounds, kept while the
+        position error drops."""
+        r, J = self._pos_residual(q, p)
+        r, J = np.asarray(r).reshape(-1), np.asarray(J)
+        cost = float(r @ r)
+        for _ in range(iterations):
+            if not cost > 0.0:
+                break
+            q_new = np.clip(q + np.linalg.lstsq(J, -r, rcond=None)[0], self.lbx, self.ubx)
+            r_new, J_new = self._pos_residual(q_new, p)
+            r_new = np.asarray(r_new).reshape(-1)
+            cost_new = float(r_new @ r_new)
+            if not cost_new < cost:
+                break
+            q, r, J, cost = q_new, r_new, np.asarray(J_new), cost_new
+        return q
+
     def params(self, target_row: np.ndarray) -> np.ndarray:
         """The parameter vector of one target: ``(4, 4)`` pose or ``(3,)`` position, float64."""
         if self.kind == "pose":
@@ -412,7 +466,8 @@ def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | 
 
 
 def solve_casadi(robot, target, q0=None, q_ref=None,
-                 options: CasadiOptions | None = None) -> IKResult:
+                 options: CasadiOptions | None = None, *, kind: str | None = None,
+                 rotation: str = "full") -> IKResult:
     """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
 
     Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
@@ -429,6 +484,17 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         q_ref: optional reference configuration, ``(dof,)`` or ``(*batch, dof)`` (it may lie
             outside the limits, e.g. an all-zero configuration).
         options: :class:`CasadiOptions` (defaults: 1e-6 m, 1e-5 rad, up to 32 starts).
+        kind: "pose" or "position" (needed for a ``(..., 3, 3)`` target of positions).
+            Several frames: ``target`` a dict ``{frame: pose or position}`` (as
+            :func:`difik.ik.solve`), solved by minimising the sum of the frames' pose costs over
+            the starts (the first start that meets every frame's tolerances wins); ``q_ref`` and
+            ``rotation="best_effort"`` are single-frame only there.
+        rotation: "full", or "best_effort" (pose targets): the optimal baseline of
+            ``difik.ik.solve(..., rotation="best_effort")``: ``min 1/2 |R(q) - R_t|_F^2`` (the
+            rotation angle, monotonically) subject to ``p(q) = p_t`` and the hard limits, over
+            the first ``q_ref_candidates`` starts that reach the position (the least rotation
+            error wins). ``success`` then judges the position only; ``rot_err`` is what remains.
+            Not combined with ``q_ref``.
 
     Returns:
         :class:`IKResult`: ``q (*batch, dof)`` inside the limits (continuous joints wrapped to
@@ -456,11 +522,20 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     opt = options if options is not None else CasadiOptions()
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")
+    if isinstance(target, dict):
+        return _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
 
-    t64, kind = as_target(target, torch.float64, "cpu")
+    if rotation not in ("full", "best_effort"):
+        raise InvalidArgumentError(f"rotation must be 'full' or 'best_effort', got {rotation!r}")
+    t64, kind = as_target(target, torch.float64, "cpu", kind=kind)
+    best_effort = rotation == "best_effort" and kind == "pose"
+    if best_effort and q_ref is not None:
+        raise InvalidArgumentError("solve_casadi: rotation='best_effort' is not combined with "
+                                   "q_ref (it minimises the rotation error)")
     batch = tuple(t64.shape[:-2]) if kind == "pose" else tuple(t64.shape[:-1])
     n = math.prod(batch)
-    targets = t64.reshape(n, 4, 4).numpy() if kind == "pose" else t64.reshape(n, 3).numpy()
+    t_np = t64.detach()  # the solve itself is not differentiated (the gradient: implicit.py)
+    targets = t_np.reshape(n, 4, 4).numpy() if kind == "pose" else t_np.reshape(n, 3).numpy()
     q0_np = _broadcast_q(robot, q0, "q0", batch, n)
     q_ref_np = _broadcast_q(robot, q_ref, "q_ref", batch, n)
 
@@ -499,7 +574,9 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             if q_ref_np is not None:
                 starts.append(project(q_ref_np[b]))
             starts.extend(random_starts[b])
-            if q_ref_np is None:
+            if best_effort:
+                res = _solve_best_effort(prob, p, starts, b, fk, targets, project, opt)
+            elif q_ref_np is None:
                 res = _solve_error_only(prob, p, starts, b, check, project,
                                         opt.refine_iterations)
             else:
@@ -512,12 +589,20 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
     q = q.reshape(*batch, dof)
     t_eval = t64.to(dtype=robot.dtype, device=robot.device)
-    pos_err, rot_err, success = evaluate(robot, t_eval, kind, q, opt.pos_tol, opt.rot_tol)
+    pos_err, rot_err, success = evaluate(robot, t_eval, kind, q, opt.pos_tol, opt.rot_tol,
+                                         best=[best_effort])
     extra = {"starts": torch.as_tensor(n_starts_used).reshape(batch),
              "solves": torch.as_tensor(n_solves).reshape(batch)}
     if q_ref_np is not None:
         extra["q_ref_distance"] = joint_distance(
             robot, q, torch.as_tensor(q_ref_np, dtype=torch.float64).reshape(*batch, dof))
+    grad_ref = isinstance(q_ref, torch.Tensor) and q_ref.requires_grad
+    if torch.is_grad_enabled() and (t_eval.requires_grad or grad_ref):  # implicit.py
+        if best_effort:
+            raise InvalidArgumentError("gradients through rotation='best_effort' are not "
+                                       "implemented: pass targets that do not require grad")
+        q = implicit.attach(robot, q, [(None, kind, t_eval, (1.0, opt.rot_weight))], success,
+                            q_ref=q_ref if q_ref_np is not None else None, residual="chordal")
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
@@ -559,6 +644,32 @@ def _solve_error_only(prob, p, starts, b, check, project, refine):
         if best is None or cost < best[0]:
             best = (cost, q, st, it)
     return best[1], best[2], best[3], len(starts), solves
+
+
+def _solve_best_effort(prob, p, starts, b, fk, targets, project, opt):
+    """Position first, the least rotation error: over the starts in order, until
+    ``q_ref_candidates`` of them reached the position; the reached answer with the smallest
+    rotation error wins (else the answer closest to the position)."""
+    best = None  # (rot, q, status, iters)
+    best_fail = None  # (pos, q, status, iters)
+    solves, reached, k = 0, 0, 0
+    for k, x0 in enumerate(starts):
+        qa, qb, st, it = prob.solve_best_effort(x0, p, opt.refine_iterations)
+        solves += 1 if qb is None else 2
+        for q in ([qa] if qb is None else [qa, qb]):
+            q = project(q)
+            pe, re = _errors_np(np.asarray(fk(q), dtype=np.float64), targets[b], "pose")
+            if pe <= opt.pos_tol:
+                if best is None or re < best[0]:
+                    best = (re, q, st, it)
+            elif best_fail is None or pe < best_fail[0]:
+                best_fail = (pe, q, st, it)
+        if best is not None:
+            reached += 1
+            if reached >= opt.q_ref_candidates:
+                break
+    win = best if best is not None else best_fail
+    return win[1], win[2], win[3], k + 1, solves
 
 
 def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, refine):
@@ -619,3 +730,157 @@ def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, 
     if best is None:
         return best_fail[1], best_fail[2], best_fail[3], len(starts), solves
     return best[1], best[2], best[3], k + 1, solves
+
+
+# ------------------------------------------------------------------------------------------------
+# Several frames
+# ------------------------------------------------------------------------------------------------
+
+
+class CasadiFramesIK:
+    """The pose-error NLP of several frames of one robot: ``min sum_f |p_f - p_t,f|^2 +
+    w^2 / 2 |R_f - R_t,f|_F^2`` (position frames: the first term), inside the hard limits.
+
+    Each frame's symbolic FK is its own base-to-frame chain (:meth:`difik.Robot.chain`, read from
+    the robot's constants), fed with ``scale * q[coord] + offset`` (mimic joints follow their
+    masters); joints shared by several frames are one variable."""
+
+    def __init__(self, robot, frames, kinds, options: CasadiOptions):
+        from ..casadi_kinematics import symbolic_kinematics as sym_fk
+
+        ca = import_casadi()
+        self._ca = ca
+        self.frames, self.kinds, self.options = list(frames), list(kinds), options
+        dof = robot.dof
+        cont = np.asarray(robot.continuous.cpu().numpy(), dtype=bool)
+        self.lbx = np.where(cont, -np.inf, robot.lower.detach().cpu().double().numpy())
+        self.ubx = np.where(cont, np.inf, robot.upper.detach().cpu().double().numpy())
+        q = ca.SX.sym("q", dof)
+        cost, params, outs = 0, [], []
+        for i, (f, k) in enumerate(zip(frames, kinds)):
+            ch = robot.chain(f)
+            if ch.spec is None or len(ch.coord) == 0:
+                T0 = robot.fk(torch.zeros(dof, dtype=torch.float64), frame=f).cpu().numpy()
+                p_f, R_f = ca.DM(T0[:3, 3]), ca.DM(T0[:3, :3])
+            else:
+                sk = sym_fk(ch.spec, name=f"frame_{i}")
+                fk_f = ca.Function(f"difik_fk_{i}", [sk.q], [sk.p, sk.R])
+                th = ca.vertcat(*[float(ch.scale[j]) * q[int(ch.coord[j])] + float(ch.offset[j])
+                                  for j in range(len(ch.coord))])
+                p_f, R_f = fk_f(th)
+            p_t = ca.SX.sym(f"p_t{i}", 3)
+            params.append(p_t)
+            cost = cost + ca.sumsqr(p_f - p_t)
+            if k == "pose":
+                r_t = ca.SX.sym(f"R_t{i}", 9)
+                params.append(r_t)
+                cost = cost + 0.5 * options.rot_weight ** 2 * ca.sumsqr(R_f - ca.reshape(r_t, 3, 3))
+            outs += [p_f, R_f]
+        self._fk = ca.Function("difik_fk_frames", [q], outs)
+        self._solver = ca.nlpsol("difik_ik_frames", "ipopt",
+                                 {"x": q, "p": ca.vertcat(*params), "f": cost},
+                                 _ipopt_options(options))
+
+    def params(self, rows) -> np.ndarray:
+        """Parameters of one target: ``rows`` the per-frame ``(4, 4)`` / ``(3,)`` arrays."""
+        out = []
+        for k, t in zip(self.kinds, rows):
+            if k == "pose":
+                out += [t[:3, 3], t[:3, :3].reshape(-1, order="F")]
+            else:
+                out.append(np.asarray(t).reshape(3))
+        return np.concatenate(out)
+
+    def errors(self, q, rows):
+        """(max position error [m], max rotation error [rad]) over the frames at ``q``."""
+        vals = self._fk(q)
+        pe, re = 0.0, 0.0
+        for i, (k, t) in enumerate(zip(self.kinds, rows)):
+            T = np.eye(4)
+            T[:3, 3] = np.asarray(vals[2 * i]).reshape(3)
+            T[:3, :3] = np.asarray(vals[2 * i + 1])
+            p, r = _errors_np(T, t, k)
+            pe, re = max(pe, p), max(re, r)
+        return pe, re
+
+    def solve(self, x0, p):
+        sol = self._solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        stats = self._solver.stats()
+        return (np.asarray(sol["x"], dtype=np.float64).reshape(-1),
+                str(stats.get("return_status", "unknown")), int(stats.get("iter_count", 0)))
+
+
+def _ipopt_options(o: CasadiOptions) -> dict:
+    opts = {"print_time": bool(o.verbose), "error_on_fail": False,
+            "ipopt.print_level": 5 if o.verbose else 0, "ipopt.tol": float(o.tol),
+            "ipopt.max_iter": int(o.max_iter), "ipopt.mu_strategy": "adaptive",
+            "ipopt.bound_relax_factor": 0.0, "ipopt.acceptable_tol": float(o.acceptable_tol),
+            "ipopt.acceptable_iter": int(o.acceptable_iter)}
+    if not o.verbose:
+        opts["ipopt.sb"] = "yes"
+    for k, v in o.ipopt:
+        opts[k if k.startswith("ipopt.") else f"ipopt.{k}"] = v
+    return opts
+
+
+def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start):
+    """solve_casadi for a dict of frame targets (pose-error minimisation over the starts)."""
+    from .numerical import build_problem
+
+    if q_ref is not None or rotation != "full":
+        raise InvalidArgumentError("solve_casadi with several frames minimises the pose error: "
+                                   "q_ref and rotation='best_effort' are single-frame options "
+                                   "there (difik.ik.solve takes both with several frames)")
+    problem = build_problem(robot, target, q0, kind=kind)
+    batch, n, dof = problem.batch, problem.n, robot.dof
+    frames, kinds = problem.frames, problem.kinds
+    rows = [[problem.target[f].reshape(n, *((4, 4) if k == "pose" else (3,)))[b]
+             .detach().cpu().double().numpy() for f, k in zip(frames, kinds)] for b in range(n)]
+    key = (robot.fingerprint, tuple(frames), tuple(kinds), opt._nlp_key(), "frames")
+    prob = _CACHE.get(key)
+    if prob is None:
+        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, opt)
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    lower = robot.lower.detach().cpu().double().numpy()
+    upper = robot.upper.detach().cpu().double().numpy()
+    cont = robot.continuous.cpu().numpy()
+    gen = torch.Generator().manual_seed(int(opt.seed))
+    u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
+    starts_all = lower + u * (upper - lower)
+    seeds = problem.seeds.detach().cpu().double().numpy()
+    q_out = np.zeros((n, dof))
+    status, iterations = [], np.zeros(n, dtype=np.int64)
+    n_used = np.zeros(n, dtype=np.int64)
+
+    def project(q):
+        return np.where(cont, _wrap(q), np.clip(q, lower, upper))
+
+    for b in range(n):
+        p = prob.params(rows[b])
+        starts = list(seeds[b]) + list(starts_all[b, :opt.n_starts - seeds.shape[1]])
+        best = None
+        for k, x0 in enumerate(starts):
+            q, st, it = prob.solve(x0, p)
+            q = project(q)
+            pe, re = prob.errors(q, rows[b])
+            cost = pe * pe + re * re
+            if best is None or cost < best[0]:
+                best = (cost, q, st, it)
+            if pe <= opt.pos_tol and re <= opt.rot_tol:
+                break
+        q_out[b], status_b, iterations[b] = best[1], best[2], best[3]
+        status.append(status_b)
+        n_used[b] = k + 1
+    q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
+    q = q.reshape(*batch, dof)
+    pos_err, rot_err, success = evaluate(robot, problem.target, "frames", q, opt.pos_tol,
+                                         opt.rot_tol, frames=frames, kinds=kinds,
+                                         best=problem.best)
+    terms = [(f, k, problem.target[f], (1.0, opt.rot_weight)) for f, k in zip(frames, kinds)]
+    if torch.is_grad_enabled() and any(t[2].requires_grad for t in terms):  # implicit.py
+        q = implicit.attach(robot, q, terms, success, residual="chordal")
+    return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
+                    iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
+                    extra={"starts": torch.as_tensor(n_used).reshape(batch)})
