@@ -4,7 +4,8 @@
 2. Random reachable pose targets (FK of random configurations inside the limits).
 3. The numerical IK (``difik.ik.solve``) on all of them.
 4. The CasADi/IPOPT baseline (``difik.ik.solve_casadi``) on the first few.
-5. A small learned IK (``difik.learn.train_ik``), alone and refined by the numerical IK.
+5. A small learned IK (``difik.learn.train_ik``), alone and refined by the numerical IK; for a
+   robot with a shipped model (``difik.learn.pretrained``), that model alone too.
 6. One comparison table, ``summary.json`` and ``ik_errors.png`` in ``--out``.
 7. With ``--view``: the numerical IK's answers played in the browser viewer (``difik.viz``).
 """
@@ -48,6 +49,12 @@ def row(name, res, n_iter=None, note="") -> dict:
         "note": note,
         "_pos_err": res.pos_err.tolist(),
     }
+
+
+def available_models():
+    from difik.learn.pretrained import available
+
+    return available()
 
 
 def network_only(robot, model, targets) -> difik.ik.IKResult:
@@ -158,6 +165,10 @@ def _run(name: str, args) -> int:
                     note="judged at 1 cm / 0.035 rad"))
     ref = difik.learn.refine(robot, model, targets)
     rows.append(row("learned IK + numerical refinement", ref))
+    if (name, "ik") in available_models() and kind == "pose":
+        shipped = difik.learn.pretrained(name, robot=robot)  # trained for 28 min (README)
+        rows.append(row("shipped IK model alone", network_only(robot, shipped, targets),
+                        note="difik.learn.pretrained, judged at 1 cm / 0.035 rad"))
 
     print_table(rows)
     inside = bool(robot.within_limits(res.q).all() and robot.within_limits(cas.q).all()
