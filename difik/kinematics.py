@@ -73,8 +73,6 @@ class Kernel:
         self.Pt = P.transpose(1, 2).contiguous().to(**kw)  # (n+1, 4, 4): P^T for the SoA GEMM
         self.rev = rev.to(device)
         self.rev_list = [bool(v) for v in rev]
-        self.link_index = torch.as_tensor(spec.link_index, device=device)
-        self.link_offset = torch.as_tensor(spec.link_offset, **kw)
 
     # ---------------------------------------------------------------- small batches
 
@@ -232,13 +230,6 @@ class Kernel:
             return self._soa_inplace(q, want_jac)
         return self._small(q, want_jac)
 
-    def link_poses(self, q):
-        """q (B, n) -> (B, n_links, 4, 4): the pose of every link on the chain."""
-        Bn = q.shape[0]
-        eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(Bn, 4, 4)
-        Tp = torch.stack([eye] + self._prefixes(q), 1)  # (B, n+1, 4, 4)
-        return torch.matmul(Tp[:, self.link_index], self.link_offset)
-
 
 # ------------------------------------------------------------------------------------------------
 # Trees
@@ -289,6 +280,7 @@ class _TreePlan:
         self.coord = kernel.coord.index_select(0, idx)
         self.scale = kernel.scale.index_select(0, idx)
         self.offset = kernel.offset.index_select(0, idx)
+        self.plain = bool((self.scale == 1).all() and (self.offset == 0).all())  # no mimic
         self.rev = kernel.rev.index_select(0, idx)
         self.n_rev = int(self.rev.sum())
         self.all_rev = self.n_rev == self.n
@@ -297,11 +289,6 @@ class _TreePlan:
         self.frame_pos = torch.as_tensor([pos[int(tree.frame_joint[f])] for f in frames],
                                          dtype=torch.long, device=dev)
         self.O = kernel.O.index_select(0, torch.as_tensor(frames, dtype=torch.long, device=dev))
-        anc = torch.zeros(len(frames), self.n, dtype=kernel.dtype)
-        for i, f in enumerate(frames):
-            for j in tree.joint_path(f):
-                anc[i, pos[j] - 1] = 1.0
-        self.anc = anc.to(dev)
         # (frame, ancestor joint) pairs of the Jacobians: the joint's plan index, the frame, the
         # row of the (F * dof) Jacobian buffer it adds into, its multiplier
         pf, pj = [], []
@@ -378,7 +365,6 @@ class TreeKernel:
         p = self._plans.get(frames)
         if p is None:
             p = _TreePlan(self, frames)
-            p.plain = bool((p.scale == 1).all() and (p.offset == 0).all())
             if len(self._plans) > 64:
                 self._plans.clear()
             self._plans[frames] = p

@@ -123,6 +123,11 @@ class _FrameKernel:
         self.S = S.to(**kw)
         self.pose = torch.as_tensor(pose, **kw)  # the frame's pose when no joint moves it
 
+    def theta(self, q):
+        """q (B, dof) -> (B, n) the chain's joint values (mimic joints from their masters)."""
+        th = q.index_select(-1, self.coord)
+        return th if self.plain else torch.addcmul(self.offset, th, self.scale)
+
     def run(self, q, want_jac):
         Bn, dof = q.shape
         if self.kernel is None:
@@ -131,21 +136,22 @@ class _FrameKernel:
             return T, J
         if self.identity:
             return self.kernel.fk_and_jacobian(q, want_jac)
-        th = q.index_select(-1, self.coord)
-        if not self.plain:
-            th = torch.addcmul(self.offset, th, self.scale)
-        T, J = self.kernel.fk_and_jacobian(th, want_jac)
+        T, J = self.kernel.fk_and_jacobian(self.theta(q), want_jac)
         if J is None:
             return T, None
         if Bn < 64:  # one small matmul is the fewest ops
             return T, torch.matmul(J, self.S)
         # columns added into the coordinates they follow, joint-major (the kernel's own
         # layout at large batches), returned as a (B, 6, dof) view like the chain's Jacobian
-        Jt = J.permute(2, 1, 0)
-        if not self.plain:
-            Jt = Jt * self.scale[:, None, None]
+        Jt = self._scaled_columns(J)
         out = Jt.new_zeros(dof, 6, Bn).index_add(0, self.coord, Jt)
         return T, out.permute(2, 1, 0)
+
+    def _scaled_columns(self, J):
+        """The chain Jacobian ``(B, 6, n)`` joint-major ``(n, 6, B)``, times each joint's
+        multiplier (a mimic joint's column counts ``a`` times into its master's)."""
+        Jt = J.permute(2, 1, 0)
+        return Jt if self.plain else Jt * self.scale[:, None, None]
 
     def add_jacobian_into(self, q, J_out):
         """Large batches without autograd: the frame's pose ``(B, 4, 4)``, its Jacobian added
@@ -153,14 +159,8 @@ class _FrameKernel:
         Bn = q.shape[0]
         if self.kernel is None:
             return self.pose.expand(Bn, 4, 4).clone()
-        th = q if self.identity else q.index_select(-1, self.coord)
-        if not self.plain:
-            th = torch.addcmul(self.offset, th, self.scale)
-        T, J = self.kernel.fk_and_jacobian(th, True)
-        Jt = J.permute(2, 1, 0)
-        if not self.plain:
-            Jt = Jt * self.scale[:, None, None]
-        J_out.index_add_(0, self.coord, Jt)
+        T, J = self.kernel.fk_and_jacobian(q if self.identity else self.theta(q), True)
+        J_out.index_add_(0, self.coord, self._scaled_columns(J))
         return T
 
 
@@ -254,7 +254,9 @@ class Robot:
 
     def chain(self, frame: str) -> FrameChain:
         """The serial chain from the base to ``frame`` in the robot's coordinates."""
-        fi = self.frame_index(frame)
+        return self._frame_chain(self.frame_index(frame))
+
+    def _frame_chain(self, fi: int) -> FrameChain:
         spec, path = self.tree.chain(fi)
         t = self.tree
         return FrameChain(spec, t.joint_coord[path].copy(), t.joint_scale[path].copy(),
@@ -376,13 +378,13 @@ class Robot:
     def _points_arg(self, point, n_frames: int, single: bool):
         if point is None:
             return None
-        try:
-            p = torch.as_tensor(np.asarray(point.detach().cpu() if isinstance(point, torch.Tensor)
-                                           else point, dtype=np.float64))
-        except Exception as exc:
-            raise InputTypeError(f"point must be numeric, got {type(point).__name__}") from exc
-        if isinstance(point, torch.Tensor):  # keep its graph
+        if isinstance(point, torch.Tensor):  # as it is: keep its graph
             p = point
+        else:
+            try:
+                p = torch.as_tensor(np.asarray(point, dtype=np.float64))
+            except Exception as exc:
+                raise InputTypeError(f"point must be numeric, got {type(point).__name__}") from exc
         if p.shape == (3,):
             p = p.expand(n_frames, 3)
         elif single or p.shape != (n_frames, 3):
@@ -426,10 +428,8 @@ class Robot:
     def _frame_kernel(self, fi: int) -> _FrameKernel:
         k = self._frame_kernels.get(fi)
         if k is None:
-            spec, path = self.tree.chain(fi)
-            t = self.tree
-            ch = FrameChain(spec, t.joint_coord[path], t.joint_scale[path], t.joint_offset[path])
-            k = _FrameKernel(ch, self.dof, self.dtype, self.device, t.frame_offset[fi])
+            k = _FrameKernel(self._frame_chain(fi), self.dof, self.dtype, self.device,
+                             self.tree.frame_offset[fi])
             self._frame_kernels[fi] = k
         return k
 

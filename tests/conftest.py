@@ -28,6 +28,15 @@ def robots():
     return get
 
 
+@pytest.fixture
+def one_thread():
+    """Run the test on one torch thread (training is faster so on 2 shared cores)."""
+    from difik.threads import torch_threads
+
+    with torch_threads(1):
+        yield
+
+
 def load_example(path, name: str):
     """Import an example script (examples/ is not a package) as a module."""
     import importlib.util

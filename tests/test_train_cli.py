@@ -32,12 +32,7 @@ from difik.learn.checkpoint import load_checkpoint_dict
 from difik.learn.pretrained import available
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 TINY = dict(hidden=(32, 32), batch_size=256, n_norm=2000, checkpoint_every_s=0.5)

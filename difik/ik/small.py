@@ -96,17 +96,22 @@ class ChainFK:
         self.all_rev = bool(self.rev.all())
         self.n = spec.dof
 
-    def __call__(self, q):
-        """q (R, n) -> T (R, 4, 4), J (R, 6, n)."""
-        R, n = q.shape
+    def joint_transforms(self, q):
+        """q (R, n) -> G (n, R, 4, 4): each joint's ``P[i-1] Z_i(q_i)``, joints first, so that
+        every product reads contiguous (R, 4, 4) blocks."""
         if self.all_rev:
             f, g = np.cos(q), np.sin(q)
         else:
             f = np.where(self.rev, np.cos(q), q)
             g = np.where(self.rev, np.sin(q), 0.0)
-        # joints first, so that every product reads contiguous (R, 4, 4) blocks
         G = self.A[:, None] + f.T[:, :, None, None] * self.B[:, None]
         G += g.T[:, :, None, None] * self.C[:, None]
+        return G
+
+    def __call__(self, q):
+        """q (R, n) -> T (R, 4, 4), J (R, 6, n)."""
+        R, n = q.shape
+        G = self.joint_transforms(q)
         Tp = np.empty((n, R, 4, 4))
         Tp[0] = G[0]
         for i in range(1, n):
@@ -127,14 +132,8 @@ class ChainFK:
 
     def fk(self, q):
         """q (R, n) -> T (R, 4, 4) only."""
-        R, n = q.shape
-        if self.all_rev:
-            f, g = np.cos(q), np.sin(q)
-        else:
-            f = np.where(self.rev, np.cos(q), q)
-            g = np.where(self.rev, np.sin(q), 0.0)
-        G = self.A[:, None] + f.T[:, :, None, None] * self.B[:, None]
-        G += g.T[:, :, None, None] * self.C[:, None]
+        n = q.shape[1]
+        G = self.joint_transforms(q)
         T = G[0]
         for i in range(1, n):
             T = T @ G[i]
@@ -783,7 +782,7 @@ def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample,
     max_step = opt.max_step if math.isfinite(opt.max_step) else None
     small_form = m <= dof
     eye_m = np.eye(m if small_form else dof)
-    A_, B_, C_, Pl = fkc.A[:, None], fkc.B[:, None], fkc.C[:, None], fkc.P_last
+    Pl = fkc.P_last
     all_rev, rev = fkc.all_rev, fkc.rev
     n = fkc.n
     # Column layout of the packed state X: q | e (weighted) | cost | near | mu | slow | start.
@@ -794,14 +793,7 @@ def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample,
     def fk_err(q, pt, Rt):
         """e (R, m) weighted errors and J (R, m, dof) weighted Jacobians at q."""
         R = q.shape[0]
-        if all_rev:
-            f, g = np.cos(q), np.sin(q)
-        else:
-            f, g = np.where(rev, np.cos(q), q), np.where(rev, np.sin(q), 0.0)
-        # joints first, so that every product reads contiguous (R, 4, 4) blocks
-        ft, gt = f.T[:, :, None, None], g.T[:, :, None, None]
-        G = A_ + ft * B_
-        G += gt * C_
+        G = fkc.joint_transforms(q)
         Tp = np.empty((n, R, 4, 4))
         Tp[0] = G[0]
         for i in range(1, n):

@@ -41,7 +41,7 @@ from .checkpoint import load_checkpoint_dict, load_model, save
 from .data import generator, position_normalisation
 from .metrics import evaluate_fk
 from .models import FKNet, IKNet, target_error
-from .train import History, _fk_sample_loss, _loss_unit
+from .train import History, _fk_sample_loss, _loss_unit, replace_config
 
 #: Seed of the held-out data :func:`fit` reports at the end (training streams never use it:
 #: they are seeded ``seed * 1_000_003 + 7919 * (rank + 1)``).
@@ -282,16 +282,7 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
     """
     if kind not in ("ik", "fk"):
         raise InvalidArgumentError(f"kind must be 'ik' or 'fk', got {kind!r}")
-    if config is None:
-        config = FitConfig()
-    elif not isinstance(config, FitConfig):
-        raise InvalidArgumentError(f"config must be a FitConfig, got {type(config).__name__}")
-    names = {f.name for f in dataclasses.fields(FitConfig)}
-    unknown = sorted(set(overrides) - names)
-    if unknown:
-        raise InvalidArgumentError(f"unknown option(s) {', '.join(unknown)} for FitConfig; the "
-                                   f"options are: {', '.join(sorted(names))}")
-    cfg = dataclasses.replace(config, **overrides)
+    cfg = replace_config(FitConfig, config, overrides)
     rank, world = _dist()
     dev = robot.device if device is None else torch.device(device)
     robot = robot.to(device=dev)

@@ -173,7 +173,9 @@ class History:
         return dataclasses.asdict(self)
 
 
-def _config(cls, config, overrides):
+def replace_config(cls, config, overrides):
+    """``config`` (default ``cls()``) with ``overrides`` applied; refuses another type and
+    unknown option names, listing the options."""
     if config is None:
         config = cls()
     elif not isinstance(config, cls):
@@ -184,7 +186,11 @@ def _config(cls, config, overrides):
         raise InvalidArgumentError(
             f"unknown option(s) {', '.join(unknown)} for {cls.__name__}; the options are: "
             f"{', '.join(sorted(names))}")
-    cfg = dataclasses.replace(config, **overrides)
+    return dataclasses.replace(config, **overrides)
+
+
+def _config(cls, config, overrides):
+    cfg = replace_config(cls, config, overrides)
     for name in ("epochs", "n_samples"):
         v = getattr(cfg, name)
         if isinstance(v, bool) or int(v) != v or v < 1:
