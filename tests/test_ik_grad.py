@@ -78,7 +78,9 @@ def pinv_free(J, q, robot, tol=1e-8):
 def test_gradcheck_pose(robots, name):
     robot = robots(name)
     T0, q_star = reached_targets(robot, 1, seed=4)
-    T0, q_star = T0[0], q_star[0]
+    T0 = T0[0]
+    # an exact solution (see test_gradcheck_position_planar): the warm starts begin at the answer
+    q_star = difik.ik.solve(robot, T0, q0=q_star[0], pos_tol=1e-12, rot_tol=1e-12).q
 
     def f(xi):
         return difik.ik.solve(robot, moved(T0, xi), q0=q_star, **TIGHT).q

@@ -195,9 +195,11 @@ def test_unreachable_targets_fail_honestly(robots):
     res = ik.solve(robot, p, generator=gen(21), max_iterations=60)
     check_result(robot, p, "position", res, (4,))
     assert res.success.tolist() == [False, False, False, True]
-    # The best q found is the closest reach: 2 m, 1 m, and 0.5 m (out of the plane) away.
+    # The best q found is the closest reach: 2 m, 1 m, and 0.5 m (out of the plane) away. (At the
+    # stretched arm the position Jacobian loses a rank under a 2 m residual, where the LM model
+    # is poor: seeds approach q = 0 slowly, to ~1e-3 rad, so ~5e-6 m, in 60 iterations.)
     torch.testing.assert_close(res.pos_err[:3], torch.tensor([2.0, 1.0, 0.5],
-                                                             dtype=torch.float64), atol=1e-6,
+                                                             dtype=torch.float64), atol=2e-5,
                                rtol=0)
 
 

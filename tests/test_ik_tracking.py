@@ -83,7 +83,8 @@ def test_warm_start_takes_few_iterations_of_one_seed(robots):
     T = robot.fk(q)
     res = ik.solve(robot, T, q0=robot.clamp(q + 0.02))
     assert bool(res.success.all())
-    assert res.extra["loop_iterations"] <= 6
+    assert int(res.iterations.max()) <= 6  # the winning (and only) seed's steps
+    assert res.extra["loop_iterations"] <= 8  # the loop looks at the rows after 8 (sx.FIRST)
     assert bool((res.extra["seeds_used"] == 1).all())
 
 

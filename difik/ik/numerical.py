@@ -40,13 +40,16 @@ converge: finite and inside the limits, so an unreachable target fails honestly,
 exception. ``success`` and the errors are recomputed from that ``q`` by
 :func:`difik.ik.result.evaluate`.
 
-Two loops implement this method. The PyTorch loop below runs large plain batches (one frame,
+Three loops implement this method. The PyTorch loop below runs large plain batches (one frame,
 rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets), where its
-structure-of-arrays kernel streams over thousands of rows. Everything else (single targets and
-small batches, ``q_ref`` and tracking, ``rotation="best_effort"``, several frames) runs the lean
-float64 numpy loop of :mod:`difik.ik.small`, whose iterations cost a few dozen small array ops
-instead of ~80 eager torch ops; it adds the null-space step towards ``q_ref`` and the
-position-first (prioritised) step of best effort. ``extra["path"]`` says which ran.
+structure-of-arrays kernel streams over thousands of rows. Single targets and small batches, and
+``q_ref`` (tracking), on a serial chain run :mod:`difik.ik.sx`: each iteration of every row is one
+CasADi SX function evaluated by CasADi's virtual machine (a few microseconds per row and
+iteration, one call per block of iterations; a single Panda call ~0.2 ms). Trees, several frames
+and ``rotation="best_effort"`` run the float64 numpy loop of :mod:`difik.ik.small`, whose
+iterations cost a few dozen small array ops instead of ~80 eager torch ops. Both lean loops add
+the null-space step towards ``q_ref``; the numpy one also the position-first (prioritised) step
+of best effort. ``extra["path"]`` says whether the batched loop or a lean one ran.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
@@ -89,11 +93,12 @@ class IKOptions:
             projected step, ``dq = J^+ e + (I - J^+ J)(q_ref - q)``). It costs no accuracy: the
             answer still meets the tolerances and is a local minimiser of ``1/2 |q - q_ref|^2``
             over the solutions; a smaller gain only takes more iterations.
-        seed_table: small cold-start problems (no ``q0``) start half their ``num_seeds`` seeds
-            from the configurations of a fixed 16384-entry table (built once per robot) whose
-            poses are nearest the target, the other half random: fewer iterations (Panda, one
-            target per call: median 4 instead of 8), other branches still tried; restarts are
-            random.
+        seed_table: small cold-start problems (no ``q0``, no ``q_ref``) on a serial chain start
+            from a fixed 65536-entry table of configurations (built once per robot, ~0.3 s):
+            the entry whose pose is nearest the target runs the first block of iterations
+            alone, then the next two nearest and random ones, ``num_seeds`` in all, join a
+            target still open (Panda, one target per call: 66% solved by the first seed within 7
+            steps, against 2% of random seeds within 5); restarts are random.
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
             seeds join a target still open (a warm start converges in a few).
         candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
@@ -409,7 +414,8 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         :class:`IKResult` with ``q (*batch, dof)`` inside the limits, ``success``, ``pos_err``
         [m], ``rot_err`` [rad] recomputed by FK of the returned ``q`` (``(*batch, F)`` errors for
         several frames, in the dict's order), and ``iterations`` (of the winning seed).
-        ``extra`` holds ``loop_iterations`` (of the batched loop), ``evaluations`` (FK + Jacobian
+        ``extra`` holds ``loop_iterations`` (of the loop; the SX loop looks at its rows after
+        blocks of iterations and counts whole blocks), ``evaluations`` (FK + Jacobian
         rows computed), ``seeds_used`` ``(*batch)`` (seeds tried per target, restarts included)
         and ``path`` ("lean" or "batched").
 
@@ -419,7 +425,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         InvalidArgumentError: a bad option, NaN/inf in ``q0``/``q_ref``, a bad ``rotation``.
     """
     t_start = time.perf_counter()
-    opt = options if options is not None else IKOptions()
+    opt = options if options is not None else _DEFAULT_OPTIONS
     if not isinstance(opt, IKOptions):
         raise InputTypeError(f"options must be an IKOptions, got {type(opt).__name__}")
     if overrides:
@@ -432,11 +438,16 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
+    if weights is None and isinstance(rotation, str) and rotation == "full" and \
+            not isinstance(target, dict):
+        result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start)
+        if result is not None:
+            return result
     problem = build_problem(robot, target, q0, q_ref=q_ref, kind=kind, rotation=rotation,
                             weights=weights)
     if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
         raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
-    with torch_threads(opt.threads), torch.no_grad():
+    with torch.no_grad():
         q, iterations, extra = _solve(robot, problem, opt, generator)
     result = _result(robot, problem, opt, q, iterations, extra, t_start)
     terms, q_ref_t = _gradient_inputs(problem, opt)
@@ -447,6 +458,101 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
                                        "implemented: pass targets that do not require grad")
         result.q = implicit.attach(robot, result.q, terms, result.success, q_ref=q_ref_t)
     return result
+
+
+_DEFAULT_OPTIONS = IKOptions()
+
+
+def _plain_array(x, shapes):
+    """``x`` as a float64 numpy array when it is a CPU float tensor or array of one of
+    ``shapes`` that no gradient is asked of, else None."""
+    if isinstance(x, torch.Tensor):
+        if x.device.type != "cpu" or x.dtype not in (torch.float64, torch.float32) or (
+                x.requires_grad and torch.is_grad_enabled()):
+            return None
+        a = x.detach().numpy()
+    elif isinstance(x, np.ndarray) and x.dtype in (np.float64, np.float32):
+        a = x
+    else:
+        return None
+    return a.astype(np.float64) if a.shape in shapes else None
+
+
+def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
+    """One ``(4, 4)`` pose or ``(3,)`` position target on a float64 CPU serial chain, without
+    gradients, ``q0`` and ``q_ref`` of shape ``(dof,)``: :func:`build_problem`'s checks in plain
+    Python and the SX loop, without the batch machinery (a single call's overhead is most of
+    its cost). None where anything differs: the general path then solves it (or raises)."""
+    from ..geometry import ORTHONORMAL_TOL
+    from . import small, sx
+
+    if not isinstance(robot, Robot) or robot.ee is None or robot.dtype != torch.float64 or \
+            robot.device.type != "cpu":
+        return None
+    t = _plain_array(target, ((4, 4), (3,)))
+    if t is None:
+        return None
+    pose = t.shape == (4, 4)
+    if kind not in (None, "pose" if pose else "position"):
+        return None
+    v = t.ravel().tolist()
+    if not all(map(math.isfinite, v)):
+        return None
+    n = robot.dof
+    if pose:
+        a, b, c, _, d, e, f, _, g, h, i, _, x, y, z, w = v
+        dev = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+                  abs(c * c + f * f + i * i - 1.0), abs(a * b + d * e + g * h),
+                  abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        if dev > ORTHONORMAL_TOL or det < 0 or max(abs(x), abs(y), abs(z), abs(w - 1.0)) > \
+                ORTHONORMAL_TOL:
+            return None
+    qs = []
+    for x in (q0, q_ref):
+        if x is None:
+            qs.append(None)
+            continue
+        a = _plain_array(x, ((n,),))
+        if a is None or not np.isfinite(a).all():
+            return None
+        qs.append(a)
+    q0_np, q_ref_np = qs
+    if q0_np is None and opt.num_seeds == 0:
+        return None  # refused by the general path
+    kern = sx.kernel(robot, pose, opt, ref=q_ref_np is not None)
+    if kern is None:
+        return None
+    tgt = np.empty((1, 12))
+    if pose:
+        tgt[0, :3] = t[:3, 3]
+        tgt[0, 3:] = t[:3, :3].ravel()
+    else:
+        tgt[0, :3] = t
+        tgt[0, 3:] = 0.0
+    if q0_np is None:
+        seeds = np.empty((1, 0, n))
+    else:
+        c = kern.cont
+        seeds = np.where(c, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi,
+                         np.minimum(np.maximum(q0_np, kern.lower), kern.upper))[None, None]
+    table = small.seed_table(robot, small.fk_function(robot)) if (
+        opt.seed_table and q_ref_np is None and q0_np is None) else None
+    with torch.no_grad():
+        q, it, extra = sx.solve(kern, tgt, seeds, None if q_ref_np is None else q_ref_np[None],
+                                opt, kern.sampler(generator), table=table)
+    pos, rot = kern.errors(q, tgt)
+    pos, rot, q = float(pos[0]), float(rot[0]), q[0]
+    lo, hi = kern.lower_list, kern.upper_list
+    ok = pos <= opt.pos_tol and (not pose or rot <= opt.rot_tol) and all(
+        lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
+    extra["seeds_used"] = torch.tensor(int(extra["seeds_used"][0]))
+    extra["path"] = "lean"
+    return IKResult(q=torch.from_numpy(q), success=torch.tensor(ok),
+                    pos_err=torch.tensor(pos, dtype=torch.float64),
+                    rot_err=torch.tensor(rot, dtype=torch.float64),
+                    iterations=torch.tensor(int(it[0])), pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
 
 
 def _gradient_inputs(problem, opt):
@@ -475,22 +581,39 @@ def _solve(robot, problem, opt, generator):
         return q, iterations, {"loop_iterations": 0, "evaluations": 0,
                                "seeds_used": iterations, "path": "none"}
     if problem.plain and n > LEAN_MAX_TARGETS:
-        q, it, extra = _solve_problem(problem, opt, generator)
+        with torch_threads(opt.threads):
+            q, it, extra = _solve_problem(problem, opt, generator)
         extra["path"] = "batched"
         return q, it, extra
-    from . import small
+    from . import small, sx
 
-    prob = _lean_problem(robot, problem, opt)
     sample = small.sampler(robot, generator)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
-    if problem.plain and isinstance(prob.fk, small.ChainFK):
-        table = small.seed_table(robot, prob.fk) if opt.seed_table else None
-        q, it, extra = small.plain_loop(prob.fk, prob.p_t[:, 0],
-                                        None if prob.R_t is None else prob.R_t[:, 0], seeds,
-                                        prob.lower, prob.upper, prob.cont, opt, sample,
-                                        table=table)
-    else:
+    kern = None
+    if problem.frames is None and not problem.best[0]:
+        kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
+    if kern is not None:  # a serial chain: the iterations in CasADi's SX virtual machine
+        tgt = np.zeros((n, 12))
+        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
+        if problem.R_target is not None:
+            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
+        table = small.seed_table(robot, small.fk_function(robot)) if (
+            opt.seed_table and q_ref is None and not seeds.shape[1]) else None
+        q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+        extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
+        extra["path"] = "lean"
+        if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
+            pos, rot = kern.errors(q, tgt)
+            ok = (pos <= opt.pos_tol) & ((q >= kern.lower) & (q <= kern.upper)).all(-1) & \
+                np.isfinite(q).all(-1)
+            if problem.R_target is not None:
+                ok &= rot <= opt.rot_tol
+            extra["_errors"] = (pos, rot, ok)
+        return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
+                torch.as_tensor(it, device=robot.device), extra)
+    prob = _lean_problem(robot, problem, opt)  # trees, several frames, best effort
+    with torch_threads(opt.threads):  # the torch kernel of trees and several frames
         q, it, extra = small.solve_rows(prob, seeds, q_ref, opt, sample,
                                         warm_iterations=opt.warm_iterations)
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
@@ -505,7 +628,6 @@ def _solve(robot, problem, opt, generator):
 
 
 def _lean_problem(robot, problem, opt):
-    import numpy as np
 
     from . import small
 

@@ -547,7 +547,11 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
                 rhs = ep if not has_ref else ep - (Jp @ dref[..., None])[..., 0]
                 dq = _dls(Jp, rhs, lam)
                 if has_ref:
-                    dq = dq + dref
+                    # one step of iterative refinement in the secondary phase: the undamped
+                    # step's leak into the task (``lam`` times a step whose ``|J d|`` is not
+                    # small) drops to ``lam^2`` (as in difik.ik.sx)
+                    res = rhs - (Jp @ dq[..., None])[..., 0]
+                    dq = dq + _dls(Jp, res, lam) * (band & ~st.polish)[:, None] + dref
             else:
                 dq1 = _dls(Jp, ep, lam)
                 m = Jp.shape[1]
@@ -702,48 +706,76 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
 #: ``_GROW_AFTER`` iterations: more seeds in parallel cost little at these sizes.
 _TAIL_ROWS = 64
 _GROW_AFTER = 8
-_LONG_AFTER, _LONG_ROWS = 20, 512
-
-
-
-
-
-def plain_loop(*args, **kw):
-    """:func:`_plain_loop` with numpy's floating-point warnings off (a fresh row's cost is inf;
-    its gain ratio is discarded)."""
-    with np.errstate(all="ignore"):
-        return _plain_loop(*args, **kw)
+#: ... and after ``_LONG_AFTER`` iterations (the SX loop's own row counts: difik.ik.sx).
+_LONG_AFTER = 20
 
 
 class SeedTable:
-    """Configurations with their end-effector poses, for the first seeds of cold starts: the
-    table's ``k`` nearest poses to a target (position distance plus ``w^2 / 2`` times the squared
-    Frobenius distance of the rotations) start closer than random configurations, so a target
-    converges in fewer iterations. Built once per robot from a fixed-seed draw (results do not
-    depend on the caller's generator through it); restarts stay random."""
+    """Configurations with their end-effector poses, for the first seed of cold starts: the
+    table's nearest pose to a target (position distance plus ``w^2 / 2`` times the squared
+    Frobenius distance of the rotations) starts closer than a random configuration, so a target
+    converges in fewer iterations (Panda: 67% of targets within 5 steps from it, 2% from a random
+    seed). Built once per robot from a fixed-seed draw (results do not depend on the caller's
+    generator through it); restarts stay random.
 
-    SIZE = 16384
+    The search is local: the table is bucketed by position on a grid of ``CELLS`` cells along
+    the longest side of its workspace's bounding box, and a target is compared with the entries
+    of its own cell (a few hundred), or with the whole table where its cell is empty."""
 
-    def __init__(self, robot, fkc: ChainFK):
+    SIZE = 65536
+    CELLS = 7
+
+    def __init__(self, robot, fkc: ChainFK, size: int | None = None):
+        size = self.SIZE if size is None else size
         g = torch.Generator().manual_seed(0x5EED)
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
-        u = torch.rand(self.SIZE, robot.dof, generator=g, dtype=torch.float64).numpy()
+        u = torch.rand(size, robot.dof, generator=g, dtype=torch.float64).numpy()
         self.q = lo + u * (hi - lo)
         T = fkc.fk(self.q)
-        self.p = T[:, :3, 3].copy()
-        self.R = T[:, :3, :3].reshape(-1, 9).copy()
-        self.pp = (self.p * self.p).sum(-1)
+        p = T[:, :3, 3]
+        # |p - p_t|^2 + w^2/2 |R - R_t|^2 = |p_t|^2 + 3 w^2 + [|p|^2, p, R] . [1, -2 p_t, -w^2 R_t]
+        self.features = np.concatenate([(p * p).sum(-1, keepdims=True), p,
+                                        T[:, :3, :3].reshape(-1, 9)], 1)
+        self.origin = p.min(0)
+        self.h = max(float((p.max(0) - self.origin).max()) / self.CELLS, 1e-9)
+        keys = self._keys(p)
+        order = np.lexsort(keys.T[::-1])
+        ks = keys[order]
+        cut = np.nonzero((ks[1:] != ks[:-1]).any(-1))[0] + 1
+        self.cells = {tuple(int(v) for v in ks[i]): (self.features[grp], self.q[grp])
+                      for i, grp in zip(np.concatenate([[0], cut]), np.split(order, cut))}
+
+    def _keys(self, p):
+        return np.floor((p - self.origin) / self.h).astype(np.int64)
 
     def nearest(self, p_t, R_t, k, w=1.0):
-        """``(N, k, dof)``: the k nearest configurations of each target."""
-        # |p - p_t|^2 + w^2/2 |R - R_t|^2 = const - 2 p.p_t + |p|^2 - w^2 R:R_t  (|R|^2 = 3)
-        d = self.pp[:, None] - 2.0 * (self.p @ p_t.T)
-        if R_t is not None:
-            d -= (w * w) * (self.R @ R_t.reshape(-1, 9).T)
-        k = min(k, self.SIZE)
-        idx = np.argpartition(d, k - 1, axis=0)[:k].T  # (N, k)
-        return self.q[idx]
+        """``(N, k, dof)``: the k nearest configurations of each target (in its cell)."""
+        N = len(p_t)
+        v = np.empty((N, 13))
+        v[:, 0] = 1.0
+        v[:, 1:4] = p_t
+        v[:, 1:4] *= -2.0
+        if R_t is None:
+            v[:, 4:] = 0.0
+        else:
+            v[:, 4:] = R_t.reshape(N, 9)
+            v[:, 4:] *= -(w * w)
+        out = np.empty((N, k, self.q.shape[1]))
+        o, h = self.origin.tolist(), self.h
+        for i, p in enumerate(p_t.tolist()):
+            key = (math.floor((p[0] - o[0]) / h), math.floor((p[1] - o[1]) / h),
+                   math.floor((p[2] - o[2]) / h))
+            F, Q = self.cells.get(key, (None, None))
+            if F is None or len(F) < k:
+                F, Q = self.features, self.q
+            d = F @ v[i]
+            if k == 1:
+                out[i, 0] = Q[d.argmin()]
+            else:
+                idx = np.argpartition(d, k - 1)[:k]
+                out[i] = Q[idx[np.argsort(d[idx])]]
+        return out
 
 
 def seed_table(robot, fkc):
@@ -753,237 +785,3 @@ def seed_table(robot, fkc):
     if t is None:
         t = cache["seed_table"] = SeedTable(robot, fkc)
     return t
-
-
-def _plain_loop(fkc: ChainFK, p_t, R_t, seeds0, lower, upper, cont, opt, sample, table=None):
-    """The plain case (one chain frame, pose in full or position, no ``q_ref``) in as few array
-    ops per iteration as the method allows.
-
-    The same method as :func:`solve_rows` (projected LM, the safeguard, restarts, more seeds as
-    a target takes long) with Marquardt's damping rule (``mu / 3`` after an accepted step,
-    ``2 mu`` after a rejected one) and the row state packed into two arrays.
-
-    Args:
-        fkc: the chain's FK.
-        p_t (N, 3), R_t (N, 3, 3) or None; seeds0 (N, S0, dof); lower, upper, cont (dof,).
-
-    Returns:
-        q (N, dof), iterations (N,), extra dict.
-    """
-    N, S0, dof = seeds0.shape
-    pose = R_t is not None
-    m = 6 if pose else 3
-    any_cont = bool(cont.any())
-    bounded = ~cont
-    ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
-    rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
-    w = opt.rot_weight
-    wr2 = w * w
-    max_step = opt.max_step if math.isfinite(opt.max_step) else None
-    small_form = m <= dof
-    eye_m = np.eye(m if small_form else dof)
-    Pl = fkc.P_last
-    all_rev, rev = fkc.all_rev, fkc.rev
-    n = fkc.n
-    # Column layout of the packed state X: q | e (weighted) | cost | near | mu | slow | start.
-    iq, ie, ic, inr, imu, isl, inu, ist = (0, dof, dof + m, dof + m + 1, dof + m + 2,
-                                           dof + m + 3, dof + m + 4, dof + m + 5)
-    width = dof + m + 6
-
-    def fk_err(q, pt, Rt):
-        """e (R, m) weighted errors and J (R, m, dof) weighted Jacobians at q."""
-        R = q.shape[0]
-        G = fkc.joint_transforms(q)
-        Tp = np.empty((n, R, 4, 4))
-        Tp[0] = G[0]
-        for i in range(1, n):
-            np.matmul(Tp[i - 1], G[i], out=Tp[i])
-        T = Tp[-1] @ Pl
-        z = Tp[:, :, :3, 2].transpose(1, 0, 2)
-        d = T[:, None, :3, 3] - Tp[:, :, :3, 3].transpose(1, 0, 2)
-        J = np.empty((R, m, n))
-        v = ((z[..., :, None] * d[..., None, :]).reshape(R, n, 9) @ _EPS)  # (R, n, 3)
-        if not all_rev:
-            v = np.where(rev[:, None], v, z)
-        J[:, :3] = v.transpose(0, 2, 1)
-        e = np.empty((R, m))
-        e[:, :3] = pt - T[:, :3, 3]
-        if pose:
-            zt = z.transpose(0, 2, 1)
-            J[:, 3:] = zt if all_rev else np.where(rev, zt, 0.0)
-            e[:, 3:] = log_so3(Rt @ T[:, :3, :3].transpose(0, 2, 1))
-            if w != 1.0:
-                e[:, 3:] *= w
-                J[:, 3:] *= w
-        return e, J
-
-    def near_of(e):
-        ok = (e[:, :3] ** 2).sum(-1) <= ptol2
-        if pose:
-            ok &= (e[:, 3:] ** 2).sum(-1) <= rtol2 * wr2
-        return ok
-
-    # rows
-    if S0:
-        q = seeds0.reshape(N * S0, dof).copy()
-        pid = np.repeat(np.arange(N), S0)
-        warm = True
-    elif table is not None:
-        # half the seeds from the table (near the target), half random (other branches)
-        k = (opt.num_seeds + 1) // 2
-        q = np.concatenate([table.nearest(p_t, R_t, k, w),
-                            sample(N * (opt.num_seeds - k)).reshape(N, -1, dof)], 1)
-        q = q.reshape(N * opt.num_seeds, dof)
-        pid = np.repeat(np.arange(N), opt.num_seeds)
-        warm = False
-    else:
-        q = sample(N * opt.num_seeds)
-        pid = np.repeat(np.arange(N), opt.num_seeds)
-        warm = False
-    seeds_used = np.full(N, len(q) // N, dtype=np.int64)
-    solved = np.zeros(N, bool)
-    q_out = q[np.searchsorted(pid, np.arange(N))].copy()
-    iters_out = np.zeros(N, dtype=np.int64)
-    best_cost = np.full(N, np.inf)
-    pt, Rt = p_t[pid], (R_t[pid] if pose else None)
-    e, J = fk_err(q, pt, Rt)
-    evaluations = len(q)
-    X = np.empty((len(q), width))
-    X[:, iq:ie], X[:, ie:ic] = q, e
-    X[:, ic] = (e * e).sum(-1)
-    X[:, inr] = near_of(e)
-    X[:, imu], X[:, isl], X[:, inu], X[:, ist] = opt.damping, 0.0, 2.0, 0.0
-    fresh = None
-    full_rows = max(_TAIL_ROWS, N * opt.num_seeds) if opt.restarts else 0
-
-    def keep_best(sel):
-        p, c = pid[sel], X[sel, ic]
-        c = np.where(np.isnan(c), np.inf, c)
-        order = np.lexsort((c, p))
-        p, c, idx = p[order], c[order], np.nonzero(sel)[0][order]
-        first = np.ones(len(p), bool)
-        first[1:] = p[1:] != p[:-1]
-        p, c, idx = p[first], c[first], idx[first]
-        win = c < best_cost[p]
-        q_out[p[win]] = X[idx[win], iq:ie]
-        iters_out[p[win]] = (loop - X[idx[win], ist]).astype(np.int64)
-        best_cost[p[win]] = c[win]
-
-    loop = 0
-    for loop in range(opt.max_iterations + 1):
-        near = X[:, inr] > 0
-        if loop == 0 or near.any():
-            p = pid[near]
-            uniq, first = np.unique(p, return_index=True)
-            idx = np.nonzero(near)[0][first]
-            q_out[uniq] = X[idx, iq:ie]
-            iters_out[uniq] = (loop - X[idx, ist]).astype(np.int64)
-            solved[uniq] = True
-            keep = ~solved[pid]
-            if not keep.any():
-                break
-            X, J, pid, pt = X[keep], J[keep], pid[keep], pt[keep]
-            if pose:
-                Rt = Rt[keep]
-            if fresh is not None:
-                fresh = fresh[keep]
-        if loop == opt.max_iterations:
-            break
-        q, e, cost, mu = X[:, iq:ie], X[:, ie:ic], X[:, ic], X[:, imu]
-        # the projected LM step: held joints (on a bound, pushed outward) drop their column
-        Jt = J.transpose(0, 2, 1)
-        lo_, hi_ = q <= lower, q >= upper
-        if lo_.any() or hi_.any():
-            g = (Jt @ e[..., None])[..., 0]
-            held = bounded & ((lo_ & (g < 0)) | (hi_ & (g > 0)))
-            Jh = J * (~held)[:, None, :]
-            Jt = Jh.transpose(0, 2, 1)
-        else:
-            Jh = J
-        lam = (mu * np.minimum(cost, 1e100) + _FLOOR)[:, None, None]
-        if small_form:
-            y = _solve_vec(Jh @ Jt + lam * eye_m, e)
-            dq = (Jt @ y[..., None])[..., 0]
-        else:
-            dq = _solve_vec(Jt @ Jh + lam * eye_m, (Jt @ e[..., None])[..., 0])
-        if max_step is not None:
-            big = np.abs(dq).max()
-            if big > max_step:
-                dq = dq * (max_step / np.maximum(np.abs(dq).max(-1, keepdims=True), max_step))
-        q_c = np.minimum(np.maximum(q + dq, lower), upper)
-        if any_cont:
-            q_c = np.where(cont, np.remainder(q + dq + math.pi, 2 * math.pi) - math.pi, q_c)
-        if fresh is not None:
-            q_c = np.where(fresh[:, None], q, q_c)
-        e_c, J_c = fk_err(q_c, pt, Rt)
-        evaluations += len(q_c)
-        Xc = np.empty_like(X)
-        Xc[:, iq:ie], Xc[:, ie:ic] = q_c, e_c
-        cost_c = Xc[:, ic]
-        np.einsum("ij,ij->i", e_c, e_c, out=cost_c)
-        acc = cost_c < cost  # NaN never, a fresh row (cost inf) always
-        Xc[:, inr] = near_of(e_c)
-        Xc[:, ist] = X[:, ist]
-        Xn = np.where(acc[:, None], Xc, X)
-        # Nielsen's damping rule from the gain ratio rho = actual / predicted decrease
-        r = e - (Jh @ (q_c - q)[..., None])[..., 0] if not any_cont else \
-            e - (Jh @ np.where(cont, dq, q_c - q)[..., None])[..., 0]
-        rho = (cost - cost_c) / np.maximum(cost - np.einsum("ij,ij->i", r, r), _TINY)
-        nu = X[:, inu]
-        Xn[:, imu] = np.where(acc, mu * np.maximum(1 - (2 * np.clip(rho, 0.0, 1.0) - 1) ** 3,
-                                                   1 / 3), mu * nu)
-        Xn[:, inu] = np.where(acc, 2.0, 2 * nu)
-        Xn[:, isl] = np.where(acc & (cost_c <= (1 - _PROGRESS) * cost), 0.0, X[:, isl] + 1)
-        if fresh is not None:
-            Xn[fresh, imu], Xn[fresh, isl], Xn[fresh, inu] = opt.damping, 0.0, 2.0
-            fresh = None
-        X = Xn
-        J = np.where(acc[:, None, None], J_c, J)
-        if not opt.restarts:
-            continue
-        # restarts: stalled rows (not yet inside the tolerances) start again from a random seed
-        stall = ((X[:, isl] >= _PATIENCE) | (X[:, ist] <= loop + 1 - opt.seed_iterations)) & \
-            (X[:, inr] == 0)
-        if stall.any():
-            k = int(stall.sum())
-            keep_best(stall)
-            np.add.at(seeds_used, pid[stall], 1)
-            X[stall, iq:ie] = sample(k)
-            X[stall, ic], X[stall, inr], X[stall, ist] = np.inf, 0.0, loop + 1
-            X[stall, imu], X[stall, inu], X[stall, isl] = opt.damping, 2.0, 0.0
-            fresh = stall
-        # more seeds: after the warm start's iterations, and as targets take long
-        if warm and loop + 1 >= opt.warm_iterations:
-            warm = False
-        if loop + 1 == _LONG_AFTER and opt.restarts:
-            full_rows = max(full_rows, _LONG_ROWS)
-        if not warm and loop + 1 >= _GROW_AFTER and len(X) < full_rows:
-            open_ = np.nonzero(~solved)[0]
-            have = np.bincount(pid, minlength=N)[open_]
-            # targets still open after many iterations (hard or unreachable ones) get the
-            # batched loop's tail of many seeds: the best of them is the answer
-            rows_cap = _TAIL_ROWS if loop + 1 < _LONG_AFTER else _LONG_ROWS
-            cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap // len(open_)))
-            add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
-            k = int(add.sum())
-            if k:
-                np.add.at(seeds_used, open_, add)
-                newp = np.repeat(open_, add)
-                Xa = np.zeros((k, width))
-                Xa[:, iq:ie] = sample(k)
-                Xa[:, ic], Xa[:, imu], Xa[:, inu], Xa[:, ist] = np.inf, opt.damping, 2.0, loop + 1
-                X = np.concatenate([X, Xa])
-                J = np.concatenate([J, np.zeros((k, m, dof))])
-                pid = np.concatenate([pid, newp])
-                pt = p_t[pid]
-                if pose:
-                    Rt = R_t[pid]
-                fresh = np.concatenate([fresh if fresh is not None else np.zeros(len(X) - k, bool),
-                                        np.ones(k, bool)])
-            else:
-                full_rows = len(X)
-
-    if len(X) and not solved.all():
-        keep_best(np.ones(len(X), bool))
-    extra = {"loop_iterations": loop, "evaluations": evaluations, "seeds_used": seeds_used}
-    return q_out, iters_out, extra

@@ -1,0 +1,671 @@
+"""The lean IK loop's iterations as one CasADi SX function per robot: few calls per solve.
+
+One Panda target per call is a few hundred floating-point operations per seed and iteration; in
+numpy or eager PyTorch each of the ~40 array operations of an iteration costs microseconds of
+dispatch, which is the whole cost of a single solve. Here the whole per-row update (FK, the
+geometric Jacobian, the pose error, the projected Levenberg-Marquardt step with its damping rule,
+the acceptance test, and with ``q_ref`` the null-space step towards it and its stopping rule) is
+written once in CasADi's SX for one row, over the robot's own float64 constants
+(:func:`difik.casadi_kinematics.symbolic_kinematics`), unrolled over ``K`` iterations and mapped
+over the rows. CasADi evaluates it in its SX virtual machine (no compiler, no code generation:
+the PyPI wheel alone), through its buffer interface on numpy memory: ~3 us per row and iteration
+on Panda, and one call per ``K`` iterations. Python only decides what the loop of
+:mod:`difik.ik.small` decides between iterations: which targets are done, which seeds restart,
+which targets get more seeds.
+
+The arithmetic is that of :mod:`difik.ik.small` (same step, same damping rule, same safeguards,
+same constants), row by row; the only difference is that rows are looked at every ``K``
+iterations, so a row that meets its tolerances is frozen until then instead of leaving at once.
+
+Row state, one float64 row of ``X (R, width)`` per seed (see :class:`Layout`):
+``q | e | J | cost | mu | nu | slow | it | near | fresh | stall`` and, with ``q_ref``,
+``h | band | polish | gn | done``. ``e`` and ``J`` are the weighted task error ``[p_t - p;
+w log(R_t R^T)]`` and Jacobian at ``q`` (``J`` row-major), ``cost = |e|^2``, ``it`` the row's
+iterations since its seed, ``fresh`` a seed whose FK has not been evaluated yet, ``stall`` a row
+that the loop restarts from a new seed (with restarts), ``done`` a ``q_ref`` row that has
+finished.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import torch
+
+from ..errors import InvalidArgumentError
+from . import small
+
+#: Iterations per call of the kernel: the loop looks at the rows every BLOCK iterations, the
+#: first time after FIRST (the seeds' evaluation and the median Panda target's five steps).
+BLOCK = 3
+FIRST = 8
+LATE_TABLE = 2
+FIRST_SEEDS = 1
+#: Rows the loop grows to (over all open targets) once a target takes longer than
+#: ``small._GROW_AFTER`` iterations, and after ``small._LONG_AFTER``. A row costs its share of
+#: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
+TAIL_ROWS = 8
+LONG_ROWS = 64
+
+
+class Layout:
+    """Column offsets of the row state."""
+
+    def __init__(self, n: int, m: int, ref: bool):
+        self.n, self.m, self.ref = n, m, ref
+        o = 0
+        self.q = slice(o, o + n)
+        o += n
+        self.e = slice(o, o + m)
+        o += m
+        self.J = slice(o, o + m * n)
+        o += m * n
+        names = ["cost", "mu", "nu", "slow", "it", "near", "fresh", "stall"]
+        if ref:
+            names += ["h", "band", "polish", "gn", "done"]
+        for name in names:
+            setattr(self, name, o)
+            o += 1
+        self.width = o
+
+
+def _cholesky(ca, A, k):
+    """The solver ``b -> A^-1 b`` of a symmetric positive definite ``k x k`` ``A`` (nested
+    lists of SX, only ``A[i][j]`` with ``i >= j`` read): one Cholesky factor, unrolled."""
+    L = [[None] * k for _ in range(k)]
+    for j in range(k):
+        s = A[j][j]
+        for i in range(j):
+            s = s - L[j][i] * L[j][i]
+        L[j][j] = ca.sqrt(s)
+        inv = 1.0 / L[j][j]
+        for i in range(j + 1, k):
+            s = A[i][j]
+            for t in range(j):
+                s = s - L[i][t] * L[j][t]
+            L[i][j] = s * inv
+
+    def solve(b):
+        y = [None] * k
+        for i in range(k):
+            s = b[i]
+            for t in range(i):
+                s = s - L[i][t] * y[t]
+            y[i] = s / L[i][i]
+        x = [None] * k
+        for i in reversed(range(k)):
+            s = y[i]
+            for t in range(i + 1, k):
+                s = s - L[t][i] * x[t]
+            x[i] = s / L[i][i]
+        return x
+
+    return solve
+
+
+def _dot(terms):
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
+    return out
+
+
+def _dls(ca, J, r, lam, m, n, refine=None):
+    """``J^T (J J^T + lam I)^-1 r`` (or ``(J^T J + lam I)^-1 J^T r`` when m > n: the same
+    vector) for ``J`` (m lists of n SX), ``r`` (m,): the Gram matrix's lower triangle only.
+
+    ``refine`` (an SX 0/1): one step of iterative refinement towards ``J^+ r``: the damped
+    step leaves ``J dq - r = -lam y``; solving again for that residual with the same factor
+    leaves ``lam^2`` instead of ``lam`` (the null-space steps towards ``q_ref`` must not leak
+    into the task: their ``|J d|`` is not small)."""
+    if m <= n:
+        A = [[_dot([J[i][t] * J[j][t] for t in range(n)]) + (lam if i == j else 0.0)
+              for j in range(i + 1)] for i in range(m)]
+        solve = _cholesky(ca, A, m)
+        y = solve(r)
+        if refine is not None:
+            y2 = solve([lam * v for v in y])
+            y = [a + refine * b for a, b in zip(y, y2)]
+        return [_dot([J[i][c] * y[i] for i in range(m)]) for c in range(n)]
+    A = [[_dot([J[t][i] * J[t][j] for t in range(m)]) + (lam if i == j else 0.0)
+          for j in range(i + 1)] for i in range(n)]
+    solve = _cholesky(ca, A, n)
+    x = solve([_dot([J[t][c] * r[t] for t in range(m)]) for c in range(n)])
+    if refine is not None:
+        x2 = solve([lam * v for v in x])
+        x = [a + refine * b for a, b in zip(x, x2)]
+    return x
+
+
+def _log3(ca, M):
+    """The rotation vector of the SX rotation ``M (3, 3)``: :func:`difik.geometry.log_so3`."""
+    vee = ca.vertcat(M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1])
+    s = ca.sqrt(ca.dot(vee, vee))
+    c = M[0, 0] + M[1, 1] + M[2, 2] - 1.0
+    th = ca.atan2(s, c)
+    small_s = s < 1e-7
+    w = vee * ca.if_else(small_s, 0.5 + th * th / 12.0, th / ca.if_else(small_s, 1.0, s))
+    # near pi: the axis from the symmetric part (its column with the largest diagonal)
+    cos_t = 0.5 * c
+    S = 0.5 * (M + M.T)
+    aa = (S - cos_t * ca.SX.eye(3)) / ca.fmax(1.0 - cos_t, 1e-12)
+    d0, d1, d2 = aa[0, 0], aa[1, 1], aa[2, 2]
+    col = ca.if_else(ca.logic_and(d0 >= d1, d0 >= d2), aa[:, 0],
+                     ca.if_else(d1 >= d2, aa[:, 1], aa[:, 2]))
+    axis = col / ca.fmax(ca.sqrt(ca.dot(col, col)), 1e-300)
+    sign = ca.if_else(ca.dot(axis, vee) < 0, -1.0, 1.0)
+    return ca.if_else(c < -2.0 + 1e-6, axis * sign * th, w)
+
+
+class Kernel:
+    """The row update of one chain robot for one kind of problem, as mapped SX functions.
+
+    Args:
+        robot: a :class:`difik.Robot` whose ``spec`` is a serial chain (its joints the
+            coordinates).
+        pose: pose targets (6 error rows) or positions (3).
+        opt: the :class:`difik.ik.IKOptions` (tolerances, weight, damping, step cap, gain,
+            seed iterations).
+        ref: the ``q_ref`` mode (null-space steps towards ``q_ref`` once in the band).
+    """
+
+    def __init__(self, robot, pose: bool, opt, ref: bool):
+        from ..casadi_kinematics import import_casadi, symbolic_kinematics
+
+        ca = self.ca = import_casadi()
+        sk = symbolic_kinematics(robot)
+        n = sk.dof
+        m = 6 if pose else 3
+        self.n, self.m, self.pose, self.ref = n, m, pose, ref
+        self.L = L = Layout(n, m, ref)
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        cont = robot.continuous.detach().cpu().numpy().astype(bool)
+        self.lower, self.upper, self.cont = lo, hi, cont
+        self.lower_list, self.upper_list = lo.tolist(), hi.tolist()
+        w = float(opt.rot_weight)
+        ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
+        rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
+        max_step = float(opt.max_step) if math.isfinite(opt.max_step) else None
+        damping, gain = float(opt.damping), float(opt.ref_gain)
+        seed_its = float(opt.seed_iterations)
+        stationary = min(small._STATIONARY, 0.1 * opt.pos_tol)
+        step_tol = max(opt.pos_tol, 1e-12)
+        bp2 = max(ptol2 * small._BAND ** 2, small._BAND_MIN[0] ** 2)
+        br2 = max(rtol2 * small._BAND ** 2, small._BAND_MIN[1] ** 2)
+        tiny = float(np.finfo(np.float64).tiny)
+        eps64 = small._EPS64
+        two_pi = 2.0 * math.pi
+
+        fkj = ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+        X = ca.SX.sym("X", L.width)
+        tgt = ca.SX.sym("target", 12)  # p_t (3) | R_t row-major (9)
+        qref = ca.SX.sym("q_ref", n) if ref else None
+        p_t = tgt[0:3]
+        R_t = ca.reshape(tgt[3:12], 3, 3).T
+
+        def task(q):
+            """Weighted error (m,) and Jacobian (m, n), row-major, at q (SX column vector)."""
+            p, R, J = fkj(q)
+            e = p_t - p
+            if pose:
+                er = _log3(ca, ca.mtimes(R_t, R.T))
+                e = ca.vertcat(e, w * er if w != 1.0 else er)
+                if w != 1.0:
+                    J = ca.vertcat(J[0:3, :], w * J[3:6, :])
+            return e, J[0:m, :]
+
+        def near_of(e):
+            ok = ca.dot(e[0:3], e[0:3]) <= ptol2
+            if pose:
+                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= rtol2 * w * w)
+            return ok
+
+        def band_of(e):
+            ok = ca.dot(e[0:3], e[0:3]) <= bp2
+            if pose:
+                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= br2 * w * w)
+            return ok
+
+        def wrap(x):
+            return x - two_pi * ca.floor((x + math.pi) / two_pi)
+
+        def iteration(x):
+            q = [x[i] for i in range(n)]
+            e = [x[L.e.start + i] for i in range(m)]
+            J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
+            cost, mu, nu, slow, it = (x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it])
+            near, fresh = x[L.near], x[L.fresh]
+            g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
+            if ref:
+                band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
+                sec = band * (1 - polish)
+                dref = [qref[c] - q[c] for c in range(n)]
+                dref = [(wrap(d) if cont[c] else d) * (gn * sec) for c, d in enumerate(dref)]
+                g = [g[c] + dref[c] for c in range(n)]
+                # finished rows stay as they are until the loop looks at them
+                stop = x[L.done]
+            else:
+                stop = near * (1 - fresh)
+            # held joints (on a bound, pushed outward) drop their column
+            free = []
+            for c in range(n):
+                if cont[c]:
+                    free.append(None)
+                else:
+                    held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
+                                       ca.logic_and(q[c] >= hi[c], g[c] > 0))
+                    free.append(1 - held)
+            Jh = [[J[i][c] if free[c] is None else J[i][c] * free[c] for c in range(n)]
+                  for i in range(m)]
+            if ref:
+                dref = [d if free[c] is None else d * free[c] for c, d in enumerate(dref)]
+                lam = ca.if_else(sec, small._FLOOR,
+                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + small._FLOOR)
+                rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
+                dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
+                dq = [dq[c] + dref[c] for c in range(n)]
+            else:
+                lam = mu * ca.fmin(cost, 1e100) + small._FLOOR
+                dq = _dls(ca, Jh, e, lam, m, n)
+            if max_step is not None:
+                big = ca.fabs(dq[0])
+                for c in range(1, n):
+                    big = ca.fmax(big, ca.fabs(dq[c]))
+                scale = max_step / ca.fmax(big, max_step)
+                dq = [d * scale for d in dq]
+            q_c, dq_p = [], []
+            for c in range(n):
+                if cont[c]:
+                    qc = wrap(q[c] + dq[c])
+                    dp = dq[c]
+                else:
+                    qc = ca.fmin(ca.fmax(q[c] + dq[c], lo[c]), hi[c])
+                    dp = qc - q[c]
+                q_c.append(ca.if_else(fresh, q[c], qc))
+                dq_p.append(dp * (1 - fresh))
+            e_c, J_c = task(ca.vertcat(*q_c))
+            cost_c = ca.dot(e_c, e_c)
+            near_c = near_of(e_c)
+            r = [e[i] - _dot([Jh[i][c] * dq_p[c] for c in range(n)]) for i in range(m)]
+            pred = cost - _dot([ri * ri for ri in r])
+            rho = (cost - cost_c) / ca.fmax(pred, tiny)
+            if ref:
+                band_c = band_of(e_c)
+                d_c = [qref[c] - q_c[c] for c in range(n)]
+                d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
+                h_c = _dot([d * d for d in d_c])
+                merit_ok = (h_c + small._NU * ca.sqrt(cost_c)
+                            <= h + small._NU * ca.sqrt(cost) + 8 * eps64 * h)
+                acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
+                shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
+                mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
+                nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
+                mu_n = ca.fmin(ca.fmax(mu_n, small._MU_MIN), small._MU_MAX)
+            else:
+                acc = cost_c < cost
+                shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, 0.0), 1.0) - 1) ** 3, 1 / 3)
+                mu_n = ca.if_else(acc, mu * shrink, mu * nu)
+                nu_n = ca.if_else(acc, 2.0, 2 * nu)
+            progress = ca.logic_and(acc, cost_c <= (1 - small._PROGRESS) * cost)
+            slow_n = ca.if_else(progress, 0.0, slow + 1)
+            if ref:
+                ok_n = sec * acc
+                bad_n = sec * (1 - acc)
+                gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
+                step = ca.fabs(dq_p[0])
+                for c in range(1, n):
+                    step = ca.fmax(step, ca.fabs(dq_p[c]))
+                stat = ok_n * (ca.fabs(h - h_c) <= stationary * h + 1e-30) * (step <= step_tol)
+                slow_n = ca.if_else(ok_n, 0.0, slow_n)
+            # a fresh row: its seed evaluated, its counters (re)started
+            mu_n = ca.if_else(fresh, damping, mu_n)
+            nu_n = ca.if_else(fresh, 2.0, nu_n)
+            slow_n = ca.if_else(fresh, 0.0, slow_n)
+            it_n = ca.if_else(fresh, 0.0, it + 1)
+            take = acc * (1 - stop)
+            near_n = ca.if_else(take, near_c, near)
+            cost_n = ca.if_else(take, cost_c, cost)
+            if ref:
+                gn_n = ca.if_else(fresh, gain, gn_n)
+                band_n = ca.if_else(take, band_c, band)
+                stuck = band * (1 - polish) * (slow_n >= small._NEAR_REJECTS)
+                done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
+                unstick = stuck * (1 - near_n) * (1 - fresh)
+                polish_n = ca.fmin(polish + unstick, 1.0)
+                slow_n = ca.if_else(unstick, 0.0, slow_n)
+                stall = (1 - band_n) * ca.fmin(
+                    (slow_n >= small._PATIENCE) + (mu_n >= small._MU_MAX) + (it_n >= seed_its)
+                    + (1 - (cost_n < np.inf)), 1.0)
+                tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
+                keep = [h, band, polish, gn, x[L.done]]
+                tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
+            else:
+                stall = (1 - near_n) * ca.fmin((slow_n >= small._PATIENCE) + (it_n >= seed_its),
+                                               1.0)
+                tail = []
+            counters = [ca.if_else(stop, old, new) for old, new in
+                        ((mu, mu_n), (nu, nu_n), (slow, slow_n), (it, it_n))]
+            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
+                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
+                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
+                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
+            return ca.vertcat(*out)
+
+        ins = [X, tgt] + ([qref] if ref else [])
+        self._one = ca.Function("ik_iteration", ins, [iteration(X)])
+        x, self._blocks = X, {1: self._one}
+        for i in range(1, max(BLOCK, FIRST)):
+            x = self._one(x, *ins[1:])
+            if i + 1 in (BLOCK, FIRST):
+                self._blocks[i + 1] = ca.Function(f"ik_block{i + 1}", ins, [x])
+        self._maps = {}
+        # the returned configuration's errors, for the result
+        q = ca.SX.sym("q", n)
+        p, R, _ = fkj(q)
+        dp = p - p_t
+        outs = [ca.sqrt(ca.dot(dp, dp))]
+        if pose:
+            E = ca.mtimes(R_t.T, R)
+            v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+            outs.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
+        else:
+            outs.append(ca.SX(0.0))
+        self._errors = ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)])
+        self._local = threading.local()
+
+    def _mapped(self, which: str, rows: int):
+        key = (which, rows)
+        fm = self._maps.get(key)
+        if fm is None:
+            f = self._errors if which == "errors" else self._blocks[which]
+            fm = self._maps[key] = f.map(rows) if rows > 1 else f
+            if len(self._maps) > 96:  # a bounded cache of row counts
+                self._maps.pop(next(iter(self._maps)))
+        return fm
+
+    def sampler(self, generator):
+        """k -> (k, n) configurations uniform inside the limits: ``robot.sample``'s distribution
+        and generator stream (:func:`difik.ik.small.sampler`)."""
+        lo, span, n = self.lower, self.upper - self.lower, self.n
+
+        def sample(k):
+            u = torch.rand(int(k), n, generator=generator, dtype=torch.float64).numpy()
+            return lo + u * span
+
+        return sample
+
+    def rows(self, R: int) -> Rows:
+        """This thread's :class:`Rows` workspace for ``R`` rows (reused across solves)."""
+        cache = self._local.__dict__.setdefault("rows", {})
+        ws = cache.get(R)
+        if ws is None:
+            ws = cache[R] = Rows(self, R)
+            if len(cache) > 16:
+                cache.pop(next(iter(cache)))
+        return ws
+
+    def errors(self, q, tgt):
+        """``pos_err (N,)``, ``rot_err (N,)`` of configurations ``q (N, n)`` for ``tgt (N, 12)``."""
+        N = q.shape[0]
+        cache = self._local.__dict__.setdefault("errors", {})
+        ws = cache.get(N)
+        if ws is None:
+            ws = np.empty((N, self.n)), np.empty((N, 12)), np.empty((N, 2))
+            buf, trigger = self._mapped("errors", N).buffer()
+            for i, a in enumerate(ws[:2]):
+                buf.set_arg(i, memoryview(a))
+            buf.set_res(0, memoryview(ws[2]))
+            ws = cache[N] = ws + (buf, trigger)
+            if len(cache) > 16:
+                cache.pop(next(iter(cache)))
+        ws[0][:] = q
+        ws[1][:] = tgt
+        ws[4]()
+        out = ws[2].copy()
+        return out[:, 0], out[:, 1]
+
+
+class Rows:
+    """Row state bound to the kernel's mapped functions: two state arrays that the kernel
+    writes into in turn, and the rows' targets (and ``q_ref``); a call is one trigger."""
+
+    def __init__(self, kern: Kernel, R: int):
+        L = kern.L
+        self.R = R
+        self.X = [np.zeros((R, L.width)), np.zeros((R, L.width))]
+        self.tgt = np.zeros((R, 12))
+        self.q_ref = np.zeros((R, kern.n)) if kern.ref else None
+        self.cur = 0
+        self._trig = {}
+        for which in kern._blocks:
+            fm = kern._mapped(which, R)
+            for a in (0, 1):
+                buf, trigger = fm.buffer()
+                buf.set_arg(0, memoryview(self.X[a]))
+                buf.set_arg(1, memoryview(self.tgt))
+                if kern.ref:
+                    buf.set_arg(2, memoryview(self.q_ref))
+                buf.set_res(0, memoryview(self.X[1 - a]))
+                self._trig[which, a] = (buf, trigger)  # the buffer keeps the binding alive
+
+    @property
+    def state(self):
+        return self.X[self.cur]
+
+    def run(self, iterations: int):
+        """Advance the rows by ``iterations`` (1, BLOCK or FIRST); returns the new state."""
+        self._trig[iterations, self.cur][1]()
+        self.cur = 1 - self.cur
+        return self.X[self.cur]
+
+
+def kernel(robot, pose: bool, opt, ref: bool) -> Kernel | None:
+    """The robot's :class:`Kernel` for these options (cached on it), or None where the robot is
+    not a serial chain over its coordinates (trees, mimic joints: the numpy loop's case)."""
+    key = ("sx", pose, ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping, opt.max_step,
+           opt.ref_gain, opt.seed_iterations)
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    if key in cache:
+        return cache[key]
+    try:
+        chain = robot.spec is not None  # a serial chain over the coordinates (no mimic joints)
+    except InvalidArgumentError:  # a tree
+        chain = False
+    k = cache[key] = Kernel(robot, pose, opt, ref) if chain else None
+    return k
+
+
+def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
+    """The lean loop over N one-frame targets, the kernel doing the iterations.
+
+    Args:
+        kern: the :class:`Kernel` (its mode: plain or ``q_ref``).
+        tgt: ``(N, 12)`` targets, ``p_t | R_t`` row-major (R_t ignored for positions).
+        seeds0: ``(N, S0, n)`` the caller's seeds (inside the limits), S0 may be 0.
+        q_ref: ``(N, n)`` or None (plain mode).
+        opt: the :class:`difik.ik.IKOptions`.
+        sample: function k -> (k, n) random configurations inside the limits.
+        table: plain cold starts: the :class:`difik.ik.small.SeedTable` (half the first seeds).
+
+    Returns:
+        q (N, n), iterations (N,), extra dict (loop_iterations, evaluations, seeds_used (N,)).
+    """
+    with np.errstate(all="ignore"):
+        return _solve(kern, tgt, seeds0, q_ref, opt, sample, table)
+
+
+def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
+    L, ref = kern.L, kern.ref
+    N, S0, n = seeds0.shape
+
+    def fill(Xa, q):
+        """Fresh rows from seeds ``q`` into the state rows ``Xa`` (in place)."""
+        Xa[:] = 0.0
+        Xa[:, L.q] = q
+        Xa[:, L.cost] = np.inf
+        Xa[:, L.mu], Xa[:, L.nu], Xa[:, L.fresh] = opt.damping, 2.0, 1.0
+        if ref:
+            Xa[:, L.h], Xa[:, L.gn] = np.inf, opt.ref_gain
+
+    if S0:
+        q = seeds0.reshape(N * S0, n)
+        warm = True
+    elif table is not None and not ref:
+        # the table's nearest seed runs the first block alone; then the other seeds join,
+        # random (other branches), where the target is still open
+        R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose else None
+        k0 = min(FIRST_SEEDS, opt.num_seeds)
+        late = max(opt.num_seeds - k0, 1)
+        kt = min(k0 + LATE_TABLE, late + k0)
+        near_q = table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
+        q = near_q[:, :k0].reshape(N * k0, n)
+        late_table = near_q[:, k0:]
+        warm = False
+    else:
+        q = sample(N * opt.num_seeds)
+        warm = False
+    if not (table is not None and not ref and not S0):
+        late = 0
+    per = len(q) // N
+    pid = np.repeat(np.arange(N), per) if N > 1 else np.zeros(len(q), np.int64)
+    ws = kern.rows(len(q))
+    X = ws.state
+    fill(X, q)
+    ws.tgt[:] = tgt[pid]
+    if ref:
+        ws.q_ref[:] = q_ref[pid]
+    seeds_used = np.full(N, per, dtype=np.int64)
+    solved = np.zeros(N, bool)
+    q_out = q[::per].copy()
+    iters_out = np.zeros(N, dtype=np.int64)
+    best_rank = np.full(N, np.inf)
+    full_rows = max(TAIL_ROWS, N * opt.num_seeds) if opt.restarts else 0
+    budget = opt.max_iterations + 1  # the seeds' evaluation, then max_iterations steps
+    fin_col = L.done if ref else L.near
+    evaluations = 0
+    done_it = 0
+
+    def rank(X, sel):
+        c = X[sel, L.cost]
+        if ref:
+            c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
+        return np.where(np.isnan(c), np.inf, c)
+
+    def keep_best(X, sel):
+        p, c = pid[sel], rank(X, sel)
+        order = np.lexsort((c, p))
+        p, c, idx = p[order], c[order], np.nonzero(sel)[0][order]
+        first = np.ones(len(p), bool)
+        first[1:] = p[1:] != p[:-1]
+        p, c, idx = p[first], c[first], idx[first]
+        win = c < best_rank[p]
+        q_out[p[win]] = X[idx[win], L.q]
+        iters_out[p[win]] = X[idx[win], L.it].astype(np.int64)
+        best_rank[p[win]] = c[win]
+
+    def moved(rows, keep=None, extra=None):
+        """The workspace for the rows ``X[keep]`` followed by ``extra`` fresh seeds."""
+        X = ws.state
+        Xk = X if keep is None else X[keep]
+        R = len(Xk) + (0 if extra is None else len(extra))
+        new = kern.rows(R)
+        Xn = new.state
+        Xn[:len(Xk)] = Xk
+        if extra is not None:
+            fill(Xn[len(Xk):], extra)
+        new.tgt[:] = tgt[rows]
+        if ref:
+            new.q_ref[:] = q_ref[rows]
+        return new
+
+    while True:
+        k = min(FIRST if not done_it else BLOCK, budget - done_it)
+        if k in kern._blocks:
+            X = ws.run(k)
+        else:
+            for _ in range(k):
+                X = ws.run(1)
+        evaluations += k * len(X)
+        done_it += k
+        loop = done_it - 1
+        fin = X[:, fin_col] > 0
+        if fin.any():
+            if N == 1:
+                i = int(np.argmax(fin))
+                q_out[0], iters_out[0] = X[i, L.q], int(X[i, L.it])
+                solved[0] = True
+                break
+            p = pid[fin]
+            uniq, first = np.unique(p, return_index=True)
+            idx = np.nonzero(fin)[0][first]
+            q_out[uniq] = X[idx, L.q]
+            iters_out[uniq] = X[idx, L.it].astype(np.int64)
+            solved[uniq] = True
+            keep = ~solved[pid]
+            if not keep.any():
+                break
+            pid = pid[keep]
+            ws = moved(pid, keep)
+            X = ws.state
+        if done_it >= budget:
+            break
+        if late:  # the table's seeds had their block: the random ones join
+            open_ = np.nonzero(~solved)[0]
+            np.add.at(seeds_used, open_, late)
+            pid = np.concatenate([pid, np.repeat(open_, late)])
+            extra = np.concatenate([late_table[open_], sample(
+                len(open_) * (late - late_table.shape[1])).reshape(len(open_), -1, n)], 1)
+            ws = moved(pid, extra=extra.reshape(-1, n))
+            X = ws.state
+            late = 0
+            continue
+        if not opt.restarts:
+            continue
+        stall = X[:, L.stall] > 0
+        if stall.any():
+            keep_best(X, stall)
+            k_ = int(stall.sum())
+            np.add.at(seeds_used, pid[stall], 1)
+            Xs = X[stall]
+            fill(Xs, sample(k_))
+            X[stall] = Xs
+        # more seeds: after the warm start's iterations, and as targets take long
+        if warm and loop >= opt.warm_iterations:
+            warm = False
+        if warm or loop < small._GROW_AFTER:
+            continue
+        if ref:
+            want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
+            open_ = np.nonzero(want)[0]
+            rows_cap = TAIL_ROWS
+        else:
+            if loop >= small._LONG_AFTER:
+                full_rows = max(full_rows, LONG_ROWS)
+            if len(X) >= full_rows:
+                continue
+            open_ = np.nonzero(~solved)[0]
+            # targets still open after many iterations (hard or unreachable ones) get many
+            # seeds: the best of them is the answer
+            rows_cap = TAIL_ROWS if loop < small._LONG_AFTER else LONG_ROWS
+        if not len(open_):
+            continue
+        have = np.bincount(pid, minlength=N)[open_]
+        cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap // len(open_)))
+        add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
+        k_ = int(add.sum())
+        if k_:
+            np.add.at(seeds_used, open_, add)
+            pid = np.concatenate([pid, np.repeat(open_, add)])
+            ws = moved(pid, extra=sample(k_))
+            X = ws.state
+        elif not ref:
+            full_rows = len(X)
+
+    if not solved.all():
+        keep_best(X, ~solved[pid])
+    extra = {"loop_iterations": done_it - 1, "evaluations": evaluations,
+             "seeds_used": seeds_used}
+    return q_out, iters_out, extra
