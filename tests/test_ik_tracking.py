@@ -84,7 +84,7 @@ def test_warm_start_takes_few_iterations_of_one_seed(robots):
     res = ik.solve(robot, T, q0=robot.clamp(q + 0.02))
     assert bool(res.success.all())
     assert int(res.iterations.max()) <= 6  # the winning (and only) seed's steps
-    assert res.extra["loop_iterations"] <= 8  # the loop looks at the rows after 8 (sx.FIRST)
+    assert res.extra["loop_iterations"] <= 6  # the loop looks at the rows after 5 (sx.FIRST_WARM)
     assert bool((res.extra["seeds_used"] == 1).all())
 
 

@@ -97,7 +97,7 @@ class IKOptions:
             from a fixed 65536-entry table of configurations (built once per robot, ~0.3 s):
             the entry whose pose is nearest the target runs the first block of iterations
             alone, then the next two nearest and random ones, ``num_seeds`` in all, join a
-            target still open (Panda, one target per call: 66% solved by the first seed within 7
+            target still open (Panda, one target per call: 66% solved by the first seed within 6
             steps, against 2% of random seeds within 5); restarts are random.
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
             seeds join a target still open (a warm start converges in a few).

@@ -38,9 +38,12 @@ from ..errors import InvalidArgumentError
 from . import small
 
 #: Iterations per call of the kernel: the loop looks at the rows every BLOCK iterations, the
-#: first time after FIRST (the seeds' evaluation and the median Panda target's five steps).
-BLOCK = 3
-FIRST = 8
+#: first time after FIRST from the seed table (the seed's evaluation and six steps: 66% of
+#: Panda targets are solved by then) or FIRST_WARM from ``q0`` (tracking: a row has met the
+#: tolerances and the stationarity of ``|q - q_ref|`` after four steps).
+BLOCK = 2
+FIRST = 7
+FIRST_WARM = 5
 LATE_TABLE = 2
 FIRST_SEEDS = 1
 #: Rows the loop grows to (over all open targets) once a target takes longer than
@@ -357,10 +360,10 @@ class Kernel:
         ins = [X, tgt] + ([qref] if ref else [])
         self._one = ca.Function("ik_iteration", ins, [iteration(X)])
         x, self._blocks = X, {1: self._one}
-        for i in range(1, max(BLOCK, FIRST)):
-            x = self._one(x, *ins[1:])
-            if i + 1 in (BLOCK, FIRST):
-                self._blocks[i + 1] = ca.Function(f"ik_block{i + 1}", ins, [x])
+        for i in range(1, max(BLOCK, FIRST, FIRST_WARM) + 1):
+            x = self._one(x, *ins[1:])  # i iterations
+            if i in (BLOCK, FIRST, FIRST_WARM):
+                self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
         self._maps = {}
         # the returned configuration's errors, for the result
         q = ca.SX.sym("q", n)
@@ -529,6 +532,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         warm = False
     if not (table is not None and not ref and not S0):
         late = 0
+    first = FIRST if late else FIRST_WARM
     per = len(q) // N
     pid = np.repeat(np.arange(N), per) if N > 1 else np.zeros(len(q), np.int64)
     ws = kern.rows(len(q))
@@ -582,7 +586,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         return new
 
     while True:
-        k = min(FIRST if not done_it else BLOCK, budget - done_it)
+        k = min(BLOCK if done_it else first, budget - done_it)
         if k in kern._blocks:
             X = ws.run(k)
         else:
