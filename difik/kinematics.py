@@ -464,8 +464,9 @@ class TreeKernel:
             if cp is None:
                 cp = passes[b1 - b0] = _ChunkPass(plan, b1 - b0, q.dtype, q.device)
             Xc = cp.run(th[:, b0:b1])
-            Tf, _ = self._finish(plan, Xc, 4, False, None, frames_only=True, frame_out=cp.Tf)
-            T[:, b0:b1].copy_(Tf)
+            # the frames' GEMM writes straight into the output's rows of this chunk
+            Tf, _ = self._finish(plan, Xc, 4, False, None, frames_only=True,
+                                 frame_out=T[:, b0:b1])
             if want_jac:
                 self._finish_jacobian(plan, Xc, Tf, points,
                                       J[:, :, b0:b1].view(F * dof, b1 - b0, 6))
@@ -479,7 +480,7 @@ class TreeKernel:
         Xf = X.index_select(0, plan.frame_pos)
         if frame_out is None:
             Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
-        else:
+        else:  # (F, B, rows, 4), each frame's block contiguous (a chunk of a frame-major buffer)
             Tf = frame_out
             torch.bmm(Xf.view(F, Bn * rows, 4), plan.O, out=Tf.view(F, Bn * rows, 4))
         if frames_only:
@@ -535,13 +536,12 @@ class _ChunkPass:
 
     def __init__(self, plan, C: int, dtype, device):
         kw = dict(dtype=dtype, device=device)
-        n, F = plan.n, len(plan.frames)
+        n = plan.n
         self.plan, self.C = plan, C
         self.X = torch.empty(1 + n, C, 4, 4, **kw)
         self.X[0] = torch.eye(4, **kw)
         self.Er = torch.empty(n, C, 1, 2, **kw)  # (cos q, -sin q): e^{-iq} as a complex view
         self.E = torch.view_as_complex(self.Er)
-        self.Tf = torch.empty(F, C, 4, 4, **kw)
         self.steps = []
         prev = None
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
