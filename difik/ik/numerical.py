@@ -42,14 +42,15 @@ exception. ``success`` and the errors are recomputed from that ``q`` by
 
 Three loops implement this method. The PyTorch loop below runs large plain batches (one frame,
 rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets), where its
-structure-of-arrays kernel streams over thousands of rows. Single targets and small batches, and
-``q_ref`` (tracking), on a serial chain run :mod:`difik.ik.sx`: each iteration of every row is one
-CasADi SX function evaluated by CasADi's virtual machine (a few microseconds per row and
-iteration, one call per block of iterations; a single Panda call ~0.2 ms). Trees, several frames
-and ``rotation="best_effort"`` run the float64 numpy loop of :mod:`difik.ik.small`, whose
-iterations cost a few dozen small array ops instead of ~80 eager torch ops. Both lean loops add
-the null-space step towards ``q_ref``; the numpy one also the position-first (prioritised) step
-of best effort. ``extra["path"]`` says whether the batched loop or a lean one ran.
+structure-of-arrays kernel streams over thousands of rows. Single targets and small batches (up
+to :data:`LEAN_MAX_TARGETS`, with or without ``q_ref``) on a serial chain run
+:mod:`difik.ik.sx`: each iteration of every row is one CasADi SX function evaluated by CasADi's
+virtual machine (a few microseconds per row and iteration, one call per block of iterations; a
+single Panda call ~0.2 ms). Trees, several frames, ``rotation="best_effort"`` and larger
+``q_ref`` batches run the float64 numpy loop of :mod:`difik.ik.small`, whose iterations cost a
+few dozen small array ops instead of ~80 eager torch ops. Both lean loops add the null-space
+step towards ``q_ref``; the numpy one also the position-first (prioritised) step of best effort.
+``extra["path"]`` says whether the batched loop or a lean one ran.
 """
 
 from __future__ import annotations
@@ -567,8 +568,9 @@ def _gradient_inputs(problem, opt):
     return terms, q_ref
 
 
-#: Problems with at most this many targets (or any with q_ref, best effort or several frames)
-#: run the lean numpy loop; larger plain ones the PyTorch loop.
+#: Problems with at most this many targets run a lean loop (the SX one on serial chains, in
+#: every mode but best effort); larger plain ones the PyTorch loop, larger ones with q_ref,
+#: best effort or several frames the numpy lean loop.
 LEAN_MAX_TARGETS = 64
 
 
@@ -591,7 +593,9 @@ def _solve(robot, problem, opt, generator):
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
     kern = None
-    if problem.frames is None and not problem.best[0]:
+    if problem.frames is None and not problem.best[0] and n <= LEAN_MAX_TARGETS:
+        # (a row costs the SX machine its arithmetic; numpy's loop amortises its per-op cost
+        # over more rows: ~1.3x faster from a few hundred q_ref targets on)
         kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
     if kern is not None:  # a serial chain: the iterations in CasADi's SX virtual machine
         tgt = np.zeros((n, 12))

@@ -1,11 +1,13 @@
 """The lean IK loop: float64 numpy, few array ops per iteration, for small batches and the modes.
 
-:func:`difik.ik.solve` runs this loop for single targets and small batches (where eager
-PyTorch's few microseconds per op, times ~80 ops per iteration, are the whole cost: ~9 ms per
-Panda target) and for every problem with ``q_ref`` or ``rotation="best_effort"``. The large-batch
-plain pose/position case keeps the PyTorch loop of :mod:`difik.ik.numerical`, whose
-structure-of-arrays kernel is faster there. Both share the step, the safeguard and the damping
-rule; this module adds the reference posture and the prioritised (position-first) step.
+:func:`difik.ik.solve` runs this loop for trees, several frames and ``rotation="best_effort"``,
+and for ``q_ref`` batches above :data:`difik.ik.numerical.LEAN_MAX_TARGETS` targets (where eager
+PyTorch's few microseconds per op, times ~80 ops per iteration, would be the whole cost). Single
+targets and small batches on serial chains run :mod:`difik.ik.sx`, the same arithmetic as one
+CasADi SX function per iteration; the large-batch plain pose/position case keeps the PyTorch
+loop of :mod:`difik.ik.numerical`, whose structure-of-arrays kernel is faster there. All share the
+step, the safeguard and the damping rule; this module adds the prioritised (position-first) step.
+It also holds what the SX loop reuses: :class:`SeedTable`, the constants, :class:`ChainFK`.
 
 One row is one seed of one target. At ``q`` with task error ``e`` and Jacobian ``J``:
 
