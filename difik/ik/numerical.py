@@ -515,7 +515,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
             qs.append(None)
             continue
         a = _plain_array(x, ((n,),))
-        if a is None or not np.isfinite(a).all():
+        if a is None or not math.isfinite(a.sum()):  # NaN/inf anywhere makes the sum so
             return None
         qs.append(a)
     q0_np, q_ref_np = qs
@@ -533,15 +533,16 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
         tgt[0, 3:] = 0.0
     if q0_np is None:
         seeds = np.empty((1, 0, n))
-    else:
-        c = kern.cont
-        seeds = np.where(c, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi,
-                         np.minimum(np.maximum(q0_np, kern.lower), kern.upper))[None, None]
+    else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
+        seeds = np.clip(q0_np, kern.lower, kern.upper)
+        if kern.any_cont:
+            seeds = np.where(kern.cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi,
+                             seeds)
+        seeds = seeds[None, None]
     table = small.seed_table(robot, small.fk_function(robot)) if (
         opt.seed_table and q_ref_np is None and q0_np is None) else None
-    with torch.no_grad():
-        q, it, extra = sx.solve(kern, tgt, seeds, None if q_ref_np is None else q_ref_np[None],
-                                opt, kern.sampler(generator), table=table)
+    q, it, extra = sx.solve(kern, tgt, seeds, None if q_ref_np is None else q_ref_np[None],
+                            opt, kern.sampler(generator), table=table)
     pos, rot = kern.errors(q, tgt)
     pos, rot, q = float(pos[0]), float(rot[0]), q[0]
     lo, hi = kern.lower_list, kern.upper_list

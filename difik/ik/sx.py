@@ -188,6 +188,7 @@ class Kernel:
         cont = robot.continuous.detach().cpu().numpy().astype(bool)
         self.lower, self.upper, self.cont = lo, hi, cont
         self.lower_list, self.upper_list = lo.tolist(), hi.tolist()
+        self.any_cont = bool(cont.any())
         w = float(opt.rot_weight)
         ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
         rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
@@ -504,14 +505,16 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     L, ref = kern.L, kern.ref
     N, S0, n = seeds0.shape
 
+    fresh_row = np.zeros(L.width)  # a seed's row before its evaluation
+    fresh_row[L.cost] = np.inf
+    fresh_row[L.mu], fresh_row[L.nu], fresh_row[L.fresh] = opt.damping, 2.0, 1.0
+    if ref:
+        fresh_row[L.h], fresh_row[L.gn] = np.inf, opt.ref_gain
+
     def fill(Xa, q):
         """Fresh rows from seeds ``q`` into the state rows ``Xa`` (in place)."""
-        Xa[:] = 0.0
+        Xa[:] = fresh_row
         Xa[:, L.q] = q
-        Xa[:, L.cost] = np.inf
-        Xa[:, L.mu], Xa[:, L.nu], Xa[:, L.fresh] = opt.damping, 2.0, 1.0
-        if ref:
-            Xa[:, L.h], Xa[:, L.gn] = np.inf, opt.ref_gain
 
     if S0:
         q = seeds0.reshape(N * S0, n)
@@ -538,9 +541,9 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     ws = kern.rows(len(q))
     X = ws.state
     fill(X, q)
-    ws.tgt[:] = tgt[pid]
+    ws.tgt[:] = tgt[pid] if N > 1 else tgt
     if ref:
-        ws.q_ref[:] = q_ref[pid]
+        ws.q_ref[:] = q_ref[pid] if N > 1 else q_ref
     seeds_used = np.full(N, per, dtype=np.int64)
     solved = np.zeros(N, bool)
     q_out = q[::per].copy()
@@ -595,8 +598,15 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         evaluations += k * len(X)
         done_it += k
         loop = done_it - 1
-        fin = X[:, fin_col] > 0
-        if fin.any():
+        if N == 1 and len(X) == 1:  # one target, one row (a warm single call): no array ops
+            if X[0, fin_col] > 0:
+                q_out[0], iters_out[0] = X[0, L.q], int(X[0, L.it])
+                solved[0] = True
+                break
+            fin = None
+        else:
+            fin = X[:, fin_col] > 0
+        if fin is not None and fin.any():
             if N == 1:
                 i = int(np.argmax(fin))
                 q_out[0], iters_out[0] = X[i, L.q], int(X[i, L.it])
