@@ -64,10 +64,10 @@ import numpy as np
 import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
-from ..geometry import as_target, log_so3
+from ..geometry import ORTHONORMAL_TOL, as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
-from . import implicit
+from . import implicit, small, sx
 from .result import IKResult, evaluate
 
 
@@ -484,9 +484,6 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
     gradients, ``q0`` and ``q_ref`` of shape ``(dof,)``: :func:`build_problem`'s checks in plain
     Python and the SX loop, without the batch machinery (a single call's overhead is most of
     its cost). None where anything differs: the general path then solves it (or raises)."""
-    from ..geometry import ORTHONORMAL_TOL
-    from . import small, sx
-
     if not isinstance(robot, Robot) or robot.ee is None or robot.dtype != torch.float64 or \
             robot.device.type != "cpu":
         return None
@@ -548,12 +545,13 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
     lo, hi = kern.lower_list, kern.upper_list
     ok = pos <= opt.pos_tol and (not pose or rot <= opt.rot_tol) and all(
         lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
-    extra["seeds_used"] = torch.tensor(int(extra["seeds_used"][0]))
+    extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
     extra["path"] = "lean"
-    return IKResult(q=torch.from_numpy(q), success=torch.tensor(ok),
-                    pos_err=torch.tensor(pos, dtype=torch.float64),
-                    rot_err=torch.tensor(rot, dtype=torch.float64),
-                    iterations=torch.tensor(int(it[0])), pos_tol=opt.pos_tol,
+    # 0-d tensors from numpy (torch.tensor of a Python number costs a few times as much)
+    return IKResult(q=torch.from_numpy(q), success=torch.from_numpy(np.array(ok)),
+                    pos_err=torch.from_numpy(np.array(pos)),
+                    rot_err=torch.from_numpy(np.array(rot)),
+                    iterations=torch.from_numpy(it[0, ...].copy()), pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
 
 
@@ -588,8 +586,6 @@ def _solve(robot, problem, opt, generator):
             q, it, extra = _solve_problem(problem, opt, generator)
         extra["path"] = "batched"
         return q, it, extra
-    from . import small, sx
-
     sample = small.sampler(robot, generator)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()

@@ -194,6 +194,11 @@ class Kernel:
         rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
         max_step = float(opt.max_step) if math.isfinite(opt.max_step) else None
         damping, gain = float(opt.damping), float(opt.ref_gain)
+        self.fresh_row = np.zeros(L.width)  # a seed's row before its evaluation
+        self.fresh_row[L.cost] = np.inf
+        self.fresh_row[L.mu], self.fresh_row[L.nu], self.fresh_row[L.fresh] = damping, 2.0, 1.0
+        if ref:
+            self.fresh_row[L.h], self.fresh_row[L.gn] = np.inf, gain
         seed_its = float(opt.seed_iterations)
         stationary = min(small._STATIONARY, 0.1 * opt.pos_tol)
         step_tol = max(opt.pos_tol, 1e-12)
@@ -505,11 +510,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     L, ref = kern.L, kern.ref
     N, S0, n = seeds0.shape
 
-    fresh_row = np.zeros(L.width)  # a seed's row before its evaluation
-    fresh_row[L.cost] = np.inf
-    fresh_row[L.mu], fresh_row[L.nu], fresh_row[L.fresh] = opt.damping, 2.0, 1.0
-    if ref:
-        fresh_row[L.h], fresh_row[L.gn] = np.inf, opt.ref_gain
+    fresh_row = kern.fresh_row
 
     def fill(Xa, q):
         """Fresh rows from seeds ``q`` into the state rows ``Xa`` (in place)."""
