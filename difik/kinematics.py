@@ -24,6 +24,9 @@ the end-effector origin, base-aligned) ``J_i = [z_i x (p_ee - p_i); z_i]`` for a
 
 from __future__ import annotations
 
+import math
+import mmap
+
 import torch
 
 from .urdf import ChainSpec
@@ -32,6 +35,32 @@ from .urdf import ChainSpec
 SOA_MIN_BATCH = 256
 #: Working-set size of one chunk of the tree kernel's large-batch pass (about an L2 cache).
 CACHE_BYTES = 1 << 22
+#: Outputs above this size get their own mapping with transparent huge pages (below): glibc's
+#: largest threshold for mapping a block anew; smaller blocks are reused from its heap.
+HUGE_MIN_BYTES = 1 << 25
+_HUGE = 1 << 21
+_MADV_HUGEPAGE = getattr(mmap, "MADV_HUGEPAGE", None)
+
+
+def empty_output(shape, dtype: torch.dtype, device: torch.device, zero: bool = False):
+    """An uninitialised (``zero``: zeroed) output tensor; large CPU ones from a fresh anonymous
+    mapping advised to transparent huge pages (Linux).
+
+    glibc maps every block above 32 MB anew, so the first write to each of its 4 KB pages
+    faults: for a whole humanoid's frames at batch 10k (38 MB) that was a third of the call. With 2 MB pages there are 512 times fewer faults, and the kernel hands out zeroed
+    memory, so a zeroed buffer costs no separate fill. The tensor keeps the mapping alive and
+    frees it with its storage (``torch.frombuffer``). Elsewhere: ``torch.empty``/``zeros``."""
+    n = math.prod(shape)
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    nbytes = n * itemsize
+    if device.type != "cpu" or _MADV_HUGEPAGE is None or nbytes <= HUGE_MIN_BYTES:
+        return (torch.zeros if zero else torch.empty)(shape, dtype=dtype, device=device)
+    try:
+        mm = mmap.mmap(-1, nbytes + _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        mm.madvise(_MADV_HUGEPAGE)
+    except (OSError, ValueError):  # no anonymous mappings or no THP: the allocator's memory
+        return (torch.zeros if zero else torch.empty)(shape, dtype=dtype, device=device)
+    return torch.frombuffer(mm, dtype=dtype, count=n).view(shape)
 
 
 def fold_joint_constants(P: torch.Tensor, rev: torch.Tensor):
@@ -452,9 +481,10 @@ class TreeKernel:
         # Frame-major output, returned as a (B, F, 4, 4) view: each frame's (B, 4, 4) block is
         # contiguous and written by one copy per chunk (a batch-first buffer would need a
         # transposing copy of 48-byte pieces, as slow as the rest of the pass).
-        T = torch.empty(F, Bn, 4, 4, **kw)
+        T = empty_output((F, Bn, 4, 4), q.dtype, q.device)
         dof = self.tree.dof
-        J = torch.zeros(F, dof, Bn, 6, **kw) if want_jac else None  # returned as a (B, F, 6, dof) view
+        J = empty_output((F, dof, Bn, 6), q.dtype, q.device, zero=True) if want_jac else None
+        # (J is returned as a (B, F, 6, dof) view)
         per_config = (1 + plan.n + 2 * F) * 16 * q.element_size()
         chunk = max(SOA_MIN_BATCH, min(Bn, CACHE_BYTES // per_config))
         passes = {}

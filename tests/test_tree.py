@@ -382,3 +382,22 @@ def test_tree_kernel_chunked_jacobians_match_the_chain_path(robots, monkeypatch)
         T2, J2 = robot.fk_and_jacobian(q, frame=frames, point=pts)
     torch.testing.assert_close(T, T2, atol=1e-14, rtol=0)
     torch.testing.assert_close(J, J2, atol=1e-14, rtol=0)
+
+
+def test_large_outputs_from_their_own_mapping(monkeypatch):
+    # Outputs above kinematics.HUGE_MIN_BYTES come from their own huge-page mapping: the same
+    # numbers as from the allocator, zeroed where asked, writable, alive as long as any view.
+    robot = difik.load("allegro_right")
+    q = robot.sample(600, torch.Generator().manual_seed(3))
+    frames = ["link_3.0_tip", "link_7.0_tip"]
+    with torch.no_grad():
+        T0, J0 = robot.frame_poses(q), robot.jacobian(q, frame=frames)
+        monkeypatch.setattr(kinematics, "HUGE_MIN_BYTES", 1 << 12)
+        T1, J1 = robot.frame_poses(q), robot.jacobian(q, frame=frames)
+    assert torch.equal(T0, T1) and torch.equal(J0, J1)
+    z = kinematics.empty_output((300, 7, 6), torch.float64, torch.device("cpu"), zero=True)
+    assert z.shape == (300, 7, 6) and not bool(z.any())
+    view = z[5]
+    del z
+    view += 1.0  # the mapping outlives the tensor it was made for
+    assert float(view.sum()) == 42.0
