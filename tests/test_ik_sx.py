@@ -207,3 +207,27 @@ def test_threads_share_a_kernel(robots):
         assert bool(r.success)
         pe, re, _ = ik.result.evaluate(robot, T[i], "pose", r.q, 1e-5, 1e-4)
         assert float(pe) <= 1e-5 and float(re) <= 1e-4
+
+
+@pytest.mark.parametrize("ref", [False, True])
+def test_first_blocks_equal_their_iterations(robots, ref):
+    # The first block of a solve starts with the seeds' evaluation alone (the step folded away
+    # for rows known to be fresh): the same state as that many generic iterations.
+    robot = robots("panda")
+    opt = IKOptions()
+    kern = sx.kernel(robot, True, opt, ref=ref)
+    q = robot.sample(6, gen(14))
+    T_t = robot.fk(robot.clamp(q + 0.1))
+    tgt = np.concatenate([T_t[:, :3, 3].numpy(), T_t[:, :3, :3].reshape(6, 9).numpy()], 1)
+    out = []
+    for blocks in ([("first", sx.FIRST_WARM)], [1] * sx.FIRST_WARM):
+        ws = kern.rows(6)
+        ws.state[:] = kern.fresh_row
+        ws.state[:, kern.L.q] = q.numpy()
+        ws.tgt[:] = tgt
+        if ref:
+            ws.q_ref[:] = q.numpy()
+        for b in blocks:
+            X = ws.run(b)
+        out.append(X.copy())
+    np.testing.assert_array_equal(out[0], out[1])

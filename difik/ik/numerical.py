@@ -468,15 +468,20 @@ def _plain_array(x, shapes):
     """``x`` as a float64 numpy array when it is a CPU float tensor or array of one of
     ``shapes`` that no gradient is asked of, else None."""
     if isinstance(x, torch.Tensor):
-        if x.device.type != "cpu" or x.dtype not in (torch.float64, torch.float32) or (
-                x.requires_grad and torch.is_grad_enabled()):
+        if x.device.type != "cpu" or x.dtype not in (torch.float64, torch.float32):
             return None
-        a = x.detach().numpy()
+        if x.requires_grad:
+            if torch.is_grad_enabled():
+                return None
+            x = x.detach()
+        a = x.numpy()  # a view: only read
     elif isinstance(x, np.ndarray) and x.dtype in (np.float64, np.float32):
         a = x
     else:
         return None
-    return a.astype(np.float64) if a.shape in shapes else None
+    if a.shape not in shapes:
+        return None
+    return a if a.dtype == np.float64 else a.astype(np.float64)
 
 
 def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):

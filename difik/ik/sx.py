@@ -241,12 +241,14 @@ class Kernel:
         def wrap(x):
             return x - two_pi * ca.floor((x + math.pi) / two_pi)
 
-        def iteration(x):
+        def iteration(x, fresh_seeds=False):
+            """One iteration of a row; ``fresh_seeds``: of rows known to be fresh seeds (their
+            evaluation alone: the step's arithmetic folds away)."""
             q = [x[i] for i in range(n)]
             e = [x[L.e.start + i] for i in range(m)]
             J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
             cost, mu, nu, slow, it = (x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it])
-            near, fresh = x[L.near], x[L.fresh]
+            near, fresh = x[L.near], (ca.SX(1.0) if fresh_seeds else x[L.fresh])
             g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
             if ref:
                 band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
@@ -370,6 +372,13 @@ class Kernel:
             x = self._one(x, *ins[1:])  # i iterations
             if i in (BLOCK, FIRST, FIRST_WARM):
                 self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
+        # the first block of a solve: every row a fresh seed, so its first iteration is the
+        # seeds' evaluation alone
+        x = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])(X, *ins[1:])
+        for i in range(2, max(FIRST, FIRST_WARM) + 1):
+            x = self._one(x, *ins[1:])
+            if i in (FIRST, FIRST_WARM):
+                self._blocks["first", i] = ca.Function(f"ik_first{i}", ins, [x])
         self._maps = {}
         # the returned configuration's errors, for the result
         q = ca.SX.sym("q", n)
@@ -591,7 +600,9 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
 
     while True:
         k = min(BLOCK if done_it else first, budget - done_it)
-        if k in kern._blocks:
+        if not done_it and ("first", k) in kern._blocks:
+            X = ws.run(("first", k))
+        elif k in kern._blocks:
             X = ws.run(k)
         else:
             for _ in range(k):
