@@ -468,7 +468,7 @@ def _plain_array(x, shapes):
     """``x`` as a float64 numpy array when it is a CPU float tensor or array of one of
     ``shapes`` that no gradient is asked of, else None."""
     if isinstance(x, torch.Tensor):
-        if x.device.type != "cpu" or x.dtype not in (torch.float64, torch.float32):
+        if not x.is_cpu or x.dtype not in (torch.float64, torch.float32):
             return None
         if x.requires_grad:
             if torch.is_grad_enabled():
@@ -517,7 +517,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
             qs.append(None)
             continue
         a = _plain_array(x, ((n,),))
-        if a is None or not math.isfinite(a.sum()):  # NaN/inf anywhere makes the sum so
+        if a is None or not math.isfinite(sum(a.tolist())):  # NaN/inf anywhere: so is the sum
             return None
         qs.append(a)
     q0_np, q_ref_np = qs
