@@ -448,34 +448,36 @@ class Kernel:
 
 class Rows:
     """Row state bound to the kernel's mapped functions: two state arrays that the kernel
-    writes into in turn, and the rows' targets (and ``q_ref``); a call is one trigger."""
+    writes into in turn, and the rows' targets (and ``q_ref``); a call is one trigger. Each
+    block's buffers are bound on its first use."""
 
     def __init__(self, kern: Kernel, R: int):
-        L = kern.L
-        self.R = R
-        self.X = [np.zeros((R, L.width)), np.zeros((R, L.width))]
+        self.kern, self.R = kern, R
+        self.X = [np.zeros((R, kern.L.width)), np.zeros((R, kern.L.width))]
         self.tgt = np.zeros((R, 12))
         self.q_ref = np.zeros((R, kern.n)) if kern.ref else None
         self.cur = 0
         self._trig = {}
-        for which in kern._blocks:
-            fm = kern._mapped(which, R)
-            for a in (0, 1):
-                buf, trigger = fm.buffer()
-                buf.set_arg(0, memoryview(self.X[a]))
-                buf.set_arg(1, memoryview(self.tgt))
-                if kern.ref:
-                    buf.set_arg(2, memoryview(self.q_ref))
-                buf.set_res(0, memoryview(self.X[1 - a]))
-                self._trig[which, a] = (buf, trigger)  # the buffer keeps the binding alive
+
+    def _bind(self, which, a):
+        buf, trigger = self.kern._mapped(which, self.R).buffer()
+        buf.set_arg(0, memoryview(self.X[a]))
+        buf.set_arg(1, memoryview(self.tgt))
+        if self.q_ref is not None:
+            buf.set_arg(2, memoryview(self.q_ref))
+        buf.set_res(0, memoryview(self.X[1 - a]))
+        self._trig[which, a] = (buf, trigger)  # the buffer keeps the binding alive
+        return trigger
 
     @property
     def state(self):
         return self.X[self.cur]
 
-    def run(self, iterations: int):
-        """Advance the rows by ``iterations`` (1, BLOCK or FIRST); returns the new state."""
-        self._trig[iterations, self.cur][1]()
+    def run(self, iterations):
+        """Advance the rows by ``iterations`` (a key of the kernel's blocks: 1, BLOCK, FIRST,
+        ``("first", k)``); returns the new state."""
+        entry = self._trig.get((iterations, self.cur))
+        (entry[1] if entry is not None else self._bind(iterations, self.cur))()
         self.cur = 1 - self.cur
         return self.X[self.cur]
 
