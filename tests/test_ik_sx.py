@@ -231,3 +231,24 @@ def test_first_blocks_equal_their_iterations(robots, ref):
             X = ws.run(b)
         out.append(X.copy())
     np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_single_calls_wrap_continuous_joints_and_solve_prismatic_ones(robots):
+    import math
+
+    from test_ik_numerical import PRISMATIC_URDF
+
+    import difik
+
+    robot = robots("planar_3link")  # continuous joints
+    q_true = robot.sample(4, gen(15))
+    p = robot.fk(q_true)[:, :3, 3]
+    for i in range(4):
+        q0 = q_true[i] + 2 * math.pi * torch.tensor([3.0, -5.0, 7.0], dtype=torch.float64)
+        res = ik.solve(robot, p[i], q0=q0, num_seeds=0, restarts=False)
+        assert bool(res.success) and int(res.iterations) == 0  # wrapped: at the solution
+        assert bool(((res.q >= -math.pi) & (res.q < math.pi)).all())
+    robot = difik.load(PRISMATIC_URDF)
+    T = robot.fk(robot.sample(4, gen(16)))
+    for i in range(4):
+        assert bool(ik.solve(robot, T[i], generator=gen(17 + i)).success)
