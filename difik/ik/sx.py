@@ -6,16 +6,20 @@ dispatch, which is the whole cost of a single solve. Here the whole per-row upda
 geometric Jacobian, the pose error, the projected Levenberg-Marquardt step with its damping rule,
 the acceptance test, and with ``q_ref`` the null-space step towards it and its stopping rule) is
 written once in CasADi's SX for one row, over the robot's own float64 constants
-(:func:`difik.casadi_kinematics.symbolic_kinematics`), unrolled over ``K`` iterations and mapped
-over the rows. CasADi evaluates it in its SX virtual machine (no compiler, no code generation:
-the PyPI wheel alone), through its buffer interface on numpy memory: ~3 us per row and iteration
-on Panda, and one call per ``K`` iterations. Python only decides what the loop of
+(:func:`difik.casadi_kinematics.symbolic_kinematics`), unrolled over a block of iterations and
+mapped over the rows. CasADi evaluates it in its SX virtual machine (no compiler, no code
+generation: the PyPI wheel alone), through its buffer interface on numpy memory: ~2000
+instructions, 3-10 us (the machine's phase) per row and iteration on Panda, one call per block.
+Python only decides what the loop of
 :mod:`difik.ik.small` decides between iterations: which targets are done, which seeds restart,
 which targets get more seeds.
 
 The arithmetic is that of :mod:`difik.ik.small` (same step, same damping rule, same safeguards,
-same constants), row by row; the only difference is that rows are looked at every ``K``
-iterations, so a row that meets its tolerances is frozen until then instead of leaving at once.
+same constants), row by row; the differences: rows are looked at after each block, so a row
+that meets its tolerances is frozen until then instead of leaving at once; the seed table's
+nearest entry runs alone first; the rows grow less (:data:`TAIL_ROWS`), since here a row costs
+its arithmetic; and the undamped null-space step gets one step of iterative refinement (also
+in the numpy loop).
 
 Row state, one float64 row of ``X (R, width)`` per seed (see :class:`Layout`):
 ``q | e | J | cost | mu | nu | slow | it | near | fresh | stall`` and, with ``q_ref``,
@@ -44,8 +48,10 @@ from . import small
 BLOCK = 2
 FIRST = 7
 FIRST_WARM = 5
-LATE_TABLE = 2
+#: Cold starts: the table's nearest FIRST_SEEDS entries run the first block alone; then the
+#: next LATE_TABLE nearest and random seeds (``num_seeds`` in all) join a target still open.
 FIRST_SEEDS = 1
+LATE_TABLE = 2
 #: Rows the loop grows to (over all open targets) once a target takes longer than
 #: ``small._GROW_AFTER`` iterations, and after ``small._LONG_AFTER``. A row costs its share of
 #: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
