@@ -181,18 +181,30 @@ def fk_function(robot, frames=None):
     return fn
 
 
-def sampler(robot, generator):
+def sampler(robot, generator, lower=None, upper=None):
     """k -> (k, dof) float64 numpy configurations uniform inside the limits (``robot.sample``'s
-    distribution and generator stream, without its per-call tensor conversions)."""
-    lo = robot.lower.detach().cpu().double().numpy()
-    span = robot.upper.detach().cpu().double().numpy() - lo
-    dof = robot.dof
+    distribution and generator stream, without its per-call tensor conversions); ``lower``,
+    ``upper``: the limits as float64 numpy arrays when the caller has them already."""
+    lo = robot.lower.detach().cpu().double().numpy() if lower is None else lower
+    span = (robot.upper.detach().cpu().double().numpy() if upper is None else upper) - lo
+    dof = len(lo)
 
     def sample(k):
         u = torch.rand(int(k), dof, generator=generator, dtype=torch.float64).numpy()
         return lo + u * span
 
     return sample
+
+
+def best_per_target(pid, rank):
+    """For rows of targets ``pid`` ranked by ``rank`` (lower is better; NaN last): each target's
+    best row, as ``(targets, rows, ranks)``."""
+    rank = np.where(np.isnan(rank), np.inf, rank)
+    order = np.lexsort((rank, pid))
+    p = pid[order]
+    first = np.ones(len(p), bool)
+    first[1:] = p[1:] != p[:-1]
+    return p[first], order[first], rank[order][first]
 
 
 def evaluate(fkc: ChainFK, p_t, R_t, q, lower, upper, pos_tol, rot_tol, judge_rotation=True):
@@ -359,10 +371,9 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             out = np.where(cont, np.remainder(q + math.pi, 2 * math.pi) - math.pi, out)
         return out
 
-    def near_of(e, frac=1.0):
-        """(R,) bool: every frame inside ``frac`` times its tolerances (rotation only where
-        judged)."""
-        p2, r2 = ptol2 * frac * frac, rtol2 * frac * frac
+    def within(e, p2, r2):
+        """(R,) bool: every frame's squared position error within ``p2`` (and rotation
+        within ``r2`` where judged)."""
         if F == 1:
             ok = (e[:, :3] ** 2).sum(-1) <= p2
             if any_judged:
@@ -374,21 +385,9 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
             ok &= (ee[:, judged, 1] <= r2).all(-1)
         return ok
 
+    # the tolerances, and the band of the secondary phase (_BAND times them)
     bp2 = max(ptol2 * _BAND ** 2, _BAND_MIN[0] ** 2)
     br2 = max(rtol2 * _BAND ** 2, _BAND_MIN[1] ** 2)
-
-    def band_of(e):
-        """(R,) bool: every frame within _BAND times its tolerances (the secondary phase)."""
-        if F == 1:
-            ok = (e[:, :3] ** 2).sum(-1) <= bp2
-            if any_judged:
-                ok &= (e[:, 3:] ** 2).sum(-1) <= br2
-            return ok
-        ee = (e.reshape(-1, F, 2, 3) ** 2).sum(-1)
-        ok = (ee[..., 0] <= bp2).all(-1)
-        if any_judged:
-            ok &= (ee[:, judged, 1] <= br2).all(-1)
-        return ok
 
     def refd(q, pid):
         d = q_ref[pid] - q
@@ -462,15 +461,9 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
     def keep_best(sel):
         if not sel.any():
             return
-        p = st.pid[sel]
         rk = np.where(st.near[sel], -1.0 / (1.0 + st.h[sel]), 1.0 + st.cost[sel])
-        rk = np.where(np.isnan(rk), np.inf, rk)
-        idx = np.nonzero(sel)[0]
-        order = np.lexsort((rk, p))
-        p, rk, idx = p[order], rk[order], idx[order]
-        first = np.ones(len(p), bool)
-        first[1:] = p[1:] != p[:-1]
-        p, rk, idx = p[first], rk[first], idx[first]
+        p, idx, rk = best_per_target(st.pid[sel], rk)
+        idx = np.nonzero(sel)[0][idx]
         win = rk < best_rank[p]
         q_out[p[win]] = st.q[idx[win]]
         iters_out[p[win]] = st.it[idx[win]]
@@ -582,8 +575,8 @@ def _solve_rows(prob: Problem, seeds0, q_ref, opt, sample, *, warm_iterations=8)
         evaluations += R
         ep_c = primary(e_c, J_c)[0] if not prob.unit or not prob.all_prim else e_c
         cost_c = (ep_c * ep_c).sum(-1)
-        near_c = near_of(e_c)
-        band_c = band_of(e_c) if modes else near_c
+        near_c = within(e_c, ptol2, rtol2)
+        band_c = within(e_c, bp2, br2) if modes else near_c
         if modes:
             h_c = secondary(e_c, q_c, st.pid)
             # In the band: lower the merit of the secondary objective and the primary error; a
@@ -727,12 +720,11 @@ class SeedTable:
     SIZE = 65536
     CELLS = 7
 
-    def __init__(self, robot, fkc: ChainFK, size: int | None = None):
-        size = self.SIZE if size is None else size
+    def __init__(self, robot, fkc: ChainFK):
         g = torch.Generator().manual_seed(0x5EED)
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
-        u = torch.rand(size, robot.dof, generator=g, dtype=torch.float64).numpy()
+        u = torch.rand(self.SIZE, robot.dof, generator=g, dtype=torch.float64).numpy()
         self.q = lo + u * (hi - lo)
         T = fkc.fk(self.q)
         p = T[:, :3, 3]

@@ -36,7 +36,6 @@ import math
 import threading
 
 import numpy as np
-import torch
 
 from ..errors import InvalidArgumentError
 from . import small
@@ -232,16 +231,12 @@ class Kernel:
                     J = ca.vertcat(J[0:3, :], w * J[3:6, :])
             return e, J[0:m, :]
 
-        def near_of(e):
-            ok = ca.dot(e[0:3], e[0:3]) <= ptol2
+        def within(e, p2, r2):
+            """The squared position error within ``p2`` and the rotation's within ``r2``
+            (``e`` weighted: its rotation rows by ``w``)."""
+            ok = ca.dot(e[0:3], e[0:3]) <= p2
             if pose:
-                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= rtol2 * w * w)
-            return ok
-
-        def band_of(e):
-            ok = ca.dot(e[0:3], e[0:3]) <= bp2
-            if pose:
-                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= br2 * w * w)
+                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= r2 * w * w)
             return ok
 
         def wrap(x):
@@ -305,12 +300,12 @@ class Kernel:
                 dq_p.append(dp * (1 - fresh))
             e_c, J_c = task(ca.vertcat(*q_c))
             cost_c = ca.dot(e_c, e_c)
-            near_c = near_of(e_c)
+            near_c = within(e_c, ptol2, rtol2)
             r = [e[i] - _dot([Jh[i][c] * dq_p[c] for c in range(n)]) for i in range(m)]
             pred = cost - _dot([ri * ri for ri in r])
             rho = (cost - cost_c) / ca.fmax(pred, tiny)
             if ref:
-                band_c = band_of(e_c)
+                band_c = within(e_c, bp2, br2)
                 d_c = [qref[c] - q_c[c] for c in range(n)]
                 d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
                 h_c = _dot([d * d for d in d_c])
@@ -411,15 +406,9 @@ class Kernel:
         return fm
 
     def sampler(self, generator):
-        """k -> (k, n) configurations uniform inside the limits: ``robot.sample``'s distribution
-        and generator stream (:func:`difik.ik.small.sampler`)."""
-        lo, span, n = self.lower, self.upper - self.lower, self.n
-
-        def sample(k):
-            u = torch.rand(int(k), n, generator=generator, dtype=torch.float64).numpy()
-            return lo + u * span
-
-        return sample
+        """k -> (k, n) configurations uniform inside the limits (:func:`small.sampler` over
+        the kernel's own bounds)."""
+        return small.sampler(None, generator, self.lower, self.upper)
 
     def rows(self, R: int) -> Rows:
         """This thread's :class:`Rows` workspace for ``R`` rows (reused across solves)."""
@@ -573,19 +562,14 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     evaluations = 0
     done_it = 0
 
-    def rank(X, sel):
+    def keep_best(X, sel):
+        """Each target's best of the rows ``sel`` into the answers, where better than before
+        (the numpy loop's rank: a row in the tolerances by ``h``, else by its cost)."""
         c = X[sel, L.cost]
         if ref:
             c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
-        return np.where(np.isnan(c), np.inf, c)
-
-    def keep_best(X, sel):
-        p, c = pid[sel], rank(X, sel)
-        order = np.lexsort((c, p))
-        p, c, idx = p[order], c[order], np.nonzero(sel)[0][order]
-        first = np.ones(len(p), bool)
-        first[1:] = p[1:] != p[:-1]
-        p, c, idx = p[first], c[first], idx[first]
+        p, idx, c = small.best_per_target(pid[sel], c)
+        idx = np.nonzero(sel)[0][idx]
         win = c < best_rank[p]
         q_out[p[win]] = X[idx[win], L.q]
         iters_out[p[win]] = X[idx[win], L.it].astype(np.int64)
