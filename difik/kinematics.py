@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import mmap
+import threading
 
 import torch
 
@@ -33,8 +34,11 @@ from .urdf import ChainSpec
 
 #: Batches at least this large use the structure-of-arrays path.
 SOA_MIN_BATCH = 256
-#: Working-set size of one chunk of the tree kernel's large-batch pass (about an L2 cache).
-CACHE_BYTES = 1 << 22
+#: The tree kernel's large-batch pass runs chunks of at most FRAME_CHUNK configurations and
+#: CACHE_BYTES of working set (within a last-level cache; measured best near 2048 on Talos and
+#: the Allegro hand: smaller chunks pay more per-op overhead, larger ones miss the cache).
+FRAME_CHUNK = 2048
+CACHE_BYTES = 1 << 24
 #: Outputs above this size get their own mapping with transparent huge pages (below): glibc's
 #: largest threshold for mapping a block anew; smaller blocks are reused from its heap.
 HUGE_MIN_BYTES = 1 << 25
@@ -331,7 +335,9 @@ class _TreePlan:
         self.pair_scale = self.scale.index_select(0, self.pair_j)
         self.pair_rev = self.rev.index_select(0, self.pair_j)
         self.pair_all_rev = bool(self.pair_rev.all()) if pf else True
+        self.parent_slot = [pos[int(tree.joint_parent[j])] for j in order]  # 0: the base
         self._gathers = {}
+        self._passes = {}
 
     def _prev_len(self, k):
         if k == 0:
@@ -352,6 +358,17 @@ class _TreePlan:
             self._gathers[Bn] = g
         return g
 
+    def frame_pass(self, C: int) -> _FramePass:
+        """The large-batch pass over chunks of ``C`` configurations, one per thread (it works in
+        its own buffers), cached."""
+        key = (threading.get_ident(), C)
+        p = self._passes.get(key)
+        if p is None:
+            if len(self._passes) > 8:
+                self._passes.clear()
+            p = self._passes[key] = _FramePass(self, C, self.P.dtype, self.P.device)
+        return p
+
     def theta(self, q):
         """q (B, dof) -> (n, B): every planned joint's value (mimic joints from their masters)."""
         # rows of a contiguous q^T: a gather of whole rows (one of q's transposed columns is slow)
@@ -364,11 +381,16 @@ class _TreePlan:
 class TreeKernel:
     """The tree's constants in one dtype and device, and batched FK/Jacobians of any frames.
 
-    One source of constants (:class:`difik.urdf.TreeSpec`), two execution paths like the chain's:
-    small batches build every joint transform ``G_j = A_j + f B_j + g C_j`` at once and chain
-    them level by level with ``torch.matmul`` (op count grows with the tree's depth, not its joint
-    count); large batches keep poses as 3x4 blocks, apply each level's constant offsets as one
-    batched GEMM ``X_parent @ P`` and the joint motions as multiply-adds on columns."""
+    One source of constants (:class:`difik.urdf.TreeSpec`), three execution paths:
+
+    - small batches build every joint transform ``G_j = A_j + f B_j + g C_j`` at once and chain
+      them level by level with ``torch.bmm`` (op count grows with the tree's depth, not its joint
+      count);
+    - large batches with autograd or Jacobians keep poses as 3x4 blocks, apply each level's
+      constant offsets as one batched GEMM ``X_parent @ P`` and the joint motions as
+      multiply-adds on columns;
+    - large batches of poses alone run :class:`_FramePass` (structure of arrays, in place,
+      chunked), the fast path of ``frame_poses``."""
 
     def __init__(self, tree, dtype: torch.dtype, device: torch.device):
         self.tree, self.dtype, self.device = tree, dtype, device
@@ -467,55 +489,32 @@ class TreeKernel:
         """q (B, dof) -> T (B, F, 4, 4) of the plan's frames, and J (B, F, 6, dof) or None at
         ``points`` ((F, 3) in each frame's coordinates, or None for the origins).
 
-        Large batches without autograd run in chunks small enough for the CPU cache (a whole
-        humanoid's frames for 10k configurations are tens of MB): each chunk's joint poses,
-        frames and Jacobian are computed in place and written straight into the outputs."""
+        Large batches of poses alone, without autograd, run through :class:`_FramePass` in
+        chunks sized for the CPU's last-level cache, written straight into a frame-major output
+        returned as a ``(B, F, 4, 4)`` view (each frame's ``(B, 4, 4)`` block contiguous)."""
         Bn = q.shape[0]
         th = plan.theta(q)
         if Bn < SOA_MIN_BATCH:
             return self._finish(plan, self._small(plan, th), 4, want_jac, points)
-        if torch.is_grad_enabled() and (q.requires_grad or (points is not None and
-                                                            points.requires_grad)):
+        if want_jac or (torch.is_grad_enabled() and q.requires_grad):
             return self._finish(plan, self._large(plan, th), 3, want_jac, points)
-        F, kw = len(plan.frames), dict(dtype=q.dtype, device=q.device)
-        # Frame-major output, returned as a (B, F, 4, 4) view: each frame's (B, 4, 4) block is
-        # contiguous and written by one copy per chunk (a batch-first buffer would need a
-        # transposing copy of 48-byte pieces, as slow as the rest of the pass).
+        F = len(plan.frames)
         T = empty_output((F, Bn, 4, 4), q.dtype, q.device)
-        dof = self.tree.dof
-        J = empty_output((F, dof, Bn, 6), q.dtype, q.device, zero=True) if want_jac else None
-        # (J is returned as a (B, F, 6, dof) view)
-        per_config = (1 + plan.n + 2 * F) * 16 * q.element_size()
-        chunk = max(SOA_MIN_BATCH, min(Bn, CACHE_BYTES // per_config))
-        passes = {}
+        per_config = ((1 + plan.n) * 12 + F * 29) * q.element_size()
+        chunk = max(SOA_MIN_BATCH, min(Bn, FRAME_CHUNK, CACHE_BYTES // per_config))
+        c, s = torch.cos(th), torch.sin(th)
         for b0 in range(0, Bn, chunk):
             b1 = min(Bn, b0 + chunk)
-            cp = passes.get(b1 - b0)
-            if cp is None:
-                cp = passes[b1 - b0] = _ChunkPass(plan, b1 - b0, q.dtype, q.device)
-            Xc = cp.run(th[:, b0:b1])
-            # the frames' GEMM writes straight into the output's rows of this chunk
-            Tf, _ = self._finish(plan, Xc, 4, False, None, frames_only=True,
-                                 frame_out=T[:, b0:b1])
-            if want_jac:
-                self._finish_jacobian(plan, Xc, Tf, points,
-                                      J[:, :, b0:b1].view(F * dof, b1 - b0, 6))
-        return T.transpose(0, 1), (None if J is None else J.permute(2, 0, 3, 1))
+            plan.frame_pass(b1 - b0).run(th[:, b0:b1], c[:, b0:b1], s[:, b0:b1], T[:, b0:b1])
+        return T.transpose(0, 1), None
 
-    def _finish(self, plan, X, rows, want_jac, points, frames_only=False, frame_out=None):
-        """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians (the
-        frames' poses into ``frame_out (F, B, rows, 4)`` when given)."""
+    def _finish(self, plan, X, rows, want_jac, points):
+        """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians."""
         Bn = X.shape[1]
         F = len(plan.frames)
         Xf = X.index_select(0, plan.frame_pos)
-        if frame_out is None:
-            Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
-        else:  # (F, B, rows, 4), each frame's block contiguous (a chunk of a frame-major buffer)
-            Tf = frame_out
-            torch.bmm(Xf.view(F, Bn * rows, 4), plan.O, out=Tf.view(F, Bn * rows, 4))
-        if frames_only:
-            T = Tf
-        elif rows == 4:
+        Tf = torch.bmm(Xf.view(F, Bn * rows, 4), plan.O).view(F, Bn, rows, 4)
+        if rows == 4:
             T = Tf.transpose(0, 1)
         else:
             bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=X.dtype, device=X.device)
@@ -524,10 +523,9 @@ class TreeKernel:
             return T, None
         return T, self._finish_jacobian(plan, X, Tf, points)
 
-    def _finish_jacobian(self, plan, X, Tf, points, out=None):
+    def _finish_jacobian(self, plan, X, Tf, points):
         """The frames' Jacobians from the joint poses X and the frames' poses Tf (joint-major):
-        a ``(B, F, 6, dof)`` view of a ``(F, dof, B, 6)`` buffer (``out``: that buffer's rows
-        for this batch, viewed ``(F * dof, B, 6)``, added into).
+        a ``(B, F, 6, dof)`` view of a ``(F, dof, B, 6)`` buffer.
 
         Only the (frame, ancestor joint) pairs are computed: ``[z_j x (p_f - p_j); z_j]``
         (prismatic: ``[z_j; 0]``), times the joint's multiplier, added into the column of the
@@ -548,67 +546,104 @@ class TreeKernel:
             src = torch.cat([torch.where(r, v, zP), torch.where(r, zP, torch.zeros_like(zP))], -1)
         if not plan.plain:
             src = src * plan.pair_scale[:, None, None]
-        if out is not None:
-            out.index_add_(0, plan.pair_dst, src)
-            return out
         J = src.new_zeros(F * dof, Bn, 6).index_add(0, plan.pair_dst, src)
         return J.view(F, dof, Bn, 6).permute(2, 0, 3, 1)
 
 
-class _ChunkPass:
-    """The in-place large-batch pass of one plan over chunks of ``C`` configurations.
+def _runs(src: list) -> list:
+    """Split ``src`` into maximal runs of a constant step >= 0: ``(start, stop, first, step)``."""
+    out, i = [], 0
+    while i < len(src):
+        j, step = i + 1, 0
+        if j < len(src) and src[j] >= src[i]:
+            step = src[j] - src[i]
+            while j < len(src) and src[j] - src[j - 1] == step:
+                j += 1
+        out.append((i, j, src[i], step))
+        i = j
+    return out
 
-    Buffers (cache-sized) and the views every step reads and writes are made once, so a chunk
-    costs a few C++ calls per level: the parents' gather, the batched GEMM by the level's
-    constant offsets, and the joints' turn as one complex product (columns 0 and 1 of each pose
-    as ``x0 + i x1``, times ``e^{-i q}``). Poses are 4x4 blocks (the bottom row rides along, so
-    the frames' GEMM writes whole output blocks)."""
+
+class _FramePass:
+    """The large-batch pass for the poses of a plan's frames, in place, over chunks of ``C``
+    configurations (no autograd).
+
+    Joint poses are kept as a structure of arrays, ``S[slot, k, r, c] = T_slot(c)[r, k]`` for
+    the top three rows (slot 0 the base, slot ``1 + i`` the plan's joint ``i``), so that
+
+    - a joint's constant offset is a GEMM ``P^T (4x4) @ S_parent (4, 3C)`` over long rows,
+      one batched GEMM for a level's joints wherever their parents' slots step evenly (siblings
+      of one parent included: step 0);
+    - its turn is four multiply-adds on contiguous rows (columns 0 and 1 of the pose), batched
+      over the level.
+
+    The frames then come out of one batched GEMM per chunk that transposes as it multiplies:
+    each frame's ``(C, 16)`` block of the output is ``[S_j; 1]^T (C, 13) @ W_f``, with ``W_f``
+    the frame offset spread over the rows (``W[(k, s), (r, c')] = delta(s, r) O_f[k, c']``);
+    the ones row gives the bottom row ``(0, 0, 0, 1)`` exactly. The shapes are measured choices
+    (MKL on this project's CPUs): a ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``;
+    float32 GEMMs are fastest with 16 output columns, float64 ones with 12 (then the bottom row
+    is one strided copy)."""
 
     def __init__(self, plan, C: int, dtype, device):
         kw = dict(dtype=dtype, device=device)
-        n = plan.n
-        self.plan, self.C = plan, C
-        self.X = torch.empty(1 + n, C, 4, 4, **kw)
-        self.X[0] = torch.eye(4, **kw)
-        self.Er = torch.empty(n, C, 1, 2, **kw)  # (cos q, -sin q): e^{-iq} as a complex view
-        self.E = torch.view_as_complex(self.Er)
-        self.steps = []
-        prev = None
+        n, F = plan.n, len(plan.frames)
+        self.C = C
+        S = self.S = torch.zeros(1 + n, 4, 3, C, **kw)
+        S[0, 0, 0] = S[0, 1, 1] = S[0, 2, 2] = 1.0  # the base: identity
+        self.tmp = torch.empty(n, 3, C, **kw)
+        Pt = plan.P.transpose(1, 2)
+        Sm = S.view(1 + n, 4, 3 * C)
+        self.levels = []
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
-            L = hi - lo
-            M = self.X[1 + lo:1 + hi]
-            step = {"M": M, "Mv": M.view(L, C * 4, 4), "P": plan.P[lo:hi]}
-            if prev is None:
-                step["first"] = plan.P[lo:hi, None].expand(L, C, 4, 4)
+            gemms = []
+            if k == 0:  # parents: the base, so the pose is the constant offset
+                gemms.append((None, Pt[lo:hi, :, :3, None].expand(hi - lo, 4, 3, C),
+                              S[1 + lo:1 + hi]))
             else:
-                idx = plan.par_index[k]
-                step["idx"] = idx
-                step["src"] = prev
-                step["gather"] = None if idx is None else torch.empty(L, C, 4, 4, **kw)
-            step["rot"] = (torch.view_as_complex(M[:mid - lo, ..., 0:2]), self.E[lo:mid]) \
-                if mid > lo else None
-            step["pri"] = (M[mid - lo:, ..., 3], M[mid - lo:, ..., 2], mid, hi) if hi > mid else None
-            self.steps.append(step)
-            prev = M
+                par = [plan.parent_slot[j] for j in range(lo, hi)]
+                for a, b, first, step in _runs(par):
+                    src = Sm.as_strided((b - a, 4, 3 * C), (step * 12 * C, 3 * C, 1),
+                                        first * 12 * C)
+                    gemms.append((Pt[lo + a:lo + b], src, Sm[1 + lo + a:1 + lo + b]))
+            turn = (S[1 + lo:1 + mid, 0], S[1 + lo:1 + mid, 1], lo, mid,
+                    self.tmp[:mid - lo]) if mid > lo else None
+            slide = (S[1 + mid:1 + hi, 3], S[1 + mid:1 + hi, 2], mid, hi) if hi > mid else None
+            self.levels.append((gemms, turn, slide))
+        self.frame_slot = plan.frame_pos
+        self.Sv = S.view(1 + n, 12, C)
+        self.G = torch.ones(F, 13, C, **kw)  # the frames' S_j, and a row of ones
+        O = plan.O.to(torch.float64)
+        W = torch.zeros(F, 4, 3, 4, 4, dtype=torch.float64)  # (f, k, s, r, c')
+        for r in range(3):
+            W[:, :, r, r, :] = O
+        W = torch.cat([W.view(F, 12, 16), torch.zeros(F, 1, 16, dtype=torch.float64)], 1)
+        W[:, 12, 15] = 1.0
+        self.full = dtype != torch.float64
+        self.W = (W if self.full else W[:, :12, :12].contiguous()).to(**kw)
+        self.bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], **kw).expand(F, C, 4)
 
-    def run(self, th):
-        """th (n, C) -> the joint poses X (1 + n, C, 4, 4) (the pass's own buffer)."""
-        if self.plan.n_rev:
-            torch.cos(th, out=self.Er[..., 0, 0])
-            torch.sin(th, out=self.Er[..., 0, 1]).neg_()
-        C = self.C
-        for st in self.steps:
-            if "first" in st:
-                st["M"].copy_(st["first"])
-            else:
-                src = st["src"]
-                if st["idx"] is not None:
-                    torch.index_select(src, 0, st["idx"], out=st["gather"])
-                    src = st["gather"]
-                torch.bmm(src.view(-1, C * 4, 4), st["P"], out=st["Mv"])
-            if st["rot"] is not None:
-                st["rot"][0].mul_(st["rot"][1])
-            if st["pri"] is not None:
-                t, z, mid, hi = st["pri"]
-                t.addcmul_(z, th[mid:hi, :, None])
-        return self.X
+    def run(self, th, c, s, out):
+        """th, c, s (n, C): joint values, cosines, sines -> out (F, C, 4, 4), written."""
+        for gemms, turn, slide in self.levels:
+            for A, src, dst in gemms:
+                if A is None:
+                    dst.copy_(src)
+                else:
+                    torch.bmm(A, src, out=dst)
+            if turn is not None:  # columns 0, 1 <- c col0 + s col1, c col1 - s col0
+                x, y, lo, mid, tmp = turn
+                cj, sj = c[lo:mid, None], s[lo:mid, None]
+                torch.mul(x, cj, out=tmp).addcmul_(y, sj)
+                y.mul_(cj).addcmul_(x, sj, value=-1.0)
+                x.copy_(tmp)
+            if slide is not None:  # column 3 += q column 2
+                t, z, mid, hi = slide
+                t.addcmul_(z, th[mid:hi, None])
+        torch.index_select(self.Sv, 0, self.frame_slot, out=self.G[:, :12])
+        flat = out.view(-1, self.C, 16)
+        if self.full:
+            torch.bmm(self.G.transpose(1, 2), self.W, out=flat)
+        else:
+            torch.bmm(self.G[:, :12].transpose(1, 2), self.W, out=flat[:, :, :12])
+            out[:, :, 3].copy_(self.bottom)

@@ -401,3 +401,48 @@ def test_large_outputs_from_their_own_mapping(monkeypatch):
     del z
     view += 1.0  # the mapping outlives the tensor it was made for
     assert float(view.sum()) == 42.0
+
+
+def test_runs_split_into_even_steps():
+    assert kinematics._runs([]) == []
+    assert kinematics._runs([4]) == [(0, 1, 4, 0)]
+    # siblings (step 0), consecutive parents (step 1), any even step, then a step down
+    assert kinematics._runs([2, 2, 2, 5, 6, 7, 3, 9]) == [
+        (0, 3, 2, 0), (3, 6, 5, 1), (6, 8, 3, 6)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("name", ["talos", "baxter"])
+def test_large_batch_frame_pass_matches_the_small_batch_pass(robots, monkeypatch, name, dtype):
+    # The large-batch pass (structure of arrays, frames out of one transposing GEMM, its float32
+    # and float64 variants) against the small-batch pass on the same configurations: chunks of
+    # SOA_MIN_BATCH with a shorter tail, the whole tree and a few frames (the base among them),
+    # bottom rows exactly (0, 0, 0, 1).
+    robot = robots(name, dtype)
+    monkeypatch.setattr(kinematics, "CACHE_BYTES", 1)
+    q = robot.sample(kinematics.SOA_MIN_BATCH * 2 + 9, generator=torch.Generator().manual_seed(6))
+    some = [robot.base] + _some_frames(robot, k=5, seed=3)
+    tol = 1e-14 if dtype == torch.float64 else 2e-6
+    with torch.no_grad():
+        for frames in (robot.frames, some, [robot.base]):
+            T = robot.fk(q, frame=frames)
+            small = torch.cat([robot.fk(q[b0:b0 + 100], frame=frames)
+                               for b0 in range(0, len(q), 100)])
+            torch.testing.assert_close(T, small, atol=tol, rtol=0)
+            bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype).expand_as(T[..., 3, :])
+            assert torch.equal(T[..., 3, :], bottom)
+
+
+def test_large_batch_frame_pass_from_two_threads(robots):
+    # Each thread runs the pass in its own buffers: concurrent calls on one robot agree with
+    # calls made one at a time.
+    from concurrent.futures import ThreadPoolExecutor
+    robot = robots("allegro_right", torch.float32)
+    qs = [robot.sample(kinematics.SOA_MIN_BATCH * 4, generator=torch.Generator().manual_seed(s))
+          for s in range(6)]
+    with torch.no_grad():
+        alone = [robot.frame_poses(q) for q in qs]
+        with ThreadPoolExecutor(2) as ex:
+            together = list(ex.map(robot.frame_poses, qs))
+    for a, b in zip(alone, together):
+        assert torch.equal(a, b)
