@@ -232,7 +232,7 @@ class Kernel:
                 z[i].copy_(Xi[2])
                 p[i].copy_(Xi[3])
         Te = torch.matmul(self.Pt[n], X[(n - 1) % 2].view(4, -1)).view(4, 3, Bn)
-        T_out = torch.empty(Bn, 4, 4, **kw)
+        T_out = empty_output((Bn, 4, 4), q.dtype, q.device)
         T_out[:, :3].copy_(Te.permute(2, 1, 0))
         T_out[:, 3] = self.P_last[3]
         if not want_jac:
@@ -240,7 +240,7 @@ class Kernel:
         # J_i = [z_i x (p_ee - p_i); z_i], written row by row into a (n, 6, B) buffer: every op
         # streams over contiguous (n, B) rows (torch.linalg.cross on these views is ~10x slower).
         d = p.neg_().add_(Te[3].unsqueeze(0))  # p_ee - p_i, in place
-        J = torch.empty(n, 6, Bn, **kw)
+        J = empty_output((n, 6, Bn), q.dtype, q.device)
         for r, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
             torch.mul(z[:, a], d[:, b], out=J[:, r])
             J[:, r].addcmul_(z[:, b], d[:, a], value=-1.0)

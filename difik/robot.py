@@ -36,7 +36,7 @@ import torch
 
 from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentError, ShapeError,
                      UnknownLinkError)
-from .kinematics import SOA_MIN_BATCH, Kernel, TreeKernel
+from .kinematics import SOA_MIN_BATCH, Kernel, TreeKernel, empty_output
 from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree_spec, leaves,
                    parse_urdf, resolve_source, root_link, tree_structure)
 
@@ -469,9 +469,9 @@ class Robot:
         """q (B, dof) -> T (B, F, 4, 4) and J (B, F, 6, dof), both views of frame-major
         buffers, one chain pass per frame."""
         Bn, F = q.shape[0], len(idx)
-        kw = dict(dtype=self.dtype, device=self.device)
-        T = torch.empty(F, Bn, 4, 4, **kw)
-        J = torch.zeros(F, self.dof, 6, Bn, **kw)
+        # large buffers from their own huge-page mapping (zeroed by the kernel, few page faults)
+        T = empty_output((F, Bn, 4, 4), self.dtype, self.device)
+        J = empty_output((F, self.dof, 6, Bn), self.dtype, self.device, zero=True)
         for k, fi in enumerate(idx):
             T[k] = self._frame_kernel(fi).add_jacobian_into(q, J[k])
             if pts is not None:  # v += w x (R point), in the (dof, 6, B) layout
