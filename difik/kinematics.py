@@ -27,7 +27,9 @@ from __future__ import annotations
 import math
 import mmap
 import threading
+import weakref
 
+import numpy as np
 import torch
 
 from .urdf import ChainSpec
@@ -42,29 +44,73 @@ CACHE_BYTES = 1 << 24
 #: Outputs above this size get their own mapping with transparent huge pages (below): glibc's
 #: largest threshold for mapping a block anew; smaller blocks are reused from its heap.
 HUGE_MIN_BYTES = 1 << 25
+#: At most this many bytes of freed output mappings are kept for reuse (0: none).
+POOL_MAX_BYTES = 1 << 28
 _HUGE = 1 << 21
 _MADV_HUGEPAGE = getattr(mmap, "MADV_HUGEPAGE", None)
+_pool: dict = {}  # mapping size -> freed mappings of that size
+_pool_bytes = 0
+_pool_lock = threading.Lock()
+
+
+def _take_mapping(size: int):
+    """A freed mapping of ``size`` bytes from the pool, or None."""
+    global _pool_bytes
+    with _pool_lock:
+        free = _pool.get(size)
+        if not free:
+            return None
+        _pool_bytes -= size
+        return free.pop()
+
+
+def _give_mapping(mm, size: int) -> None:
+    """Called when the last tensor on ``mm`` is gone: keep it for reuse, within the budget."""
+    global _pool_bytes
+    with _pool_lock:
+        if _pool_bytes + size <= POOL_MAX_BYTES:
+            _pool.setdefault(size, []).append(mm)
+            _pool_bytes += size
+
+
+def release_output_pool() -> None:
+    """Unmap every freed output mapping kept for reuse."""
+    global _pool_bytes
+    with _pool_lock:
+        _pool.clear()
+        _pool_bytes = 0
 
 
 def empty_output(shape, dtype: torch.dtype, device: torch.device, zero: bool = False):
-    """An uninitialised (``zero``: zeroed) output tensor; large CPU ones from a fresh anonymous
-    mapping advised to transparent huge pages (Linux).
+    """An uninitialised (``zero``: zeroed) output tensor; large CPU ones from an anonymous
+    mapping advised to transparent huge pages (Linux), reused once its tensors are gone.
 
     glibc maps every block above 32 MB anew, so the first write to each of its 4 KB pages
-    faults: for a whole humanoid's frames at batch 10k (38 MB) that was a third of the call. With 2 MB pages there are 512 times fewer faults, and the kernel hands out zeroed
-    memory, so a zeroed buffer costs no separate fill. The tensor keeps the mapping alive and
-    frees it with its storage (``torch.frombuffer``). Elsewhere: ``torch.empty``/``zeros``."""
+    faults: for a whole humanoid's frames at batch 10k (38 MB) that was a third of the call.
+    With 2 MB pages there are 512 times fewer faults, and the kernel hands out zeroed memory. A
+    fresh mapping still costs the kernel's zeroing of every page (~3 ms for 38 MB here), so when
+    the last tensor on a mapping dies it goes back to a pool (at most ``POOL_MAX_BYTES``, sizes
+    rounded to 2 MB) and the next uninitialised output of that size reuses it, already mapped:
+    what a loop over batches does. The tensor keeps its mapping alive (``torch.frombuffer`` on a numpy view
+    whose finalizer returns the mapping). Elsewhere: ``torch.empty``/``zeros``."""
     n = math.prod(shape)
     itemsize = torch.empty((), dtype=dtype).element_size()
     nbytes = n * itemsize
     if device.type != "cpu" or _MADV_HUGEPAGE is None or nbytes <= HUGE_MIN_BYTES:
         return (torch.zeros if zero else torch.empty)(shape, dtype=dtype, device=device)
-    try:
-        mm = mmap.mmap(-1, nbytes + _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-        mm.madvise(_MADV_HUGEPAGE)
-    except (OSError, ValueError):  # no anonymous mappings or no THP: the allocator's memory
-        return (torch.zeros if zero else torch.empty)(shape, dtype=dtype, device=device)
-    return torch.frombuffer(mm, dtype=dtype, count=n).view(shape)
+    size = -(-nbytes // _HUGE) * _HUGE + _HUGE
+    # a zeroed buffer always maps anew: the kernel zeroes only the pages that get written, and
+    # a Jacobian buffer is mostly zeros that are never written
+    mm = None if zero else _take_mapping(size)
+    if mm is None:
+        try:
+            mm = mmap.mmap(-1, size, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+            mm.madvise(_MADV_HUGEPAGE)
+        except (OSError, ValueError):  # no anonymous mappings or no THP: the allocator's memory
+            return (torch.zeros if zero else torch.empty)(shape, dtype=dtype, device=device)
+    owner = np.frombuffer(mm, dtype=np.uint8)
+    weakref.finalize(owner, _give_mapping, mm, size).atexit = False
+    return torch.frombuffer(owner, dtype=dtype, count=n).view(shape)
 
 
 def fold_joint_constants(P: torch.Tensor, rev: torch.Tensor):

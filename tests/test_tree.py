@@ -446,3 +446,36 @@ def test_large_batch_frame_pass_from_two_threads(robots):
             together = list(ex.map(robot.frame_poses, qs))
     for a, b in zip(alone, together):
         assert torch.equal(a, b)
+
+
+def test_freed_large_outputs_are_reused_only_when_every_view_is_gone(monkeypatch):
+    # A mapping returns to the pool when the last tensor on it dies; the next uninitialised
+    # output of its size reuses it; zeroed outputs always map anew; the budget bounds the pool.
+    import gc
+    monkeypatch.setattr(kinematics, "HUGE_MIN_BYTES", 1 << 12)
+    monkeypatch.setattr(kinematics, "POOL_MAX_BYTES", 1 << 24)
+    kinematics.release_output_pool()
+    cpu = torch.device("cpu")
+    a = kinematics.empty_output((1000, 16), torch.float64, cpu)
+    a.fill_(7.0)
+    view = a[3:5]
+    ptr = a.data_ptr()
+    del a
+    gc.collect()
+    b = kinematics.empty_output((1000, 16), torch.float64, cpu)
+    assert b.data_ptr() != ptr  # a view still holds the first mapping
+    assert float(view.sum()) == 7.0 * 32
+    del view
+    gc.collect()
+    c = kinematics.empty_output((1000, 16), torch.float64, cpu)
+    assert c.data_ptr() == ptr  # reused
+    del c
+    gc.collect()
+    z = kinematics.empty_output((1000, 16), torch.float64, cpu, zero=True)
+    assert z.data_ptr() != ptr and not bool(z.any())  # zeroed: a fresh mapping
+    kinematics.release_output_pool()
+    assert kinematics._pool_bytes == 0 and not kinematics._pool
+    monkeypatch.setattr(kinematics, "POOL_MAX_BYTES", 0)
+    del b, z
+    gc.collect()
+    assert kinematics._pool_bytes == 0  # over the budget: unmapped, not kept
