@@ -614,8 +614,9 @@ class _FramePass:
     """The large-batch pass for the poses of a plan's frames, in place, over chunks of ``C``
     configurations (no autograd).
 
-    Joint poses are kept as a structure of arrays, ``S[slot, k, r, c] = T_slot(c)[r, k]`` for
-    the top three rows (slot 0 the base, slot ``1 + i`` the plan's joint ``i``), so that
+    Joint poses are kept as a structure of arrays: slot ``j`` (0 the base, ``1 + i`` the plan's
+    joint ``i``) is 13 rows of ``C``, rows ``3 k + r`` holding ``T_j[r, k]`` for the top three
+    rows of the pose and row 12 ones, so that
 
     - a joint's constant offset is a GEMM ``P^T (4x4) @ S_parent (4, 3C)`` over long rows,
       one batched GEMM for a level's joints wherever their parents' slots step evenly (siblings
@@ -623,42 +624,46 @@ class _FramePass:
     - its turn is four multiply-adds on contiguous rows (columns 0 and 1 of the pose), batched
       over the level.
 
-    The frames then come out of one batched GEMM per chunk that transposes as it multiplies:
-    each frame's ``(C, 16)`` block of the output is ``[S_j; 1]^T (C, 13) @ W_f``, with ``W_f``
-    the frame offset spread over the rows (``W[(k, s), (r, c')] = delta(s, r) O_f[k, c']``);
-    the ones row gives the bottom row ``(0, 0, 0, 1)`` exactly. The shapes are measured choices
-    (MKL on this project's CPUs): a ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``;
-    float32 GEMMs are fastest with 16 output columns, float64 ones with 12 (then the bottom row
-    is one strided copy)."""
+    The frames then come out of batched GEMMs that transpose as they multiply, read straight
+    from the slots (one GEMM per run of evenly stepping slots): each frame's ``(C, 16)`` block
+    of the output is ``S_j^T (C, 13) @ W_f``, with ``W_f`` the frame offset spread over the rows
+    (``W[(k, s), (r, c')] = delta(s, r) O_f[k, c']``); the ones row gives the bottom row
+    ``(0, 0, 0, 1)`` exactly. The shapes are measured choices (MKL on this project's CPUs): a
+    ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``; float32 GEMMs are fastest with
+    16 output columns, float64 ones with 12 (then the bottom row is one strided copy); reading
+    the slots in runs beats gathering them into one batch (5-12% on the named trees)."""
 
     def __init__(self, plan, C: int, dtype, device):
         kw = dict(dtype=dtype, device=device)
         n, F = plan.n, len(plan.frames)
         self.C = C
-        S = self.S = torch.zeros(1 + n, 4, 3, C, **kw)
-        S[0, 0, 0] = S[0, 1, 1] = S[0, 2, 2] = 1.0  # the base: identity
+        # slot j: rows 0-11 its pose (column k, row r at 3 k + r), row 12 ones (for the frames)
+        S = self.S = torch.zeros(1 + n, 13, C, **kw)
+        S[:, 12] = 1.0
+        S[0, 0] = S[0, 4] = S[0, 8] = 1.0  # the base: identity
         self.tmp = torch.empty(n, 3, C, **kw)
         Pt = plan.P.transpose(1, 2)
-        Sm = S.view(1 + n, 4, 3 * C)
+        slot, row = 13 * C, 3 * C
+
+        def poses(first, count, step):  # (count, 4, 3C): the poses of slots first + step i
+            return S.as_strided((count, 4, row), (step * slot, row, 1), first * slot)
+
         self.levels = []
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
             gemms = []
             if k == 0:  # parents: the base, so the pose is the constant offset
                 gemms.append((None, Pt[lo:hi, :, :3, None].expand(hi - lo, 4, 3, C),
-                              S[1 + lo:1 + hi]))
+                              poses(1 + lo, hi - lo, 1).view(hi - lo, 4, 3, C)))
             else:
                 par = [plan.parent_slot[j] for j in range(lo, hi)]
                 for a, b, first, step in _runs(par):
-                    src = Sm.as_strided((b - a, 4, 3 * C), (step * 12 * C, 3 * C, 1),
-                                        first * 12 * C)
-                    gemms.append((Pt[lo + a:lo + b], src, Sm[1 + lo + a:1 + lo + b]))
-            turn = (S[1 + lo:1 + mid, 0], S[1 + lo:1 + mid, 1], lo, mid,
+                    gemms.append((Pt[lo + a:lo + b], poses(first, b - a, step),
+                                  poses(1 + lo + a, b - a, 1)))
+            turn = (S[1 + lo:1 + mid, 0:3], S[1 + lo:1 + mid, 3:6], lo, mid,
                     self.tmp[:mid - lo]) if mid > lo else None
-            slide = (S[1 + mid:1 + hi, 3], S[1 + mid:1 + hi, 2], mid, hi) if hi > mid else None
+            slide = (S[1 + mid:1 + hi, 9:12], S[1 + mid:1 + hi, 6:9], mid, hi) \
+                if hi > mid else None
             self.levels.append((gemms, turn, slide))
-        self.frame_slot = plan.frame_pos
-        self.Sv = S.view(1 + n, 12, C)
-        self.G = torch.ones(F, 13, C, **kw)  # the frames' S_j, and a row of ones
         O = plan.O.to(torch.float64)
         W = torch.zeros(F, 4, 3, 4, 4, dtype=torch.float64)  # (f, k, s, r, c')
         for r in range(3):
@@ -666,7 +671,11 @@ class _FramePass:
         W = torch.cat([W.view(F, 12, 16), torch.zeros(F, 1, 16, dtype=torch.float64)], 1)
         W[:, 12, 15] = 1.0
         self.full = dtype != torch.float64
-        self.W = (W if self.full else W[:, :12, :12].contiguous()).to(**kw)
+        W = (W if self.full else W[:, :12, :12].contiguous()).to(**kw)
+        K = 13 if self.full else 12
+        # the frames in runs of evenly stepping slots: one GEMM each, straight from the slots
+        self.frames = [(a, b, S.as_strided((b - a, C, K), (step * slot, 1, C), first * slot),
+                        W[a:b]) for a, b, first, step in _runs([int(v) for v in plan.frame_pos])]
         self.bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], **kw).expand(F, C, 4)
 
     def run(self, th, c, s, out):
@@ -686,10 +695,11 @@ class _FramePass:
             if slide is not None:  # column 3 += q column 2
                 t, z, mid, hi = slide
                 t.addcmul_(z, th[mid:hi, None])
-        torch.index_select(self.Sv, 0, self.frame_slot, out=self.G[:, :12])
         flat = out.view(-1, self.C, 16)
         if self.full:
-            torch.bmm(self.G.transpose(1, 2), self.W, out=flat)
+            for a, b, A, W in self.frames:
+                torch.bmm(A, W, out=flat[a:b])
         else:
-            torch.bmm(self.G[:, :12].transpose(1, 2), self.W, out=flat[:, :, :12])
+            for a, b, A, W in self.frames:
+                torch.bmm(A, W, out=flat[a:b, :, :12])
             out[:, :, 3].copy_(self.bottom)
