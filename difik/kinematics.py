@@ -91,8 +91,8 @@ def empty_output(shape, dtype: torch.dtype, device: torch.device, zero: bool = F
     fresh mapping still costs the kernel's zeroing of every page (~3 ms for 38 MB here), so when
     the last tensor on a mapping dies it goes back to a pool (at most ``POOL_MAX_BYTES``, sizes
     rounded to 2 MB) and the next uninitialised output of that size reuses it, already mapped:
-    what a loop over batches does. The tensor keeps its mapping alive (``torch.frombuffer`` on a numpy view
-    whose finalizer returns the mapping). Elsewhere: ``torch.empty``/``zeros``."""
+    what a loop over batches does. The tensor keeps its mapping alive (``torch.frombuffer`` on
+    a numpy view whose finalizer returns the mapping). Elsewhere: ``torch.empty``/``zeros``."""
     n = math.prod(shape)
     itemsize = torch.empty((), dtype=dtype).element_size()
     nbytes = n * itemsize
@@ -546,7 +546,7 @@ class TreeKernel:
             return self._finish(plan, self._large(plan, th), 3, want_jac, points)
         F = len(plan.frames)
         T = empty_output((F, Bn, 4, 4), q.dtype, q.device)
-        per_config = ((1 + plan.n) * 12 + F * 29) * q.element_size()
+        per_config = ((1 + plan.n) * 13 + F * 16) * q.element_size()  # slots, output
         chunk = max(SOA_MIN_BATCH, min(Bn, FRAME_CHUNK, CACHE_BYTES // per_config))
         c, s = torch.cos(th), torch.sin(th)
         for b0 in range(0, Bn, chunk):
@@ -631,7 +631,7 @@ class _FramePass:
     ``(0, 0, 0, 1)`` exactly. The shapes are measured choices (MKL on this project's CPUs): a
     ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``; float32 GEMMs are fastest with
     16 output columns, float64 ones with 12 (then the bottom row is one strided copy); reading
-    the slots in runs beats gathering them into one batch (5-12% on the named trees)."""
+    the slots in runs beats gathering them into one batch (4-12% on the named trees)."""
 
     def __init__(self, plan, C: int, dtype, device):
         kw = dict(dtype=dtype, device=device)

@@ -414,7 +414,7 @@ def test_runs_split_into_even_steps():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("name", ["talos", "baxter"])
 def test_large_batch_frame_pass_matches_the_small_batch_pass(robots, monkeypatch, name, dtype):
-    # The large-batch pass (structure of arrays, frames out of one transposing GEMM, its float32
+    # The large-batch pass (structure of arrays, frames out of transposing GEMMs, its float32
     # and float64 variants) against the small-batch pass on the same configurations: chunks of
     # SOA_MIN_BATCH with a shorter tail, the whole tree and a few frames (the base among them),
     # bottom rows exactly (0, 0, 0, 1).
