@@ -204,6 +204,16 @@ class Robot:
     # ------------------------------------------------------------------ description
 
     @property
+    def velocity_limits(self) -> torch.Tensor:
+        """``(dof,)`` joint velocity limits [rad/s or m/s] from the URDF's ``<limit velocity=>``;
+        ``inf`` where the URDF gives none (or 0). :class:`difik.ik.Tracker` bounds every step by
+        them (``velocity_limits=`` there overrides them)."""
+        v = self.tree.velocity
+        if v is None:
+            v = np.full(self.dof, np.inf)
+        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
+
+    @property
     def dof(self) -> int:
         """Number of coordinates: movable joints that are not mimic joints."""
         return self.tree.dof

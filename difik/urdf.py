@@ -405,6 +405,16 @@ def _limits(j) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def _velocity_limit(j) -> float:
+    """The joint's ``<limit velocity=>`` [rad/s or m/s], ``inf`` when absent, 0 or not finite."""
+    v = getattr(j.limit, "velocity", None) if j.limit is not None else None
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return math.inf
+    return v if math.isfinite(v) and v > 0 else math.inf
+
+
 # --------------------------------------------------------------------------------------------
 # The whole tree
 # --------------------------------------------------------------------------------------------
@@ -450,6 +460,8 @@ class TreeSpec:
         frame_parent: ``(F,)`` index of the parent link's frame, -1 for the base.
         frame_joint: ``(F,)`` int; frame_offset: ``(F, 4, 4)``.
         mimic: the mimic joints.
+        velocity: ``(dof,)`` the URDF's ``<limit velocity=>`` per coordinate [rad/s or m/s];
+            ``inf`` where the URDF gives none (or 0, which URDFs in the wild use for "unset").
     """
 
     base: str
@@ -471,6 +483,7 @@ class TreeSpec:
     frame_joint: np.ndarray
     frame_offset: np.ndarray
     mimic: tuple
+    velocity: np.ndarray | None = None
 
     @property
     def dof(self) -> int:
@@ -649,6 +662,7 @@ def build_tree_spec(model, base: str | None = None, ee: str | None = None,
         lo, hi = _limits(joints_by_name[n])
         lower.append(lo)
         upper.append(hi)
+    velocity = np.array([_velocity_limit(joints_by_name[n]) for n in coords], dtype=np.float64)
 
     # Joints level by level (stable: walk order within a level).
     level = {}
@@ -685,4 +699,4 @@ def build_tree_spec(model, base: str | None = None, ee: str | None = None,
         frame_names=tuple(frames), frame_parent=np.array(frame_parent, dtype=np.int64),
         frame_joint=np.array([-1 if o is None else pos[o] for o in frame_joint_name],
                              dtype=np.int64),
-        frame_offset=np.stack(frame_off), mimic=mimic)
+        frame_offset=np.stack(frame_off), mimic=mimic, velocity=velocity)

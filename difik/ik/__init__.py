@@ -3,3 +3,4 @@
 from .result import IKResult, evaluate
 from .casadi import CasadiOptions, build_casadi_ik, solve_casadi
 from .numerical import IKOptions, solve
+from .tracker import Tracker, TrackerOptions

@@ -1,0 +1,371 @@
+"""Tracking benchmark: difik.ik.Tracker beside pink (Pinocchio's differential IK), one run.
+
+    python benchmarks/tracking.py [--sections circle replays so101 baxter] [--laps 6]
+                                  [--no-pink] [--json out.json]
+
+Every section feeds the same targets to difik and to pink (``pin-pink`` with ``daqp``, a
+benchmark-only dependency: ``pip install pin-pink daqp``), one control tick at a time:
+
+- ``circle``: the Panda hand on a horizontal circle (r = 0.15 m, 10 s a lap, 100 Hz, orientation
+  held) for ``--laps`` laps. Ticks at 1e-5 m / 1e-4 rad, every step within the URDF's velocity
+  limits, the joints at the start of the last lap against lap 2's (drift), median time per
+  tick. pink: one QP per tick, ``FrameTask`` (costs 1, 1) + ``PostureTask`` (1e-3) at the
+  start configuration, ``ConfigurationLimit`` and ``VelocityLimit``.
+- ``replays``: five smooth Panda joint trajectories (300 steps, every joint a sine of amplitude
+  0.6 of its half range, random phase and frequency), their hand poses replayed: one
+  ``solve(T_k, q0=q_prev, q_ref=q_prev)`` per step, and the Tracker at dt = 0.04 s (the originals keep the velocity limits at that rate). Success
+  and the largest joint jump between consecutive answers against the original trajectory's.
+- ``so101``: the SO-101 (5 joints) on a circle (r = 4 cm) with ``rotation="best_effort"``:
+  position reached at every tick, the rotation error that remains.
+- ``baxter``: both Baxter grippers on mirrored circles (a dict target), beside the left gripper
+  alone.
+
+Times are wall-clock medians on this machine (shared: run twice when a figure matters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+
+import numpy as np
+import torch
+
+import difik
+from difik import ik
+
+TOL = (1e-5, 1e-4)
+
+
+# ------------------------------------------------------------------------------------------------
+# Paths
+# ------------------------------------------------------------------------------------------------
+
+
+def circle(T0: torch.Tensor, radius: float, ticks_per_lap: int, laps: int, sign: float = 1.0):
+    """Poses ``(laps * ticks_per_lap, 4, 4)``: ``T0``'s position on a horizontal circle through
+    it (centre ``radius`` behind it along x), its rotation held; ``sign`` -1 mirrors y."""
+    k = torch.arange(laps * ticks_per_lap, dtype=torch.float64)
+    a = 2 * math.pi * k / ticks_per_lap
+    T = T0.expand(len(k), 4, 4).clone()
+    T[:, 0, 3] = T0[0, 3] + radius * (torch.cos(a) - 1)
+    T[:, 1, 3] = T0[1, 3] + sign * radius * torch.sin(a)
+    return T
+
+
+def joint_sines(robot, steps: int, seed: int, amplitude: float = 0.6):
+    """``(steps, dof)``: every joint a sine of ``amplitude`` times its half range about the
+    middle, random phase and frequency (0.5-2 periods over the trajectory)."""
+    g = torch.Generator().manual_seed(seed)
+    mid, half = (robot.lower + robot.upper) / 2, (robot.upper - robot.lower) / 2
+    f = 0.5 + 1.5 * torch.rand(robot.dof, generator=g, dtype=torch.float64)
+    ph = 2 * math.pi * torch.rand(robot.dof, generator=g, dtype=torch.float64)
+    t = torch.linspace(0, 1, steps, dtype=torch.float64)[:, None]
+    return robot.clamp(mid + amplitude * half * torch.sin(2 * math.pi * f * t + ph))
+
+
+# ------------------------------------------------------------------------------------------------
+# Runs
+# ------------------------------------------------------------------------------------------------
+
+
+def errors(robot, targets: dict, Q: torch.Tensor):
+    """Per tick: the largest position and rotation error over the frames (difik's FK)."""
+    pos, rot = [], []
+    for f, T in targets.items():
+        P = robot.fk(Q, frame=f)
+        pos.append((P[:, :3, 3] - T[:, :3, 3]).norm(dim=-1))
+        rot.append(difik.geometry.rotation_error(T[:, :3, :3], P[:, :3, :3]))
+    return torch.stack(pos).amax(0), torch.stack(rot).amax(0)
+
+
+def summary(robot, targets, Q, q0, dt, times, judge_rotation=True, lap=None):
+    pos, rot = errors(robot, targets, Q)
+    ok = pos <= TOL[0]
+    if judge_rotation:
+        ok &= rot <= TOL[1]
+    prev = torch.cat([q0[None], Q[:-1]])
+    v = (Q - prev).abs() / dt
+    out = {"ticks": len(Q), "ok": float(ok.double().mean()),
+           "max_pos_err": float(pos.max()), "median_rot_err": float(rot.median()),
+           "max_rot_err": float(rot.max()),
+           "velocity_ratio": float((v / robot.velocity_limits).max()),
+           "inside_limits": bool(robot.within_limits(Q, tol=1e-12).all()),
+           "ms_median": 1e3 * float(np.median(times)), "max_jump": float((Q - prev).abs().max())}
+    if lap is not None:
+        laps = len(Q) // lap
+        out["drift_last_vs_lap2"] = float((Q[(laps - 1) * lap - 1] - Q[lap - 1]).abs().max())
+        out["lap_drift"] = [float((Q[(k + 1) * lap - 1] - Q[lap - 1]).abs().max())
+                            for k in range(laps)]
+    return out
+
+
+def run_difik(robot, targets: dict, q0, dt, rotation="full", single=True):
+    tr = ik.Tracker(robot, q0=q0, dt=dt, rotation=rotation)
+    frames = list(targets)
+    steps = len(targets[frames[0]])
+    Q, times = torch.empty(steps, robot.dof, dtype=torch.float64), []
+    for k in range(steps):
+        tgt = targets[frames[0]][k] if single else {f: targets[f][k] for f in frames}
+        t0 = time.perf_counter()
+        res = tr.step(tgt)
+        times.append(time.perf_counter() - t0)
+        Q[k] = res.q
+    return Q, times
+
+
+class Pink:
+    """pink on the same robot: a Pinocchio model of its URDF reduced to difik's coordinates."""
+
+    def __init__(self, robot, frames, q0, orientation_cost=1.0, posture_cost=1e-3):
+        import pinocchio as pin
+        import pink
+        from pink.limits import ConfigurationLimit, VelocityLimit
+        from pink.tasks import FrameTask, PostureTask
+
+        from difik.urdf import quiet
+
+        self.pin, self.pink = pin, pink
+        with quiet():
+            full = pin.buildModelFromXML(robot.urdf)
+        keep = set(robot.joint_names)
+        lock = [full.getJointId(full.names[j]) for j in range(1, full.njoints)
+                if full.names[j] not in keep]
+        self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        self.idx = [self.model.joints[self.model.getJointId(n)].idx_q for n in robot.joint_names]
+        assert all(self.model.joints[self.model.getJointId(n)].nq == 1
+                   for n in robot.joint_names), "continuous joints: not mapped here"
+        self.data = self.model.createData()
+        q = pin.neutral(self.model)
+        q[self.idx] = q0.numpy()
+        self.conf = pink.Configuration(self.model, self.data, q)
+        self.tasks = {f: FrameTask(f, position_cost=1.0, orientation_cost=orientation_cost)
+                      for f in frames}
+        self.posture = PostureTask(cost=posture_cost)
+        self.posture.set_target(q)
+        self.limits = [ConfigurationLimit(self.model), VelocityLimit(self.model)]
+
+    def run(self, targets: dict, dt):
+        pin = self.pin
+        frames = list(targets)
+        steps = len(targets[frames[0]])
+        tasks = list(self.tasks.values()) + [self.posture]
+        arrays = {f: targets[f].numpy() for f in frames}
+        Q, times = torch.empty(steps, len(self.idx), dtype=torch.float64), []
+        for k in range(steps):
+            t0 = time.perf_counter()
+            for f in frames:
+                T = arrays[f][k]
+                self.tasks[f].set_target(pin.SE3(T[:3, :3], T[:3, 3]))
+            v = self.pink.solve_ik(self.conf, tasks, dt, solver="daqp", limits=self.limits)
+            self.conf.integrate_inplace(v, dt)
+            times.append(time.perf_counter() - t0)
+            Q[k] = torch.from_numpy(self.conf.q[self.idx])
+        return Q, times
+
+
+# ------------------------------------------------------------------------------------------------
+# Sections
+# ------------------------------------------------------------------------------------------------
+
+
+def panda_start(robot):
+    q0 = torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64)
+    return robot.clamp(q0)
+
+
+def section_circle(laps, use_pink):
+    robot = difik.load("panda")
+    q0 = panda_start(robot)
+    T = circle(robot.fk(q0), 0.15, 1000, laps)
+    targets = {robot.ee: T}
+    rows = {}
+    Q, times = run_difik(robot, targets, q0, 0.01)
+    rows["difik Tracker"] = summary(robot, targets, Q, q0, 0.01, times, lap=1000)
+    if use_pink:
+        Qp, tp = Pink(robot, [robot.ee], q0).run(targets, 0.01)
+        rows["pink (daqp)"] = summary(robot, targets, Qp, q0, 0.01, tp, lap=1000)
+    return rows
+
+
+def section_replays(use_pink, seeds=range(5), steps=300, dt=0.04):
+    robot = difik.load("panda")
+    rows = {}
+    for s in seeds:
+        q_traj = joint_sines(robot, steps, s)
+        T = robot.fk(q_traj)
+        jump0 = float((q_traj[1:] - q_traj[:-1]).abs().max())
+        targets = {robot.ee: T}
+        q_prev, Qs, times = q_traj[0], [], []
+        ik.solve(robot, T[0], q0=q_prev, q_ref=q_prev)  # warm-up
+        for k in range(steps):
+            t0 = time.perf_counter()
+            res = ik.solve(robot, T[k], q0=q_prev, q_ref=q_prev)
+            times.append(time.perf_counter() - t0)
+            q_prev = res.q
+            Qs.append(res.q)
+        Qs = torch.stack(Qs)
+        a = summary(robot, targets, Qs, q_traj[0], dt, times)
+        a["jump_ratio"] = a["max_jump"] / jump0
+        Qt, tt = run_difik(robot, targets, q_traj[0], dt)
+        b = summary(robot, targets, Qt, q_traj[0], dt, tt)
+        b["jump_ratio"] = b["max_jump"] / jump0
+        rows[s] = {"solve": a, "tracker": b, "original_max_jump": jump0,
+                   "original_velocity_ratio": float(((q_traj[1:] - q_traj[:-1]).abs() / dt
+                                                     / robot.velocity_limits).max())}
+        if use_pink:
+            Qp, tp = Pink(robot, [robot.ee], q_traj[0]).run(targets, dt)
+            c = summary(robot, targets, Qp, q_traj[0], dt, tp)
+            c["jump_ratio"] = c["max_jump"] / jump0
+            rows[s]["pink"] = c
+    return rows
+
+
+def section_so101(use_pink, laps=2):
+    robot = difik.load("so101")
+    q0 = robot.clamp(torch.tensor([0.0, -0.6, 0.6, 0.8, 0.0], dtype=torch.float64))
+    T = circle(robot.fk(q0), 0.04, 1000, laps)
+    targets = {robot.ee: T}
+    rows = {}
+    Q, times = run_difik(robot, targets, q0, 0.01, rotation="best_effort")
+    rows["difik Tracker (best effort)"] = summary(robot, targets, Q, q0, 0.01, times,
+                                                  judge_rotation=False, lap=1000)
+    if use_pink:
+        Qp, tp = Pink(robot, [robot.ee], q0, orientation_cost=1e-2).run(targets, 0.01)
+        rows["pink (orientation cost 1e-2)"] = summary(robot, targets, Qp, q0, 0.01, tp,
+                                                       judge_rotation=False, lap=1000)
+    return rows
+
+
+def baxter_start(robot):
+    q0 = torch.zeros(robot.dof, dtype=torch.float64)
+    names = robot.joint_names
+    for side, sgn in (("left", 1.0), ("right", -1.0)):
+        for j, v in (("s0", sgn * 0.3), ("s1", -0.5), ("e0", 0.0), ("e1", 1.4), ("w0", 0.0),
+                     ("w1", 0.6), ("w2", 0.0)):
+            name = f"{side}_{j}"
+            if name in names:
+                q0[names.index(name)] = v
+    return robot.clamp(q0)
+
+
+def section_baxter(use_pink, laps=2):
+    robot = difik.load("baxter")
+    q0 = baxter_start(robot)
+    frames = ["left_gripper", "right_gripper"]
+    T0 = robot.fk(q0, frame=frames)
+    targets = {"left_gripper": circle(T0[0], 0.1, 1000, laps, 1.0),
+               "right_gripper": circle(T0[1], 0.1, 1000, laps, -1.0)}
+    rows = {}
+    Q, times = run_difik(robot, targets, q0, 0.01, single=False)
+    rows["difik Tracker, both grippers"] = summary(robot, targets, Q, q0, 0.01, times, lap=1000)
+    left = {"left_gripper": targets["left_gripper"]}
+    Q1, t1 = run_difik(robot, left, q0, 0.01, single=False)
+    rows["difik Tracker, left gripper alone"] = summary(robot, left, Q1, q0, 0.01, t1, lap=1000)
+    if use_pink:
+        Qp, tp = Pink(robot, frames, q0).run(targets, 0.01)
+        rows["pink (daqp), both grippers"] = summary(robot, targets, Qp, q0, 0.01, tp, lap=1000)
+    return rows
+
+
+# ------------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------------
+
+
+def table(rows: dict, judged=True):
+    head = (f"  {'':36s} {'ticks ok':>9s} {'max pos err':>12s} {'max rot err':>12s} "
+            f"{'v / v_max':>10s} {'drift':>9s} {'ms/tick':>8s}")
+    print(head)
+    for name, r in rows.items():
+        drift = r.get("drift_last_vs_lap2")
+        print(f"  {name:36s} {100 * r['ok']:8.2f}% {r['max_pos_err']:12.2e} "
+              f"{r['max_rot_err']:12.2e} {r['velocity_ratio']:10.3f} "
+              f"{'' if drift is None else f'{drift:.1e}':>9s} {r['ms_median']:8.3f}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sections", nargs="+", default=["circle", "replays", "so101", "baxter"],
+                    choices=["circle", "replays", "so101", "baxter"])
+    ap.add_argument("--laps", type=int, default=6, help="laps of the Panda circle")
+    ap.add_argument("--no-pink", action="store_true", help="difik alone")
+    ap.add_argument("--json", help="write the figures here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    use_pink = not args.no_pink
+    if use_pink:
+        try:
+            import daqp  # noqa: F401
+            import pink  # noqa: F401
+        except ImportError:
+            print("pink is not installed (pip install pin-pink daqp): difik alone")
+            use_pink = False
+    print(f"difik tracking benchmark: torch {torch.__version__}, {platform.processor() or ''} "
+          f"{torch.get_num_threads()} thread, tolerances {TOL[0]:g} m / {TOL[1]:g} rad\n")
+    report = {}
+    if "circle" in args.sections:
+        rows = report["circle"] = section_circle(args.laps, use_pink)
+        print(f"Panda circle: r = 0.15 m, 10 s a lap, 100 Hz, {args.laps} laps "
+              f"(drift: joints at the start of lap {args.laps} against lap 2's, max over joints "
+              "[rad])")
+        table(rows)
+        d = rows["difik Tracker"]
+        goals = [("ticks at 1e-5 m / 1e-4 rad >= 99.9%", d["ok"] >= 0.999),
+                 ("every step within the velocity limits", d["velocity_ratio"] <= 1 + 1e-9),
+                 ("drift <= 1e-3 rad", d["drift_last_vs_lap2"] <= 1e-3)]
+        if "pink (daqp)" in rows:
+            p = rows["pink (daqp)"]
+            ratio = d["ms_median"] / p["ms_median"]
+            goals += [(f"median time per tick <= pink's (ratio {ratio:.2f})", ratio <= 1),
+                      (f"stretch: <= 1/3 of pink's (ratio {ratio:.2f})", ratio <= 1 / 3)]
+        for g, ok in goals:
+            print(f"    [{'met' if ok else 'NOT met'}] {g}")
+        print()
+    if "replays" in args.sections:
+        rows = report["replays"] = section_replays(use_pink)
+        print("Panda joint-space replays (300 steps, the hand's poses; jump = largest joint change "
+              "between consecutive answers / the original's; the Tracker and pink at dt = 0.04 s, where the originals keep their velocity limits)")
+        print(f"  {'seed':>4s} {'solve ok':>9s} {'jump':>6s} {'Tracker ok':>11s} {'jump':>6s}"
+              f" {'v/v_max':>8s}" + (f" {'pink ok':>8s} {'jump':>6s}" if use_pink else "")
+              + f" {'orig v/v_max':>13s}")
+        for s, r in rows.items():
+            line = (f"  {s:4d} {100 * r['solve']['ok']:8.1f}% {r['solve']['jump_ratio']:6.2f} "
+                    f"{100 * r['tracker']['ok']:10.1f}% {r['tracker']['jump_ratio']:6.2f} "
+                    f"{r['tracker']['velocity_ratio']:8.3f}")
+            if use_pink:
+                line += f" {100 * r['pink']['ok']:7.1f}% {r['pink']['jump_ratio']:6.2f}"
+            print(line + f" {r['original_velocity_ratio']:13.3f}")
+        ok = all(r["solve"]["ok"] == 1 and r["solve"]["jump_ratio"] <= 1.5 for r in rows.values())
+        okt = all(r["tracker"]["ok"] == 1 and r["tracker"]["jump_ratio"] <= 1.5
+                  for r in rows.values())
+        print(f"    [{'met' if ok else 'NOT met'}] solve(q0=, q_ref=): 100% success, jumps <= "
+              "1.5x the original's")
+        print(f"    [{'met' if okt else 'NOT met'}] Tracker: 100% success, jumps <= 1.5x the "
+              "original's\n")
+    if "so101" in args.sections:
+        rows = report["so101"] = section_so101(use_pink)
+        print("SO-101 circle, r = 4 cm, 2 laps, rotation best effort (ticks ok: position within "
+              "1e-5 m)")
+        table(rows)
+        d = rows["difik Tracker (best effort)"]
+        print(f"    [{'met' if d['ok'] == 1 else 'NOT met'}] position reached at every tick\n")
+    if "baxter" in args.sections:
+        rows = report["baxter"] = section_baxter(use_pink)
+        print("Baxter, both grippers on mirrored circles (r = 0.1 m, 10 s a lap, 100 Hz, 2 laps)")
+        table(rows)
+        d = rows["difik Tracker, both grippers"]
+        print(f"    [{'met' if d['ok'] >= 0.999 else 'NOT met'}] >= 99.9% of ticks; "
+              f"[{'met' if d['velocity_ratio'] <= 1 + 1e-9 else 'NOT met'}] velocity limits "
+              "held\n")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(report, fh, indent=1)
+    return report
+
+
+if __name__ == "__main__":
+    main()

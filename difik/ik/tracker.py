@@ -1,0 +1,579 @@
+"""IK for control loops: :class:`Tracker`, one bounded step per tick, no drift, no jumps.
+
+``tr = Tracker(robot, q0=q_start, dt=0.01, posture=q_home)`` then ``res = tr.step(target)`` once
+per control tick. Each tick starts from the previous answer and moves the joints inside the box
+
+    max(lower, q_prev - v_max dt) <= q <= min(upper, q_prev + v_max dt)
+
+(``v_max`` = :attr:`difik.Robot.velocity_limits` unless ``velocity_limits=`` overrides them), so
+no step exceeds a joint's velocity limit and the answer never leaves the branch it is on. Inside
+the box, a few damped Gauss-Newton iterations solve the task (one or several frames, poses or
+positions) to the tolerances when the target is within one tick's motion; otherwise the joints
+move as far as the box allows towards it, and ``success`` says that the target was not reached.
+
+Redundancy goes to a posture (``posture=``, default: the start configuration ``q0``): every
+tick's first iteration adds, in the null space of the task, the motion
+
+    d = alpha (posture - q) + (limit margin push),      alpha = min(1, posture_gain dt)
+
+so that the joints relax towards the posture with a time constant of ``1 / posture_gain``
+seconds (default ``posture_gain = 2`` [1/s]: 2% of the way per tick at 100 Hz) wherever the task
+leaves them free; the push moves joints that are within ``limit_margin`` (a fraction of their
+range) of a limit back towards the inside, again only in the null space. The posture term makes
+the joint motion a function of the recent target path, not of the whole history: a closed path in
+the workspace gives a closed path in joint space after a transient of a few time constants (the
+minimum-norm rule of ``solve(q0=q_prev, q_ref=q_prev)`` drifts through the null space instead).
+
+The step of an iteration, at ``q`` with weighted task error ``e`` and Jacobian ``J`` (rotation
+rows times ``rot_weight``, each frame's rows times its weight)::
+
+    dq = J^T (J J^T + lam I)^-1 (e - J d) + d,          lam = mu |e|^2 + floor
+
+(the damped least-squares step of :func:`difik.ik.solve`, with one step of iterative refinement so
+that ``d`` stays in the null space), with joints that sit on a face of the box while the descent
+direction pushes them outward held (their columns dropped: the active set of ``solve``), then
+scaled uniformly so the free joints stay inside the box (the direction is kept, as in a QP with
+velocity limits) and projected into it. With ``rotation="best_effort"`` the rotation rows are a
+second priority (the prioritised step of Siciliano and Slotine): position first, the rotation as
+close as the joints allow in the position's null space, the posture in what is left. A step is
+kept when it lowers ``|e|^2`` (the posture iteration: when ``|e|`` stays within
+:data:`POSTURE_BAND`, which the next iterations remove), else ``mu`` grows.
+
+The whole tick (the evaluation at ``q_prev`` and two iterations, the answer's errors) is one CasADi
+SX function evaluated by CasADi's virtual machine on preallocated numpy memory (the machinery of
+:mod:`difik.ik.sx`); further single iterations run only when the answer is not yet within the
+tolerances and the last one made progress (``max_iterations`` in all).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
+from ..geometry import ORTHONORMAL_TOL, as_target
+from ..robot import Robot
+from . import small
+from .result import IKResult
+from .sx import _cholesky, _dls, _dot, _log3
+
+#: The posture iteration's step is kept while the task error stays within this [m, or rad times
+#: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
+#: the task by ~``s^2`` m (second order).
+POSTURE_BAND = 1e-3
+
+
+@dataclass(frozen=True)
+class TrackerOptions:
+    """Options of :class:`Tracker`.
+
+    Attributes:
+        pos_tol, rot_tol: tolerances [m, rad]: ``success`` needs every frame within them.
+        rot_weight: weight of the rotation rows [m/rad] in the cost (as in :class:`IKOptions`).
+        posture_gain: the rate [1/s] at which the joints relax towards the posture in the task's
+            null space: each tick takes ``min(1, posture_gain * dt)`` of the way (default 2: a time
+            constant of 0.5 s).
+        limit_margin: joints within this fraction of their range of a limit are pushed back
+            inside, in the null space, when the task allows (0: no push). The limits themselves
+            are hard.
+        max_iterations: the most iterations per tick (at least 2: the posture iteration and one
+            more where the first leaves the answer outside the tolerances).
+        damping: the damping factor ``mu`` of ``lam = mu |e|^2 + floor`` at a tick's start.
+    """
+
+    pos_tol: float = 1e-5
+    rot_tol: float = 1e-4
+    rot_weight: float = 1.0
+    posture_gain: float = 2.0
+    limit_margin: float = 0.05
+    max_iterations: int = 6
+    damping: float = 0.1
+
+    def __post_init__(self):
+        for name in ("pos_tol", "rot_tol", "rot_weight", "damping"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+                raise InvalidArgumentError(f"TrackerOptions.{name} must be a finite number > 0, "
+                                           f"got {v!r}")
+        for name, hi in (("posture_gain", math.inf), ("limit_margin", 0.5)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < hi:
+                raise InvalidArgumentError(f"TrackerOptions.{name} must be a number in "
+                                           f"[0, {hi}), got {v!r}")
+        v = self.max_iterations
+        if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+            raise InvalidArgumentError(f"TrackerOptions.max_iterations must be an int >= 2, "
+                                       f"got {v!r}")
+
+
+def _frame_kinematics(robot, frame):
+    """``Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates."""
+    from ..casadi_kinematics import import_casadi, symbolic_kinematics
+
+    ca = import_casadi()
+    sk = None
+    if frame == robot.ee:
+        try:
+            robot.spec  # a chain whose joints are the coordinates
+            sk = symbolic_kinematics(robot)
+        except InvalidArgumentError:
+            sk = None
+    if sk is None:
+        sk = symbolic_kinematics(robot, frame=frame)
+    return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+
+
+class _Program:
+    """The SX tick of one target layout (frames, kinds, best effort, weights), bound to numpy
+    buffers: ``tick`` (evaluation at ``q_prev``, the posture iteration, one more) and ``more``
+    (one iteration), each ``(X = [q, mu], q_prev, target, posture) -> [q, mu, cost, pos_err (F),
+    rot_err (F)]``."""
+
+    def __init__(self, tr: "Tracker", frames, kinds, best, weights):
+        from ..casadi_kinematics import import_casadi
+
+        ca = import_casadi()
+        opt = tr.options
+        n = tr.robot.dof
+        F = len(frames)
+        self.frames, self.kinds, self.F = frames, kinds, F
+        fkj = [_frame_kinematics(tr.robot, f) for f in frames]
+        lo, hi, cont = tr._lower, tr._upper, tr._cont
+        vdt = tr._vdt
+        rw = float(opt.rot_weight)
+        alpha = min(1.0, opt.posture_gain * tr.dt)
+        margin = [opt.limit_margin * (hi[c] - lo[c]) for c in range(n)]
+        floor = small._FLOOR
+        tiny = float(np.finfo(np.float64).tiny)
+        two_pi = 2.0 * math.pi
+        band2 = POSTURE_BAND ** 2
+        ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
+        rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
+
+        X = ca.SX.sym("X", n + 1)
+        q_prev = ca.SX.sym("q_prev", n)
+        tgt = ca.SX.sym("target", 12 * F)
+        post = ca.SX.sym("posture", n)
+        qp = [q_prev[c] for c in range(n)]
+        # the box: position limits and one tick of the velocity limits (a hair inside, so the
+        # step meets |dq| <= v_max dt after rounding)
+        box_lo = [qp[c] - vdt[c] if cont[c] else ca.fmax(lo[c], qp[c] - vdt[c])
+                  for c in range(n)]
+        box_hi = [qp[c] + vdt[c] if cont[c] else ca.fmin(hi[c], qp[c] + vdt[c])
+                  for c in range(n)]
+        has_sec = any(best)
+
+        def evaluate(q):
+            """Primary rows (e, J), secondary rows (e, J), per-frame errors, of q (list)."""
+            qv = ca.vertcat(*q)
+            eP, JP, eS, JS, perr, rerr = [], [], [], [], [], []
+            for i in range(F):
+                p, R, J = fkj[i](qv)
+                t = tgt[12 * i:12 * i + 12]  # T_target's top three rows, row-major
+                p_t = ca.vertcat(t[3], t[7], t[11])
+                dp = p_t - p
+                perr.append(ca.sqrt(ca.dot(dp, dp)))
+                w = float(weights[i])
+                for r in range(3):
+                    eP.append(w * dp[r])
+                    JP.append([w * J[r, c] for c in range(n)])
+                if kinds[i] == "pose":
+                    R_t = ca.vertcat(ca.horzcat(t[0], t[1], t[2]), ca.horzcat(t[4], t[5], t[6]),
+                                     ca.horzcat(t[8], t[9], t[10]))
+                    er = _log3(ca, ca.mtimes(R_t, R.T))
+                    E = ca.mtimes(R_t.T, R)
+                    v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+                    rerr.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
+                    e_rows, J_rows = (eS, JS) if best[i] else (eP, JP)
+                    for r in range(3):
+                        e_rows.append(w * rw * er[r])
+                        J_rows.append([w * rw * J[3 + r, c] for c in range(n)])
+                else:
+                    rerr.append(ca.SX(0.0))
+            cost = _dot([x * x for x in eP])
+            sec = _dot([x * x for x in eS]) if eS else ca.SX(0.0)
+            return eP, JP, eS, JS, cost, sec, perr, rerr
+
+        def step(q, ev, mu, posture):
+            eP, JP, eS, JS, cost, sec, _, _ = ev
+            mP = len(eP)
+            d = [ca.SX(0.0)] * n
+            if posture:
+                d = []
+                for c in range(n):
+                    dc = post[c] - q[c]
+                    if cont[c]:
+                        dc = dc - two_pi * ca.floor((dc + math.pi) / two_pi)
+                    dc = alpha * dc
+                    if not cont[c] and margin[c] > 0:
+                        dc = dc + ca.fmax(lo[c] + margin[c] - q[c], 0.0) \
+                            - ca.fmax(q[c] - (hi[c] - margin[c]), 0.0)
+                    d.append(dc)
+            # held joints: on a face of the box, the descent direction pointing out of it
+            g = [_dot([JP[i][c] * eP[i] for i in range(mP)]
+                      + [JS[i][c] * eS[i] for i in range(len(eS))]) + d[c] for c in range(n)]
+            free = [1 - ca.logic_or(ca.logic_and(q[c] <= box_lo[c], g[c] < 0),
+                                    ca.logic_and(q[c] >= box_hi[c], g[c] > 0))
+                    for c in range(n)]
+            JPh = [[JP[i][c] * free[c] for c in range(n)] for i in range(mP)]
+            d = [d[c] * free[c] for c in range(n)]
+            lam = mu * cost + floor
+            if not has_sec:
+                rhs = [eP[i] - _dot([JPh[i][c] * d[c] for c in range(n)]) for i in range(mP)]
+                dq = _dls(ca, JPh, rhs, lam, mP, n, refine=ca.SX(1.0))
+                dq = [dq[c] + d[c] for c in range(n)]
+            else:
+                dq = _prioritised(ca, JPh, eP, [[JS[i][c] * free[c] for c in range(n)]
+                                                for i in range(len(eS))], eS, d, lam, n)
+            # one scale for the free joints that have room (the direction kept); those on a
+            # face are projected
+            s = ca.SX(1.0)
+            for c in range(n):
+                room = ca.if_else(dq[c] > 0, box_hi[c] - q[c], q[c] - box_lo[c])
+                a = ca.fabs(dq[c])
+                s = ca.if_else(ca.logic_and(room > 1e-12, a > room),
+                               ca.fmin(s, room / ca.fmax(a, tiny)), s)
+            q_c = [ca.fmin(ca.fmax(q[c] + s * dq[c], box_lo[c]), box_hi[c]) for c in range(n)]
+            ev_c = evaluate(q_c)
+            cost_c, sec_c = ev_c[4], ev_c[5]
+            if posture:
+                ok_band = cost_c <= ca.fmax(cost, band2)
+                acc = ca.logic_or(cost_c < cost, ok_band)
+            else:
+                acc = ca.logic_or(cost_c < cost, ca.logic_and(
+                    cost_c <= ca.fmax(cost, ptol2 * 1e-4), sec_c < sec)) if has_sec else \
+                    cost_c < cost
+            q_n = [ca.if_else(acc, q_c[c], q[c]) for c in range(n)]
+            ev_n = _select(ca, acc, ev_c, ev)
+            mu_n = ca.if_else(acc, ca.fmax(mu / 3.0, small._MU_MIN), ca.fmin(mu * 8.0,
+                                                                             small._MU_MAX))
+            return q_n, ev_n, mu_n
+
+        def block(iterations, posture_first):
+            q = [X[c] for c in range(n)]
+            mu = X[n]
+            ev = evaluate(q)
+            for k in range(iterations):
+                q, ev, mu = step(q, ev, mu, posture_first and k == 0)
+            out = [ca.vertcat(*q), mu, ev[4], *ev[6], *ev[7]]
+            return ca.vertcat(*out)
+
+        ins = [X, q_prev, tgt, post]
+        self.width = n + 3 + 2 * F
+        self.fn = {"tick": ca.Function("tracker_tick", ins, [block(1, True)]),
+                   "more": ca.Function("tracker_more", ins, [block(1, False)])}
+        self.X = np.zeros(n + 1)
+        self.q_prev = np.zeros(n)
+        self.tgt = np.zeros(12 * F)
+        self.post = np.zeros(n)
+        self.out = {k: np.zeros(self.width) for k in self.fn}
+        self._bufs = {}
+        for k, f in self.fn.items():
+            buf, trig = f.buffer()
+            for i, a in enumerate((self.X, self.q_prev, self.tgt, self.post)):
+                buf.set_arg(i, memoryview(a))
+            buf.set_res(0, memoryview(self.out[k]))
+            self._bufs[k] = (buf, trig)  # the buffer keeps the binding alive
+        self.ptol, self.rtol = opt.pos_tol, opt.rot_tol
+        self.judged = [k == "pose" and not b for k, b in zip(kinds, best)]
+
+    def run(self, which):
+        self._bufs[which][1]()
+        return self.out[which]
+
+
+def _select(ca, c, a, b):
+    """``if c then a else b`` through nested lists and tuples of SX."""
+    if isinstance(a, (list, tuple)):
+        return type(a)(_select(ca, c, x, y) for x, y in zip(a, b))
+    return ca.if_else(c, a, b)
+
+
+def _prioritised(ca, JP, eP, JS, eS, d, lam, n):
+    """Position first: ``dq1 = JP^+ eP``, the secondary rows in the null space of the primary,
+    ``d`` in the null space of both (damped pseudo-inverses, Siciliano-Slotine)."""
+    mP, mS = len(eP), len(eS)
+    A = [[_dot([JP[i][t] * JP[j][t] for t in range(n)]) + (lam if i == j else 0.0)
+          for j in range(i + 1)] for i in range(mP)]
+    solve = _cholesky(ca, A, mP)
+    Y = [solve([JP[i][c] for i in range(mP)]) for c in range(n)]  # columns of A^-1 JP
+    pinv = [[Y[c][i] for i in range(mP)] for c in range(n)]  # (n, mP) = JP^T A^-1
+    dq1 = [_dot([pinv[c][i] * eP[i] for i in range(mP)]) for c in range(n)]
+    N = [[(1.0 if r == c else 0.0) - _dot([pinv[r][i] * JP[i][c] for i in range(mP)])
+          for c in range(n)] for r in range(n)]
+    Jt = [[_dot([JS[i][t] * N[t][c] for t in range(n)]) for c in range(n)] for i in range(mS)]
+    r = [eS[i] - _dot([JS[i][c] * dq1[c] for c in range(n)]) for i in range(mS)]
+    lam_s = 1e-4 + lam
+    A2 = [[_dot([Jt[i][t] * Jt[j][t] for t in range(n)]) + (lam_s if i == j else 0.0)
+           for j in range(i + 1)] for i in range(mS)]
+    solve2 = _cholesky(ca, A2, mS)
+    y = solve2(r)
+    x = [_dot([Jt[i][c] * y[i] for i in range(mS)]) for c in range(n)]
+    z = solve2([_dot([Jt[i][c] * d[c] for c in range(n)]) for i in range(mS)])
+    dd = [d[c] - _dot([Jt[i][c] * z[i] for i in range(mS)]) for c in range(n)]
+    u = [_dot([N[c][t] * dd[t] for t in range(n)]) for c in range(n)]
+    return [dq1[c] + x[c] + u[c] for c in range(n)]
+
+
+class Tracker:
+    """A stateful IK for control loops and teleoperation (see the module docs for the method).
+
+    Args:
+        robot: a :class:`difik.Robot` (chain or tree).
+        q0: ``(dof,)`` the configuration the robot is at (projected into the limits).
+        dt: the control period [s] (> 0): each step moves every joint by at most
+            ``velocity_limits * dt``.
+        posture: ``(dof,)`` the configuration redundancy relaxes towards (default ``q0``).
+        rotation: "full" or "best_effort" (position first), or a dict ``{frame: ...}``, as in
+            :func:`difik.ik.solve`.
+        weights: several frames: ``{frame: weight}`` scaling a frame's error rows (default 1).
+        velocity_limits: ``(dof,)`` [rad/s or m/s] overriding :attr:`Robot.velocity_limits`
+            (``inf`` entries: no velocity bound on that joint).
+        options: :class:`TrackerOptions`; ``**overrides`` set its fields.
+
+    ``step(target)`` takes a pose ``(4, 4)``, a position ``(3,)`` or a dict ``{frame: pose or
+    position}`` and returns an :class:`IKResult` (unbatched) whose ``q`` becomes the state.
+    ``extra["saturated"]`` is True when the velocity or position box limited the last
+    iteration's step.
+    """
+
+    def __init__(self, robot, q0, dt: float = 0.01, posture=None, *, rotation="full",
+                 weights: dict | None = None, velocity_limits=None,
+                 options: TrackerOptions | None = None, **overrides):
+        if not isinstance(robot, Robot):
+            raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
+                                 f"{type(robot).__name__}")
+        opt = options if options is not None else TrackerOptions()
+        if not isinstance(opt, TrackerOptions):
+            raise InputTypeError(f"options must be a TrackerOptions, got {type(opt).__name__}")
+        if overrides:
+            names = {f.name for f in dataclasses.fields(TrackerOptions)}
+            unknown = sorted(set(overrides) - names)
+            if unknown:
+                raise InvalidArgumentError(f"unknown Tracker option(s) {', '.join(unknown)}; "
+                                           f"the options are: {', '.join(sorted(names))}")
+            opt = dataclasses.replace(opt, **overrides)
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf:
+            raise InvalidArgumentError(f"dt must be a finite time step > 0 [s], got {dt!r}")
+        self.robot, self.options, self.dt = robot, opt, float(dt)
+        n = robot.dof
+        self._lower = robot.lower.detach().cpu().double().numpy().copy()
+        self._upper = robot.upper.detach().cpu().double().numpy().copy()
+        self._cont = robot.continuous.detach().cpu().numpy().astype(bool).tolist()
+        v = robot.velocity_limits if velocity_limits is None else velocity_limits
+        v = self._vector(v, "velocity_limits", allow_inf=True)
+        if not (v > 0).all():
+            raise InvalidArgumentError(f"velocity_limits must be > 0 [rad/s or m/s], got "
+                                       f"{v.tolist()}")
+        self.velocity_limits = v
+        self._vdt = (v * self.dt * (1 - 1e-12)).tolist()
+        self._vdt_np = v * self.dt * (1 - 1e-9)
+        self._lower_list, self._upper_list = self._lower.tolist(), self._upper.tolist()
+        self._cont_np = np.asarray(self._cont, dtype=bool)
+        self._any_cont = bool(self._cont_np.any())
+        self._convert = robot.dtype != torch.float64 or robot.device.type != "cpu"
+        self._last = None  # (program, kind) of the last single-frame target
+        self._q = self._clamp(self._vector(q0, "q0"))
+        self.posture = self._vector(posture, "posture") if posture is not None else \
+            self._q.copy()
+        self._rotation, self._weights = rotation, weights
+        self._programs = {}
+        self._mu0 = float(opt.damping)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def q(self) -> torch.Tensor:
+        """``(dof,)`` the current configuration (the last answer)."""
+        return self._out(self._q)
+
+    def reset(self, q0, posture=None):
+        """Start again from ``q0`` (and a new ``posture``, default: keep it)."""
+        self._q = self._clamp(self._vector(q0, "q0"))
+        if posture is not None:
+            self.posture = self._vector(posture, "posture")
+
+    def set_posture(self, posture):
+        """Relax towards ``posture (dof,)`` from now on."""
+        self.posture = self._vector(posture, "posture")
+
+    def _vector(self, x, name, allow_inf=False):
+        n = self.robot.dof
+        if isinstance(x, torch.Tensor):
+            a = x.detach().cpu().double().numpy()
+        else:
+            try:
+                a = np.asarray(x, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise InputTypeError(f"{name} must be a numeric ({n},) tensor or array") from exc
+        if a.shape != (n,):
+            raise ShapeError(name, tuple(a.shape), f"({n},) for robot {self.robot.name!r} "
+                             f"(joints {', '.join(self.robot.joint_names)})")
+        bad = np.isnan(a) if allow_inf else ~np.isfinite(a)
+        if bad.any():
+            raise InvalidArgumentError(f"{name} contains NaN{'' if allow_inf else ' or inf'} "
+                                       f"(joint {self.robot.joint_names[int(np.argmax(bad))]!r})")
+        return a.copy()
+
+    def _clamp(self, q):
+        q = np.clip(q, self._lower, self._upper)
+        cont = np.asarray(self._cont)
+        if cont.any():
+            q = np.where(cont, np.remainder(q + math.pi, 2 * math.pi) - math.pi, q)
+        return q
+
+    def _out(self, a):
+        return torch.from_numpy(a.copy()).to(dtype=self.robot.dtype, device=self.robot.device)
+
+    # ------------------------------------------------------------------ targets
+
+    def _program(self, target):
+        """(program, fill) for this target's layout; fill writes the target into its buffer."""
+        robot = self.robot
+        last = self._last
+        if last is not None and not isinstance(target, dict):
+            a = self._target_array(target, None)
+            if a.shape == last[1]:
+                prog = last[0]
+                if a.shape == (4, 4):
+                    prog.tgt[:] = a[:3].reshape(12)
+                else:
+                    prog.tgt[3::4] = a
+                return prog
+        if isinstance(target, dict):
+            if not target:
+                raise InvalidArgumentError("a dict target needs at least one {frame: target}")
+            frames = tuple(target)
+            items = [target[f] for f in frames]
+        else:
+            if robot.ee is None:
+                raise InvalidArgumentError(
+                    f"robot {robot.name!r} is a tree without a single end effector: pass the "
+                    "targets as a dict {frame: pose (4, 4) or position (3,)}, frames from "
+                    "robot.frames (e.g. its leaves: " + ", ".join(robot.leaves[:4]) + ")")
+            frames = (robot.ee,)
+            items = [target]
+        arrays = [self._target_array(t, f if isinstance(target, dict) else None)
+                  for t, f in zip(items, frames)]
+        kinds = tuple("pose" if a.shape == (4, 4) else "position" for a in arrays)
+        key = (frames, kinds)
+        prog = self._programs.get(key)
+        if prog is None:
+            known = robot.frames
+            for f in frames:
+                if not isinstance(f, str):
+                    raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
+                if f not in known:
+                    raise UnknownLinkError(f, known)
+            from .numerical import _check_rotation, _check_weight, _per_frame
+
+            if isinstance(target, dict):
+                rot = _per_frame(self._rotation, list(frames), "rotation", _check_rotation)
+                wts = _per_frame(self._weights, list(frames), "weights", _check_weight)
+            else:
+                if isinstance(self._rotation, dict) or self._weights is not None:
+                    raise InvalidArgumentError("a rotation dict and weights= are for several "
+                                               "frames (a dict target)")
+                rot, wts = [_check_rotation(self._rotation)], [1.0]
+            best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+            prog = self._programs[key] = _Program(self, list(frames), kinds, best, wts)
+        if not isinstance(target, dict):
+            self._last = (prog, arrays[0].shape)
+        buf = prog.tgt
+        for i, a in enumerate(arrays):
+            if a.shape == (4, 4):
+                buf[12 * i:12 * i + 12] = a[:3].reshape(12)
+            else:
+                buf[12 * i + 3:12 * i + 12:4] = a
+        return prog
+
+    def _target_array(self, t, frame):
+        """A validated float64 ``(4, 4)`` or ``(3,)`` array of one target (plain-Python checks
+        on the common inputs, :func:`difik.geometry.as_target` for everything else)."""
+        a = None
+        if isinstance(t, torch.Tensor) and t.is_cpu and t.dtype in (torch.float64, torch.float32):
+            a = t.detach().numpy()
+        elif isinstance(t, np.ndarray) and t.dtype in (np.float64, np.float32):
+            a = t
+        if a is not None and a.shape in ((4, 4), (3,)):
+            v = a.ravel().tolist()
+            ok = all(map(math.isfinite, v))
+            if ok and a.shape == (4, 4):
+                a0, b, c, _, d, e, f, _, g, h, i, _, x, y, z, w = v
+                dev = max(abs(a0 * a0 + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+                          abs(c * c + f * f + i * i - 1.0), abs(a0 * b + d * e + g * h),
+                          abs(a0 * c + d * f + g * i), abs(b * c + e * f + h * i))
+                det = a0 * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+                ok = dev <= ORTHONORMAL_TOL and det > 0 and max(abs(x), abs(y), abs(z),
+                                                                 abs(w - 1.0)) <= ORTHONORMAL_TOL
+            if ok:
+                return a if a.dtype == np.float64 else a.astype(np.float64)
+        name = "target" if frame is None else f"target[{frame!r}]"
+        tt, kind = as_target(t, torch.float64, torch.device("cpu"), name=name)
+        if tt.dim() != (2 if kind == "pose" else 1):
+            raise ShapeError(name, tuple(tt.shape), "one target per step: (4, 4) or (3,)")
+        return tt.numpy()
+
+    # ------------------------------------------------------------------ the tick
+
+    def step(self, target) -> IKResult:
+        """One control tick towards ``target`` (pose ``(4, 4)``, position ``(3,)`` or a dict of
+        frames); returns the :class:`IKResult` of the new configuration, which becomes the
+        state."""
+        t0 = time.perf_counter()
+        prog = self._program(target)
+        n, F = self.robot.dof, prog.F
+        prog.q_prev[:] = self._q
+        prog.X[:n] = self._q
+        prog.X[n] = self._mu0
+        prog.post[:] = self.posture
+        out = prog.run("tick")
+        its = 1
+        ok = self._within(prog, out)
+        while not ok and its < self.options.max_iterations:
+            cost = out[n + 1]
+            prog.X[:] = out[:n + 1]
+            out = prog.run("more")
+            its += 1
+            ok = self._within(prog, out)
+            if not out[n + 1] < cost * 0.999:  # no progress: the box holds it
+                break
+        q = out[:n].copy()
+        if self._any_cont:
+            q = np.where(self._cont_np, np.remainder(q + math.pi, 2 * math.pi) - math.pi, q)
+        saturated = bool((np.abs(q - self._q) >= self._vdt_np).any())
+        self._q = q
+        pe, re = out[n + 2:n + 2 + F], out[n + 2 + F:n + 2 + 2 * F]
+        lo, hi = self._lower_list, self._upper_list
+        success = ok and all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN: False
+        if F == 1 and not isinstance(target, dict):
+            pe, re = pe[0, ...], re[0, ...]
+        res = IKResult(q=torch.from_numpy(q.copy()), success=torch.from_numpy(np.array(success)),
+                       pos_err=torch.from_numpy(pe.copy()), rot_err=torch.from_numpy(re.copy()),
+                       iterations=torch.from_numpy(np.array(its)), pos_tol=self.options.pos_tol,
+                       rot_tol=self.options.rot_tol, time_s=0.0,
+                       extra={"path": "tracker", "saturated": saturated})
+        if self._convert:
+            kw = dict(dtype=self.robot.dtype, device=self.robot.device)
+            res.q, res.pos_err, res.rot_err = res.q.to(**kw), res.pos_err.to(**kw), \
+                res.rot_err.to(**kw)
+            res.success = res.success.to(self.robot.device)
+            res.iterations = res.iterations.to(self.robot.device)
+        res.time_s = time.perf_counter() - t0
+        return res
+
+    @staticmethod
+    def _within(prog, out):
+        n = len(prog.q_prev)
+        F = prog.F
+        for i in range(F):
+            if not out[n + 2 + i] <= prog.ptol:
+                return False
+            if prog.judged[i] and not out[n + 2 + F + i] <= prog.rtol:
+                return False
+        return True
