@@ -17,9 +17,18 @@ as simple shapes (a ball at its origin, a rod to each child joint) and the missi
 listed in :attr:`Viewer.missing_meshes`, printed, and shown in the page; a URDF without any
 visual (the bundled planar arms) is drawn entirely that way.
 
-A target (viser transform control) on a frame runs :func:`difik.ik.solve` from the configuration
-shown every time it moves (``q0`` = current configuration, and ``q_ref`` where the solver takes
-it), moves the robot to the answer and shows success and the position [m] / rotation [rad] error.
+A target (viser transform control) on a frame drives the arm like a teleoperated one: each target
+keeps a :class:`difik.ik.Tracker` on the chain from the base to its frame (``dt =``
+:attr:`Viewer.ik_dt`, about the page's update rate; the posture it relaxes towards is the
+configuration shown when the target was made). Every time the target moves, up to
+:attr:`Viewer.ik_ticks` tracker steps run towards it, stopping once it is reached; each step moves
+every joint by at most its velocity limit times ``dt``, so the arm follows a drag continuously, on
+the branch it is on, without jumps to another solution (a target put farther than that many steps
+away is approached, not reached: "NOT solved, velocity-limited" until it moves again). The robot
+is shown at the last answer, with success (the target reached), the time and the position [m] /
+rotation [rad] error. When the configuration changed in between (the sliders, the timeline,
+:meth:`Viewer.set_q`, another target moving shared joints), the tracker starts again from the
+configuration shown.
 
 viser, yourdfpy and trimesh are the ``viz`` extra: ``pip install "difik[viz]"``; they are imported
 only when a viewer is made.
@@ -28,7 +37,6 @@ only when a viewer is made.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import io
 import math
 import socket
@@ -279,6 +287,8 @@ class TargetState:
     control: object  # viser TransformControlsHandle
     status: object  # viser GuiTextHandle
     result: object = None  # the last difik.ik.IKResult
+    tracker: object = None  # the difik.ik.Tracker on `chain` that follows the target
+    q_tracked: object = None  # (chain dof,) numpy: the tracker's last answer, as shown
 
 
 class Viewer:
@@ -298,7 +308,15 @@ class Viewer:
         timeline: the timeline's step slider (viser), or None.
         root: the viser frame every link hangs from (``root.visible = False`` hides the robot).
         bounds: ``(2, 3)`` axis-aligned box of the drawn robot at the first configuration [m].
+        ik_dt: the control period [s] of the targets' trackers: a step moves every joint by at
+            most ``velocity_limits * ik_dt`` (a class attribute, read when the targets are made).
+        ik_ticks: the most tracker steps per target move (fewer once the target is reached).
     """
+
+    #: Control period [s] of the targets' :class:`difik.ik.Tracker` (about the page's rate).
+    ik_dt: float = 1.0 / 30.0
+    #: The most tracker steps run each time a target moves.
+    ik_ticks: int = 10
 
     def __init__(self, robot, q=None, *, host: str = "127.0.0.1", port: int = 8080,
                  sliders: bool = True, targets=None, trajectory=None, fps: float = 10.0,
@@ -502,11 +520,14 @@ class Viewer:
             wxyz=_wxyz(T[:3, :3]), position=T[:3, 3])
         status = self.server.gui.add_text(f"IK {frame}", "drag the target", multiline=True,
                                           disabled=True)
-        self.targets[frame] = TargetState(frame, chain, columns, control, status)
+        q0 = self.q[columns].copy()
+        tracker = difik.ik.Tracker(chain, q0=q0, dt=self.ik_dt, posture=q0)
+        # One step now, at the pose shown: the first one builds the tracker's program (~0.2 s).
+        tracker.step(torch.as_tensor(T, dtype=chain.dtype, device=chain.device))
+        tracker.reset(q0)
+        self.targets[frame] = TargetState(frame, chain, columns, control, status,
+                                          tracker=tracker)
         control.on_update(lambda _, f=frame: self._target_moved(f))
-        # One solve now, at the pose shown: the first one pays torch's warm-up (about 1 s).
-        q0 = torch.as_tensor(self.q[columns], dtype=chain.dtype, device=chain.device)
-        difik.ik.solve(chain, torch.as_tensor(T, dtype=chain.dtype, device=chain.device), q0=q0)
 
     def _target_moved(self, frame: str):
         t = self.targets[frame]
@@ -514,8 +535,10 @@ class Viewer:
         return self._solve(frame, T)
 
     def move_target(self, frame: str, T_base_frame) -> object:
-        """Put the target of ``frame`` at ``T_base_frame (4, 4)`` and solve, exactly as a drag in
-        the page does; returns the :class:`difik.ik.IKResult`."""
+        """Put the target of ``frame`` at ``T_base_frame (4, 4)`` and follow it, exactly as a drag
+        in the page does (up to :attr:`ik_ticks` tracker steps, each within the velocity limits
+        times :attr:`ik_dt`); returns the :class:`difik.ik.IKResult` of the last step (its
+        ``success``: the target reached)."""
         if frame not in self.targets:
             raise UnknownLinkError(frame, list(self.targets), what="target")
         T = np.asarray(T_base_frame, dtype=np.float64)
@@ -527,23 +550,28 @@ class Viewer:
         return self._solve(frame, T)
 
     def _solve(self, frame: str, T: np.ndarray):
-        import difik
-
         t = self.targets[frame]
+        tr = t.tracker
         with self._lock:
-            q0 = torch.as_tensor(self.q[t.columns], dtype=t.chain.dtype, device=t.chain.device)
+            q_shown = self.q[t.columns]
+            if t.q_tracked is None or not np.array_equal(q_shown, t.q_tracked):
+                tr.reset(q_shown)  # moved by the sliders (or else) since the last step
             target = torch.as_tensor(T, dtype=t.chain.dtype, device=t.chain.device)
-            kw = {"q0": q0}
-            if "q_ref" in inspect.signature(difik.ik.solve).parameters:
-                kw["q_ref"] = q0
             t0 = time.perf_counter()
-            res = difik.ik.solve(t.chain, target, **kw)
+            for ticks in range(1, max(1, int(self.ik_ticks)) + 1):
+                res = tr.step(target)
+                if bool(res.success):
+                    break
             ms = 1e3 * (time.perf_counter() - t0)
             t.result = res
-            self.q[t.columns] = res.q.detach().to(torch.float64).cpu().numpy()
+            q = res.q.detach().to(torch.float64).cpu().numpy()
+            self.q[t.columns] = q
+            t.q_tracked = self.q[t.columns].copy()
             self._draw(move_targets=True, skip_target=frame)
             ok = bool(res.success)
-            t.status.value = (f"{'solved' if ok else 'NOT solved'} in {ms:.0f} ms\n"
+            note = ", velocity-limited" if not ok and res.extra.get("saturated") else ""
+            t.status.value = (f"{'solved' if ok else 'NOT solved'} in {ms:.1f} ms "
+                              f"({ticks} step{'s' * (ticks > 1)}{note})\n"
                               f"pos err {float(res.pos_err):.1e} m\n"
                               f"rot err {float(res.rot_err):.1e} rad")
         return res

@@ -595,26 +595,46 @@ def _solve(robot, problem, opt, generator):
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
     kern = None
-    if problem.frames is None and not problem.best[0] and n <= LEAN_MAX_TARGETS:
+    if not any(problem.best) and n <= LEAN_MAX_TARGETS:
         # (a row costs the SX machine its arithmetic; numpy's loop amortises its per-op cost
         # over more rows: ~1.3x faster from a few hundred q_ref targets on)
-        kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
-    if kern is not None:  # a serial chain: the iterations in CasADi's SX virtual machine
-        tgt = np.zeros((n, 12))
-        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
-        if problem.R_target is not None:
-            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
+        if problem.frames is None:
+            kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
+        else:
+            kern = sx.kernel(robot, True, opt, ref=q_ref is not None, frames=problem.frames,
+                             kinds=problem.kinds, weights=problem.weights)
+    if kern is not None:  # the iterations in CasADi's SX virtual machine
+        tgt = np.zeros((n, 12 * kern.F))
+        if problem.frames is None:
+            tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
+            if problem.R_target is not None:
+                tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
+        else:
+            for i, (f, k) in enumerate(zip(problem.frames, problem.kinds)):
+                t = problem.target[f].detach().cpu().double().numpy()
+                if k == "pose":
+                    t = t.reshape(n, 4, 4)
+                    tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
+                    tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(n, 9)
+                else:
+                    tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
         table = small.seed_table(robot, small.fk_function(robot)) if (
-            opt.seed_table and q_ref is None and not seeds.shape[1]) else None
+            opt.seed_table and q_ref is None and not seeds.shape[1]
+            and problem.frames is None) else None
         q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
         extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
         extra["path"] = "lean"
         if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
             pos, rot = kern.errors(q, tgt)
-            ok = (pos <= opt.pos_tol) & ((q >= kern.lower) & (q <= kern.upper)).all(-1) & \
-                np.isfinite(q).all(-1)
-            if problem.R_target is not None:
-                ok &= rot <= opt.rot_tol
+            ok = ((q >= kern.lower) & (q <= kern.upper)).all(-1) & np.isfinite(q).all(-1)
+            if problem.frames is None:
+                ok &= pos <= opt.pos_tol
+                if problem.R_target is not None:
+                    ok &= rot <= opt.rot_tol
+            else:
+                ok &= (pos <= opt.pos_tol).all(-1)
+                judged = np.array([k == "pose" for k in problem.kinds])
+                ok &= ((rot <= opt.rot_tol) | ~judged).all(-1)
             extra["_errors"] = (pos, rot, ok)
         return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
                 torch.as_tensor(it, device=robot.device), extra)
@@ -673,8 +693,9 @@ def _result(robot, problem, opt, q, iterations, extra, t_start):
                                              opt.rot_tol, frames=problem.frames,
                                              kinds=problem.kinds, best=problem.best)
     else:
+        F = () if problem.frames is None else (len(problem.frames),)
         pos_err, rot_err, success = (torch.as_tensor(v, device=robot.device).reshape(
-            problem.batch) for v in errors)
+            tuple(problem.batch) + f) for v, f in zip(errors, (F, F, ())))
     extra["seeds_used"] = extra["seeds_used"].reshape(problem.batch)
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=iterations.reshape(problem.batch), pos_tol=opt.pos_tol,

@@ -179,14 +179,20 @@ class Kernel:
         ref: the ``q_ref`` mode (null-space steps towards ``q_ref`` once in the band).
     """
 
-    def __init__(self, robot, pose: bool, opt, ref: bool):
-        from ..casadi_kinematics import import_casadi, symbolic_kinematics
+    def __init__(self, robot, pose: bool, opt, ref: bool, frames=None, kinds=None,
+                 weights=None):
+        from ..casadi_kinematics import import_casadi
 
         ca = self.ca = import_casadi()
-        sk = symbolic_kinematics(robot)
-        n = sk.dof
-        m = 6 if pose else 3
+        n = robot.dof
+        if frames is None:  # the end effector
+            frames, kinds, weights = [robot.ee], ["pose" if pose else "position"], [1.0]
+        F = len(frames)
+        fkjs = [frame_kinematics(robot, f) for f in frames]
+        rows = [6 if k == "pose" else 3 for k in kinds]
+        m = sum(rows)
         self.n, self.m, self.pose, self.ref = n, m, pose, ref
+        self.F, self.frames, self.kinds = F, list(frames), list(kinds)
         self.L = L = Layout(n, m, ref)
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
@@ -213,30 +219,43 @@ class Kernel:
         eps64 = small._EPS64
         two_pi = 2.0 * math.pi
 
-        fkj = ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
         X = ca.SX.sym("X", L.width)
-        tgt = ca.SX.sym("target", 12)  # p_t (3) | R_t row-major (9)
+        tgt = ca.SX.sym("target", 12 * F)  # per frame: p_t (3) | R_t row-major (9)
         qref = ca.SX.sym("q_ref", n) if ref else None
-        p_t = tgt[0:3]
-        R_t = ca.reshape(tgt[3:12], 3, 3).T
+        # each frame's rows: (start, pose?, weight of its position rows, of its rotation rows)
+        self.row_blocks = []
+        o = 0
+        for i in range(F):
+            wf = float(weights[i])
+            self.row_blocks.append((o, kinds[i] == "pose", wf, wf * w))
+            o += rows[i]
 
         def task(q):
-            """Weighted error (m,) and Jacobian (m, n), row-major, at q (SX column vector)."""
-            p, R, J = fkj(q)
-            e = p_t - p
-            if pose:
-                er = _log3(ca, ca.mtimes(R_t, R.T))
-                e = ca.vertcat(e, w * er if w != 1.0 else er)
-                if w != 1.0:
-                    J = ca.vertcat(J[0:3, :], w * J[3:6, :])
-            return e, J[0:m, :]
+            """Weighted error (m,) and Jacobian (m, n), the frames' rows stacked, at q."""
+            es, Js = [], []
+            for i in range(F):
+                p, R, J = fkjs[i](q)
+                t = tgt[12 * i:12 * i + 12]
+                _, is_pose, wp, wr = self.row_blocks[i]
+                e = t[0:3] - p
+                es.append(e if wp == 1.0 else wp * e)
+                Js.append(J[0:3, :] if wp == 1.0 else wp * J[0:3, :])
+                if is_pose:
+                    R_t = ca.reshape(t[3:12], 3, 3).T
+                    er = _log3(ca, ca.mtimes(R_t, R.T))
+                    es.append(er if wr == 1.0 else wr * er)
+                    Js.append(J[3:6, :] if wr == 1.0 else wr * J[3:6, :])
+            return ca.vertcat(*es), ca.vertcat(*Js)
 
         def within(e, p2, r2):
-            """The squared position error within ``p2`` and the rotation's within ``r2``
-            (``e`` weighted: its rotation rows by ``w``)."""
-            ok = ca.dot(e[0:3], e[0:3]) <= p2
-            if pose:
-                ok = ca.logic_and(ok, ca.dot(e[3:6], e[3:6]) <= r2 * w * w)
+            """Every frame's squared position error within ``p2`` and its rotation's within
+            ``r2`` (``e`` weighted)."""
+            ok = None
+            for o, is_pose, wp, wr in self.row_blocks:
+                c = ca.dot(e[o:o + 3], e[o:o + 3]) <= p2 * wp * wp
+                if is_pose:
+                    c = ca.logic_and(c, ca.dot(e[o + 3:o + 6], e[o + 3:o + 6]) <= r2 * wr * wr)
+                ok = c if ok is None else ca.logic_and(ok, c)
             return ok
 
         def wrap(x):
@@ -381,17 +400,21 @@ class Kernel:
             if i in (FIRST, FIRST_WARM):
                 self._blocks["first", i] = ca.Function(f"ik_first{i}", ins, [x])
         self._maps = {}
-        # the returned configuration's errors, for the result
+        # the returned configuration's errors, for the result: (pos_err, rot_err) per frame
         q = ca.SX.sym("q", n)
-        p, R, _ = fkj(q)
-        dp = p - p_t
-        outs = [ca.sqrt(ca.dot(dp, dp))]
-        if pose:
-            E = ca.mtimes(R_t.T, R)
-            v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
-            outs.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
-        else:
-            outs.append(ca.SX(0.0))
+        outs = []
+        for i in range(F):
+            p, R, _ = fkjs[i](q)
+            t = tgt[12 * i:12 * i + 12]
+            dp = p - t[0:3]
+            outs.append(ca.sqrt(ca.dot(dp, dp)))
+            if kinds[i] == "pose":
+                R_t = ca.reshape(t[3:12], 3, 3).T
+                E = ca.mtimes(R_t.T, R)
+                v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+                outs.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
+            else:
+                outs.append(ca.SX(0.0))
         self._errors = ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)])
         self._local = threading.local()
 
@@ -421,12 +444,13 @@ class Kernel:
         return ws
 
     def errors(self, q, tgt):
-        """``pos_err (N,)``, ``rot_err (N,)`` of configurations ``q (N, n)`` for ``tgt (N, 12)``."""
+        """``pos_err (N,)``, ``rot_err (N,)`` of configurations ``q (N, n)`` for ``tgt (N, 12)``
+        (``(N, F)`` each for several frames, ``tgt (N, 12 F)``)."""
         N = q.shape[0]
         cache = self._local.__dict__.setdefault("errors", {})
         ws = cache.get(N)
         if ws is None:
-            ws = np.empty((N, self.n)), np.empty((N, 12)), np.empty((N, 2))
+            ws = np.empty((N, self.n)), np.empty((N, 12 * self.F)), np.empty((N, 2 * self.F))
             buf, trigger = self._mapped("errors", N).buffer()
             for i, a in enumerate(ws[:2]):
                 buf.set_arg(i, memoryview(a))
@@ -438,7 +462,9 @@ class Kernel:
         ws[1][:] = tgt
         ws[4]()
         out = ws[2].copy()
-        return out[:, 0], out[:, 1]
+        if self.F == 1:
+            return out[:, 0], out[:, 1]
+        return out[:, 0::2], out[:, 1::2]
 
 
 class Rows:
@@ -449,7 +475,7 @@ class Rows:
     def __init__(self, kern: Kernel, R: int):
         self.kern, self.R = kern, R
         self.X = [np.zeros((R, kern.L.width)), np.zeros((R, kern.L.width))]
-        self.tgt = np.zeros((R, 12))
+        self.tgt = np.zeros((R, 12 * kern.F))
         self.q_ref = np.zeros((R, kern.n)) if kern.ref else None
         self.cur = 0
         self._trig = {}
@@ -477,19 +503,38 @@ class Rows:
         return self.X[self.cur]
 
 
-def kernel(robot, pose: bool, opt, ref: bool) -> Kernel | None:
-    """The robot's :class:`Kernel` for these options (cached on it), or None where the robot is
-    not a serial chain over its coordinates (trees, mimic joints: the numpy loop's case)."""
+def frame_kinematics(robot, frame):
+    """``casadi.Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates (a chain's
+    own spec for its end effector, else the frame's chain of the tree, mimic joints folded)."""
+    from ..casadi_kinematics import import_casadi, symbolic_kinematics
+
+    ca = import_casadi()
+    sk = None
+    if frame == robot.ee:
+        try:
+            robot.spec  # a chain whose joints are the coordinates
+            sk = symbolic_kinematics(robot)
+        except InvalidArgumentError:
+            sk = None
+    if sk is None:
+        sk = symbolic_kinematics(robot, frame=frame)
+    return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+
+
+def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=None) -> Kernel:
+    """The robot's :class:`Kernel` for these options and target layout (cached on it): one
+    frame (the end effector, ``pose`` or position) or several (``frames``, ``kinds``,
+    ``weights``), on a chain or a tree."""
+    layout = None if frames is None else (tuple(frames), tuple(kinds), tuple(weights))
     key = ("sx", pose, ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping, opt.max_step,
-           opt.ref_gain, opt.seed_iterations)
+           opt.ref_gain, opt.seed_iterations, layout)
     cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
-    if key in cache:
-        return cache[key]
-    try:
-        chain = robot.spec is not None  # a serial chain over the coordinates (no mimic joints)
-    except InvalidArgumentError:  # a tree
-        chain = False
-    k = cache[key] = Kernel(robot, pose, opt, ref) if chain else None
+    k = cache.get(key)
+    if k is None:
+        k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights)
+        n_sx = sum(1 for c in cache if isinstance(c, tuple) and c and c[0] == "sx")
+        if n_sx > 32:  # a bounded cache of layouts
+            cache.pop(next(c for c in cache if isinstance(c, tuple) and c and c[0] == "sx"))
     return k
 
 

@@ -60,7 +60,7 @@ from ..geometry import ORTHONORMAL_TOL, as_target
 from ..robot import Robot
 from . import small
 from .result import IKResult
-from .sx import _cholesky, _dls, _dot, _log3
+from .sx import _cholesky, _dls, _dot, _log3, frame_kinematics
 
 #: The posture iteration's step is kept while the task error stays within this [m, or rad times
 #: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
@@ -111,23 +111,6 @@ class TrackerOptions:
                                        f"got {v!r}")
 
 
-def _frame_kinematics(robot, frame):
-    """``Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates."""
-    from ..casadi_kinematics import import_casadi, symbolic_kinematics
-
-    ca = import_casadi()
-    sk = None
-    if frame == robot.ee:
-        try:
-            robot.spec  # a chain whose joints are the coordinates
-            sk = symbolic_kinematics(robot)
-        except InvalidArgumentError:
-            sk = None
-    if sk is None:
-        sk = symbolic_kinematics(robot, frame=frame)
-    return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
-
-
 class _Program:
     """The SX tick of one target layout (frames, kinds, best effort, weights), bound to numpy
     buffers: ``tick`` (evaluation at ``q_prev``, the posture iteration, one more) and ``more``
@@ -142,7 +125,7 @@ class _Program:
         n = tr.robot.dof
         F = len(frames)
         self.frames, self.kinds, self.F = frames, kinds, F
-        fkj = [_frame_kinematics(tr.robot, f) for f in frames]
+        fkj = [frame_kinematics(tr.robot, f) for f in frames]
         lo, hi, cont = tr._lower, tr._upper, tr._cont
         vdt = tr._vdt
         rw = float(opt.rot_weight)
@@ -228,8 +211,11 @@ class _Program:
                 dq = _dls(ca, JPh, rhs, lam, mP, n, refine=ca.SX(1.0))
                 dq = [dq[c] + d[c] for c in range(n)]
             else:
+                # later iterations: the rotation (second priority) only once the position is
+                # well inside its tolerance, so that they polish the position first
+                gate = ca.SX(1.0) if posture else cost <= ptol2 * 1e-2
                 dq = _prioritised(ca, JPh, eP, [[JS[i][c] * free[c] for c in range(n)]
-                                                for i in range(len(eS))], eS, d, lam, n)
+                                                for i in range(len(eS))], eS, d, lam, n, gate)
             # one scale for the free joints that have room (the direction kept); those on a
             # face are projected
             s = ca.SX(1.0)
@@ -294,9 +280,10 @@ def _select(ca, c, a, b):
     return ca.if_else(c, a, b)
 
 
-def _prioritised(ca, JP, eP, JS, eS, d, lam, n):
+def _prioritised(ca, JP, eP, JS, eS, d, lam, n, gate):
     """Position first: ``dq1 = JP^+ eP``, the secondary rows in the null space of the primary,
-    ``d`` in the null space of both (damped pseudo-inverses, Siciliano-Slotine)."""
+    ``d`` in the null space of both (damped pseudo-inverses, Siciliano-Slotine); ``gate`` (SX
+    0/1) switches the lower priorities off."""
     mP, mS = len(eP), len(eS)
     A = [[_dot([JP[i][t] * JP[j][t] for t in range(n)]) + (lam if i == j else 0.0)
           for j in range(i + 1)] for i in range(mP)]
@@ -317,7 +304,7 @@ def _prioritised(ca, JP, eP, JS, eS, d, lam, n):
     z = solve2([_dot([Jt[i][c] * d[c] for c in range(n)]) for i in range(mS)])
     dd = [d[c] - _dot([Jt[i][c] * z[i] for i in range(mS)]) for c in range(n)]
     u = [_dot([N[c][t] * dd[t] for t in range(n)]) for c in range(n)]
-    return [dq1[c] + x[c] + u[c] for c in range(n)]
+    return [dq1[c] + gate * (x[c] + u[c]) for c in range(n)]
 
 
 class Tracker:
