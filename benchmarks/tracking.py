@@ -9,7 +9,7 @@ benchmark-only dependency: ``pip install pin-pink daqp``), one control tick at a
 - ``circle``: the Panda hand on a horizontal circle (r = 0.15 m, 10 s a lap, 100 Hz, orientation
   held) for ``--laps`` laps. Ticks at 1e-5 m / 1e-4 rad, every step within the URDF's velocity
   limits, the joints at the start of the last lap against lap 2's (drift), median time per
-  tick. pink: one QP per tick, ``FrameTask`` (costs 1, 1) + ``PostureTask`` (1e-3) at the
+  tick, with one ``solve(q0=q_prev, q_ref=q_prev)`` per tick beside them. pink: one QP per tick, ``FrameTask`` (costs 1, 1) + ``PostureTask`` (1e-3) at the
   start configuration, ``ConfigurationLimit`` and ``VelocityLimit``.
 - ``replays``: five smooth Panda joint trajectories (300 steps, every joint a sine of amplitude
   0.6 of its half range, random phase and frequency), their hand poses replayed: one
@@ -188,6 +188,15 @@ def section_circle(laps, use_pink):
     if use_pink:
         Qp, tp = Pink(robot, [robot.ee], q0).run(targets, 0.01)
         rows["pink (daqp)"] = summary(robot, targets, Qp, q0, 0.01, tp, lap=1000)
+    # one solve per tick, the minimum-displacement rule: exact, unbounded steps, drifts
+    q_prev, Qs, ts = q0, torch.empty_like(Q), []
+    for k in range(len(T)):
+        t0 = time.perf_counter()
+        q_prev = ik.solve(robot, T[k], q0=q_prev, q_ref=q_prev).q
+        ts.append(time.perf_counter() - t0)
+        Qs[k] = q_prev
+    rows["difik solve(q0=q_prev, q_ref=q_prev)"] = summary(robot, targets, Qs, q0, 0.01, ts,
+                                                           lap=1000)
     return rows
 
 

@@ -492,9 +492,12 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
     if not isinstance(robot, Robot) or robot.ee is None or robot.dtype != torch.float64 or \
             robot.device.type != "cpu":
         return None
-    t = _plain_array(target, ((4, 4), (3,)))
+    t = _plain_array(target, ((4, 4), (3,), (1, 4, 4), (1, 3)))
     if t is None:
         return None
+    one = t.ndim in (2, 1) and t.shape != (1, 3)  # else a batch of one: (1, 4, 4) or (1, 3)
+    if not one:
+        t = t[0]
     pose = t.shape == (4, 4)
     if kind not in (None, "pose" if pose else "position"):
         return None
@@ -516,9 +519,13 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
         if x is None:
             qs.append(None)
             continue
-        a = _plain_array(x, ((n,),))
-        if a is None or not math.isfinite(sum(a.tolist())):  # NaN/inf anywhere: so is the sum
+        a = _plain_array(x, ((n,), (1, n)))
+        if a is None or not math.isfinite(sum(a.ravel().tolist())):  # NaN/inf: so is the sum
             return None
+        if a.ndim == 2:
+            if one:  # a (1, dof) q0 for an unbatched target: the general path broadcasts it
+                return None
+            a = a[0]
         qs.append(a)
     q0_np, q_ref_np = qs
     if q0_np is None and opt.num_seeds == 0:
@@ -553,6 +560,13 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
     extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
     extra["path"] = "lean"
     # 0-d tensors from numpy (torch.tensor of a Python number costs a few times as much)
+    if not one:  # a batch of one keeps its batch axis
+        extra["seeds_used"] = extra["seeds_used"].reshape(1)
+        return IKResult(q=torch.from_numpy(q[None]), success=torch.from_numpy(np.array([ok])),
+                        pos_err=torch.from_numpy(np.array([pos])),
+                        rot_err=torch.from_numpy(np.array([rot])),
+                        iterations=torch.from_numpy(it.copy()), pos_tol=opt.pos_tol,
+                        rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
     return IKResult(q=torch.from_numpy(q), success=torch.from_numpy(np.array(ok)),
                     pos_err=torch.from_numpy(np.array(pos)),
                     rot_err=torch.from_numpy(np.array(rot)),
@@ -572,10 +586,12 @@ def _gradient_inputs(problem, opt):
     return terms, q_ref
 
 
-#: Problems with at most this many targets run a lean loop (the SX one on serial chains, in
-#: every mode but best effort); larger plain ones the PyTorch loop, larger ones with q_ref,
-#: best effort or several frames the numpy lean loop.
-LEAN_MAX_TARGETS = 64
+#: Problems with at most this many targets run a lean loop (the SX one, in every mode but best
+#: effort); larger plain ones the PyTorch loop, larger ones with q_ref, best effort or several
+#: frames the numpy lean loop. The SX loop's cost per target holds as the batch grows (a row
+#: costs its arithmetic) and the PyTorch loop's falls, so the hand-over sits where they meet
+#: (Panda: ~1000 targets), not where the SX loop is cheapest: no cliff at the hand-over.
+LEAN_MAX_TARGETS = 1024
 
 
 def _solve(robot, problem, opt, generator):
