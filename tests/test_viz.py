@@ -292,3 +292,57 @@ def test_missing_extra_names_the_install_command(monkeypatch, capsys):
         viz.view("panda", port=0)
     assert main(["view", "panda", "--port", "0"]) == 2
     assert 'pip install "difik[viz]"' in capsys.readouterr().err
+
+
+def test_target_drag_follows_like_a_teleoperated_arm():
+    """The target drives a difik.ik.Tracker: nearby targets are reached with small joint motions,
+    every move stays within velocity_limits * ik_dt * ik_ticks, a far target is approached at the
+    velocity limits (not reached at once), and slider changes restart the tracker from them."""
+    robot = difik.load("panda")
+    q_start = torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64)
+    vmax = robot.velocity_limits.numpy()
+    T0 = robot.fk(q_start).numpy()
+
+    def hand_error(viewer, T):
+        return float(np.linalg.norm(robot.fk(torch.as_tensor(viewer.q))[:3, 3].numpy()
+                                    - T[:3, 3]))
+
+    with viz.view(robot, port=0, q=q_start) as viewer:
+        t = viewer.targets["panda_hand"]
+        assert t.tracker.dt == pytest.approx(viewer.ik_dt)
+        bound = vmax * viewer.ik_dt * viewer.ik_ticks
+        for dx in (0.01, 0.02):  # two nearby targets, 1 cm apart
+            T = T0.copy()
+            T[0, 3] += dx
+            q_before = viewer.q.copy()
+            res = viewer.move_target("panda_hand", T)
+            dq = np.abs(viewer.q - q_before)
+            assert bool(res.success) and t.status.value.startswith("solved")
+            assert hand_error(viewer, T) < 1e-5
+            assert (dq <= bound).all() and 0 < dq.max() < 0.1, dq  # small: no jump
+        # a far target: two steps only, then it is approached, not reached
+        viewer.ik_ticks = 2
+        T = T0.copy()
+        T[1, 3] += 0.3
+        T[2, 3] -= 0.2
+        q_before = viewer.q.copy()
+        res = viewer.move_target("panda_hand", T)
+        dq = np.abs(viewer.q - q_before)
+        assert not bool(res.success) and res.extra["saturated"]
+        assert t.status.value.startswith("NOT solved") and "velocity-limited" in t.status.value
+        assert (dq <= vmax * viewer.ik_dt * 2 * (1 + 1e-9)).all()
+        assert dq.max() > 0.5 * viewer.ik_dt * 2 * vmax.min()  # at full speed on some joint
+        viewer.ik_ticks = 10
+        for _ in range(5):  # the same target, moved again (a drag's further updates)
+            res = viewer.move_target("panda_hand", T)
+            if bool(res.success):
+                break
+        assert bool(res.success) and hand_error(viewer, T) < 1e-5
+        # the sliders move the arm: the next move starts from the configuration shown
+        viewer.sliders[0].value = float(viewer.q[0]) + 0.2
+        q_slid = viewer.q.copy()
+        assert q_slid[0] == pytest.approx(float(viewer.sliders[0].value))
+        T_here = robot.fk(torch.as_tensor(q_slid)).numpy()
+        T_here[2, 3] += 0.005
+        res = viewer.move_target("panda_hand", T_here)
+        assert bool(res.success) and np.abs(viewer.q - q_slid).max() < 0.05
