@@ -1,6 +1,7 @@
 """Numerical IK benchmark: difik.ik.solve against Pinocchio, pytorch-kinematics and CasADi.
 
-    python benchmarks/ik.py [--sections single tracking best-effort frames batch casadi trac]
+    python benchmarks/ik.py [--sections single tracking best-effort frames sizes batch casadi
+                             trac]
                             [--n 1000] [--trac-n 10000] [--quick] [--threads N]
                             [--solvers difik pytorch-kinematics pytorch-kinematics-readme]
                             [--sequential 100] [--single-n 300] [--json out.json]
@@ -23,7 +24,9 @@ Sections (``--sections``, default all; e.g. ``--sections single tracking`` for a
   position success and the rotation error against CasADi/IPOPT's optimum (min rotation error
   subject to the position, hard limits).
 - ``frames``: Baxter's two grippers (pose pairs) and the Allegro hand's four fingertips
-  (positions), each solved as one several-frame IK.
+  (positions), each solved as one several-frame IK, as a batch and one target per call.
+- ``sizes``: the cost per target of one cold-start Panda solve against the batch size, from a
+  single ``(4, 4)`` target to 5000, and which loop ran (no cliff where the loops hand over).
 
 1. *Side by side*: ``--n`` random reachable pose targets (FK of uniform configurations inside the
    limits, fixed seed, float64, CPU), the same for every solver. Each solver's answers are verified
@@ -48,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import time
@@ -404,6 +408,8 @@ def best_effort(n: int, seed: int, casadi_n: int) -> dict:
     out = {"n": n, "position_success": res.success_rate, "ms_per_target": 1e3 * dt / n,
            "rot_err_median": float(res.rot_err.median()),
            "full_pose_success": full.success_rate}
+    out["single_ms_median"], out["single_success"] = single_calls(
+        robot, [T[i] for i in range(min(n, 50))], rotation="best_effort")
     if casadi_n:
         k = min(casadi_n, n)
         t0 = time.perf_counter()
@@ -420,6 +426,37 @@ def best_effort(n: int, seed: int, casadi_n: int) -> dict:
     return out
 
 
+def single_calls(robot, targets, **kw):
+    """Median wall time [ms] of one ``solve`` call per target (after a warm-up call), and the
+    success rate."""
+    import numpy as np
+
+    ik.solve(robot, targets[0], **kw)
+    ms, ok = [], 0
+    for t in targets:
+        t0 = time.perf_counter()
+        ok += int(ik.solve(robot, t, **kw).success)
+        ms.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(ms)), ok / len(targets)
+
+
+def batch_sizes(robot, sizes, seed: int) -> list:
+    """Per-target wall time of one plain cold-start solve of each batch size (the best of three
+    runs), and which loop ran: the cost per target must fall or hold as the batch grows."""
+    _, T = random_targets(robot, max(sizes), seed)
+    ik.solve(robot, T[:8])
+    out = []
+    for k in sizes:
+        best = math.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            res = ik.solve(robot, T[0] if k == 0 else T[:k])
+            best = min(best, time.perf_counter() - t0)
+        out.append({"batch": "(4, 4)" if k == 0 else k, "ms_per_target": 1e3 * best / max(k, 1),
+                    "path": res.extra["path"], "success": res.success_rate})
+    return out
+
+
 def several_frames(n: int, seed: int) -> dict:
     out = {}
     baxter = difik.load("baxter")
@@ -432,6 +469,9 @@ def several_frames(n: int, seed: int) -> dict:
     out["baxter two grippers (poses)"] = {
         "n": n, "success": res.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / n,
         "max_pos_err": float(res.pos_err.max()), "max_rot_err": float(res.rot_err.max())}
+    out["baxter two grippers (poses)"]["single_ms_median"], \
+        out["baxter two grippers (poses)"]["single_success"] = single_calls(
+            baxter, [{f: T[i, j] for j, f in enumerate(frames)} for i in range(min(n, 50))])
     k = min(10, n)
     t0 = time.perf_counter()
     cas = ik.solve_casadi(baxter, {f: T[:k, i] for i, f in enumerate(frames)},
@@ -448,10 +488,13 @@ def several_frames(n: int, seed: int) -> dict:
     out["allegro four fingertips (positions)"] = {
         "n": n, "success": res.success_rate, "ms_per_target": 1e3 * (time.perf_counter() - t0) / n,
         "max_pos_err": float(res.pos_err.max()), "max_rot_err": 0.0}
+    out["allegro four fingertips (positions)"]["single_ms_median"], \
+        out["allegro four fingertips (positions)"]["single_success"] = single_calls(
+            hand, [{f: P[i, j] for j, f in enumerate(tips)} for i in range(min(n, 50))])
     return out
 
 
-SECTIONS = ("single", "tracking", "best-effort", "frames", "batch", "casadi", "trac")
+SECTIONS = ("single", "tracking", "best-effort", "frames", "sizes", "batch", "casadi", "trac")
 
 
 def main(argv=None):
@@ -555,13 +598,15 @@ def run_sections(args, robot, report):
         rows = [["difik, rotation='best_effort'", f"{100 * b['position_success']:.1f}%",
                  f"{b['rot_err_median']:.4f}",
                  f"{100 * b.get('within_1e-4_of_casadi', float('nan')):.1f}%",
-                 f"{b['ms_per_target']:.2f}"]]
+                 f"{b['ms_per_target']:.2f}", f"{b['single_ms_median']:.2f}"]]
         if "casadi_n" in b:
             rows.append([f"CasADi/IPOPT (min rotation s.t. position), {b['casadi_n']} targets",
                          f"{100 * b['casadi_position_success']:.1f}%", "", "",
-                         f"{b['casadi_ms_per_target']:.1f}"])
+                         f"{b['casadi_ms_per_target']:.1f}", ""])
         print(markdown_table(["solver", "position reached (1e-5 m)", "rot err median [rad]",
-                              "rot err within 1e-4 rad of CasADi's", "ms/target (batch)"], rows))
+                              "rot err within 1e-4 rad of CasADi's", "ms/target (batch)",
+                              "ms/call, one target per call (median of 50; goal <= 0.5)"],
+                             rows))
         print(f"\n(the full pose with rotation='full': {100 * b['full_pose_success']:.0f}% "
               f"reached; difik below CasADi's rotation error by > 1e-6 rad on "
               f"{100 * b.get('better_than_casadi_by_more_than_1e-6', 0):.0f}%, largest excess "
@@ -572,10 +617,20 @@ def run_sections(args, robot, report):
         f = several_frames(args.frames_n, args.seed + 700)
         report["frames"] = f
         rows = [[k, v["n"], f"{100 * v['success']:.1f}%", f"{v['max_pos_err']:.1e}",
-                 f"{v['max_rot_err']:.1e}", f"{v['ms_per_target']:.2f}"] for k, v in f.items()]
+                 f"{v['max_rot_err']:.1e}", f"{v['ms_per_target']:.2f}",
+                 f"{v['single_ms_median']:.2f}" if "single_ms_median" in v else ""]
+                for k, v in f.items()]
         print(markdown_table(["robot, frames", "targets", "success (every frame)",
-                              "max pos err [m]", "max rot err [rad]", "ms/target (batch)"],
-                             rows))
+                              "max pos err [m]", "max rot err [rad]", "ms/target (batch)",
+                              "ms/call, one target per call (median of 50)"], rows))
+    if "sizes" in sec:
+        print("\n## Cost per target against the batch size (Panda, cold start, best of three)\n")
+        rows = batch_sizes(robot, [0, 1, 32, 64, 65, 100, 256, 1000, 1024, 1025, 2000, 5000],
+                           args.seed + 800)
+        report["sizes"] = rows
+        print(markdown_table(["batch", "ms/target", "loop", "success"],
+                             [[r["batch"], f"{r['ms_per_target']:.3f}", r["path"],
+                               f"{100 * r['success']:.1f}%"] for r in rows]))
     if "batch" in sec:
         batch_section(args, robot, report)
     if "casadi" in sec and args.casadi_n:

@@ -75,7 +75,7 @@ def test_one_step_is_the_projected_damped_least_squares_step(robots):
     # The second iteration's candidate, recomputed in numpy: dq = J^T (J J^T + lam I)^-1 e with
     # lam = mu |e|^2 + floor, capped at max_step, clamped to the limits; accepted if it lowers
     # the cost.
-    from difik.ik import small
+    from difik.ik import sx as small
 
     robot = robots("panda")
     opt = IKOptions()
@@ -252,3 +252,23 @@ def test_single_calls_wrap_continuous_joints_and_solve_prismatic_ones(robots):
     T = robot.fk(robot.sample(4, gen(16)))
     for i in range(4):
         assert bool(ik.solve(robot, T[i], generator=gen(17 + i)).success)
+
+
+def test_the_two_loops_take_the_same_steps(robots):
+    """The PyTorch loop (large batches) and the SX loop (everything else) are one step rule
+    written twice: from the same warm seeds, without random seeds or restarts, they return the
+    same answers after the same number of iterations."""
+    from difik.ik import numerical
+
+    robot = robots("panda")
+    g = gen(40)
+    q_true = robot.sample(16, g)
+    T = robot.fk(q_true)
+    q0 = robot.clamp(q_true + 0.15 * torch.randn(16, 7, generator=g, dtype=torch.float64))
+    opt = IKOptions(num_seeds=0, restarts=False)
+    problem = numerical.build_problem(robot, T, q0)
+    q_torch, it_torch, _ = numerical._solve_problem(problem, opt, None)
+    res = ik.solve(robot, T, q0=q0, options=opt)
+    assert res.extra["path"] == "lean" and bool(res.success.all())
+    torch.testing.assert_close(res.q, q_torch, rtol=0, atol=1e-10)
+    torch.testing.assert_close(res.iterations, it_torch, rtol=0, atol=0)

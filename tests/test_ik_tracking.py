@@ -291,7 +291,7 @@ def test_several_frames_input_errors(baxter):
 
 @pytest.mark.parametrize("name", ["panda", "tiago", "so101"])  # tiago: a prismatic torso joint
 def test_lean_chain_kinematics_match_the_kernel(robots, name):
-    from difik.ik import small
+    from difik.ik import seeds as small
 
     robot = robots(name)
     fk = small.fk_function(robot)

@@ -40,17 +40,14 @@ converge: finite and inside the limits, so an unreachable target fails honestly,
 exception. ``success`` and the errors are recomputed from that ``q`` by
 :func:`difik.ik.result.evaluate`.
 
-Three loops implement this method. The PyTorch loop below runs large plain batches (one frame,
-rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets), where its
-structure-of-arrays kernel streams over thousands of rows. Single targets and small batches (up
-to :data:`LEAN_MAX_TARGETS`, with or without ``q_ref``) on a serial chain run
-:mod:`difik.ik.sx`: each iteration of every row is one CasADi SX function evaluated by CasADi's
-virtual machine (a few microseconds per row and iteration, one call per block of iterations; a
-single Panda call ~0.2 ms). Trees, several frames, ``rotation="best_effort"`` and larger
-``q_ref`` batches run the float64 numpy loop of :mod:`difik.ik.small`, whose iterations cost a
-few dozen small array ops instead of ~80 eager torch ops. Both lean loops add the null-space
-step towards ``q_ref``; the numpy one also the position-first (prioritised) step of best effort.
-``extra["path"]`` says whether the batched loop or a lean one ran.
+Two loops implement this method. The PyTorch loop below runs large plain batches (one frame,
+rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets) and CUDA-sized
+work, where its structure-of-arrays kernel streams over thousands of rows. Everything else runs
+the CPU loop of :mod:`difik.ik.sx`: each iteration of every row is one CasADi SX function
+evaluated by CasADi's virtual machine (a few microseconds per row and iteration, one call per
+block of iterations; a single Panda call ~0.2 ms), for chains and trees, one frame or several,
+``q_ref`` and ``rotation="best_effort"``. ``extra["path"]`` says which loop ran ("batched" or
+"lean").
 """
 
 from __future__ import annotations
@@ -67,7 +64,8 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import ORTHONORMAL_TOL, as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
-from . import implicit, small, sx
+from . import implicit, sx
+from .seeds import fk_function, sampler, seed_table
 from .result import IKResult, evaluate
 
 
@@ -103,11 +101,12 @@ class IKOptions:
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
             seeds join a target still open (a warm start converges in a few).
         candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
-            (each a local minimum of the rotation error over the position's solutions) compared
-            before the least rotation error is returned; 1: the first answer (measured on 100
-            SO-101 targets 0.05 rad off a reachable pose: within 1e-4 rad of CasADi's optimum
-            on 92% / 94% / 96% with 4 / 8 / 16, at 1 / 1.4 / 3.2 times the time). With ``q0``
-            the answer reached from ``q0`` is kept (continuity when tracking).
+            (each a local minimum of the rotation error over the position's solutions; the
+            seeds are the seed table's nearest entries first, then random) compared before the
+            least rotation error is returned; 1: the first answer (measured on 40 SO-101
+            targets 0.05 rad off a reachable pose: within 1e-4 rad of CasADi's optimum on 95%
+            / 97.5% / 100% with 1 / 2 / 4, at 1 / 1.6 / 2.4 times the time). With ``q0`` the
+            answer reached from ``q0`` is kept (continuity when tracking).
         damping: initial LM damping factor ``mu`` of a seed: ``lambda = mu * cost + floor``.
         max_step: the largest change of one joint in one step [rad or m] (``inf``: no cap).
         threads: torch's intra-op threads during the solve (restored afterwards), or None to keep
@@ -130,7 +129,7 @@ class IKOptions:
     ref_gain: float = 1.0
     warm_iterations: int = 8
     seed_table: bool = True
-    candidates: int = 16
+    candidates: int = 4
 
     def __post_init__(self):
         if isinstance(self.rot_weight, (int, float)) and not isinstance(self.rot_weight, bool) \
@@ -439,11 +438,10 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
-    if weights is None and isinstance(rotation, str) and rotation == "full" and \
-            not isinstance(target, dict):
-        result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start)
-        if result is not None:
-            return result
+    result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights,
+                        t_start)
+    if result is not None:
+        return result
     problem = build_problem(robot, target, q0, q_ref=q_ref, kind=kind, rotation=rotation,
                             weights=weights)
     if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
@@ -484,27 +482,19 @@ def _plain_array(x, shapes):
     return a if a.dtype == np.float64 else a.astype(np.float64)
 
 
-def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
-    """One ``(4, 4)`` pose or ``(3,)`` position target on a float64 CPU serial chain, without
-    gradients, ``q0`` and ``q_ref`` of shape ``(dof,)``: :func:`build_problem`'s checks in plain
-    Python and the SX loop, without the batch machinery (a single call's overhead is most of
-    its cost). None where anything differs: the general path then solves it (or raises)."""
-    if not isinstance(robot, Robot) or robot.ee is None or robot.dtype != torch.float64 or \
-            robot.device.type != "cpu":
-        return None
-    t = _plain_array(target, ((4, 4), (3,), (1, 4, 4), (1, 3)))
+def _plain_target(x, kind):
+    """A float64 numpy ``(4, 4)`` pose or ``(3,)`` position that passes :func:`as_target`'s
+    checks (finite, orthonormal rotation, bottom row), from plain-Python arithmetic on its 16
+    numbers; None where anything differs (the general path then decides, or raises)."""
+    t = _plain_array(x, ((4, 4), (3,)))
     if t is None:
         return None
-    one = t.ndim in (2, 1) and t.shape != (1, 3)  # else a batch of one: (1, 4, 4) or (1, 3)
-    if not one:
-        t = t[0]
     pose = t.shape == (4, 4)
     if kind not in (None, "pose" if pose else "position"):
         return None
     v = t.ravel().tolist()
     if not all(map(math.isfinite, v)):
         return None
-    n = robot.dof
     if pose:
         a, b, c, _, d, e, f, _, g, h, i, _, x, y, z, w = v
         dev = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
@@ -514,6 +504,49 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
         if dev > ORTHONORMAL_TOL or det < 0 or max(abs(x), abs(y), abs(z), abs(w - 1.0)) > \
                 ORTHONORMAL_TOL:
             return None
+    return t
+
+
+def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights, t_start):
+    """One target per call on a float64 CPU robot, without gradients: a ``(4, 4)`` pose, a
+    ``(3,)`` position, a batch of one (``(1, 4, 4)``, ``(1, 3)``), or a dict of unbatched
+    targets; ``q0`` and ``q_ref`` of shape ``(dof,)``. :func:`build_problem`'s checks in plain
+    Python and the SX loop, without the batch machinery (a single call's overhead is most of
+    its cost). None where anything differs: the general path then solves it (or raises)."""
+    if not isinstance(robot, Robot) or robot.dtype != torch.float64 or \
+            robot.device.type != "cpu":
+        return None
+    one = True
+    if isinstance(target, dict):
+        if not target or isinstance(kind, str) and kind is not None:
+            return None
+        frames = list(target)
+        known = robot._frame_index
+        if not all(isinstance(f, str) and f in known for f in frames):
+            return None
+        kinds_in = kind if isinstance(kind, dict) else {}
+        ts = [_plain_target(target[f], kinds_in.get(f)) for f in frames]
+        if any(t is None for t in ts):
+            return None
+        try:
+            rot = _per_frame(rotation, frames, "rotation", _check_rotation)
+            wts = _per_frame(weights, frames, "weights", _check_weight)
+        except InvalidArgumentError:
+            return None
+    else:
+        if robot.ee is None or weights is not None or isinstance(rotation, dict) or \
+                isinstance(kind, dict):
+            return None
+        t = _plain_array(target, ((1, 4, 4), (1, 3)))
+        if t is not None:  # a batch of one keeps its batch axis
+            one, target = False, t[0]
+        t = _plain_target(target, kind)
+        if t is None or rotation not in ("full", "best_effort", None):
+            return None
+        frames, ts, rot, wts = None, [t], [rotation or "full"], [1.0]
+    kinds = ["pose" if t.shape == (4, 4) else "position" for t in ts]
+    best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+    n = robot.dof
     qs = []
     for x in (q0, q_ref):
         if x is None:
@@ -530,16 +563,19 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
     q0_np, q_ref_np = qs
     if q0_np is None and opt.num_seeds == 0:
         return None  # refused by the general path
-    kern = sx.kernel(robot, pose, opt, ref=q_ref_np is not None)
-    if kern is None:
-        return None
-    tgt = np.empty((1, 12))
-    if pose:
-        tgt[0, :3] = t[:3, 3]
-        tgt[0, 3:] = t[:3, :3].ravel()
+    ref = q_ref_np is not None
+    if frames is None and not best[0]:
+        kern = sx.kernel(robot, kinds[0] == "pose", opt, ref=ref)
     else:
-        tgt[0, :3] = t
-        tgt[0, 3:] = 0.0
+        kern = sx.kernel(robot, True, opt, ref=ref, frames=frames or [robot.ee], kinds=kinds,
+                         weights=wts, best=best)
+    tgt = np.zeros((1, 12 * len(ts)))
+    for i, t in enumerate(ts):
+        if t.shape == (4, 4):
+            tgt[0, 12 * i:12 * i + 3] = t[:3, 3]
+            tgt[0, 12 * i + 3:12 * i + 12] = t[:3, :3].ravel()
+        else:
+            tgt[0, 12 * i:12 * i + 3] = t
     if q0_np is None:
         seeds = np.empty((1, 0, n))
     else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
@@ -548,30 +584,39 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, t_start):
             seeds = np.where(kern.cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi,
                              seeds)
         seeds = seeds[None, None]
-    table = small.seed_table(robot, small.fk_function(robot)) if (
-        opt.seed_table and q_ref_np is None and q0_np is None) else None
+    table = None
+    if opt.seed_table and not ref and q0_np is None:
+        table = seed_table(robot, fk_function(robot)) if frames is None else \
+            sx.frames_table(robot, frames, kinds)
     q, it, extra = sx.solve(kern, tgt, seeds, None if q_ref_np is None else q_ref_np[None],
                             opt, kern.sampler(generator), table=table)
-    pos, rot = kern.errors(q, tgt)
-    pos, rot, q = float(pos[0]), float(rot[0]), q[0]
+    pos, rot_e = kern.errors(q, tgt)
+    q = q[0]
     lo, hi = kern.lower_list, kern.upper_list
-    ok = pos <= opt.pos_tol and (not pose or rot <= opt.rot_tol) and all(
-        lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
+    ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
+    if frames is None:
+        pos, rot_e = pos[0, ...], rot_e[0, ...]
+        ok = ok and float(pos) <= opt.pos_tol and (
+            kinds[0] != "pose" or best[0] or float(rot_e) <= opt.rot_tol)
+    else:
+        pos, rot_e = pos[0], rot_e[0]
+        ok = ok and all(float(p_) <= opt.pos_tol for p_ in pos) and all(
+            float(r_) <= opt.rot_tol for r_, k, b in zip(rot_e, kinds, best)
+            if k == "pose" and not b)
     extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
     extra["path"] = "lean"
     # 0-d tensors from numpy (torch.tensor of a Python number costs a few times as much)
-    if not one:  # a batch of one keeps its batch axis
+    res = IKResult(q=torch.from_numpy(q), success=torch.from_numpy(np.array(ok)),
+                   pos_err=torch.from_numpy(np.array(pos)),
+                   rot_err=torch.from_numpy(np.array(rot_e)),
+                   iterations=torch.from_numpy(it[0, ...].copy()), pos_tol=opt.pos_tol,
+                   rot_tol=opt.rot_tol, time_s=0.0, extra=extra)
+    if not one:
+        res.q, res.success, res.pos_err, res.rot_err, res.iterations = (
+            v[None] for v in (res.q, res.success, res.pos_err, res.rot_err, res.iterations))
         extra["seeds_used"] = extra["seeds_used"].reshape(1)
-        return IKResult(q=torch.from_numpy(q[None]), success=torch.from_numpy(np.array([ok])),
-                        pos_err=torch.from_numpy(np.array([pos])),
-                        rot_err=torch.from_numpy(np.array([rot])),
-                        iterations=torch.from_numpy(it.copy()), pos_tol=opt.pos_tol,
-                        rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
-    return IKResult(q=torch.from_numpy(q), success=torch.from_numpy(np.array(ok)),
-                    pos_err=torch.from_numpy(np.array(pos)),
-                    rot_err=torch.from_numpy(np.array(rot)),
-                    iterations=torch.from_numpy(it[0, ...].copy()), pos_tol=opt.pos_tol,
-                    rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
+    res.time_s = time.perf_counter() - t_start
+    return res
 
 
 def _gradient_inputs(problem, opt):
@@ -586,11 +631,10 @@ def _gradient_inputs(problem, opt):
     return terms, q_ref
 
 
-#: Problems with at most this many targets run a lean loop (the SX one, in every mode but best
-#: effort); larger plain ones the PyTorch loop, larger ones with q_ref, best effort or several
-#: frames the numpy lean loop. The SX loop's cost per target holds as the batch grows (a row
-#: costs its arithmetic) and the PyTorch loop's falls, so the hand-over sits where they meet
-#: (Panda: ~1000 targets), not where the SX loop is cheapest: no cliff at the hand-over.
+#: Plain problems (one frame, rotation in full, no q_ref) with more than this many targets run
+#: the PyTorch loop; everything else runs the SX loop. The SX loop's cost per target holds as
+#: the batch grows (a row costs its arithmetic) and the PyTorch loop's falls, so the hand-over
+#: sits where they meet (Panda: ~1000 targets), not where the SX loop is cheapest: no cliff.
 LEAN_MAX_TARGETS = 1024
 
 
@@ -607,97 +651,50 @@ def _solve(robot, problem, opt, generator):
             q, it, extra = _solve_problem(problem, opt, generator)
         extra["path"] = "batched"
         return q, it, extra
-    sample = small.sampler(robot, generator)
+    sample = sampler(robot, generator)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
-    kern = None
-    if not any(problem.best) and n <= LEAN_MAX_TARGETS:
-        # (a row costs the SX machine its arithmetic; numpy's loop amortises its per-op cost
-        # over more rows: ~1.3x faster from a few hundred q_ref targets on)
-        if problem.frames is None:
-            kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
-        else:
-            kern = sx.kernel(robot, True, opt, ref=q_ref is not None, frames=problem.frames,
-                             kinds=problem.kinds, weights=problem.weights)
-    if kern is not None:  # the iterations in CasADi's SX virtual machine
-        tgt = np.zeros((n, 12 * kern.F))
-        if problem.frames is None:
-            tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
-            if problem.R_target is not None:
-                tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
-        else:
-            for i, (f, k) in enumerate(zip(problem.frames, problem.kinds)):
-                t = problem.target[f].detach().cpu().double().numpy()
-                if k == "pose":
-                    t = t.reshape(n, 4, 4)
-                    tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
-                    tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(n, 9)
-                else:
-                    tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
-        table = small.seed_table(robot, small.fk_function(robot)) if (
-            opt.seed_table and q_ref is None and not seeds.shape[1]
-            and problem.frames is None) else None
-        q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
-        extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
-        extra["path"] = "lean"
-        if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
-            pos, rot = kern.errors(q, tgt)
-            ok = ((q >= kern.lower) & (q <= kern.upper)).all(-1) & np.isfinite(q).all(-1)
-            if problem.frames is None:
-                ok &= pos <= opt.pos_tol
-                if problem.R_target is not None:
-                    ok &= rot <= opt.rot_tol
-            else:
-                ok &= (pos <= opt.pos_tol).all(-1)
-                judged = np.array([k == "pose" for k in problem.kinds])
-                ok &= ((rot <= opt.rot_tol) | ~judged).all(-1)
-            extra["_errors"] = (pos, rot, ok)
-        return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
-                torch.as_tensor(it, device=robot.device), extra)
-    prob = _lean_problem(robot, problem, opt)  # trees, several frames, best effort
-    with torch_threads(opt.threads):  # the torch kernel of trees and several frames
-        q, it, extra = small.solve_rows(prob, seeds, q_ref, opt, sample,
-                                        warm_iterations=opt.warm_iterations)
-    extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
-    extra["path"] = "lean"
-    if isinstance(prob.fk, small.ChainFK) and robot.dtype == torch.float64:
-        # Judged here, from the returned q, by the same float64 FK (saves ~20 torch ops).
-        extra["_errors"] = small.evaluate(
-            prob.fk, prob.p_t[:, 0], None if prob.R_t is None else prob.R_t[:, 0], q,
-            prob.lower, prob.upper, opt.pos_tol, opt.rot_tol, judge_rotation=not problem.best[0])
-    return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
-            torch.as_tensor(it, device=robot.device), extra)
-
-
-def _lean_problem(robot, problem, opt):
-
-    from . import small
-
-    n = problem.n
+    if problem.frames is None and not problem.best[0]:
+        kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
+    else:  # several frames, or best effort: the kernel's stacked task
+        kern = sx.kernel(robot, True, opt, ref=q_ref is not None,
+                         frames=problem.frames or [robot.ee], kinds=problem.kinds,
+                         weights=problem.weights, best=problem.best)
+    tgt = np.zeros((n, 12 * kern.F))
     if problem.frames is None:
-        fk = small.fk_function(robot)
-        p_t = problem.p_target.detach().cpu().double().numpy().reshape(n, 1, 3)
-        R_t = None if problem.R_target is None else \
-            problem.R_target.detach().cpu().double().numpy().reshape(n, 1, 3, 3)
+        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
+        if problem.R_target is not None:
+            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
     else:
-        fk = small.fk_function(robot, problem.frames)
-        F = len(problem.frames)
-        p_t = np.zeros((n, F, 3))
-        R_t = np.tile(np.eye(3), (n, F, 1, 1))
         for i, (f, k) in enumerate(zip(problem.frames, problem.kinds)):
             t = problem.target[f].detach().cpu().double().numpy()
             if k == "pose":
                 t = t.reshape(n, 4, 4)
-                p_t[:, i], R_t[:, i] = t[:, :3, 3], t[:, :3, :3]
+                tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
+                tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(n, 9)
             else:
-                p_t[:, i] = t.reshape(n, 3)
-    pose = [k == "pose" for k in problem.kinds]
-    w = np.asarray(problem.weights, float)
-    return small.Problem(fk, p_t, R_t if any(pose) else None, pose, problem.best, w,
-                         w * opt.rot_weight, problem.frames is not None,
-                         robot.lower.detach().cpu().double().numpy(),
-                         robot.upper.detach().cpu().double().numpy(),
-                         robot.continuous.detach().cpu().numpy())
+                tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
+    table = None
+    if opt.seed_table and q_ref is None and not seeds.shape[1]:
+        table = seed_table(robot, fk_function(robot)) if \
+            problem.frames is None else sx.frames_table(robot, problem.frames, problem.kinds)
+    q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+    extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
+    extra["path"] = "lean"
+    if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
+        pos, rot = kern.errors(q, tgt)
+        ok = ((q >= kern.lower) & (q <= kern.upper)).all(-1) & np.isfinite(q).all(-1)
+        judged = np.array([k == "pose" and not b for k, b in zip(problem.kinds, problem.best)])
+        if problem.frames is None:
+            ok &= pos <= opt.pos_tol
+            if judged[0]:
+                ok &= rot <= opt.rot_tol
+        else:
+            ok &= (pos <= opt.pos_tol).all(-1)
+            ok &= ((rot <= opt.rot_tol) | ~judged).all(-1)
+        extra["_errors"] = (pos, rot, ok)
+    return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
+            torch.as_tensor(it, device=robot.device), extra)
 
 
 def _result(robot, problem, opt, q, iterations, extra, t_start):

@@ -1,33 +1,42 @@
-"""The lean IK loop's iterations as one CasADi SX function per robot: few calls per solve.
+"""The CPU IK loop: its iterations as one CasADi SX function per robot and problem kind.
 
 One Panda target per call is a few hundred floating-point operations per seed and iteration; in
 numpy or eager PyTorch each of the ~40 array operations of an iteration costs microseconds of
 dispatch, which is the whole cost of a single solve. Here the whole per-row update (FK, the
 geometric Jacobian, the pose error, the projected Levenberg-Marquardt step with its damping rule,
-the acceptance test, and with ``q_ref`` the null-space step towards it and its stopping rule) is
-written once in CasADi's SX for one row, over the robot's own float64 constants
-(:func:`difik.casadi_kinematics.symbolic_kinematics`), unrolled over a block of iterations and
-mapped over the rows. CasADi evaluates it in its SX virtual machine (no compiler, no code
-generation: the PyPI wheel alone), through its buffer interface on numpy memory: ~2000
-instructions, 3-10 us (the machine's phase) per row and iteration on Panda, one call per block.
-Python only decides what the loop of
-:mod:`difik.ik.small` decides between iterations: which targets are done, which seeds restart,
-which targets get more seeds.
+the acceptance test, with ``q_ref`` the null-space step towards it and its stopping rule, with
+``rotation="best_effort"`` the prioritised step) is written once in CasADi's SX for one row, over
+the robot's own float64 constants (:func:`difik.casadi_kinematics.symbolic_kinematics`: one
+symbolic chain per target frame, stacked for several frames, trees and mimic joints included),
+unrolled over a block of iterations and mapped over the rows. CasADi evaluates it in its SX
+virtual machine (no compiler, no code generation: the PyPI wheel alone), through its buffer
+interface on numpy memory: ~2000 instructions, 3-10 us (the machine's phase) per row and
+iteration on Panda, one call per block. Python decides between blocks: which targets are done,
+which seeds restart, which targets get more seeds, which best-effort answers to compare.
 
-The arithmetic is that of :mod:`difik.ik.small` (same step, same damping rule, same safeguards,
-same constants), row by row; the differences: rows are looked at after each block, so a row
-that meets its tolerances is frozen until then instead of leaving at once; the seed table's
-nearest entry runs alone first; the rows grow less (:data:`TAIL_ROWS`), since here a row costs
-its arithmetic; and the undamped null-space step gets one step of iterative refinement (also
-in the numpy loop).
+This loop and the PyTorch loop of :mod:`difik.ik.numerical` (large plain batches, CUDA) are the
+two implementations of one step rule: same step, damping rule, safeguards and constants
+(``tests/test_ik_sx.py`` pins them to the same answers). What differs: rows are looked at after
+each block, so a row that meets its tolerances is frozen until then instead of leaving at once;
+the seed table's nearest entry runs alone first; the rows grow less (:data:`TAIL_ROWS`), since
+here a row costs its arithmetic; and the modes (``q_ref``, best effort) exist here only.
+
+- ``q_ref``: within the band (100x the tolerances), ``dq = J^+ (e - J d) + d`` with
+  ``d = gain (q_ref - q)``, undamped, with one step of iterative refinement; steps must lower the
+  merit ``|q - q_ref|^2 + 10 |e|``; a row is done when it meets the tolerances and the merit is
+  stationary (relative 1e-6), or after six rejected steps.
+- Best effort (position first): ``dq1 = Jp^+ ep``, ``Np = I - Jp^+ Jp``, ``Jh = Jr Np``,
+  ``dq = dq1 + Jh^+ (er - Jr dq1)`` (Siciliano-Slotine), the rotation's damping ``mu_r`` of its
+  own; ``h`` is the rotation cost, stationary at a relative 1e-9 or 1e-7 rad; a done row of a
+  cold start records its answer and restarts until ``candidates`` answers are compared.
 
 Row state, one float64 row of ``X (R, width)`` per seed (see :class:`Layout`):
-``q | e | J | cost | mu | nu | slow | it | near | fresh | stall`` and, with ``q_ref``,
-``h | band | polish | gn | done``. ``e`` and ``J`` are the weighted task error ``[p_t - p;
-w log(R_t R^T)]`` and Jacobian at ``q`` (``J`` row-major), ``cost = |e|^2``, ``it`` the row's
-iterations since its seed, ``fresh`` a seed whose FK has not been evaluated yet, ``stall`` a row
-that the loop restarts from a new seed (with restarts), ``done`` a ``q_ref`` row that has
-finished.
+``q | e | J | cost | mu | nu | slow | it | near | fresh | stall`` and, with ``q_ref`` or best
+effort, ``h | band | polish | gn | done`` (and ``mu_r``). ``e`` and ``J`` are the weighted task
+error ``[p_t - p; w log(R_t R^T)]`` per frame and Jacobian at ``q`` (``J`` row-major),
+``cost = |e|^2`` over the primary rows, ``it`` the row's iterations since its seed, ``fresh`` a
+seed whose FK has not been evaluated yet, ``stall`` a row that the loop restarts from a new seed
+(with restarts), ``done`` a row of a mode that has finished.
 """
 
 from __future__ import annotations
@@ -38,7 +47,34 @@ import threading
 import numpy as np
 
 from ..errors import InvalidArgumentError
-from . import small
+from . import seeds
+
+#: The step rule's constants (the PyTorch loop of :mod:`difik.ik.numerical` has the same ones).
+#: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
+#: ``_PATIENCE`` iterations in a row is stalled.
+_PROGRESS = 0.05
+_PATIENCE = 6
+_MU_MIN, _MU_MAX = 1e-12, 1e3
+#: Damping of the null-space projectors (nearly exact projections, kept SPD).
+_LAM0 = 1e-10
+#: The secondary objective is stationary when one step lowers it by less than this fraction.
+_STATIONARY = 1e-6
+_STATIONARY_ROT = 1e-9
+_NEAR_REJECTS = 6
+#: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
+#: many times the tolerances, so that its curvature can move the primary error a little.
+_BAND = 100.0
+#: ... and at least this wide [m, rad], so that very tight tolerances still leave room.
+_BAND_MIN = (1e-4, 1e-3)
+#: The merit's weight of the primary error [objective / m]: above the multipliers of the
+#: secondary problems (|q - q_ref|^2 over a few radians, rotation errors of a few degrees).
+_NU = 10.0
+_EPS64 = float(np.finfo(np.float64).eps)
+_FLOOR = math.sqrt(np.finfo(np.float64).eps) * 1e-2
+#: Targets still open after this many iterations get more seeds, and many more after
+#: ``_LONG_AFTER``.
+_GROW_AFTER = 8
+_LONG_AFTER = 20
 
 #: Iterations per call of the kernel: the loop looks at the rows every BLOCK iterations, the
 #: first time after FIRST from the seed table (the seed's evaluation and six steps: 66% of
@@ -52,7 +88,7 @@ FIRST_WARM = 5
 FIRST_SEEDS = 1
 LATE_TABLE = 2
 #: Rows the loop grows to (over all open targets) once a target takes longer than
-#: ``small._GROW_AFTER`` iterations, and after ``small._LONG_AFTER``. A row costs its share of
+#: ``_GROW_AFTER`` iterations, and after ``_LONG_AFTER``. A row costs its share of
 #: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
 TAIL_ROWS = 8
 LONG_ROWS = 64
@@ -61,7 +97,7 @@ LONG_ROWS = 64
 class Layout:
     """Column offsets of the row state."""
 
-    def __init__(self, n: int, m: int, ref: bool):
+    def __init__(self, n: int, m: int, ref: bool, best: bool = False):
         self.n, self.m, self.ref = n, m, ref
         o = 0
         self.q = slice(o, o + n)
@@ -71,8 +107,10 @@ class Layout:
         self.J = slice(o, o + m * n)
         o += m * n
         names = ["cost", "mu", "nu", "slow", "it", "near", "fresh", "stall"]
-        if ref:
+        if ref or best:
             names += ["h", "band", "polish", "gn", "done"]
+        if best:
+            names += ["mu_r"]
         for name in names:
             setattr(self, name, o)
             o += 1
@@ -180,7 +218,7 @@ class Kernel:
     """
 
     def __init__(self, robot, pose: bool, opt, ref: bool, frames=None, kinds=None,
-                 weights=None):
+                 weights=None, best=None):
         from ..casadi_kinematics import import_casadi
 
         ca = self.ca = import_casadi()
@@ -188,12 +226,17 @@ class Kernel:
         if frames is None:  # the end effector
             frames, kinds, weights = [robot.ee], ["pose" if pose else "position"], [1.0]
         F = len(frames)
+        best = [False] * F if best is None else [bool(b) and k == "pose"
+                                                 for b, k in zip(best, kinds)]
+        self.best_frames = best
+        self.best = any(best)
+        self.modes = ref or self.best
         fkjs = [frame_kinematics(robot, f) for f in frames]
         rows = [6 if k == "pose" else 3 for k in kinds]
         m = sum(rows)
         self.n, self.m, self.pose, self.ref = n, m, pose, ref
         self.F, self.frames, self.kinds = F, list(frames), list(kinds)
-        self.L = L = Layout(n, m, ref)
+        self.L = L = Layout(n, m, ref, self.best)
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
         cont = robot.continuous.detach().cpu().numpy().astype(bool)
@@ -208,15 +251,17 @@ class Kernel:
         self.fresh_row = np.zeros(L.width)  # a seed's row before its evaluation
         self.fresh_row[L.cost] = np.inf
         self.fresh_row[L.mu], self.fresh_row[L.nu], self.fresh_row[L.fresh] = damping, 2.0, 1.0
-        if ref:
+        if self.modes:
             self.fresh_row[L.h], self.fresh_row[L.gn] = np.inf, gain
+        if self.best:
+            self.fresh_row[L.mu_r] = damping
         seed_its = float(opt.seed_iterations)
-        stationary = min(small._STATIONARY, 0.1 * opt.pos_tol)
+        stationary = min(_STATIONARY, 0.1 * opt.pos_tol)
         step_tol = max(opt.pos_tol, 1e-12)
-        bp2 = max(ptol2 * small._BAND ** 2, small._BAND_MIN[0] ** 2)
-        br2 = max(rtol2 * small._BAND ** 2, small._BAND_MIN[1] ** 2)
+        bp2 = max(ptol2 * _BAND ** 2, _BAND_MIN[0] ** 2)
+        br2 = max(rtol2 * _BAND ** 2, _BAND_MIN[1] ** 2)
         tiny = float(np.finfo(np.float64).tiny)
-        eps64 = small._EPS64
+        eps64 = _EPS64
         two_pi = 2.0 * math.pi
 
         X = ca.SX.sym("X", L.width)
@@ -249,11 +294,11 @@ class Kernel:
 
         def within(e, p2, r2):
             """Every frame's squared position error within ``p2`` and its rotation's within
-            ``r2`` (``e`` weighted)."""
+            ``r2`` (``e`` weighted; best-effort rotations are not judged)."""
             ok = None
-            for o, is_pose, wp, wr in self.row_blocks:
+            for (o, is_pose, wp, wr), b in zip(self.row_blocks, best):
                 c = ca.dot(e[o:o + 3], e[o:o + 3]) <= p2 * wp * wp
-                if is_pose:
+                if is_pose and not b:
                     c = ca.logic_and(c, ca.dot(e[o + 3:o + 6], e[o + 3:o + 6]) <= r2 * wr * wr)
                 ok = c if ok is None else ca.logic_and(ok, c)
             return ok
@@ -293,13 +338,13 @@ class Kernel:
                   for i in range(m)]
             if ref:
                 dref = [d if free[c] is None else d * free[c] for c, d in enumerate(dref)]
-                lam = ca.if_else(sec, small._FLOOR,
-                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + small._FLOOR)
+                lam = ca.if_else(sec, _FLOOR,
+                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
                 rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
                 dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
                 dq = [dq[c] + dref[c] for c in range(n)]
             else:
-                lam = mu * ca.fmin(cost, 1e100) + small._FLOOR
+                lam = mu * ca.fmin(cost, 1e100) + _FLOOR
                 dq = _dls(ca, Jh, e, lam, m, n)
             if max_step is not None:
                 big = ca.fabs(dq[0])
@@ -328,19 +373,19 @@ class Kernel:
                 d_c = [qref[c] - q_c[c] for c in range(n)]
                 d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
                 h_c = _dot([d * d for d in d_c])
-                merit_ok = (h_c + small._NU * ca.sqrt(cost_c)
-                            <= h + small._NU * ca.sqrt(cost) + 8 * eps64 * h)
+                merit_ok = (h_c + _NU * ca.sqrt(cost_c)
+                            <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
                 acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
                 shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
                 mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
                 nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
-                mu_n = ca.fmin(ca.fmax(mu_n, small._MU_MIN), small._MU_MAX)
+                mu_n = ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX)
             else:
                 acc = cost_c < cost
                 shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, 0.0), 1.0) - 1) ** 3, 1 / 3)
                 mu_n = ca.if_else(acc, mu * shrink, mu * nu)
                 nu_n = ca.if_else(acc, 2.0, 2 * nu)
-            progress = ca.logic_and(acc, cost_c <= (1 - small._PROGRESS) * cost)
+            progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
             slow_n = ca.if_else(progress, 0.0, slow + 1)
             if ref:
                 ok_n = sec * acc
@@ -362,19 +407,19 @@ class Kernel:
             if ref:
                 gn_n = ca.if_else(fresh, gain, gn_n)
                 band_n = ca.if_else(take, band_c, band)
-                stuck = band * (1 - polish) * (slow_n >= small._NEAR_REJECTS)
+                stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
                 done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
                 unstick = stuck * (1 - near_n) * (1 - fresh)
                 polish_n = ca.fmin(polish + unstick, 1.0)
                 slow_n = ca.if_else(unstick, 0.0, slow_n)
                 stall = (1 - band_n) * ca.fmin(
-                    (slow_n >= small._PATIENCE) + (mu_n >= small._MU_MAX) + (it_n >= seed_its)
+                    (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
                     + (1 - (cost_n < np.inf)), 1.0)
                 tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
                 keep = [h, band, polish, gn, x[L.done]]
                 tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
             else:
-                stall = (1 - near_n) * ca.fmin((slow_n >= small._PATIENCE) + (it_n >= seed_its),
+                stall = (1 - near_n) * ca.fmin((slow_n >= _PATIENCE) + (it_n >= seed_its),
                                                1.0)
                 tail = []
             counters = [ca.if_else(stop, old, new) for old, new in
@@ -385,6 +430,160 @@ class Kernel:
                    + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
             return ca.vertcat(*out)
 
+        # best effort: the rows of the primary task (positions, judged rotations) and of the
+        # secondary one (best-effort rotations)
+        prim, secr = [], []
+        for (o, is_pose, _, _), b in zip(self.row_blocks, best):
+            prim += [o, o + 1, o + 2]
+            if is_pose:
+                (secr if b else prim).extend([o + 3, o + 4, o + 5])
+        lam0 = _LAM0
+        stationary_rot = min(_STATIONARY_ROT, 0.1 * opt.pos_tol)
+        rtol2_sec = [rtol2 * self.row_blocks[i][3] ** 2 for i in range(F) if best[i]]
+
+        def iteration_best(x, fresh_seeds=False):
+            """One iteration of a best-effort row (the numpy loop's prioritised step: the
+            position first, the rotation in its null space, ``q_ref`` in what is left)."""
+            q = [x[i] for i in range(n)]
+            e = [x[L.e.start + i] for i in range(m)]
+            J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
+            cost, mu, nu, slow, it = (x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it])
+            near, fresh = x[L.near], (ca.SX(1.0) if fresh_seeds else x[L.fresh])
+            band, polish, gn, h, mu_r = x[L.band], x[L.polish], x[L.gn], x[L.h], x[L.mu_r]
+            stop = x[L.done]
+            sec = band * (1 - polish)
+            eP, JP = [e[i] for i in prim], [J[i] for i in prim]
+            eS, JS = [e[i] for i in secr], [J[i] for i in secr]
+            mP, mS = len(eP), len(eS)
+            g = [_dot([JP[i][c] * eP[i] for i in range(mP)] + [JS[i][c] * eS[i]
+                                                                for i in range(mS)])
+                 for c in range(n)]
+            if ref:
+                dref = [qref[c] - q[c] for c in range(n)]
+                dref = [(wrap(d) if cont[c] else d) * (gn * sec) for c, d in enumerate(dref)]
+                g = [g[c] + dref[c] for c in range(n)]
+            free = []
+            for c in range(n):
+                if cont[c]:
+                    free.append(ca.SX(1.0))
+                else:
+                    held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
+                                       ca.logic_and(q[c] >= hi[c], g[c] > 0))
+                    free.append(1 - held)
+            JPh = [[JP[i][c] * free[c] for c in range(n)] for i in range(mP)]
+            JSh = [[JS[i][c] * free[c] for c in range(n)] for i in range(mS)]
+            lam = ca.if_else(sec, _FLOOR,
+                             mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
+            dq1 = _dls(ca, JPh, eP, lam, mP, n)
+            # Np = I - JPh^T (JPh JPh^T + lam0 I)^-1 JPh
+            A0 = [[_dot([JPh[i][t] * JPh[j][t] for t in range(n)]) + (lam0 if i == j else 0.0)
+                   for j in range(i + 1)] for i in range(mP)]
+            solve0 = _cholesky(ca, A0, mP)
+            Y = [solve0([JPh[i][c] for i in range(mP)]) for c in range(n)]
+            Np = [[(1.0 if r == c else 0.0) - _dot([JPh[i][r] * Y[c][i] for i in range(mP)])
+                   for c in range(n)] for r in range(n)]
+            Jh = [[_dot([JSh[i][t] * Np[t][c] for t in range(n)]) for c in range(n)]
+                  for i in range(mS)]
+            r2 = [eS[i] - _dot([JSh[i][c] * dq1[c] for c in range(n)]) for i in range(mS)]
+            lam_r = mu_r * _dot([v * v for v in eS]) + _FLOOR
+            dq2 = _dls(ca, Jh, r2, lam_r, mS, n)
+            dq = [dq1[c] + dq2[c] * (1 - polish) for c in range(n)]
+            if ref:
+                dref = [d * free[c] for c, d in enumerate(dref)]
+                t_ = [_dot([Np[c][k] * dref[k] for k in range(n)]) for c in range(n)]
+                z = _dls(ca, Jh, [_dot([Jh[i][c] * t_[c] for c in range(n)]) for i in range(mS)],
+                         ca.SX(lam0), mS, n)
+                dq = [dq[c] + t_[c] - z[c] for c in range(n)]
+            if max_step is not None:
+                big = ca.fabs(dq[0])
+                for c in range(1, n):
+                    big = ca.fmax(big, ca.fabs(dq[c]))
+                scale = max_step / ca.fmax(big, max_step)
+                dq = [d * scale for d in dq]
+            q_c, dq_p = [], []
+            for c in range(n):
+                if cont[c]:
+                    qc = wrap(q[c] + dq[c])
+                    dp = dq[c]
+                else:
+                    qc = ca.fmin(ca.fmax(q[c] + dq[c], lo[c]), hi[c])
+                    dp = qc - q[c]
+                q_c.append(ca.if_else(fresh, q[c], qc))
+                dq_p.append(dp * (1 - fresh))
+            e_c, J_c = task(ca.vertcat(*q_c))
+            eP_c = [e_c[i] for i in prim]
+            eS_c = [e_c[i] for i in secr]
+            cost_c = _dot([v * v for v in eP_c])
+            h_c = _dot([v * v for v in eS_c])
+            if ref:
+                d_c = [qref[c] - q_c[c] for c in range(n)]
+                d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
+                h_c = h_c + 1e-9 * _dot([d * d for d in d_c])
+            near_c = within(e_c, ptol2, rtol2)
+            band_c = within(e_c, bp2, br2)
+            r = [eP[i] - _dot([JPh[i][c] * dq_p[c] for c in range(n)]) for i in range(mP)]
+            pred = cost - _dot([ri * ri for ri in r])
+            rho = (cost - cost_c) / ca.fmax(pred, tiny)
+            merit_ok = (h_c + _NU * ca.sqrt(cost_c)
+                        <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
+            acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
+            shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
+            mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
+            nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
+            mu_n = ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX)
+            progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
+            slow_n = ca.if_else(progress, 0.0, slow + 1)
+            ok_n = sec * acc
+            bad_n = sec * (1 - acc)
+            mu_r_n = ca.if_else(ok_n, ca.fmax(mu_r / 3, _MU_MIN),
+                                ca.if_else(bad_n, mu_r * 4, mu_r))
+            gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
+            hh = ca.if_else(h < np.inf, h, 0.0)
+            stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh + 2e-7 * ca.sqrt(hh) + 1e-30)
+            slow_n = ca.if_else(ok_n, 0.0, slow_n)
+            mu_n = ca.if_else(fresh, damping, mu_n)
+            nu_n = ca.if_else(fresh, 2.0, nu_n)
+            mu_r_n = ca.if_else(fresh, damping, mu_r_n)
+            gn_n = ca.if_else(fresh, gain, gn_n)
+            slow_n = ca.if_else(fresh, 0.0, slow_n)
+            it_n = ca.if_else(fresh, 0.0, it + 1)
+            take = acc * (1 - stop)
+            near_n = ca.if_else(take, near_c, near)
+            cost_n = ca.if_else(take, cost_c, cost)
+            band_n = ca.if_else(take, band_c, band)
+            h_n = ca.if_else(take, h_c, h)
+            stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
+            done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
+            if not ref:  # the rotation met as well: nothing left to improve
+                eS_n = [ca.if_else(take, a, b) for a, b in zip(eS_c, eS)]
+                met, o = None, 0
+                for r2tol in rtol2_sec:
+                    c_ = _dot([v * v for v in eS_n[o:o + 3]]) <= r2tol
+                    met = c_ if met is None else ca.logic_and(met, c_)
+                    o += 3
+                done = ca.fmin(done + near_n * met * (1 - fresh), 1.0)
+            unstick = stuck * (1 - near_n) * (1 - fresh)
+            polish_n = ca.fmin(polish + unstick, 1.0)
+            slow_n = ca.if_else(unstick, 0.0, slow_n)
+            stall = (1 - band_n) * ca.fmin(
+                (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
+                + (1 - (cost_n < np.inf)), 1.0)
+            if not ref:
+                stall = ca.fmin(stall + band_n * (1 - near_n) *
+                                (slow_n >= 2 * _NEAR_REJECTS), 1.0)
+            tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
+            keep = [h, band, polish, gn, x[L.done], mu_r]
+            tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
+            counters = [ca.if_else(stop, old, new) for old, new in
+                        ((mu, mu_n), (nu, nu_n), (slow, slow_n), (it, it_n))]
+            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
+                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
+                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
+                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
+            return ca.vertcat(*out)
+
+        if self.best:
+            iteration = iteration_best  # noqa: F811
         ins = [X, tgt] + ([qref] if ref else [])
         self._one = ca.Function("ik_iteration", ins, [iteration(X)])
         x, self._blocks = X, {1: self._one}
@@ -429,9 +628,9 @@ class Kernel:
         return fm
 
     def sampler(self, generator):
-        """k -> (k, n) configurations uniform inside the limits (:func:`small.sampler` over
+        """k -> (k, n) configurations uniform inside the limits (:func:`difik.ik.seeds.sampler` over
         the kernel's own bounds)."""
-        return small.sampler(None, generator, self.lower, self.upper)
+        return seeds.sampler(None, generator, self.lower, self.upper)
 
     def rows(self, R: int) -> Rows:
         """This thread's :class:`Rows` workspace for ``R`` rows (reused across solves)."""
@@ -521,21 +720,80 @@ def frame_kinematics(robot, frame):
     return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
 
 
-def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=None) -> Kernel:
+def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=None,
+           best=None) -> Kernel:
     """The robot's :class:`Kernel` for these options and target layout (cached on it): one
     frame (the end effector, ``pose`` or position) or several (``frames``, ``kinds``,
     ``weights``), on a chain or a tree."""
     layout = None if frames is None else (tuple(frames), tuple(kinds), tuple(weights))
+    best = None if best is None or not any(best) else tuple(bool(b) for b in best)
     key = ("sx", pose, ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping, opt.max_step,
-           opt.ref_gain, opt.seed_iterations, layout)
+           opt.ref_gain, opt.seed_iterations, layout, best)
     cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
     k = cache.get(key)
     if k is None:
-        k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights)
+        k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights, best)
         n_sx = sum(1 for c in cache if isinstance(c, tuple) and c and c[0] == "sx")
         if n_sx > 32:  # a bounded cache of layouts
             cache.pop(next(c for c in cache if isinstance(c, tuple) and c and c[0] == "sx"))
     return k
+
+
+class _FrameFK:
+    """``fk(q (N, dof)) -> (N, 4, 4)`` of one frame through the robot's torch kernel."""
+
+    def __init__(self, robot, frame):
+        import torch
+
+        self.robot, self.frame, self.torch = robot.to(torch.float64, "cpu"), frame, torch
+
+    def fk(self, q):
+        with self.torch.no_grad():
+            return self.robot.fk(self.torch.from_numpy(q), frame=self.frame).numpy()
+
+
+class FramesTable:
+    """Cold-start seeds for several frames: each frame's own :class:`difik.ik.seeds.SeedTable` (the
+    configurations whose pose of that frame is nearest its target), combined coordinate by
+    coordinate: a frame's chain takes its coordinates from its nearest entries (the first frame
+    in the dict wins a coordinate that several chains share, a torso), the coordinates that no
+    frame's chain moves start mid-range."""
+
+    def __init__(self, robot, frames, kinds):
+        cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+        self.tables, self.coords, self.kinds = [], [], list(kinds)
+        for f in frames:
+            t = cache.get(("seed_table", f))
+            if t is None:
+                t = cache[("seed_table", f)] = seeds.SeedTable(robot, _FrameFK(robot, f))
+            self.tables.append(t)
+            self.coords.append(np.unique(np.asarray(robot.chain(f).coord, dtype=np.int64)))
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        self.mid = 0.5 * (lo + hi)
+
+    def nearest_rows(self, tgt, k, w=1.0):
+        """``(N, k, dof)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
+        N = len(tgt)
+        out = np.empty((N, k, len(self.mid)))
+        out[:] = self.mid
+        for i in reversed(range(len(self.tables))):
+            t = tgt[:, 12 * i:12 * i + 12]
+            R_t = t[:, 3:].reshape(N, 3, 3) if self.kinds[i] == "pose" else None
+            near = self.tables[i].nearest(np.ascontiguousarray(t[:, :3]), R_t, k, w)
+            c = self.coords[i]
+            out[:, :, c] = near[:, :, c]
+        return out
+
+
+def frames_table(robot, frames, kinds) -> FramesTable:
+    """The :class:`FramesTable` of these frames (cached on the robot; each frame's table once)."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    key = ("frames_table", tuple(frames), tuple(kinds))
+    t = cache.get(key)
+    if t is None:
+        t = cache[key] = FramesTable(robot, frames, kinds)
+    return t
 
 
 def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
@@ -548,7 +806,8 @@ def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
         q_ref: ``(N, n)`` or None (plain mode).
         opt: the :class:`difik.ik.IKOptions`.
         sample: function k -> (k, n) random configurations inside the limits.
-        table: plain cold starts: the :class:`difik.ik.small.SeedTable` (half the first seeds).
+        table: plain cold starts: the :class:`difik.ik.seeds.SeedTable` (one frame) or a
+            :class:`FramesTable` (several frames).
 
     Returns:
         q (N, n), iterations (N,), extra dict (loop_iterations, evaluations, seeds_used (N,)).
@@ -558,7 +817,7 @@ def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
 
 
 def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
-    L, ref = kern.L, kern.ref
+    L, ref, modes = kern.L, kern.ref, kern.modes
     N, S0, n = seeds0.shape
 
     fresh_row = kern.fresh_row
@@ -574,11 +833,12 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     elif table is not None and not ref:
         # the table's nearest seed runs the first block alone; then the other seeds join,
         # random (other branches), where the target is still open
-        R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose else None
+        R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose and kern.F == 1 else None
         k0 = min(FIRST_SEEDS, opt.num_seeds)
         late = max(opt.num_seeds - k0, 1)
         kt = min(k0 + LATE_TABLE, late + k0)
-        near_q = table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
+        near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if isinstance(
+            table, FramesTable) else table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
         q = near_q[:, :k0].reshape(N * k0, n)
         late_table = near_q[:, k0:]
         warm = False
@@ -603,7 +863,11 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     best_rank = np.full(N, np.inf)
     full_rows = max(TAIL_ROWS, N * opt.num_seeds) if opt.restarts else 0
     budget = opt.max_iterations + 1  # the seeds' evaluation, then max_iterations steps
-    fin_col = L.done if ref else L.near
+    fin_col = L.done if modes else L.near
+    # best effort from random seeds: several answers (local minima of the rotation error on the
+    # position's solutions) are compared (the numpy loop's ``candidates``)
+    compare = kern.best and not S0 and opt.candidates > 1
+    cands = np.zeros(N, dtype=np.int64)
     evaluations = 0
     done_it = 0
 
@@ -611,9 +875,9 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         """Each target's best of the rows ``sel`` into the answers, where better than before
         (the numpy loop's rank: a row in the tolerances by ``h``, else by its cost)."""
         c = X[sel, L.cost]
-        if ref:
+        if modes:
             c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
-        p, idx, c = small.best_per_target(pid[sel], c)
+        p, idx, c = seeds.best_per_target(pid[sel], c)
         idx = np.nonzero(sel)[0][idx]
         win = c < best_rank[p]
         q_out[p[win]] = X[idx[win], L.q]
@@ -647,7 +911,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         evaluations += k * len(X)
         done_it += k
         loop = done_it - 1
-        if N == 1 and len(X) == 1:  # one target, one row (a warm single call): no array ops
+        if N == 1 and len(X) == 1 and not compare:  # a warm single call: no array ops
             if X[0, fin_col] > 0:
                 q_out[0], iters_out[0] = X[0, L.q], int(X[0, L.it])
                 solved[0] = True
@@ -655,6 +919,37 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
             fin = None
         else:
             fin = X[:, fin_col] > 0
+        if fin is not None and compare and fin.any():
+            keep_best(X, fin)
+            np.add.at(cands, pid[fin], 1)
+            met = np.zeros(len(X), bool)
+            o = 0
+            for (st, is_pose, _, wr), b in zip(kern.row_blocks, kern.best_frames):
+                if b:
+                    es = X[:, L.e.start + st + 3:L.e.start + st + 6]
+                    ok_ = (es * es).sum(-1) <= (opt.rot_tol * (1 - 1e-9) * wr) ** 2
+                    met = ok_ if o == 0 else met & ok_
+                    o += 1
+            met &= fin
+            full = cands >= opt.candidates
+            full[pid[met]] = True
+            done_t = np.unique(pid[fin])
+            solved[done_t[full[done_t]]] = True
+            again = fin & ~solved[pid]
+            if again.any():  # a done row restarts from a random seed for another answer
+                k_ = int(again.sum())
+                np.add.at(seeds_used, pid[again], 1)
+                Xs = X[again]
+                fill(Xs, sample(k_))
+                X[again] = Xs
+            keep = ~solved[pid]
+            if not keep.any():
+                break
+            if not keep.all():
+                pid = pid[keep]
+                ws = moved(pid, keep)
+                X = ws.state
+            fin = None
         if fin is not None and fin.any():
             if N == 1:
                 i = int(np.argmax(fin))
@@ -698,21 +993,21 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         # more seeds: after the warm start's iterations, and as targets take long
         if warm and loop >= opt.warm_iterations:
             warm = False
-        if warm or loop < small._GROW_AFTER:
+        if warm or loop < _GROW_AFTER:
             continue
-        if ref:
+        if modes:
             want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
             open_ = np.nonzero(want)[0]
             rows_cap = TAIL_ROWS
         else:
-            if loop >= small._LONG_AFTER:
+            if loop >= _LONG_AFTER:
                 full_rows = max(full_rows, LONG_ROWS)
             if len(X) >= full_rows:
                 continue
             open_ = np.nonzero(~solved)[0]
             # targets still open after many iterations (hard or unreachable ones) get many
             # seeds: the best of them is the answer
-            rows_cap = TAIL_ROWS if loop < small._LONG_AFTER else LONG_ROWS
+            rows_cap = TAIL_ROWS if loop < _LONG_AFTER else LONG_ROWS
         if not len(open_):
             continue
         have = np.bincount(pid, minlength=N)[open_]

@@ -58,9 +58,8 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
 from ..geometry import ORTHONORMAL_TOL, as_target
 from ..robot import Robot
-from . import small
 from .result import IKResult
-from .sx import _cholesky, _dls, _dot, _log3, frame_kinematics
+from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_kinematics
 
 #: The posture iteration's step is kept while the task error stays within this [m, or rad times
 #: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
@@ -93,6 +92,7 @@ class TrackerOptions:
     limit_margin: float = 0.05
     max_iterations: int = 6
     damping: float = 0.1
+    manipulability_gain: float = 0.0
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "rot_weight", "damping"):
@@ -100,7 +100,8 @@ class TrackerOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
                 raise InvalidArgumentError(f"TrackerOptions.{name} must be a finite number > 0, "
                                            f"got {v!r}")
-        for name, hi in (("posture_gain", math.inf), ("limit_margin", 0.5)):
+        for name, hi in (("posture_gain", math.inf), ("limit_margin", 0.5),
+                         ("manipulability_gain", math.inf)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < hi:
                 raise InvalidArgumentError(f"TrackerOptions.{name} must be a number in "
@@ -131,7 +132,7 @@ class _Program:
         rw = float(opt.rot_weight)
         alpha = min(1.0, opt.posture_gain * tr.dt)
         margin = [opt.limit_margin * (hi[c] - lo[c]) for c in range(n)]
-        floor = small._FLOOR
+        floor = _FLOOR
         tiny = float(np.finfo(np.float64).tiny)
         two_pi = 2.0 * math.pi
         band2 = POSTURE_BAND ** 2
@@ -150,6 +151,22 @@ class _Program:
         box_hi = [qp[c] + vdt[c] if cont[c] else ca.fmin(hi[c], qp[c] + vdt[c])
                   for c in range(n)]
         has_sec = any(best)
+        kman = float(opt.manipulability_gain) * tr.dt
+        if kman > 0:
+            # the gradient of log det(J J^T) over the primary rows: a step along it moves away
+            # from singularities (Yoshikawa's manipulability, in its log form)
+            qs = ca.SX.sym("qm", n)
+            Js = []
+            for i in range(F):
+                _, _, J = fkj[i](qs)
+                Js.append(J[0:3, :])
+                if kinds[i] == "pose" and not best[i]:
+                    Js.append(rw * J[3:6, :])
+            Jm = ca.vertcat(*Js)
+            A = ca.mtimes(Jm, Jm.T) + 1e-9 * ca.SX.eye(Jm.shape[0])
+            logdet = _logdet(ca, A) if Jm.shape[0] <= n else _logdet(
+                ca, ca.mtimes(Jm.T, Jm) + 1e-9 * ca.SX.eye(n))
+            manip = ca.Function("manip_grad", [qs], [ca.gradient(logdet, qs)])
 
         def evaluate(q):
             """Primary rows (e, J), secondary rows (e, J), per-frame errors, of q (list)."""
@@ -197,6 +214,9 @@ class _Program:
                         dc = dc + ca.fmax(lo[c] + margin[c] - q[c], 0.0) \
                             - ca.fmax(q[c] - (hi[c] - margin[c]), 0.0)
                     d.append(dc)
+                if kman > 0:
+                    gm = manip(ca.vertcat(*q))
+                    d = [d[c] + kman * gm[c] for c in range(n)]
             # held joints: on a face of the box, the descent direction pointing out of it
             g = [_dot([JP[i][c] * eP[i] for i in range(mP)]
                       + [JS[i][c] * eS[i] for i in range(len(eS))]) + d[c] for c in range(n)]
@@ -236,8 +256,8 @@ class _Program:
                     cost_c < cost
             q_n = [ca.if_else(acc, q_c[c], q[c]) for c in range(n)]
             ev_n = _select(ca, acc, ev_c, ev)
-            mu_n = ca.if_else(acc, ca.fmax(mu / 3.0, small._MU_MIN), ca.fmin(mu * 8.0,
-                                                                             small._MU_MAX))
+            mu_n = ca.if_else(acc, ca.fmax(mu / 3.0, _MU_MIN), ca.fmin(mu * 8.0,
+                                                                             _MU_MAX))
             return q_n, ev_n, mu_n
 
         def block(iterations, posture_first):
@@ -271,6 +291,25 @@ class _Program:
     def run(self, which):
         self._bufs[which][1]()
         return self.out[which]
+
+
+def _logdet(ca, A):
+    """``log det A`` of a symmetric positive definite SX matrix (an unrolled Cholesky)."""
+    k = A.shape[0]
+    L = [[None] * k for _ in range(k)]
+    out = 0
+    for j in range(k):
+        s = A[j, j]
+        for i in range(j):
+            s = s - L[j][i] * L[j][i]
+        L[j][j] = ca.sqrt(s)
+        out = out + ca.log(s)
+        for i in range(j + 1, k):
+            t = A[i, j]
+            for m in range(j):
+                t = t - L[i][m] * L[j][m]
+            L[i][j] = t / L[j][j]
+    return out
 
 
 def _select(ca, c, a, b):

@@ -1,0 +1,236 @@
+"""Seeds and the float64 numpy FK behind them: the seed table of cold starts, the sampler.
+
+:class:`SeedTable` holds configurations with their poses; the IK loops start a cold target from
+the entries nearest it (:mod:`difik.ik.sx`). :func:`sampler` draws configurations inside the
+limits from the caller's generator (``robot.sample``'s distribution without its tensors).
+:class:`ChainFK` is the chain kernel's arithmetic in numpy (the table's FK for a serial chain),
+:class:`TorchFK` the robot's torch kernel for everything else.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+#: Levi-Civita as a (9, 3) matrix: the cross products of (z_k, d_k) pairs are one matmul of
+#: their outer products.
+_EPS = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_j, _k, _i], _EPS[_k, _j, _i] = 1.0, -1.0
+_EPS = _EPS.reshape(9, 3)
+
+class ChainFK:
+    """FK and Jacobian of a serial chain in float64 numpy (the kernel's arithmetic, few ops)."""
+
+    def __init__(self, spec):
+        from ..kinematics import Kernel
+
+        k = Kernel(spec, torch.float64, torch.device("cpu"))
+        self.A = k.A.numpy()
+        self.B = k.B.numpy()
+        self.C = k.C.numpy()
+        self.P_last = k.P_last.numpy()
+        self.rev = np.asarray(spec.is_revolute, dtype=bool)
+        self.all_rev = bool(self.rev.all())
+        self.n = spec.dof
+
+    def joint_transforms(self, q):
+        """q (R, n) -> G (n, R, 4, 4): each joint's ``P[i-1] Z_i(q_i)``, joints first, so that
+        every product reads contiguous (R, 4, 4) blocks."""
+        if self.all_rev:
+            f, g = np.cos(q), np.sin(q)
+        else:
+            f = np.where(self.rev, np.cos(q), q)
+            g = np.where(self.rev, np.sin(q), 0.0)
+        G = self.A[:, None] + f.T[:, :, None, None] * self.B[:, None]
+        G += g.T[:, :, None, None] * self.C[:, None]
+        return G
+
+    def __call__(self, q):
+        """q (R, n) -> T (R, 4, 4), J (R, 6, n)."""
+        R, n = q.shape
+        G = self.joint_transforms(q)
+        Tp = np.empty((n, R, 4, 4))
+        Tp[0] = G[0]
+        for i in range(1, n):
+            np.matmul(Tp[i - 1], G[i], out=Tp[i])
+        T = Tp[-1] @ self.P_last
+        z = Tp[:, :, :3, 2].transpose(1, 0, 2)  # (R, n, 3)
+        d = T[:, None, :3, 3] - Tp[:, :, :3, 3].transpose(1, 0, 2)
+        v = (z[..., :, None] * d[..., None, :]).reshape(R, n, 9) @ _EPS  # z x d
+        J = np.empty((R, 6, n))
+        if self.all_rev:
+            J[:, :3] = v.transpose(0, 2, 1)
+            J[:, 3:] = z.transpose(0, 2, 1)
+        else:
+            rev = self.rev[:, None]
+            J[:, :3] = np.where(rev, v, z).transpose(0, 2, 1)
+            J[:, 3:] = np.where(rev, z, 0.0).transpose(0, 2, 1)
+        return T, J
+
+    def fk(self, q):
+        """q (R, n) -> T (R, 4, 4) only."""
+        n = q.shape[1]
+        G = self.joint_transforms(q)
+        T = G[0]
+        for i in range(1, n):
+            T = T @ G[i]
+        return T @ self.P_last
+
+
+class TorchFK:
+    """FK and Jacobian through the robot's own torch kernel (any robot, any frames)."""
+
+    def fk(self, q):
+        """q (R, dof) -> T (R, [F,] 4, 4) only."""
+        with torch.no_grad():
+            qt = torch.from_numpy(q)
+            T = self.robot.fk(qt) if self.frames is None else self.robot.fk(qt, frame=self.frames)
+        return T.numpy()
+
+    def __init__(self, robot, frames=None):
+        self.robot = robot.to(torch.float64, "cpu") if (
+            robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
+        self.frames = frames
+
+    def __call__(self, q):
+        with torch.no_grad():
+            qt = torch.from_numpy(q)
+            if self.frames is None:
+                T, J = self.robot.fk_and_jacobian(qt)
+            else:
+                T, J = self.robot.fk_and_jacobian(qt, frame=self.frames)
+        return T.numpy(), np.ascontiguousarray(J.numpy())
+
+
+def fk_function(robot, frames=None):
+    """The fastest float64 numpy FK + Jacobian function for ``robot`` (cached on it): the chain
+    kernel in numpy for a serial chain whose joints are the coordinates, else the robot's torch
+    kernel (trees, several frames, mimic joints)."""
+    key = ("_difik_ik_fk", None if frames is None else tuple(frames))
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    fn = cache.get(key)
+    if fn is not None:
+        return fn
+    fn = None
+    if frames is None:
+        try:
+            fn = ChainFK(robot.spec)
+        except Exception:  # a tree, or a chain with mimic joints: the torch kernel
+            fn = None
+    if fn is None:
+        fn = TorchFK(robot, frames)
+    cache[key] = fn
+    return fn
+
+
+def sampler(robot, generator, lower=None, upper=None):
+    """k -> (k, dof) float64 numpy configurations uniform inside the limits (``robot.sample``'s
+    distribution and generator stream, without its per-call tensor conversions); ``lower``,
+    ``upper``: the limits as float64 numpy arrays when the caller has them already."""
+    lo = robot.lower.detach().cpu().double().numpy() if lower is None else lower
+    span = (robot.upper.detach().cpu().double().numpy() if upper is None else upper) - lo
+    dof = len(lo)
+
+    def sample(k):
+        u = torch.rand(int(k), dof, generator=generator, dtype=torch.float64).numpy()
+        return lo + u * span
+
+    return sample
+
+
+def best_per_target(pid, rank):
+    """For rows of targets ``pid`` ranked by ``rank`` (lower is better; NaN last): each target's
+    best row, as ``(targets, rows, ranks)``."""
+    rank = np.where(np.isnan(rank), np.inf, rank)
+    order = np.lexsort((rank, pid))
+    p = pid[order]
+    first = np.ones(len(p), bool)
+    first[1:] = p[1:] != p[:-1]
+    return p[first], order[first], rank[order][first]
+
+
+#: Rows the SX loop grows to (over all open targets) once a target takes longer than
+#: ``_GROW_AFTER`` iterations: more seeds in parallel cost little at these sizes.
+_TAIL_ROWS = 64
+_GROW_AFTER = 8
+#: ... and after ``_LONG_AFTER`` iterations (the SX loop's own row counts: difik.ik.sx).
+_LONG_AFTER = 20
+
+
+class SeedTable:
+    """Configurations with their end-effector poses, for the first seed of cold starts: the
+    table's nearest pose to a target (position distance plus ``w^2 / 2`` times the squared
+    Frobenius distance of the rotations) starts closer than a random configuration, so a target
+    converges in fewer iterations (Panda: 67% of targets within 5 steps from it, 2% from a random
+    seed). Built once per robot from a fixed-seed draw (results do not depend on the caller's
+    generator through it); restarts stay random.
+
+    The search is local: the table is bucketed by position on a grid of ``CELLS`` cells along
+    the longest side of its workspace's bounding box, and a target is compared with the entries
+    of its own cell (a few hundred), or with the whole table where its cell is empty."""
+
+    SIZE = 65536
+    CELLS = 7
+
+    def __init__(self, robot, fkc: ChainFK):
+        g = torch.Generator().manual_seed(0x5EED)
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        u = torch.rand(self.SIZE, robot.dof, generator=g, dtype=torch.float64).numpy()
+        self.q = lo + u * (hi - lo)
+        T = fkc.fk(self.q)
+        p = T[:, :3, 3]
+        # |p - p_t|^2 + w^2/2 |R - R_t|^2 = |p_t|^2 + 3 w^2 + [|p|^2, p, R] . [1, -2 p_t, -w^2 R_t]
+        self.features = np.concatenate([(p * p).sum(-1, keepdims=True), p,
+                                        T[:, :3, :3].reshape(-1, 9)], 1)
+        self.origin = p.min(0)
+        self.h = max(float((p.max(0) - self.origin).max()) / self.CELLS, 1e-9)
+        keys = self._keys(p)
+        order = np.lexsort(keys.T[::-1])
+        ks = keys[order]
+        cut = np.nonzero((ks[1:] != ks[:-1]).any(-1))[0] + 1
+        self.cells = {tuple(int(v) for v in ks[i]): (self.features[grp], self.q[grp])
+                      for i, grp in zip(np.concatenate([[0], cut]), np.split(order, cut))}
+
+    def _keys(self, p):
+        return np.floor((p - self.origin) / self.h).astype(np.int64)
+
+    def nearest(self, p_t, R_t, k, w=1.0):
+        """``(N, k, dof)``: the k nearest configurations of each target (in its cell)."""
+        N = len(p_t)
+        v = np.empty((N, 13))
+        v[:, 0] = 1.0
+        v[:, 1:4] = p_t
+        v[:, 1:4] *= -2.0
+        if R_t is None:
+            v[:, 4:] = 0.0
+        else:
+            v[:, 4:] = R_t.reshape(N, 9)
+            v[:, 4:] *= -(w * w)
+        out = np.empty((N, k, self.q.shape[1]))
+        o, h = self.origin.tolist(), self.h
+        for i, p in enumerate(p_t.tolist()):
+            key = (math.floor((p[0] - o[0]) / h), math.floor((p[1] - o[1]) / h),
+                   math.floor((p[2] - o[2]) / h))
+            F, Q = self.cells.get(key, (None, None))
+            if F is None or len(F) < k:
+                F, Q = self.features, self.q
+            d = F @ v[i]
+            if k == 1:
+                out[i, 0] = Q[d.argmin()]
+            else:
+                idx = np.argpartition(d, k - 1)[:k]
+                out[i] = Q[idx[np.argsort(d[idx])]]
+        return out
+
+
+def seed_table(robot, fkc):
+    """The robot's :class:`SeedTable` (cached on it)."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    t = cache.get("seed_table")
+    if t is None:
+        t = cache["seed_table"] = SeedTable(robot, fkc)
+    return t
