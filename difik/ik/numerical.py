@@ -323,10 +323,11 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
             t, k = as_target(target[f], robot.dtype, robot.device, name=f"target[{f!r}]",
                              kind=kind_of.get(f))
             ts[f], _ = t, kinds.append(k)
-        try:
-            batch = tuple(torch.broadcast_shapes(*[
-                ts[f].shape[:-2] if k == "pose" else ts[f].shape[:-1]
-                for f, k in zip(frames, kinds)]))
+        shapes = [tuple(ts[f].shape[:-2] if k == "pose" else ts[f].shape[:-1])
+                  for f, k in zip(frames, kinds)]
+        try:  # (torch.broadcast_shapes imports sympy on its first call: ~1 s)
+            batch = shapes[0] if len(set(shapes)) == 1 else tuple(
+                torch.broadcast_shapes(*shapes))
         except RuntimeError as exc:
             raise ShapeError("target", tuple(len(t.shape) for t in ts.values()),
                              "per-frame targets with broadcastable batch shapes") from exc
