@@ -3,7 +3,7 @@
 The conventions (shapes, Jacobian frame, units) are documented once, in :mod:`difik.robot`.
 """
 
-from . import errors, ik, learn, reference
+from . import collision, errors, ik, learn, reference
 from .errors import (
     AmbiguousEndEffectorError,
     CheckpointError,
@@ -20,6 +20,7 @@ from .errors import (
 )
 from .robot import Robot, load
 from .urdf import known_names as known_robots
+from .world import World
 
 __version__ = "0.1.0"
 
@@ -37,6 +38,8 @@ __all__ = [
     "UnknownLinkError",
     "UnknownRobotError",
     "UnsupportedJointError",
+    "World",
+    "collision",
     "errors",
     "ik",
     "learn",

@@ -95,6 +95,21 @@ class ShapeError(DifikError, ValueError):
         super().__init__(f"{name} has shape {self.got}; expected {expected}")
 
 
+class CollisionFileNotFoundError(DifikError, FileNotFoundError):
+    """A file the collision model needs (a link's mesh, an SRDF) that cannot be found;
+    ``tried`` lists where it was looked for."""
+
+    def __init__(self, what: str, path: str, tried: Sequence[str] = (), hint: str = ""):
+        self.what = what
+        self.path = path
+        self.tried = tuple(tried)
+        where = f" (looked in: {', '.join(self.tried)})" if self.tried else ""
+        super().__init__(f"{what} not found: {path}{where}{hint}")
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
 class InputTypeError(DifikError, TypeError):
     """An input that is not numeric (or not convertible to a tensor)."""
 

@@ -83,7 +83,7 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
     else:
         tree = build_tree_spec(model, base, src.default_ee, missing_mimic=missing_mimic)
     return Robot(tree=tree, urdf=src.text, name=src.name, dtype=dtype, device=torch.device(device),
-                 chain_spec=chain_spec)
+                 chain_spec=chain_spec, urdf_path=src.path)
 
 
 @dataclass(frozen=True)
@@ -177,6 +177,8 @@ class Robot:
         lower, upper: ``(dof,)`` joint limits [rad or m]; continuous joints: [-pi, pi].
         continuous: ``(dof,)`` bool, joints without limits (sampled and wrapped in [-pi, pi]).
         chain_spec: the base-to-ee :class:`difik.urdf.ChainSpec` when loaded as a chain, else None.
+        urdf_path: the URDF file it was loaded from (None for URDF text): where relative mesh
+            paths and the SRDF are looked for.
     """
 
     tree: TreeSpec
@@ -185,6 +187,7 @@ class Robot:
     dtype: torch.dtype = torch.float64
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     chain_spec: ChainSpec | None = None
+    urdf_path: str | None = None
 
     def __post_init__(self):
         if self.dtype not in (torch.float32, torch.float64):
@@ -202,6 +205,19 @@ class Robot:
                            torch.as_tensor(self.tree.is_continuous, device=self.device))
 
     # ------------------------------------------------------------------ description
+
+    @property
+    def collision(self):
+        """The links' collision spheres (:class:`difik.collision.CollisionModel`), fitted to the
+        URDF's ``<collision>`` elements on first use and kept (a robot from ``to()`` reuses the
+        fit)."""
+        model = self.__dict__.get("_collision")
+        if model is None:
+            from .collision import CollisionModel
+
+            model = CollisionModel(self)
+            object.__setattr__(self, "_collision", model)
+        return model
 
     @property
     def velocity_limits(self) -> torch.Tensor:
@@ -324,7 +340,7 @@ class Robot:
         """A new Robot with the same kinematics in another dtype and/or device."""
         return Robot(tree=self.tree, urdf=self.urdf, name=self.name,
                      dtype=dtype or self.dtype, device=torch.device(device or self.device),
-                     chain_spec=self.chain_spec)
+                     chain_spec=self.chain_spec, urdf_path=self.urdf_path)
 
     # ------------------------------------------------------------------ inputs
 

@@ -103,6 +103,41 @@ def example_robot_data_dir() -> Path:
     )
 
 
+def resolve_mesh_path(filename: str, urdf_dir: str | Path | None = None,
+                      package_dirs=()) -> Path | None:
+    """The file a URDF mesh ``filename`` names, or None when it cannot be found.
+
+    ``package://PKG/REST`` is looked up as ``<example-robot-data share>/REST`` when PKG is
+    ``example-robot-data``, else as ``<example-robot-data robots>/PKG/REST``, then as
+    ``DIR/PKG/REST`` for each folder ``DIR`` of ``package_dirs`` (as ROS and Pinocchio search),
+    then in a folder named PKG above the URDF; ``file://`` and plain paths are taken relative to
+    the URDF's folder. (The viewer and :mod:`difik.collision` both resolve meshes here.)
+    """
+    cands: list[Path] = []
+    base = Path(urdf_dir) if urdf_dir is not None else None
+    if filename.startswith("package://"):
+        pkg, _, rest = filename[len("package://"):].partition("/")
+        try:
+            erd = example_robot_data_dir()
+        except FileNotFoundError:
+            erd = None
+        if erd is not None:
+            if pkg == "example-robot-data":
+                cands.append(erd.parent / rest)
+            cands += [erd / pkg / rest, erd.parent.parent / pkg / rest]
+        cands += [Path(d) / pkg / rest for d in package_dirs]
+        if base is not None:
+            cands += [a / rest for a in [base, *base.parents] if a.name == pkg]
+    else:
+        path = filename[len("file://"):] if filename.startswith("file://") else filename
+        p = Path(path)
+        cands.append(p if p.is_absolute() or base is None else base / p)
+    for c in cands:
+        if c.is_file():
+            return c
+    return None
+
+
 def known_names() -> list[str]:
     return bundled_names() + sorted(EXAMPLE_ROBOT_DATA)
 

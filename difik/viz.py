@@ -55,6 +55,7 @@ from .errors import (
     ShapeError,
     UnknownLinkError,
 )
+from .urdf import resolve_mesh_path  # lives in urdf.py (difik.collision uses it too)
 
 INSTALL = 'pip install "difik[viz]"'
 
@@ -112,39 +113,6 @@ def _check_port(host: str, port: int) -> None:
 # --------------------------------------------------------------------------------------------
 # Meshes
 # --------------------------------------------------------------------------------------------
-
-
-def resolve_mesh_path(filename: str, urdf_dir: str | Path | None = None) -> Path | None:
-    """The file a URDF mesh ``filename`` names, or None when it cannot be found.
-
-    ``package://PKG/REST`` is looked up as ``<example-robot-data share>/REST`` when PKG is
-    ``example-robot-data``, else as ``<example-robot-data robots>/PKG/REST``, then in a folder
-    named PKG above the URDF; ``file://`` and plain paths are taken relative to the URDF's folder.
-    """
-    from .urdf import example_robot_data_dir
-
-    cands: list[Path] = []
-    base = Path(urdf_dir) if urdf_dir is not None else None
-    if filename.startswith("package://"):
-        pkg, _, rest = filename[len("package://"):].partition("/")
-        try:
-            erd = example_robot_data_dir()
-        except FileNotFoundError:
-            erd = None
-        if erd is not None:
-            if pkg == "example-robot-data":
-                cands.append(erd.parent / rest)
-            cands += [erd / pkg / rest, erd.parent.parent / pkg / rest]
-        if base is not None:
-            cands += [a / rest for a in [base, *base.parents] if a.name == pkg]
-    else:
-        path = filename[len("file://"):] if filename.startswith("file://") else filename
-        p = Path(path)
-        cands.append(p if p.is_absolute() or base is None else base / p)
-    for c in cands:
-        if c.is_file():
-            return c
-    return None
 
 
 @dataclass

@@ -379,7 +379,8 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
 
 def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
           generator: torch.Generator | None = None, *, kind: str | None = None,
-          rotation="full", weights: dict | None = None, **overrides) -> IKResult:
+          rotation="full", weights: dict | None = None, world=None, self_collision: bool = False,
+          margin: float = 0.0, **overrides) -> IKResult:
     """Numerical IK with joint limits: ``target (*batch, 4, 4) | (*batch, 3) | {frame: ...}`` ->
     IKResult.
 
@@ -409,6 +410,13 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
             for several frames.
         weights: several frames only: ``{frame: weight}`` (default 1) scaling that frame's error
             rows (only matters when not every frame can be reached).
+        world: a :class:`difik.World` of obstacles in the base frame: answers keep every link
+            (but those no coordinate moves) at least ``margin`` from them
+            (:mod:`difik.ik.clearance`).
+        self_collision: keep the robot's self-collision pairs (:func:`difik.collision.pairs`)
+            at least ``margin`` apart too.
+        margin: the clearance [m] (>= 0) that ``success`` requires with ``world`` or
+            ``self_collision``, measured on the robot's conservative sphere model.
         **overrides: fields of :class:`IKOptions` to override, e.g. ``pos_tol=1e-4``.
 
     Returns:
@@ -418,7 +426,9 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         ``extra`` holds ``loop_iterations`` (of the loop; the SX loop looks at its rows after
         blocks of iterations and counts whole blocks), ``evaluations`` (FK + Jacobian
         rows computed), ``seeds_used`` ``(*batch)`` (seeds tried per target, restarts included)
-        and ``path`` ("lean" or "batched").
+        and ``path`` ("lean" or "batched"). With ``world`` or ``self_collision``,
+        ``min_distance (*batch,)`` [m] is the returned ``q``'s least clearance and ``success``
+        requires it to be ``>= margin``.
 
     Raises:
         ShapeError, InvalidTargetError, InputTypeError: see :func:`build_problem` (a NaN/inf
@@ -439,6 +449,15 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
+    if world is not None or self_collision:
+        from . import clearance
+
+        return clearance.solve(robot, target, q0, q_ref, opt, generator, kind=kind,
+                               rotation=rotation, weights=weights, world=world,
+                               self_collision=self_collision, margin=margin, t_start=t_start)
+    if margin != 0.0:
+        raise InvalidArgumentError("margin= needs world= or self_collision=True (the clearance "
+                                   "it keeps is from obstacles or between links)")
     result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights,
                         t_start)
     if result is not None:

@@ -27,6 +27,9 @@ class IKResult:
         pos_tol, rot_tol: the tolerances ``success`` was judged with [m, rad].
         status: solver-specific status per target (IPOPT's return status), or None.
         time_s: wall time of the whole call [s].
+        min_distance: ``(*batch,)`` the least clearance of ``q`` [m] over the checked collision
+            pairs (negative: penetration) when the solve kept collisions out (``world=``,
+            ``self_collision=True``), else None; ``success`` then requires ``>= margin``.
     """
 
     q: torch.Tensor
@@ -39,6 +42,7 @@ class IKResult:
     status: list | None = None
     time_s: float = 0.0
     extra: dict = field(default_factory=dict)
+    min_distance: torch.Tensor | None = None
 
     @property
     def success_rate(self) -> float:

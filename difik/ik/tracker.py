@@ -83,6 +83,10 @@ class TrackerOptions:
         max_iterations: the most iterations per tick (at least 2: the posture iteration and one
             more where the first leaves the answer outside the tolerances).
         damping: the damping factor ``mu`` of ``lam = mu |e|^2 + floor`` at a tick's start.
+        manipulability_gain: [1/s] a null-space step along the gradient of
+            ``log det(J J^T)`` (away from singularities), 0: none.
+        clearance_band: with ``world=``/``self_collision=``: pairs closer than ``margin +
+            clearance_band`` [m] are pushed apart in the task's null space, before they touch.
     """
 
     pos_tol: float = 1e-5
@@ -93,6 +97,7 @@ class TrackerOptions:
     max_iterations: int = 6
     damping: float = 0.1
     manipulability_gain: float = 0.0
+    clearance_band: float = 0.05
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "rot_weight", "damping"):
@@ -101,7 +106,7 @@ class TrackerOptions:
                 raise InvalidArgumentError(f"TrackerOptions.{name} must be a finite number > 0, "
                                            f"got {v!r}")
         for name, hi in (("posture_gain", math.inf), ("limit_margin", 0.5),
-                         ("manipulability_gain", math.inf)):
+                         ("manipulability_gain", math.inf), ("clearance_band", math.inf)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < hi:
                 raise InvalidArgumentError(f"TrackerOptions.{name} must be a number in "
@@ -126,6 +131,7 @@ class _Program:
         n = tr.robot.dof
         F = len(frames)
         self.frames, self.kinds, self.F = frames, kinds, F
+        self.best, self.weights = list(best), [float(w) for w in weights]
         fkj = [frame_kinematics(tr.robot, f) for f in frames]
         lo, hi, cont = tr._lower, tr._upper, tr._cont
         vdt = tr._vdt
@@ -143,6 +149,7 @@ class _Program:
         q_prev = ca.SX.sym("q_prev", n)
         tgt = ca.SX.sym("target", 12 * F)
         post = ca.SX.sym("posture", n)
+        push = ca.SX.sym("push", n)  # a joint motion wanted in the null space (clearance)
         qp = [q_prev[c] for c in range(n)]
         # the box: position limits and one tick of the velocity limits (a hair inside, so the
         # step meets |dq| <= v_max dt after rounding)
@@ -214,6 +221,7 @@ class _Program:
                         dc = dc + ca.fmax(lo[c] + margin[c] - q[c], 0.0) \
                             - ca.fmax(q[c] - (hi[c] - margin[c]), 0.0)
                     d.append(dc)
+                d = [d[c] + push[c] for c in range(n)]
                 if kman > 0:
                     gm = manip(ca.vertcat(*q))
                     d = [d[c] + kman * gm[c] for c in range(n)]
@@ -269,7 +277,7 @@ class _Program:
             out = [ca.vertcat(*q), mu, ev[4], *ev[6], *ev[7]]
             return ca.vertcat(*out)
 
-        ins = [X, q_prev, tgt, post]
+        ins = [X, q_prev, tgt, post, push]
         self.width = n + 3 + 2 * F
         self.fn = {"tick": ca.Function("tracker_tick", ins, [block(1, True)]),
                    "more": ca.Function("tracker_more", ins, [block(1, False)])}
@@ -277,11 +285,12 @@ class _Program:
         self.q_prev = np.zeros(n)
         self.tgt = np.zeros(12 * F)
         self.post = np.zeros(n)
+        self.push = np.zeros(n)
         self.out = {k: np.zeros(self.width) for k in self.fn}
         self._bufs = {}
         for k, f in self.fn.items():
             buf, trig = f.buffer()
-            for i, a in enumerate((self.X, self.q_prev, self.tgt, self.post)):
+            for i, a in enumerate((self.X, self.q_prev, self.tgt, self.post, self.push)):
                 buf.set_arg(i, memoryview(a))
             buf.set_res(0, memoryview(self.out[k]))
             self._bufs[k] = (buf, trig)  # the buffer keeps the binding alive
@@ -360,6 +369,11 @@ class Tracker:
         weights: several frames: ``{frame: weight}`` scaling a frame's error rows (default 1).
         velocity_limits: ``(dof,)`` [rad/s or m/s] overriding :attr:`Robot.velocity_limits`
             (``inf`` entries: no velocity bound on that joint).
+        world, self_collision, margin: keep the robot ``margin`` [m] away from the obstacles of
+            a :class:`difik.World` and/or between its self-collision pairs, as in
+            :func:`difik.ik.solve`: a tick whose answer comes closer runs the penalty loop of
+            :mod:`difik.ik.clearance` inside the same velocity box; ``success`` requires the
+            clearance and ``min_distance`` reports it.
         options: :class:`TrackerOptions`; ``**overrides`` set its fields.
 
     ``step(target)`` takes a pose ``(4, 4)``, a position ``(3,)`` or a dict ``{frame: pose or
@@ -369,7 +383,8 @@ class Tracker:
     """
 
     def __init__(self, robot, q0, dt: float = 0.01, posture=None, *, rotation="full",
-                 weights: dict | None = None, velocity_limits=None,
+                 weights: dict | None = None, velocity_limits=None, world=None,
+                 self_collision: bool = False, margin: float = 0.0,
                  options: TrackerOptions | None = None, **overrides):
         if not isinstance(robot, Robot):
             raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
@@ -409,6 +424,16 @@ class Tracker:
             self._q.copy()
         self._rotation, self._weights = rotation, weights
         self._programs = {}
+        self._dist_fn = None
+        if world is not None or self_collision:
+            from . import clearance
+
+            self._margin = clearance._check_margin(margin)
+            self._robot64 = robot.to(torch.float64, "cpu") if (
+                robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
+            self._dist_fn = clearance.distance_function(self._robot64, world, self_collision)
+        elif margin != 0.0:
+            raise InvalidArgumentError("margin= needs world= or self_collision=True")
         self._mu0 = float(opt.damping)
 
     # ------------------------------------------------------------------ state
@@ -558,6 +583,8 @@ class Tracker:
         prog.X[:n] = self._q
         prog.X[n] = self._mu0
         prog.post[:] = self.posture
+        if self._dist_fn is not None:
+            prog.push[:] = self._repulsion()
         out = prog.run("tick")
         its = 1
         ok = self._within(prog, out)
@@ -570,11 +597,14 @@ class Tracker:
             if not out[n + 1] < cost * 0.999:  # no progress: the box holds it
                 break
         q = out[:n].copy()
+        pe, re = out[n + 2:n + 2 + F], out[n + 2 + F:n + 2 + 2 * F]
+        dmin = None
+        if self._dist_fn is not None:
+            q, pe, re, ok, dmin = self._clear(prog, q, pe, re, ok)
         if self._any_cont:
             q = np.where(self._cont_np, np.remainder(q + math.pi, 2 * math.pi) - math.pi, q)
         saturated = bool((np.abs(q - self._q) >= self._vdt_np).any())
         self._q = q
-        pe, re = out[n + 2:n + 2 + F], out[n + 2 + F:n + 2 + 2 * F]
         lo, hi = self._lower_list, self._upper_list
         success = ok and all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN: False
         if F == 1 and not isinstance(target, dict):
@@ -583,15 +613,92 @@ class Tracker:
                        pos_err=torch.from_numpy(pe.copy()), rot_err=torch.from_numpy(re.copy()),
                        iterations=torch.from_numpy(np.array(its)), pos_tol=self.options.pos_tol,
                        rot_tol=self.options.rot_tol, time_s=0.0,
-                       extra={"path": "tracker", "saturated": saturated})
+                       extra={"path": "tracker", "saturated": saturated},
+                       min_distance=None if dmin is None else torch.from_numpy(np.array(dmin)))
         if self._convert:
             kw = dict(dtype=self.robot.dtype, device=self.robot.device)
             res.q, res.pos_err, res.rot_err = res.q.to(**kw), res.pos_err.to(**kw), \
                 res.rot_err.to(**kw)
             res.success = res.success.to(self.robot.device)
             res.iterations = res.iterations.to(self.robot.device)
+            if res.min_distance is not None:
+                res.min_distance = res.min_distance.to(**kw)
         res.time_s = time.perf_counter() - t0
         return res
+
+    def _repulsion(self):
+        """The joint motion [rad] that would take every checked pair back to ``margin +
+        clearance_band`` if it were linear (one Gauss-Newton step on the violations' norm, at
+        the current configuration), or zeros when every pair is farther: the tick's first
+        iteration adds it to the posture motion, in the task's null space."""
+        from .clearance import clearance_residual
+
+        band = self.options.clearance_band
+        c, g, _ = clearance_residual(self._dist_fn, torch.from_numpy(self._q)[None],
+                                     self._margin, band, 1.0)
+        c, g = float(c[0]), g[0].numpy()
+        gg = float(g @ g)
+        if c <= 0 or gg <= 0:
+            return np.zeros(len(self._q))
+        return -c * g / gg
+
+    def _clear(self, prog, q, pe, re, ok):
+        """The tick's answer kept ``margin`` clear (see :mod:`difik.ik.clearance`): where it is
+        closer, the penalty loop from it and from the previous configuration, inside the same
+        velocity box. Returns ``q, pos_err, rot_err, within tolerances, min distance``."""
+        from . import clearance
+
+        qt = torch.from_numpy(q)[None]
+        with torch.no_grad():
+            d = self._dist_fn(qt)
+        dmin = float(d.amin()) if d.numel() else math.inf
+        if dmin >= self._margin:
+            return q, pe, re, ok, dmin
+        n = len(q)
+        box_lo = np.maximum(self._lower, self._q - self._vdt_np)
+        box_hi = np.minimum(self._upper, self._q + self._vdt_np)
+        box_lo = np.where(self._cont_np, self._q - self._vdt_np, box_lo)
+        box_hi = np.where(self._cont_np, self._q + self._vdt_np, box_hi)
+        rows = torch.from_numpy(np.stack([q, self._q]))
+        lo = torch.from_numpy(box_lo).expand(2, n)
+        hi = torch.from_numpy(box_hi).expand(2, n)
+        frames, tgts = [], []
+        for i, (f, k, b) in enumerate(zip(prog.frames, prog.kinds, prog.best)):
+            t = prog.tgt[12 * i:12 * i + 12]
+            p = torch.tensor([t[3], t[7], t[11]], dtype=torch.float64)
+            if k == "pose" and not b:
+                T = torch.eye(4, dtype=torch.float64)
+                T[:3] = torch.from_numpy(t.reshape(3, 4).copy())
+                tgts.append(T.expand(2, 4, 4))
+            else:
+                tgts.append(p.expand(2, 3))
+            frames.append(f)
+        opt = self.options
+        q_rows, ok_rows, resid = clearance.solve_rows(
+            self._robot64, frames, tgts, prog.weights, rows, lo, hi, self._dist_fn,
+            margin=self._margin, pos_tol=opt.pos_tol, rot_tol=opt.rot_tol,
+            rot_weight=opt.rot_weight, iterations=12, max_step=float(np.max(self._vdt_np)))
+        rank = torch.where(ok_rows, -1.0 / (1.0 + resid), resid)
+        qn = q_rows[int(rank.argmin())]
+        with torch.no_grad():
+            d = self._dist_fn(qn[None])
+            Ts = self._robot64.fk(qn, frame=list(prog.frames))
+        pe = np.empty(len(prog.frames))
+        re = np.empty(len(prog.frames))
+        ok = True
+        for i, (k, b) in enumerate(zip(prog.kinds, prog.best)):
+            t = prog.tgt[12 * i:12 * i + 12].reshape(3, 4)
+            T = Ts[i].numpy()
+            pe[i] = float(np.linalg.norm(T[:3, 3] - t[:, 3]))
+            if k == "pose":
+                E = t[:, :3].T @ T[:3, :3]
+                v = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+                re[i] = math.atan2(float(np.linalg.norm(v)), float(np.trace(E) - 1.0))
+            else:
+                re[i] = 0.0
+            ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
+        dmin = float(d.amin()) if d.numel() else math.inf
+        return qn.numpy().copy(), pe, re, ok and dmin >= self._margin, dmin
 
     @staticmethod
     def _within(prog, out):

@@ -1,0 +1,258 @@
+"""Collision-aware IK: clearance as one more residual of the damped least-squares step.
+
+:func:`difik.ik.solve` with ``world=`` or ``self_collision=True`` first solves the targets as
+usual (the SX loop or the PyTorch loop), then measures every answer's clearance with the
+robot's sphere model (:mod:`difik.collision`, conservative: a positive sphere distance is a true
+clearance of the URDF's collision geometry). Answers closer than ``margin`` to an obstacle or to
+another link go to the loop below, with the answer itself and fresh random seeds as its rows.
+
+Each row minimises the stacked residual ``r(q) = [e(q); c(q)]``: ``e`` the weighted task error of
+:func:`difik.ik.solve` and
+
+    c(q) = w_c |max(0, margin + band - d(q))|,           d(q) = the checked pairs' distances
+
+the norm of the pairs' violations of ``margin + band`` (``band`` [m] keeps the exit off the
+margin; ``w_c`` weighs clearance against the task). A configuration with ``r = 0`` meets the
+target and keeps every pair at least ``margin + band`` apart, so the Gauss-Newton iteration on
+``r`` (projected onto the joint limits, damping ``mu |r|^2 + floor`` as in the plain loop, a
+step kept only when it lowers ``|r|^2``) is a penalty method whose exit is verified: ``success``
+is recomputed from the returned ``q``, by FK for the task and by the sphere model for the
+clearance, and a target no row clears fails honestly with the row of least residual.
+
+``c``'s gradient is ``-w_c sum_k v_k grad d_k / |v|`` (``v`` the violations), one autograd pass
+over the sphere model per iteration for every row at once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..geometry import log_so3
+
+#: Default weight of the clearance row [task units per m] and the band above the margin [m].
+CLEARANCE_WEIGHT = 1.0
+BAND = 0.001
+
+
+def clearance_residual(dist_fn, q, margin: float, band: float, weight: float):
+    """``c (R,)`` and its gradient ``(R, dof)`` at ``q (R, dof)``; ``dist_fn(q) -> (R, P)``."""
+    with torch.enable_grad():
+        qg = q.detach().requires_grad_(True)
+        d = dist_fn(qg)
+        v = torch.clamp(margin + band - d, min=0.0)
+        c2 = (v * v).sum(-1)
+        c = weight * torch.sqrt(c2 + 1e-300)
+        (g,) = torch.autograd.grad(c.sum(), qg)
+    active = c2 > 0
+    return torch.where(active, c, 0.0).detach(), torch.where(active[:, None], g, 0.0), d.detach()
+
+
+def task_residual(robot, q, frames, targets, weights, rot_weight):
+    """Stacked weighted task error ``(R, m)`` and Jacobian ``(R, m, dof)`` of rows ``q`` for
+    per-row targets ``targets[i]``: ``(R, 4, 4)`` poses or ``(R, 3)`` positions of
+    ``frames[i]`` (None: the end effector)."""
+    es, Js = [], []
+    for f, t, w in zip(frames, targets, weights):
+        T, J = robot.fk_and_jacobian(q) if f is None else robot.fk_and_jacobian(q, frame=f)
+        if t.shape[-1] == 3 and t.dim() == 2:
+            es.append(w * (t - T[:, :3, 3]))
+            Js.append(w * J[:, :3])
+        else:
+            ep = t[:, :3, 3] - T[:, :3, 3]
+            er = log_so3(t[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
+            es.append(torch.cat([w * ep, w * rot_weight * er], -1))
+            Js.append(torch.cat([w * J[:, :3], w * rot_weight * J[:, 3:]], -2))
+    return torch.cat(es, -1), torch.cat(Js, -2)
+
+
+def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *, margin,
+               pos_tol, rot_tol, rot_weight, iterations=40, band=BAND,
+               weight=CLEARANCE_WEIGHT, damping=0.1, max_step=0.5, pid=None):
+    """The penalty loop over rows ``q_rows (R, dof)`` (each with its own targets, the per-row
+    bounds ``lower``/``upper (R, dof)``; ``pid (R,)`` the target of each row: a target's rows
+    leave once one of them is done). Returns ``q (R, dof)``, ``ok (R,)`` (task within the
+    tolerances and every checked distance >= margin) and the residual ``|r| (R,)``."""
+    R, dof = q_rows.shape
+    dev, dt = q_rows.device, q_rows.dtype
+    floor = math.sqrt(torch.finfo(dt).eps) * 1e-2
+    pid = torch.arange(R, device=dev) if pid is None else pid
+    q_out, ok_out = q_rows.clone(), torch.zeros(R, dtype=torch.bool, device=dev)
+    res_out = torch.full((R,), math.inf, dtype=dt, device=dev)
+    live = torch.arange(R, device=dev)  # the rows still iterating
+
+    def residual(idx, q):
+        e, J = task_residual(robot, q, frames, [t[idx] for t in targets], weights, rot_weight)
+        c, gc, d = clearance_residual(dist_fn, q, margin, band, weight)
+        r = torch.cat([e, c[:, None]], -1)
+        A = torch.cat([J, -gc[:, None, :]], -2)  # d(c)/dq enters with r = target - model
+        return r, A, e, d
+
+    def meets(e, d):
+        """Every frame within the tolerances (errors unweighted) and every distance >= margin."""
+        ok = torch.ones(len(e), dtype=torch.bool, device=dev)
+        o = 0
+        for t, w in zip(targets, weights):
+            pose = not (t.shape[-1] == 3 and t.dim() == 2)
+            ok &= e[:, o:o + 3].norm(dim=-1) <= w * pos_tol * (1 - 1e-9)
+            if pose:
+                ok &= e[:, o + 3:o + 6].norm(dim=-1) <= w * rot_weight * rot_tol * (1 - 1e-9)
+            o += 6 if pose else 3
+        if d.shape[-1]:
+            ok &= d.amin(-1) >= margin
+        return ok
+
+    q = q_rows.clone()
+    lo, hi = lower, upper
+    mu = torch.full((R,), damping, dtype=dt, device=dev)
+    r, A, e, d = residual(live, q)
+    cost = (r * r).sum(-1)
+    for it in range(iterations + 1):
+        done = meets(e, d)
+        res_out[live] = cost.sqrt()
+        q_out[live] = q
+        if bool(done.any()):
+            ok_out[live[done]] = True
+            solved = torch.zeros(int(pid.max()) + 1, dtype=torch.bool, device=dev)
+            solved[pid[live[done]]] = True
+            keep = ~solved[pid[live]]
+            if not bool(keep.any()):
+                break
+            live, q, r, A, e, d = live[keep], q[keep], r[keep], A[keep], e[keep], d[keep]
+            cost, mu, lo, hi = cost[keep], mu[keep], lo[keep], hi[keep]
+        if it == iterations:
+            break
+        lam = mu * cost + floor
+        H = A.transpose(-1, -2) @ A
+        H.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
+        g = (A.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+        # joints on a bound whose descent direction points out of the box are held
+        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
+        if bool(held.any()):
+            keep_ = (~held).to(dt)
+            H = H * keep_[:, :, None] * keep_[:, None, :]
+            H.diagonal(dim1=-2, dim2=-1).add_(1 - keep_)
+            g = g * keep_
+        dq = torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
+        big = dq.abs().amax(-1, keepdim=True)
+        dq = dq * (max_step / big.clamp_min(max_step))
+        q_c = torch.minimum(torch.maximum(q + dq, lo), hi)
+        r_c, A_c, e_c, d_c = residual(live, q_c)
+        cost_c = (r_c * r_c).sum(-1)
+        acc = cost_c < cost
+        a = acc[:, None]
+        q = torch.where(a, q_c, q)
+        r, e, d = torch.where(a, r_c, r), torch.where(a, e_c, e), torch.where(a, d_c, d)
+        A = torch.where(a[..., None], A_c, A)
+        cost = torch.where(acc, cost_c, cost)
+        mu = torch.where(acc, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e3))
+    return q_out, ok_out, res_out
+
+
+#: Random seeds per target that join the answer of the plain solve in the penalty loop.
+REPAIR_SEEDS = 7
+
+
+def _check_margin(margin):
+    from ..errors import InvalidArgumentError
+
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or \
+            not 0 <= margin < math.inf:
+        raise InvalidArgumentError(f"margin must be a finite clearance >= 0 [m], got {margin!r}")
+    return float(margin)
+
+
+def distance_function(robot, world, self_collision: bool):
+    """``q (R, dof) -> (R, P)`` the signed distances of the checked pairs (differentiable), and
+    the pair names; raises when nothing is checked."""
+    from .. import collision
+
+    def fn(q):
+        return collision.distances(robot, q, world=world, self_collision=self_collision).values
+
+    return fn
+
+
+def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, world,
+          self_collision, margin, t_start):
+    """:func:`difik.ik.solve` with clearance: the plain solve, then the penalty loop for the
+    answers closer than ``margin`` (see the module docs)."""
+    import time
+
+    from ..errors import InputTypeError, InvalidArgumentError
+    from . import numerical
+    from .result import IKResult, evaluate
+
+    margin = _check_margin(margin)
+    if world is not None:
+        from ..collision import World
+
+        if not isinstance(world, World):
+            raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
+    if not isinstance(self_collision, bool):
+        raise InputTypeError(f"self_collision must be a bool, got {self_collision!r}")
+    grads = [t for t in (target.values() if isinstance(target, dict) else [target])
+             if isinstance(t, torch.Tensor) and t.requires_grad] + [
+        t for t in (q_ref,) if isinstance(t, torch.Tensor) and t.requires_grad]
+    if grads and torch.is_grad_enabled():
+        raise InvalidArgumentError("gradients through the collision-aware solve are not "
+                                   "implemented: pass targets that do not require grad (or "
+                                   "solve without world=/self_collision=)")
+    plain = numerical.solve(robot, target, q0, q_ref, opt, generator, kind=kind,
+                            rotation=rotation, weights=weights)
+    problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
+                                      rotation=rotation, weights=weights)
+    N, dof, batch = problem.n, robot.dof, problem.batch
+    dist_fn = distance_function(robot, world, self_collision)
+    q = plain.q.reshape(N, dof).detach().clone()
+    with torch.no_grad():
+        d = dist_fn(q)
+    dmin = d.amin(-1) if d.shape[-1] else torch.full((N,), math.inf, dtype=q.dtype,
+                                                      device=q.device)
+    bad = (~(dmin >= margin)).nonzero().squeeze(-1)
+    repaired = 0
+    if bad.numel():
+        k = int(bad.numel())
+        S = 1 + REPAIR_SEEDS
+        pid = bad.repeat_interleave(S)
+        rows = robot.sample(k * S, generator).reshape(k, S, dof)
+        rows[:, 0] = q[bad]
+        rows = rows.reshape(k * S, dof)
+        if problem.frames is None:
+            frames = [None]
+            t = problem.target.reshape(N, *problem.target.shape[len(batch):])
+            tgts = [t[:, :3, 3] if problem.best[0] else t]
+        else:
+            frames = list(problem.frames)
+            tgts = []
+            for f, kd, b in zip(problem.frames, problem.kinds, problem.best):
+                t = problem.target[f].reshape(N, *problem.target[f].shape[len(batch):])
+                tgts.append(t[:, :3, 3] if kd == "pose" and b else t)
+        tgts = [t[pid] for t in tgts]
+        lo = robot.lower.expand(len(pid), dof)
+        hi = robot.upper.expand(len(pid), dof)
+        q_rows, ok, resid = solve_rows(
+            robot, frames, tgts, problem.weights, rows, lo, hi, dist_fn, margin=margin,
+            pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, rot_weight=opt.rot_weight, pid=pid)
+        rank = torch.where(ok, -1.0 / (1.0 + resid), resid).reshape(k, S)
+        # an ok row ranks by its residual too (-1 / (1 + |r|) < 0 <= any residual)
+        best = rank.argmin(-1)
+        q_new = q_rows.reshape(k, S, dof)[torch.arange(k), best]
+        q[bad] = q_new
+        repaired = int(ok.reshape(k, S).any(-1).sum())
+    q_out = q.reshape(*batch, dof)
+    pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q_out, opt.pos_tol,
+                                         opt.rot_tol, frames=problem.frames, kinds=problem.kinds,
+                                         best=problem.best)
+    with torch.no_grad():
+        d = dist_fn(q)
+    dmin = d.amin(-1) if d.shape[-1] else torch.full((N,), math.inf, dtype=q.dtype,
+                                                      device=q.device)
+    dmin = dmin.reshape(batch)
+    extra = dict(plain.extra)
+    extra.update(in_collision_before=int(bad.numel()), repaired=repaired)
+    return IKResult(q=q_out, success=success & (dmin >= margin), pos_err=pos_err,
+                    rot_err=rot_err, iterations=plain.iterations, pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra,
+                    min_distance=dmin)
