@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from ..geometry import log_so3
@@ -154,6 +155,54 @@ def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *
 REPAIR_SEEDS = 7
 
 
+#: Seed-table entries nearest each target that the seeds are chosen from, by their clearance.
+TABLE_CANDIDATES = 64
+
+
+def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
+    """``(k, 1 + REPAIR_SEEDS, dof)`` rows for the targets ``bad``: the plain answer, then the
+    seed table's entries nearest each target (on float64 CPU robots) that are farthest from any
+    collision, then random configurations (the collision-free seeding of cuRobo and others:
+    a clear start near the target converges to a clear answer)."""
+    from . import sx
+    from .seeds import fk_function, seed_table
+
+    k, dof = int(bad.numel()), robot.dof
+    S = 1 + REPAIR_SEEDS
+    rows = robot.sample(k * S, generator).reshape(k, S, dof)
+    rows[:, 0] = q[bad]
+    try:
+        n = problem.n
+        if problem.frames is None:
+            table = seed_table(robot, fk_function(robot))
+            p_t = problem.p_target.reshape(n, 3)[bad].detach().cpu().double().numpy()
+            R_t = None if problem.R_target is None else \
+                problem.R_target.reshape(n, 3, 3)[bad].detach().cpu().double().numpy()
+            near = table.nearest(p_t, R_t, TABLE_CANDIDATES)
+        else:
+            tgt = np.zeros((k, 12 * len(problem.frames)))
+            for i, (f, kd) in enumerate(zip(problem.frames, problem.kinds)):
+                t = problem.target[f].reshape(n, *problem.target[f].shape[len(problem.batch):])
+                t = t[bad].detach().cpu().double().numpy()
+                if kd == "pose":
+                    tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
+                    tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(k, 9)
+                else:
+                    tgt[:, 12 * i:12 * i + 3] = t
+            near = sx.frames_table(robot, problem.frames, problem.kinds).nearest_rows(
+                tgt, TABLE_CANDIDATES)
+    except Exception:  # no table for this robot (a float32/CUDA robot is fine: random seeds)
+        return rows
+    cand = torch.as_tensor(near, dtype=robot.dtype, device=robot.device)  # (k, C, dof)
+    with torch.no_grad():
+        d = dist_fn(cand.reshape(-1, dof))
+    clear = d.amin(-1).reshape(k, -1) if d.shape[-1] else torch.zeros(k, cand.shape[1])
+    best = clear.argsort(-1, descending=True)[:, :S - 1 - S // 2]
+    pick = torch.gather(cand, 1, best[..., None].expand(-1, -1, dof))
+    rows[:, 1:1 + pick.shape[1]] = pick.to(rows.dtype)
+    return rows
+
+
 def _check_margin(margin):
     from ..errors import InvalidArgumentError
 
@@ -216,8 +265,7 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
         k = int(bad.numel())
         S = 1 + REPAIR_SEEDS
         pid = bad.repeat_interleave(S)
-        rows = robot.sample(k * S, generator).reshape(k, S, dof)
-        rows[:, 0] = q[bad]
+        rows = _clear_seeds(robot, problem, bad, q, dist_fn, generator).to(q.dtype)
         rows = rows.reshape(k * S, dof)
         if problem.frames is None:
             frames = [None]
