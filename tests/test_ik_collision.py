@@ -1,9 +1,6 @@
 """Collision-aware IK: difik.ik.solve and difik.ik.Tracker with world= and self_collision=True,
 checked by the sphere model and by coal's exact mesh distances."""
 
-import math
-
-import numpy as np
 import pytest
 import torch
 

@@ -140,7 +140,7 @@ def test_gentle_replay_is_continuous(robots):
     """A smooth joint trajectory's hand poses: every tick solved, steps like the original's."""
     robot = robots("panda")
     t = torch.linspace(0, 1, 80, dtype=torch.float64)[:, None]
-    mid, half = (robot.lower + robot.upper) / 2, (robot.upper - robot.lower) / 2
+    half = (robot.upper - robot.lower) / 2
     q_traj = robot.clamp(Q_PANDA + 0.15 * half * torch.sin(2 * math.pi * t + torch.arange(7)))
     T = robot.fk(q_traj)
     tr = ik.Tracker(robot, q0=q_traj[0], dt=0.05)

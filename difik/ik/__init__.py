@@ -1,4 +1,5 @@
-"""Inverse kinematics: batched numerical IK and the CasADi/IPOPT baseline."""
+"""Inverse kinematics: batched numerical IK (collision-aware on request), the tracker for control
+loops, and the CasADi/IPOPT baseline."""
 
 from .result import IKResult, evaluate
 from .casadi import CasadiOptions, build_casadi_ik, solve_casadi

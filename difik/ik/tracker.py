@@ -143,7 +143,6 @@ class _Program:
         two_pi = 2.0 * math.pi
         band2 = POSTURE_BAND ** 2
         ptol2 = (opt.pos_tol * (1 - 1e-9)) ** 2
-        rtol2 = (opt.rot_tol * (1 - 1e-9)) ** 2
 
         X = ca.SX.sym("X", n + 1)
         q_prev = ca.SX.sym("q_prev", n)
@@ -402,7 +401,6 @@ class Tracker:
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf:
             raise InvalidArgumentError(f"dt must be a finite time step > 0 [s], got {dt!r}")
         self.robot, self.options, self.dt = robot, opt, float(dt)
-        n = robot.dof
         self._lower = robot.lower.detach().cpu().double().numpy().copy()
         self._upper = robot.upper.detach().cpu().double().numpy().copy()
         self._cont = robot.continuous.detach().cpu().numpy().astype(bool).tolist()
