@@ -306,26 +306,25 @@ class Kernel:
         def wrap(x):
             return x - two_pi * ca.floor((x + math.pi) / two_pi)
 
-        def iteration(x, fresh_seeds=False):
-            """One iteration of a row; ``fresh_seeds``: of rows known to be fresh seeds (their
-            evaluation alone: the step's arithmetic folds away)."""
+        # -- the pieces both iterations (plain / q_ref, and best effort) are made of
+
+        def unpack(x, fresh_seeds):
+            """The row's ``q, e, J, cost, mu, nu, slow, it, near, fresh`` (lists of SX)."""
             q = [x[i] for i in range(n)]
             e = [x[L.e.start + i] for i in range(m)]
             J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
-            cost, mu, nu, slow, it = (x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it])
-            near, fresh = x[L.near], (ca.SX(1.0) if fresh_seeds else x[L.fresh])
-            g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
-            if ref:
-                band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
-                sec = band * (1 - polish)
-                dref = [qref[c] - q[c] for c in range(n)]
-                dref = [(wrap(d) if cont[c] else d) * (gn * sec) for c, d in enumerate(dref)]
-                g = [g[c] + dref[c] for c in range(n)]
-                # finished rows stay as they are until the loop looks at them
-                stop = x[L.done]
-            else:
-                stop = near * (1 - fresh)
-            # held joints (on a bound, pushed outward) drop their column
+            fresh = ca.SX(1.0) if fresh_seeds else x[L.fresh]
+            return (q, e, J, x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it], x[L.near],
+                    fresh)
+
+        def towards_ref(q, gn, sec):
+            """``gn sec (q_ref - q)``, continuous joints the short way round."""
+            d = [qref[c] - q[c] for c in range(n)]
+            return [(wrap(v) if cont[c] else v) * (gn * sec) for c, v in enumerate(d)]
+
+        def free_joints(q, g):
+            """Per joint ``1 - held`` (on a bound with the descent direction ``g`` pointing
+            outward: its column drops out of the step), None for a continuous joint."""
             free = []
             for c in range(n):
                 if cont[c]:
@@ -334,18 +333,18 @@ class Kernel:
                     held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
                                        ca.logic_and(q[c] >= hi[c], g[c] > 0))
                     free.append(1 - held)
-            Jh = [[J[i][c] if free[c] is None else J[i][c] * free[c] for c in range(n)]
-                  for i in range(m)]
-            if ref:
-                dref = [d if free[c] is None else d * free[c] for c, d in enumerate(dref)]
-                lam = ca.if_else(sec, _FLOOR,
-                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
-                rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
-                dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
-                dq = [dq[c] + dref[c] for c in range(n)]
-            else:
-                lam = mu * ca.fmin(cost, 1e100) + _FLOOR
-                dq = _dls(ca, Jh, e, lam, m, n)
+            return free
+
+        def masked(v, free):
+            """A joint vector (or, row by row, a matrix) with the held joints' entries zero."""
+            if v and isinstance(v[0], list):
+                return [masked(r, free) for r in v]
+            return [a if f is None else a * f for a, f in zip(v, free)]
+
+        def candidate(q, dq, fresh):
+            """The step capped at ``max_step`` and projected (bounded joints clamped,
+            continuous ones wrapped): ``q_c`` and the step taken ``dq_p`` (zero for a fresh
+            row, whose candidate is its seed)."""
             if max_step is not None:
                 big = ca.fabs(dq[0])
                 for c in range(1, n):
@@ -362,6 +361,68 @@ class Kernel:
                     dp = qc - q[c]
                 q_c.append(ca.if_else(fresh, q[c], qc))
                 dq_p.append(dp * (1 - fresh))
+            return q_c, dq_p
+
+        def secondary_damping(sec, acc, rho, mu, nu):
+            """Nielsen's rule on the primary damping, frozen in the secondary phase."""
+            shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
+            mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
+            nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
+            return ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX), nu_n
+
+        def finish_mode(near_n, fresh, slow_n, band, polish, stat):
+            """The modes' end of an iteration: ``done`` (in the tolerances and stationary,
+            stuck, or polished), rows that can lower the merit no further polish the primary
+            task alone; returns ``done, polish_n, slow_n``."""
+            stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
+            done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
+            unstick = stuck * (1 - near_n) * (1 - fresh)
+            return done, ca.fmin(polish + unstick, 1.0), ca.if_else(unstick, 0.0, slow_n)
+
+        def row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it, new, near_n, stall,
+                tail):
+            """The next row state: the candidate where taken, the counters ``new = (mu_n,
+            nu_n, slow_n, it_n)`` (kept where the row has stopped), ``tail`` (the modes'
+            columns)."""
+            counters = [ca.if_else(stop, old, n_) for old, n_ in zip((mu, nu, slow, it), new)]
+            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
+                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
+                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
+                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
+            return ca.vertcat(*out)
+
+        def restarted(fresh, mu_n, nu_n, slow_n, it):
+            """A fresh row: its seed evaluated, its counters (re)started."""
+            return (ca.if_else(fresh, damping, mu_n), ca.if_else(fresh, 2.0, nu_n),
+                    ca.if_else(fresh, 0.0, slow_n), ca.if_else(fresh, 0.0, it + 1))
+
+        def iteration(x, fresh_seeds=False):
+            """One iteration of a row; ``fresh_seeds``: of rows known to be fresh seeds (their
+            evaluation alone: the step's arithmetic folds away)."""
+            q, e, J, cost, mu, nu, slow, it, near, fresh = unpack(x, fresh_seeds)
+            g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
+            if ref:
+                band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
+                sec = band * (1 - polish)
+                dref = towards_ref(q, gn, sec)
+                g = [g[c] + dref[c] for c in range(n)]
+                # finished rows stay as they are until the loop looks at them
+                stop = x[L.done]
+            else:
+                stop = near * (1 - fresh)
+            free = free_joints(q, g)
+            Jh = masked(J, free)
+            if ref:
+                dref = masked(dref, free)
+                lam = ca.if_else(sec, _FLOOR,
+                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
+                rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
+                dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
+                dq = [dq[c] + dref[c] for c in range(n)]
+            else:
+                lam = mu * ca.fmin(cost, 1e100) + _FLOOR
+                dq = _dls(ca, Jh, e, lam, m, n)
+            q_c, dq_p = candidate(q, dq, fresh)
             e_c, J_c = task(ca.vertcat(*q_c))
             cost_c = ca.dot(e_c, e_c)
             near_c = within(e_c, ptol2, rtol2)
@@ -376,10 +437,7 @@ class Kernel:
                 merit_ok = (h_c + _NU * ca.sqrt(cost_c)
                             <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
                 acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
-                shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
-                mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
-                nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
-                mu_n = ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX)
+                mu_n, nu_n = secondary_damping(sec, acc, rho, mu, nu)
             else:
                 acc = cost_c < cost
                 shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, 0.0), 1.0) - 1) ** 3, 1 / 3)
@@ -396,22 +454,15 @@ class Kernel:
                     step = ca.fmax(step, ca.fabs(dq_p[c]))
                 stat = ok_n * (ca.fabs(h - h_c) <= stationary * h + 1e-30) * (step <= step_tol)
                 slow_n = ca.if_else(ok_n, 0.0, slow_n)
-            # a fresh row: its seed evaluated, its counters (re)started
-            mu_n = ca.if_else(fresh, damping, mu_n)
-            nu_n = ca.if_else(fresh, 2.0, nu_n)
-            slow_n = ca.if_else(fresh, 0.0, slow_n)
-            it_n = ca.if_else(fresh, 0.0, it + 1)
+            mu_n, nu_n, slow_n, it_n = restarted(fresh, mu_n, nu_n, slow_n, it)
             take = acc * (1 - stop)
             near_n = ca.if_else(take, near_c, near)
             cost_n = ca.if_else(take, cost_c, cost)
             if ref:
                 gn_n = ca.if_else(fresh, gain, gn_n)
                 band_n = ca.if_else(take, band_c, band)
-                stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
-                done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
-                unstick = stuck * (1 - near_n) * (1 - fresh)
-                polish_n = ca.fmin(polish + unstick, 1.0)
-                slow_n = ca.if_else(unstick, 0.0, slow_n)
+                done, polish_n, slow_n = finish_mode(near_n, fresh, slow_n, band, polish,
+                                                     stat)
                 stall = (1 - band_n) * ca.fmin(
                     (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
                     + (1 - (cost_n < np.inf)), 1.0)
@@ -422,13 +473,8 @@ class Kernel:
                 stall = (1 - near_n) * ca.fmin((slow_n >= _PATIENCE) + (it_n >= seed_its),
                                                1.0)
                 tail = []
-            counters = [ca.if_else(stop, old, new) for old, new in
-                        ((mu, mu_n), (nu, nu_n), (slow, slow_n), (it, it_n))]
-            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
-                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
-                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
-                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
-            return ca.vertcat(*out)
+            return row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
+                       (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
 
         # best effort: the rows of the primary task (positions, judged rotations) and of the
         # secondary one (best-effort rotations)
@@ -444,11 +490,7 @@ class Kernel:
         def iteration_best(x, fresh_seeds=False):
             """One iteration of a best-effort row (the numpy loop's prioritised step: the
             position first, the rotation in its null space, ``q_ref`` in what is left)."""
-            q = [x[i] for i in range(n)]
-            e = [x[L.e.start + i] for i in range(m)]
-            J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
-            cost, mu, nu, slow, it = (x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it])
-            near, fresh = x[L.near], (ca.SX(1.0) if fresh_seeds else x[L.fresh])
+            q, e, J, cost, mu, nu, slow, it, near, fresh = unpack(x, fresh_seeds)
             band, polish, gn, h, mu_r = x[L.band], x[L.polish], x[L.gn], x[L.h], x[L.mu_r]
             stop = x[L.done]
             sec = band * (1 - polish)
@@ -459,19 +501,10 @@ class Kernel:
                                                                 for i in range(mS)])
                  for c in range(n)]
             if ref:
-                dref = [qref[c] - q[c] for c in range(n)]
-                dref = [(wrap(d) if cont[c] else d) * (gn * sec) for c, d in enumerate(dref)]
+                dref = towards_ref(q, gn, sec)
                 g = [g[c] + dref[c] for c in range(n)]
-            free = []
-            for c in range(n):
-                if cont[c]:
-                    free.append(ca.SX(1.0))
-                else:
-                    held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
-                                       ca.logic_and(q[c] >= hi[c], g[c] > 0))
-                    free.append(1 - held)
-            JPh = [[JP[i][c] * free[c] for c in range(n)] for i in range(mP)]
-            JSh = [[JS[i][c] * free[c] for c in range(n)] for i in range(mS)]
+            free = free_joints(q, g)
+            JPh, JSh = masked(JP, free), masked(JS, free)
             lam = ca.if_else(sec, _FLOOR,
                              mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
             dq1 = _dls(ca, JPh, eP, lam, mP, n)
@@ -489,35 +522,19 @@ class Kernel:
             dq2 = _dls(ca, Jh, r2, lam_r, mS, n)
             dq = [dq1[c] + dq2[c] * (1 - polish) for c in range(n)]
             if ref:
-                dref = [d * free[c] for c, d in enumerate(dref)]
+                dref = masked(dref, free)
                 t_ = [_dot([Np[c][k] * dref[k] for k in range(n)]) for c in range(n)]
                 z = _dls(ca, Jh, [_dot([Jh[i][c] * t_[c] for c in range(n)]) for i in range(mS)],
                          ca.SX(lam0), mS, n)
                 dq = [dq[c] + t_[c] - z[c] for c in range(n)]
-            if max_step is not None:
-                big = ca.fabs(dq[0])
-                for c in range(1, n):
-                    big = ca.fmax(big, ca.fabs(dq[c]))
-                scale = max_step / ca.fmax(big, max_step)
-                dq = [d * scale for d in dq]
-            q_c, dq_p = [], []
-            for c in range(n):
-                if cont[c]:
-                    qc = wrap(q[c] + dq[c])
-                    dp = dq[c]
-                else:
-                    qc = ca.fmin(ca.fmax(q[c] + dq[c], lo[c]), hi[c])
-                    dp = qc - q[c]
-                q_c.append(ca.if_else(fresh, q[c], qc))
-                dq_p.append(dp * (1 - fresh))
+            q_c, dq_p = candidate(q, dq, fresh)
             e_c, J_c = task(ca.vertcat(*q_c))
             eP_c = [e_c[i] for i in prim]
             eS_c = [e_c[i] for i in secr]
             cost_c = _dot([v * v for v in eP_c])
             h_c = _dot([v * v for v in eS_c])
             if ref:
-                d_c = [qref[c] - q_c[c] for c in range(n)]
-                d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
+                d_c = towards_ref(q_c, 1.0, 1.0)
                 h_c = h_c + 1e-9 * _dot([d * d for d in d_c])
             near_c = within(e_c, ptol2, rtol2)
             band_c = within(e_c, bp2, br2)
@@ -527,10 +544,7 @@ class Kernel:
             merit_ok = (h_c + _NU * ca.sqrt(cost_c)
                         <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
             acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
-            shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
-            mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
-            nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
-            mu_n = ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX)
+            mu_n, nu_n = secondary_damping(sec, acc, rho, mu, nu)
             progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
             slow_n = ca.if_else(progress, 0.0, slow + 1)
             ok_n = sec * acc
@@ -541,19 +555,15 @@ class Kernel:
             hh = ca.if_else(h < np.inf, h, 0.0)
             stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh + 2e-7 * ca.sqrt(hh) + 1e-30)
             slow_n = ca.if_else(ok_n, 0.0, slow_n)
-            mu_n = ca.if_else(fresh, damping, mu_n)
-            nu_n = ca.if_else(fresh, 2.0, nu_n)
+            mu_n, nu_n, slow_n, it_n = restarted(fresh, mu_n, nu_n, slow_n, it)
             mu_r_n = ca.if_else(fresh, damping, mu_r_n)
             gn_n = ca.if_else(fresh, gain, gn_n)
-            slow_n = ca.if_else(fresh, 0.0, slow_n)
-            it_n = ca.if_else(fresh, 0.0, it + 1)
             take = acc * (1 - stop)
             near_n = ca.if_else(take, near_c, near)
             cost_n = ca.if_else(take, cost_c, cost)
             band_n = ca.if_else(take, band_c, band)
             h_n = ca.if_else(take, h_c, h)
-            stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
-            done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
+            done, polish_n, slow_n = finish_mode(near_n, fresh, slow_n, band, polish, stat)
             if not ref:  # the rotation met as well: nothing left to improve
                 eS_n = [ca.if_else(take, a, b) for a, b in zip(eS_c, eS)]
                 met, o = None, 0
@@ -562,9 +572,6 @@ class Kernel:
                     met = c_ if met is None else ca.logic_and(met, c_)
                     o += 3
                 done = ca.fmin(done + near_n * met * (1 - fresh), 1.0)
-            unstick = stuck * (1 - near_n) * (1 - fresh)
-            polish_n = ca.fmin(polish + unstick, 1.0)
-            slow_n = ca.if_else(unstick, 0.0, slow_n)
             stall = (1 - band_n) * ca.fmin(
                 (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
                 + (1 - (cost_n < np.inf)), 1.0)
@@ -574,13 +581,8 @@ class Kernel:
             tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
             keep = [h, band, polish, gn, x[L.done], mu_r]
             tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
-            counters = [ca.if_else(stop, old, new) for old, new in
-                        ((mu, mu_n), (nu, nu_n), (slow, slow_n), (it, it_n))]
-            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
-                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
-                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
-                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
-            return ca.vertcat(*out)
+            return row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
+                       (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
 
         if self.best:
             iteration = iteration_best  # noqa: F811
