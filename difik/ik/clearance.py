@@ -248,10 +248,9 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
         raise InvalidArgumentError("gradients through the collision-aware solve are not "
                                    "implemented: pass targets that do not require grad (or "
                                    "solve without world=/self_collision=)")
-    plain = numerical.solve(robot, target, q0, q_ref, opt, generator, kind=kind,
-                            rotation=rotation, weights=weights)
     problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
                                       rotation=rotation, weights=weights)
+    plain = numerical.solve_problem(robot, problem, opt, generator, t_start)
     N, dof, batch = problem.n, robot.dof, problem.batch
     dist_fn = distance_function(robot, world, self_collision)
     q = plain.q.reshape(N, dof).detach().clone()
@@ -290,13 +289,15 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
         q[bad] = q_new
         repaired = int(ok.reshape(k, S).any(-1).sum())
     q_out = q.reshape(*batch, dof)
-    pos_err, rot_err, success = evaluate(robot, problem.target, problem.kind, q_out, opt.pos_tol,
-                                         opt.rot_tol, frames=problem.frames, kinds=problem.kinds,
-                                         best=problem.best)
-    with torch.no_grad():
-        d = dist_fn(q)
-    dmin = d.amin(-1) if d.shape[-1] else torch.full((N,), math.inf, dtype=q.dtype,
-                                                      device=q.device)
+    if bad.numel():  # the repaired answers' flags and clearance, from the returned q
+        pos_err, rot_err, success = evaluate(
+            robot, problem.target, problem.kind, q_out, opt.pos_tol, opt.rot_tol,
+            frames=problem.frames, kinds=problem.kinds, best=problem.best)
+        with torch.no_grad():
+            d = dist_fn(q[bad])
+        dmin[bad] = d.amin(-1) if d.shape[-1] else math.inf
+    else:  # the plain answers stand: their flags were recomputed by the plain solve
+        pos_err, rot_err, success = plain.pos_err, plain.rot_err, plain.success
     dmin = dmin.reshape(batch)
     extra = dict(plain.extra)
     extra.update(in_collision_before=int(bad.numel()), repaired=repaired)

@@ -436,16 +436,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         InvalidArgumentError: a bad option, NaN/inf in ``q0``/``q_ref``, a bad ``rotation``.
     """
     t_start = time.perf_counter()
-    opt = options if options is not None else _DEFAULT_OPTIONS
-    if not isinstance(opt, IKOptions):
-        raise InputTypeError(f"options must be an IKOptions, got {type(opt).__name__}")
-    if overrides:
-        names = {f.name for f in dataclasses.fields(IKOptions)}
-        unknown = sorted(set(overrides) - names)
-        if unknown:
-            raise InvalidArgumentError(f"unknown IK option(s) {', '.join(unknown)}; the options "
-                                       f"are: {', '.join(sorted(names))}")
-        opt = dataclasses.replace(opt, **overrides)
+    opt = resolve_options(options, _DEFAULT_OPTIONS, overrides, "IK")
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
@@ -464,11 +455,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         return result
     problem = build_problem(robot, target, q0, q_ref=q_ref, kind=kind, rotation=rotation,
                             weights=weights)
-    if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
-        raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
-    with torch.no_grad():
-        q, iterations, extra = _solve(robot, problem, opt, generator)
-    result = _result(robot, problem, opt, q, iterations, extra, t_start)
+    result = solve_problem(robot, problem, opt, generator, t_start)
     terms, q_ref_t = _gradient_inputs(problem, opt)
     if torch.is_grad_enabled() and (any(t[2].requires_grad for t in terms) or (
             q_ref_t is not None and q_ref_t.requires_grad)):  # implicit gradient (implicit.py)
@@ -480,6 +467,36 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
 
 
 _DEFAULT_OPTIONS = IKOptions()
+
+
+def solve_problem(robot, problem: IKProblem, opt: IKOptions, generator, t_start: float):
+    """The :class:`IKResult` of a built problem (no gradient attached): the loops and the
+    flags recomputed from the answers."""
+    if problem.seeds.shape[1] == 0 and opt.num_seeds == 0:
+        raise InvalidArgumentError("num_seeds = 0 needs seeds from q0")
+    with torch.no_grad():
+        q, iterations, extra = _solve(robot, problem, opt, generator)
+    return _result(robot, problem, opt, q, iterations, extra, t_start)
+
+
+def resolve_options(options, default, overrides: dict, what: str):
+    """``options`` (or ``default``, an instance of the options dataclass) with ``overrides``
+    applied; an unknown field or an ``options`` of another type is refused, naming the right
+    ones. ``what`` names the options in messages ("IK", "Tracker")."""
+    cls = type(default)
+    opt = options if options is not None else default
+    if not isinstance(opt, cls):
+        article = "an" if cls.__name__[0] in "AEIOU" else "a"
+        raise InputTypeError(f"options must be {article} {cls.__name__}, got "
+                             f"{type(opt).__name__}")
+    if overrides:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise InvalidArgumentError(f"unknown {what} option(s) {', '.join(unknown)}; the "
+                                       f"options are: {', '.join(sorted(names))}")
+        opt = dataclasses.replace(opt, **overrides)
+    return opt
 
 
 def _plain_array(x, shapes):

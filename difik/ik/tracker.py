@@ -47,7 +47,6 @@ tolerances and the last one made progress (``max_iterations`` in all).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -388,16 +387,9 @@ class Tracker:
         if not isinstance(robot, Robot):
             raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                                  f"{type(robot).__name__}")
-        opt = options if options is not None else TrackerOptions()
-        if not isinstance(opt, TrackerOptions):
-            raise InputTypeError(f"options must be a TrackerOptions, got {type(opt).__name__}")
-        if overrides:
-            names = {f.name for f in dataclasses.fields(TrackerOptions)}
-            unknown = sorted(set(overrides) - names)
-            if unknown:
-                raise InvalidArgumentError(f"unknown Tracker option(s) {', '.join(unknown)}; "
-                                           f"the options are: {', '.join(sorted(names))}")
-            opt = dataclasses.replace(opt, **overrides)
+        from .numerical import resolve_options
+
+        opt = resolve_options(options, TrackerOptions(), overrides, "Tracker")
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf:
             raise InvalidArgumentError(f"dt must be a finite time step > 0 [s], got {dt!r}")
         self.robot, self.options, self.dt = robot, opt, float(dt)
