@@ -49,16 +49,11 @@ def table_world():
     return w
 
 
-OBSTACLES = [("table", "box", (0.55, 0.0, 0.1), (0.6, 1.0, 0.04)),
-             ("post", "box", (0.45, -0.3, 0.35), (0.06, 0.06, 0.5)),
-             ("ball", "sphere", (0.35, 0.35, 0.55), 0.08)]
-
-
 class Coal:
-    """Pinocchio + coal on the robot's URDF: exact distances to the obstacles and between the
-    SRDF-filtered self pairs."""
+    """Pinocchio + coal on the robot's URDF: exact distances to the boxes and spheres of a
+    ``difik.World`` and between the SRDF-filtered self pairs."""
 
-    def __init__(self, robot, obstacles=OBSTACLES):
+    def __init__(self, robot, world):
         import coal
         import pinocchio as pin
 
@@ -83,9 +78,17 @@ class Coal:
         # whose link a coordinate moves (the base is not checked against the world, as in difik)
         self.world_geom = self.geom.copy()
         ids = []
-        for name, kind, c, size in obstacles:
-            shape = coal.Box(*size) if kind == "box" else coal.Sphere(size)
-            go = pin.GeometryObject(name, 0, pin.SE3(np.eye(3), np.asarray(c, float)), shape)
+        from difik.world import Box, Sphere
+
+        for o in world:
+            if isinstance(o, Box):
+                shape, R = coal.Box(*map(float, o.size)), np.asarray(o.rotation, float)
+            elif isinstance(o, Sphere):
+                shape, R = coal.Sphere(float(o.radius)), np.eye(3)
+            else:
+                raise NotImplementedError(f"the coal reference takes boxes and spheres, not "
+                                          f"{type(o).__name__}")
+            go = pin.GeometryObject(o.name, 0, pin.SE3(R, np.asarray(o.center, float)), shape)
             ids.append(self.world_geom.addGeometryObject(go))
         fixed = {"panda_link0"}
         for g in self.robot_geoms:
@@ -113,7 +116,7 @@ class Coal:
 def section_distances(n: int, seed: int) -> dict:
     robot = difik.load("panda")
     world = table_world()
-    coal_ref = Coal(robot)
+    coal_ref = Coal(robot, world)
     q = robot.sample(n, torch.Generator().manual_seed(seed))
     difik.collision.min_distance(robot, q[:2], world=world, self_collision=True)  # the fit
     t0 = time.perf_counter()
@@ -144,10 +147,11 @@ def section_distances(n: int, seed: int) -> dict:
 def ik_targets(robot, world, n: int, seed: int):
     """Pose targets of configurations that coal finds collision-free (world and self), half of
     them with the hand within 12 cm over the table top."""
-    coal_ref = Coal(robot)
+    coal_ref = Coal(robot, world)
     g = torch.Generator().manual_seed(seed)
     low, other = [], []
-    top = 0.1 + 0.02
+    table = world["table"]
+    top = float(table.center[2] + table.size[2] / 2)
     while len(low) < n // 2 or len(other) < n - n // 2:
         q = robot.sample(200, g)
         T = robot.fk(q)

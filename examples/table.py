@@ -18,6 +18,7 @@ import torch
 
 import difik
 from difik import ik
+from difik.world import Box, Sphere
 
 
 def scene():
@@ -26,11 +27,6 @@ def scene():
     w.add_box("post", center=(0.45, -0.3, 0.35), size=(0.06, 0.06, 0.5))
     w.add_sphere("ball", center=(0.35, 0.35, 0.55), radius=0.08)
     return w
-
-
-BOXES = [((0.55, 0.0, 0.1), (0.6, 1.0, 0.04), "0.6"), ((0.45, -0.3, 0.35), (0.06, 0.06, 0.5),
-                                                        "0.45")]
-BALLS = [((0.35, 0.35, 0.55), 0.08)]
 
 
 def targets(robot, world, k, seed=3):
@@ -74,17 +70,19 @@ def draw(robot, world, qs_plain, qs_safe, T, path):
     for col, (qs, title) in enumerate(((qs_plain, "without collisions"),
                                        (qs_safe, "world=, self_collision=True"))):
         ax = fig.add_subplot(1, 2, col + 1, projection="3d")
-        for c, s, color in BOXES:
-            c, s = np.asarray(c), np.asarray(s) / 2
-            corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
-            V = c + corners * s
-            faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4],
-                     [1, 3, 7, 5]]
-            ax.add_collection3d(Poly3DCollection([V[f] for f in faces], alpha=0.25,
-                                                 facecolor=color, edgecolor="0.3", lw=0.5))
-        for c, r in BALLS:
-            ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v),
-                            c[2] + r * np.cos(v), color="C3", alpha=0.3, lw=0)
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        faces = [[0, 1, 3, 2], [4, 5, 7, 6], [0, 1, 5, 4], [2, 3, 7, 6], [0, 2, 6, 4],
+                 [1, 3, 7, 5]]
+        for o in world:  # the obstacles as the World holds them: boxes and spheres here
+            if isinstance(o, Box):
+                V = o.center + (corners * (o.size / 2)) @ o.rotation.T
+                ax.add_collection3d(Poly3DCollection([V[f] for f in faces], alpha=0.25,
+                                                     facecolor="0.5", edgecolor="0.3", lw=0.5))
+            elif isinstance(o, Sphere):
+                c, r = o.center, o.radius
+                ax.plot_surface(c[0] + r * np.cos(u) * np.sin(v),
+                                c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v),
+                                color="C3", alpha=0.3, lw=0)
         with torch.no_grad():
             X = model.sphere_positions(qs).numpy()  # (k, S, 3)
             d = difik.collision.min_distance(robot, qs, world=world, self_collision=True)

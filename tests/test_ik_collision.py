@@ -20,13 +20,20 @@ def panda():
     return difik.load("panda")
 
 
+def _benchmark():
+    """benchmarks/collision.py: its scene and its coal reference."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import collision
+
+    return collision
+
+
 @pytest.fixture(scope="module")
 def world():
-    w = difik.World()
-    w.add_box("table", center=(0.55, 0.0, 0.1), size=(0.6, 1.0, 0.04))
-    w.add_box("post", center=(0.45, -0.3, 0.35), size=(0.06, 0.06, 0.5))
-    w.add_sphere("ball", center=(0.35, 0.35, 0.55), radius=0.08)
-    return w
+    return _benchmark().table_world()
 
 
 @pytest.fixture(scope="module")
@@ -44,16 +51,10 @@ def cases(panda, world):
     return T[hit][:8], plain
 
 
-def coal_clearance(robot, world_boxes, q):
-    """Exact mesh distances (coal) between the moving links and the boxes/spheres of the test
-    world, and of the SRDF's self pairs, for configurations ``q (N, dof)``."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from collision import OBSTACLES, Coal
-
-    ref = Coal(robot, OBSTACLES)
+def coal_clearance(robot, world, q):
+    """Exact mesh distances (coal) between the moving links and the obstacles of ``world``,
+    and of the SRDF's self pairs, for configurations ``q (N, dof)``."""
+    ref = _benchmark().Coal(robot, world)
     return ref.world_distance(q), ref.self_distance(q)
 
 
@@ -70,7 +71,7 @@ def test_answers_keep_clear_and_say_so(panda, world, cases):
                                  & panda.within_limits(res.q))).all())
     assert float(res.success.double().mean()) >= 0.75
     # conservative: what the spheres call clear, coal's exact meshes find clear
-    cw, cs = coal_clearance(panda, None, res.q[res.success].numpy())
+    cw, cs = coal_clearance(panda, world, res.q[res.success].numpy())
     assert (cw > 0).all() and (cs > 0).all()
 
 
