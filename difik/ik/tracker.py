@@ -55,7 +55,7 @@ import numpy as np
 import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
-from ..geometry import ORTHONORMAL_TOL, as_target
+from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
 from .result import IKResult
 from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_kinematics
@@ -677,15 +677,10 @@ class Tracker:
         re = np.empty(len(prog.frames))
         ok = True
         for i, (k, b) in enumerate(zip(prog.kinds, prog.best)):
-            t = prog.tgt[12 * i:12 * i + 12].reshape(3, 4)
-            T = Ts[i].numpy()
-            pe[i] = float(np.linalg.norm(T[:3, 3] - t[:, 3]))
-            if k == "pose":
-                E = t[:, :3].T @ T[:3, :3]
-                v = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
-                re[i] = math.atan2(float(np.linalg.norm(v)), float(np.trace(E) - 1.0))
-            else:
-                re[i] = 0.0
+            T_t = torch.eye(4, dtype=torch.float64)
+            T_t[:3] = torch.from_numpy(prog.tgt[12 * i:12 * i + 12].reshape(3, 4).copy())
+            p_err, r_err = pose_errors(T_t, Ts[i])
+            pe[i], re[i] = float(p_err), float(r_err) if k == "pose" else 0.0
             ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
         dmin = float(d.amin()) if d.numel() else math.inf
         return qn.numpy().copy(), pe, re, ok and dmin >= self._margin, dmin
