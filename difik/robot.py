@@ -82,8 +82,23 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
                                only_joints=set(chain_spec.joint_names), missing_mimic=missing_mimic)
     else:
         tree = build_tree_spec(model, base, src.default_ee, missing_mimic=missing_mimic)
-    return Robot(tree=tree, urdf=src.text, name=src.name, dtype=dtype, device=torch.device(device),
-                 chain_spec=chain_spec, urdf_path=src.path)
+    return make_robot(tree=tree, urdf=src.text, name=src.name, dtype=dtype, device=device,
+                      chain_spec=chain_spec, urdf_path=src.path)
+
+
+def make_robot(tree: TreeSpec, urdf: str, name: str, dtype=torch.float64, device="cpu",
+               chain_spec: ChainSpec | None = None, urdf_path: str | None = None,
+               floating: bool = False, source_format: str = "urdf") -> "Robot":
+    """The :class:`Robot` over ``tree`` (fixed base), or over ``tree`` on a free-flyer root
+    (``floating=True``: :class:`difik.floating.FloatingRobot`). ``urdf`` is the source text
+    (URDF, or MJCF when ``source_format="mjcf"``), ``urdf_path`` its file."""
+    kw = dict(tree=tree, urdf=urdf, name=name, dtype=dtype, device=torch.device(device),
+              chain_spec=chain_spec, urdf_path=urdf_path, source_format=source_format)
+    if floating:
+        from .floating import FloatingRobot
+
+        return FloatingRobot(**kw)
+    return Robot(**kw)
 
 
 @dataclass(frozen=True)
@@ -188,6 +203,7 @@ class Robot:
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     chain_spec: ChainSpec | None = None
     urdf_path: str | None = None
+    source_format: str = "urdf"
 
     def __post_init__(self):
         if self.dtype not in (torch.float32, torch.float64):
@@ -338,9 +354,10 @@ class Robot:
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> "Robot":
         """A new Robot with the same kinematics in another dtype and/or device."""
-        return Robot(tree=self.tree, urdf=self.urdf, name=self.name,
-                     dtype=dtype or self.dtype, device=torch.device(device or self.device),
-                     chain_spec=self.chain_spec, urdf_path=self.urdf_path)
+        return type(self)(tree=self.tree, urdf=self.urdf, name=self.name,
+                          dtype=dtype or self.dtype, device=torch.device(device or self.device),
+                          chain_spec=self.chain_spec, urdf_path=self.urdf_path,
+                          source_format=self.source_format)
 
     # ------------------------------------------------------------------ inputs
 

@@ -497,6 +497,10 @@ class TreeSpec:
         mimic: the mimic joints.
         velocity: ``(dof,)`` the URDF's ``<limit velocity=>`` per coordinate [rad/s or m/s];
             ``inf`` where the URDF gives none (or 0, which URDFs in the wild use for "unset").
+        frame_mass: ``(F,)`` each frame's mass [kg] from its ``<inertial>`` (0 where it has none),
+            or None when not read.
+        frame_com: ``(F, 3)`` each frame's centre of mass in its own coordinates [m] (zeros where
+            it has no mass), or None when not read.
     """
 
     base: str
@@ -519,6 +523,8 @@ class TreeSpec:
     frame_offset: np.ndarray
     mimic: tuple
     velocity: np.ndarray | None = None
+    frame_mass: np.ndarray | None = None
+    frame_com: np.ndarray | None = None
 
     @property
     def dof(self) -> int:
