@@ -77,7 +77,7 @@ TREE_FRAMES = {
     "baxter": ["left_gripper", "right_gripper"],
     "talos": ["gripper_left_base_link", "gripper_right_base_link", "left_sole_link",
               "right_sole_link"],
-    "g1": ["left_hand_palm_link", "right_hand_palm_link", "left_ankle_roll_link",
+    "g1_with_hand": ["left_hand_palm_link", "right_hand_palm_link", "left_ankle_roll_link",
            "right_ankle_roll_link"],
 }
 

@@ -44,15 +44,22 @@ class URDFParseError(DifikError, ValueError):
     """URDF text that could not be parsed."""
 
 
+class MJCFError(URDFParseError):
+    """An MJCF that MuJoCo cannot compile (MuJoCo's message and the file), or whose structure
+    difik cannot represent (several free joints, a free joint below another body). A
+    ``URDFParseError`` (and ``ValueError``), so ``except URDFParseError`` catches any robot file
+    that does not load."""
+
+
 class UnsupportedJointError(DifikError, ValueError):
     """A joint type on the chain that difik does not support (floating, planar)."""
 
-    def __init__(self, joint: str, joint_type: str):
+    def __init__(self, joint: str, joint_type: str, detail: str | None = None):
         self.joint = joint
         self.joint_type = joint_type
         super().__init__(
-            f"joint {joint!r} has type {joint_type!r}; difik supports revolute, continuous, "
-            "prismatic and fixed joints on the chain"
+            f"joint {joint!r} has type {joint_type!r}; " + (detail or (
+                "difik supports revolute, continuous, prismatic and fixed joints on the chain"))
         )
 
 

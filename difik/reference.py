@@ -41,9 +41,19 @@ class Reference:
         from .urdf import quiet
 
         self.robot = robot
+        self.floating = bool(getattr(robot, "floating", False))
         with quiet():
-            self.model = pin.buildModelFromXML(robot.urdf)
+            if self.floating and not _urdf_floats(robot.urdf):
+                self.model = pin.buildModelFromXML(robot.urdf, pin.JointModelFreeFlyer())
+            else:
+                self.model = pin.buildModelFromXML(robot.urdf)
         self.data = self.model.createData()
+        if self.floating:  # the free flyer is the first joint; difik's base is its child body
+            ff = self.model.joints[1]
+            if ff.nq != 7 or ff.nv != 6:
+                raise KeyError(f"Pinocchio's model of {robot.name!r} does not start with a free "
+                               "flyer")
+            self.ff_q, self.ff_v = ff.idx_q, ff.idx_v
         self.q_neutral = pin.neutral(self.model)
         t = robot.tree
         self.idx_q, self.nq, self.idx_v = [], [], []
@@ -86,7 +96,12 @@ class Reference:
     def q_pin(self, q: np.ndarray) -> np.ndarray:
         """difik's ``(dof,)`` -> Pinocchio's ``(nq,)`` (mimic joints set from their masters)."""
         qp = self.q_neutral.copy()
-        theta = self.scale * np.asarray(q)[self.coord] + self.offset
+        q = np.asarray(q)
+        if self.floating:
+            quat = q[3:7] / np.linalg.norm(q[3:7])
+            qp[self.ff_q:self.ff_q + 3], qp[self.ff_q + 3:self.ff_q + 7] = q[:3], quat
+            q = q[7:]
+        theta = self.scale * q[self.coord] + self.offset
         for k, (i, nq) in enumerate(zip(self.idx_q, self.nq)):
             if nq == 2:
                 qp[i], qp[i + 1] = np.cos(theta[k]), np.sin(theta[k])
@@ -96,9 +111,13 @@ class Reference:
 
     def _coords(self, Jw: np.ndarray) -> np.ndarray:
         """Pinocchio's ``(6, nv)`` -> difik's ``(6, dof)``: mimic columns into their masters."""
-        out = np.zeros((6, self.robot.dof))
+        out = np.zeros((6, self.robot.nv))
+        k0 = 0
+        if self.floating:
+            out[:, :6] = Jw[:, self.ff_v:self.ff_v + 6]
+            k0 = 6
         for k, iv in enumerate(self.idx_v):
-            out[:, self.coord[k]] += self.scale[k] * Jw[:, iv]
+            out[:, k0 + self.coord[k]] += self.scale[k] * Jw[:, iv]
         return out
 
     def _as_np(self, q):
@@ -116,7 +135,8 @@ class Reference:
         m, d = self.model, self.data
         for b, qb in enumerate(qf):
             pin.framesForwardKinematics(m, d, self.q_pin(qb))
-            bMo = d.oMf[self.base_id].inverse()
+            # A fixed base: poses in the base frame; a floating one: in the world.
+            bMo = pin.SE3.Identity() if self.floating else d.oMf[self.base_id].inverse()
             for k, fid in enumerate(ids):
                 out[b, k] = (bMo * d.oMf[fid]).homogeneous
         return out.reshape(*batch, len(ids), 4, 4)
@@ -127,16 +147,16 @@ class Reference:
         pin = _pin()
         fid = self._body_frame(frame) if point is None else self._point_frame(frame, point)
         q, batch, qf = self._as_np(q)
-        out = np.empty((len(qf), 6, self.robot.dof))
+        out = np.empty((len(qf), 6, self.robot.nv))
         m, d = self.model, self.data
         for b, qb in enumerate(qf):
             pin.computeJointJacobians(m, d, self.q_pin(qb))  # also runs forward kinematics
             pin.updateFramePlacements(m, d)
             Jw = pin.getFrameJacobian(m, d, fid, pin.LOCAL_WORLD_ALIGNED)
             # The base is fixed in the world (no coordinate moves it): rotate into the base frame.
-            Rb = d.oMf[self.base_id].rotation.T
+            Rb = np.eye(3) if self.floating else d.oMf[self.base_id].rotation.T
             out[b] = self._coords(np.vstack([Rb @ Jw[:3], Rb @ Jw[3:]]))
-        return out.reshape(*batch, 6, self.robot.dof)
+        return out.reshape(*batch, 6, self.robot.nv)
 
     def fk_and_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:
         """``q (*batch, dof)`` -> ``T_base_ee (*batch, 4, 4)``, ``J (*batch, 6, dof)`` (float64)."""
@@ -151,6 +171,13 @@ class Reference:
 
     def jacobian(self, q) -> np.ndarray:
         return self.fk_and_jacobian(q)[1]
+
+
+def _urdf_floats(text: str) -> bool:
+    """The URDF has a ``floating`` joint of its own (Pinocchio then builds the free flyer)."""
+    import xml.etree.ElementTree as ET
+
+    return any(j.get("type") == "floating" for j in ET.fromstring(text).iter("joint"))
 
 
 def fk(robot, q) -> np.ndarray:

@@ -42,32 +42,57 @@ from .urdf import (ChainSpec, MimicJoint, TreeSpec, build_chain_spec, build_tree
 
 
 def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dtype = torch.float64,
-         device="cpu", missing_mimic: str = "error") -> "Robot":
+         device="cpu", missing_mimic: str = "error", floating: bool | None = None) -> "Robot":
     """Load a robot: a chain from ``base`` to ``ee``, or the whole tree.
 
     Args:
         source: a bundled robot name (``robots/``, e.g. ``"planar_3link"``), an example-robot-data
             name (``"panda"``, ``"baxter"``, ... see ``difik.known_robots()``), a path to a URDF
-            file, or URDF text.
+            file, or URDF text; or an MJCF (:mod:`difik.mjcf`, extra ``mjcf``): a ``.xml`` file
+            whose root is ``<mujoco>``, MJCF text, a ``mujoco.MjModel``, ``"menagerie:NAME"``.
         ee: end-effector link: the robot is the chain from ``base`` to it (only its joints are
             coordinates). Default: the named robot's default chain; for a URDF with one leaf,
             the chain to it; else the whole tree (every movable joint but mimic ones), whose
-            ``ee`` is None.
+            ``ee`` is None. So a name and its file differ: ``difik.load("panda")`` is the
+            7-dof arm to ``panda_hand``, ``difik.load(".../panda.urdf")`` the 8-dof tree with
+            both fingers (``ee=None``; ``fk`` then needs ``frame=``); ``repr(robot)`` of a
+            tree names its leaves, and ``ee="panda_hand"`` loads the file as the chain.
         base: base link. Default: the root link (or the named robot's).
         dtype: ``torch.float64`` (default, exact) or ``torch.float32``.
-        device: where the kinematics run.
+        device: where the kinematics run (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``); one
+            this machine does not have raises InvalidArgumentError naming those it has.
         missing_mimic: what a ``<mimic joint=...>`` naming a joint that does not exist means:
             an error (``"error"``, the default), or an independent joint (``"independent"``, with
             a warning; one URDF of example-robot-data, ``alex_psyonic_hands.urdf``, needs it).
+        floating: True puts the base on a free-flyer root (:class:`difik.floating.FloatingRobot`:
+            ``q = [x, y, z, qx, qy, qz, qw, joints]``, Pinocchio's convention); None (default)
+            does what the source says (a URDF ``floating`` joint from the root link, or an MJCF
+            ``freejoint``, floats; anything else is fixed); False fixes a floating source's base
+            at the origin. True on a source whose root already floats is an error.
 
     Raises:
         UnknownRobotError (KeyError), RobotFileNotFoundError (FileNotFoundError),
         URDFParseError (ValueError), UnknownLinkError (KeyError), UnsupportedJointError
-        (ValueError).
+        (ValueError), InvalidArgumentError (ValueError): a device this machine does not have.
     """
+    if floating is not None and not isinstance(floating, bool):
+        raise InputTypeError(f"floating must be True, False or None, got {floating!r}")
+    from . import mjcf
+
+    if mjcf.is_mjcf_source(source):  # MJCF never reaches the URDF parser
+        return mjcf.load(source, ee=ee, base=base, dtype=dtype, device=device, floating=floating)
     src = resolve_source(source)
     model = parse_urdf(src.text)
     base = base if base is not None else src.default_base
+    free = floating_root(model)
+    if free is not None:
+        if floating:
+            raise InvalidArgumentError(
+                f"{src.name!r} already floats: its joint {free.name!r} (type floating) joins "
+                f"{free.child!r} to {free.parent!r}; drop floating=True (or pass floating=False "
+                "to fix the base)")
+        base = free.child if base is None or base == free.parent else base
+        floating = floating is None
     chain_spec = None
     if ee is None and src.default_ee is not None and not src.whole:
         ee = src.default_ee
@@ -83,7 +108,30 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
     else:
         tree = build_tree_spec(model, base, src.default_ee, missing_mimic=missing_mimic)
     return make_robot(tree=tree, urdf=src.text, name=src.name, dtype=dtype, device=device,
-                      chain_spec=chain_spec, urdf_path=src.path)
+                      chain_spec=chain_spec, urdf_path=src.path, floating=bool(floating))
+
+
+def floating_root(model):
+    """The URDF's ``floating`` joint when it joins the root link to the rest (a free-flyer
+    written in the URDF), else None; a floating joint anywhere else is refused."""
+    from .errors import UnsupportedJointError
+
+    free = [j for j in model.joints if j.type == "floating"]
+    if not free:
+        return None
+    root = root_link(model)
+    if len(free) > 1 or free[0].parent != root:
+        where = ", ".join(f"{j.name!r} ({j.parent} -> {j.child})" for j in free)
+        raise UnsupportedJointError(free[0].name, "floating", detail=(
+            f"difik floats the root only: one floating joint from the root link {root!r}; this "
+            f"URDF has {where}"))
+    O = free[0].origin
+    if O is not None and (np.any(np.asarray(getattr(O, "xyz", [0, 0, 0]) or [0, 0, 0]) != 0) or
+                          np.any(np.asarray(getattr(O, "rpy", [0, 0, 0]) or [0, 0, 0]) != 0)):
+        raise UnsupportedJointError(free[0].name, "floating", detail=(
+            "a floating joint with a non-identity <origin> is not supported: put the offset into "
+            "the child's joints"))
+    return free[0]
 
 
 def make_robot(tree: TreeSpec, urdf: str, name: str, dtype=torch.float64, device="cpu",
@@ -92,13 +140,56 @@ def make_robot(tree: TreeSpec, urdf: str, name: str, dtype=torch.float64, device
     """The :class:`Robot` over ``tree`` (fixed base), or over ``tree`` on a free-flyer root
     (``floating=True``: :class:`difik.floating.FloatingRobot`). ``urdf`` is the source text
     (URDF, or MJCF when ``source_format="mjcf"``), ``urdf_path`` its file."""
-    kw = dict(tree=tree, urdf=urdf, name=name, dtype=dtype, device=torch.device(device),
+    kw = dict(tree=tree, urdf=urdf, name=name, dtype=dtype, device=as_device(device),
               chain_spec=chain_spec, urdf_path=urdf_path, source_format=source_format)
     if floating:
         from .floating import FloatingRobot
 
         return FloatingRobot(**kw)
     return Robot(**kw)
+
+
+def available_devices() -> list[str]:
+    """The device types this machine can run on: ``cpu``, then ``cuda:0 ...`` and ``mps`` where
+    torch finds them."""
+    have = ["cpu"]
+    if torch.cuda.is_available():
+        have += [f"cuda:{i}" for i in range(torch.cuda.device_count())]
+    mps = getattr(torch.backends, "mps", None)
+    if mps is not None and mps.is_available():
+        have.append("mps")
+    return have
+
+
+def as_device(device) -> torch.device:
+    """``device`` as a ``torch.device`` this machine has; raises InvalidArgumentError (naming
+    the devices there are) for an unknown name, CUDA without a GPU, a GPU index past the last
+    one, or MPS off macOS, instead of torch's driver error at the first tensor."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InvalidArgumentError(
+            f"device {device!r} is not a torch device name (such as 'cpu', 'cuda', 'cuda:0', "
+            f"'mps'); this machine has: {', '.join(available_devices())}") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InvalidArgumentError(
+                f"device {str(dev)!r}: CUDA is not available on this machine "
+                f"(torch.cuda.is_available() is False: no NVIDIA GPU or driver, or a CPU-only "
+                f"torch build); available devices: {', '.join(available_devices())}")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise InvalidArgumentError(
+                f"device {str(dev)!r}: this machine has {n} CUDA device(s); available "
+                f"devices: {', '.join(available_devices())}")
+    elif dev.type == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise InvalidArgumentError(
+                f"device 'mps': MPS is not available on this machine "
+                f"(torch.backends.mps.is_available() is False); available devices: "
+                f"{', '.join(available_devices())}")
+    return dev
 
 
 @dataclass(frozen=True)
@@ -208,7 +299,7 @@ class Robot:
     def __post_init__(self):
         if self.dtype not in (torch.float32, torch.float64):
             raise InputTypeError(f"dtype must be torch.float32 or torch.float64, not {self.dtype}")
-        object.__setattr__(self, "device", torch.device(self.device))
+        object.__setattr__(self, "device", as_device(self.device))
         object.__setattr__(self, "_tree_kernel", TreeKernel(self.tree, self.dtype, self.device))
         object.__setattr__(self, "_frame_kernels", {})
         object.__setattr__(self, "_frame_lists", {})
@@ -348,14 +439,34 @@ class Robot:
         return h.hexdigest()[:16]
 
     def __repr__(self) -> str:
-        kind = "" if self.is_chain else f", tree with {len(self.frames)} frames"
+        kind = "" if self.is_chain else ", " + self._tree_note()
         return (f"Robot({self.name!r}, dof={self.dof}, base={self.base!r}, ee={self.ee!r}{kind}, "
                 f"dtype={self.dtype}, device={self.device})")
 
+    def _tree_note(self) -> str:
+        """What a whole tree is, in its repr: its leaves, the ``ee=`` that loads a chain instead,
+        and the named robot whose default chain comes from the same file."""
+        lv = self.leaves
+        shown = ", ".join(repr(f) for f in lv[:6]) + (f", ... ({len(lv)} leaves)"
+                                                      if len(lv) > 6 else "")
+        note = (f"whole tree with {len(self.frames)} frames, leaves {shown}"
+                + ("; fk/jacobian/solve need frame=" if self.ee is None else "")
+                + "; difik.load(..., ee=<frame>) gives the chain to a frame")
+        from .urdf import EXAMPLE_ROBOT_DATA  # noqa: PLC0415
+
+        entry = EXAMPLE_ROBOT_DATA.get(self.name)
+        if entry is not None and entry[2] is not None and not entry[3] and self.urdf_path and \
+                self.urdf_path.replace("\\", "/").endswith(entry[0]):
+            note += f" (difik.load({self.name!r}) is this file's chain to ee={entry[2]!r})"
+        return note
+
     def to(self, dtype: torch.dtype | None = None, device=None) -> "Robot":
-        """A new Robot with the same kinematics in another dtype and/or device."""
+        """A new Robot with the same kinematics in another dtype and/or device (a device alone
+        may come first, as for tensors: ``robot.to("cuda")``)."""
+        if isinstance(dtype, (str, torch.device)):  # robot.to("cuda"), robot.to(dev, dtype)
+            dtype, device = device, dtype
         return type(self)(tree=self.tree, urdf=self.urdf, name=self.name,
-                          dtype=dtype or self.dtype, device=torch.device(device or self.device),
+                          dtype=dtype or self.dtype, device=as_device(device or self.device),
                           chain_spec=self.chain_spec, urdf_path=self.urdf_path,
                           source_format=self.source_format)
 
@@ -535,8 +646,42 @@ class Robot:
         if n < 1:
             raise InvalidArgumentError(f"sample(n) needs n >= 1, got {n}")
         u = torch.rand(int(n), self.dof, generator=generator, dtype=torch.float64)
-        q = self.lower.double().cpu() + u * (self.upper - self.lower).double().cpu()
+        lo, hi = self.lower.double().cpu(), self.upper.double().cpu()
+        bounded = torch.isfinite(lo) & torch.isfinite(hi)  # unbounded coordinates: 0
+        q = torch.where(bounded, lo, 0.0) + u * torch.where(bounded, hi - lo, 0.0)
         return q.to(dtype=self.dtype, device=self.device)
+
+    @property
+    def floating(self) -> bool:
+        """Whether the base floats (:class:`difik.floating.FloatingRobot`); False: it is fixed."""
+        return False
+
+    @property
+    def nq(self) -> int:
+        """Width of ``q`` (``dof``; a floating base adds 7)."""
+        return self.dof
+
+    @property
+    def nv(self) -> int:
+        """Width of velocities and Jacobian columns (``dof``; a floating base adds 6)."""
+        return self.dof
+
+    def neutral(self) -> torch.Tensor:
+        """``(dof,)``: every joint at 0, clamped into its limits."""
+        z = torch.zeros(self.dof, dtype=self.dtype, device=self.device)
+        return torch.minimum(torch.maximum(z, self.lower), self.upper)
+
+    def integrate(self, q, v) -> torch.Tensor:
+        """``q + v`` (the configuration reached from ``q`` at velocity ``v`` in unit time; a
+        floating base integrates on SE(3))."""
+        return self.as_q(q) + self.as_q(v, "v")
+
+    def difference(self, q0, q1) -> torch.Tensor:
+        """``q1 - q0``, continuous joints the short way round (in [-pi, pi)): the ``v`` with
+        ``integrate(q0, v)`` equal to ``q1`` up to whole turns."""
+        d = self.as_q(q1, "q1") - self.as_q(q0, "q0")
+        wrapped = torch.remainder(d + math.pi, 2 * math.pi) - math.pi
+        return torch.where(self.continuous, wrapped, d)
 
     def clamp(self, q: torch.Tensor) -> torch.Tensor:
         """Joints into their limits: bounded joints clamped, continuous joints wrapped to
@@ -549,6 +694,211 @@ class Robot:
         """``(*batch,)`` bool: every joint inside ``[lower - tol, upper + tol]``."""
         ok = (q >= self.lower - tol) & (q <= self.upper + tol)
         return ok.all(-1)
+
+    # ------------------------------------------------------------------ mass
+
+    @property
+    def mass(self) -> float:
+        """Total mass [kg] of every link of the model with an ``<inertial>`` (0.0 without any);
+        see :meth:`com` for which links count."""
+        return self._mass_table()["total"]
+
+    def com(self, q) -> torch.Tensor:
+        """Centre of mass of the whole model in the base frame [m]: ``q (*batch, dof)`` ->
+        ``(*batch, 3)``, ``sum_i m_i p_i(q) / sum_i m_i`` over every URDF link with an
+        ``<inertial>`` (``p_i`` its ``<inertial><origin xyz=>`` posed by :meth:`fk`).
+
+        Every link of the model counts, not only ``robot.frames``: a link difik does not pose
+        (a Panda finger on the 7-dof chain ``difik.load("panda")``, the other arm of a chain
+        robot, a link above the base) is held where its joints' zero, clamped into their limits,
+        puts it (continuous joints at 0, mimic joints from their masters' values), rigidly
+        attached to its nearest ancestor among the frames, as :mod:`difik.collision` holds it.
+        Differentiable in ``q``, batched, in the robot's dtype and device. Pinocchio's
+        ``centerOfMass`` on a fixed-base model leaves out the universe body (the root link and
+        what is fixed to it); difik counts them, like MuJoCo's world-body subtree.
+
+        Raises:
+            InvalidArgumentError: the model has no ``<inertial>`` masses (total mass 0), or a
+                mass is negative or not finite.
+        """
+        return self._com(q, want_jac=False)[0]
+
+    def com_jacobian(self, q) -> torch.Tensor:
+        """Jacobian of :meth:`com`: ``q (*batch, dof)`` -> ``(*batch, 3, dof)``, ``d com / d q``
+        in the base frame, ``sum_i m_i J_lin(frame_i, point=com_i) / M`` (mimic joints folded
+        into their masters' columns, like :meth:`jacobian`)."""
+        return self._com(q, want_jac=True)[1]
+
+    def com_and_jacobian(self, q) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`com` and :meth:`com_jacobian` from one pass: ``(*batch, 3)``,
+        ``(*batch, 3, dof)``."""
+        return self._com(q, want_jac=True)
+
+    def _mass_table(self) -> dict:
+        """The masses grouped by frame (cached): ``frames`` (moving frames with mass, a tuple of
+        indices), ``m`` (their masses), ``c`` ((K, 3) their centres of mass in frame
+        coordinates), ``c_fixed`` ((3,) the mass-weighted sum ``sum m p`` of what no coordinate
+        moves, base frame), ``total`` [kg], ``bad`` (links with a negative or non-finite mass)."""
+        tab = self.__dict__.get("_mass_np")
+        if tab is not None:
+            return tab
+        t = self.tree
+        n = len(t.frame_names)
+        m = np.zeros(n)
+        mc = np.zeros((n, 3))  # mass times centre of mass, frame coordinates
+        bad = []
+        known = t.frame_mass is not None
+        if known:
+            m += t.frame_mass
+            mc += t.frame_mass[:, None] * (t.frame_com if t.frame_com is not None else 0.0)
+            bad += [f for f, v in zip(t.frame_names, t.frame_mass)
+                    if not (v >= 0 and np.isfinite(v))]
+        if self.source_format == "urdf":
+            from .urdf import link_inertials
+
+            inertials = link_inertials(parse_urdf(self.urdf))
+            in_tree = set(t.frame_names)
+            rest = {k: v for k, v in inertials.items()
+                    if (not known or k not in in_tree) and v[0] != 0}
+            place = None
+            if any(k not in in_tree for k in rest):
+                from .collision import placements
+
+                place = placements(self)
+            for link, (mi, ci) in rest.items():
+                if not (mi >= 0 and np.isfinite(mi)):
+                    bad.append(link)
+                if link in in_tree:
+                    fi, p = self._frame_index[link], ci
+                else:
+                    pl = place[link]
+                    fi = self._frame_index[pl.anchor]
+                    p = pl.T_anchor_link[:3, :3] @ ci + pl.T_anchor_link[:3, 3]
+                m[fi] += mi
+                mc[fi] += mi * p
+        moving = t.frame_joint >= 0
+        mass = (m != 0) & moving
+        c_fixed = np.zeros(3)
+        for fi in np.flatnonzero((m != 0) & ~moving):  # posed by the constant frame offset
+            O = t.frame_offset[fi]
+            c_fixed += O[:3, :3] @ mc[fi] + m[fi] * O[:3, 3]
+        idx = np.flatnonzero(mass)
+        tab = dict(frames=tuple(int(i) for i in idx), m=m[idx],
+                   c=mc[idx] / m[idx, None] if len(idx) else np.zeros((0, 3)),
+                   c_fixed=c_fixed, total=float(m.sum()), bad=bad)
+        object.__setattr__(self, "_mass_np", tab)
+        return tab
+
+    def _com_tensors(self) -> dict:
+        """The constants of :meth:`_com` in the robot's dtype and device (cached); raises
+        without masses.
+
+        ``names``: the frames posed (those with mass, then the owners of joints); ``mass_pos``
+        (K,) their rows, ``w`` (K,) the weights ``m_k / M``, ``wc`` (K, 3) ``w_k c_k``, ``c0``
+        (3,) the part no coordinate moves. Per tree joint j (mimic ones included), posed from a
+        frame ``f`` it owns (``X_j = T_f O_f^-1``): ``joint_pos`` (n,) the row of ``f``, ``u``/``o``
+        (n, 3) the z axis and origin of ``O_f^-1``, ``D`` (n, K) ``w_k`` where j moves frame k,
+        ``Msub`` (n,) the subtree's weight, ``rev`` (n,) revolute, ``S`` (n, dof) the coordinate
+        map (mimic multipliers); ``joints`` False where a joint owns no frame (then the
+        Jacobian sums the frames' point Jacobians)."""
+        hit = self.__dict__.get("_com_t")
+        if hit is not None:
+            return hit
+        tab = self._mass_table()
+        if tab["bad"]:
+            raise InvalidArgumentError(
+                f"robot {self.name!r}: the <inertial> mass of link(s) "
+                f"{', '.join(map(repr, tab['bad'][:5]))} is negative or not finite, so the centre "
+                "of mass is undefined")
+        M = tab["total"]
+        if not M > 0:
+            raise InvalidArgumentError(
+                f"robot {self.name!r} has no mass: its URDF has no <inertial> masses (total mass "
+                "0), so it has no centre of mass; add <inertial><mass value=.../></inertial> to "
+                "its links")
+        t = self.tree
+        kw = dict(dtype=self.dtype, device=self.device)
+        w = tab["m"] / M
+        frames = list(tab["frames"])
+        n = len(t.joint_names)
+        owner = [-1] * n
+        for f in range(len(t.frame_names)):  # the first frame each joint owns
+            j = int(t.frame_joint[f])
+            if j >= 0 and owner[j] < 0:
+                owner[j] = f
+        joints = all(f >= 0 for f in owner)
+        rows = {f: k for k, f in enumerate(frames)}
+        if joints:
+            for f in owner:
+                rows.setdefault(f, len(rows))
+        names = tuple(t.frame_names[f] for f in rows)
+        out = dict(names=names, mass_pos=torch.arange(len(frames), device=self.device),
+                   w=torch.as_tensor(w, **kw), wc=torch.as_tensor(w[:, None] * tab["c"], **kw),
+                   c=torch.as_tensor(tab["c"], **kw),
+                   c0=torch.as_tensor(tab["c_fixed"] / M, **kw), joints=joints)
+        if joints and frames:
+            Oinv = np.linalg.inv(t.frame_offset[owner])  # (n, 4, 4)
+            D = np.zeros((n, len(frames)))
+            for k, f in enumerate(frames):
+                D[t.joint_path(f), k] = w[k]
+            S = np.zeros((n, self.dof))
+            S[np.arange(n), t.joint_coord] = t.joint_scale
+            out.update(joint_pos=torch.as_tensor([rows[f] for f in owner], device=self.device),
+                       u=torch.as_tensor(Oinv[:, :3, 2], **kw),
+                       o=torch.as_tensor(Oinv[:, :3, 3], **kw),
+                       D=torch.as_tensor(D, **kw), Msub=torch.as_tensor(D.sum(1), **kw),
+                       rev=torch.as_tensor([ty != "prismatic" for ty in t.joint_types],
+                                           device=self.device),
+                       S=torch.as_tensor(S, **kw))
+        object.__setattr__(self, "_com_t", out)
+        return out
+
+    def _com(self, q, want_jac: bool):
+        """q -> (com (*batch, 3), its Jacobian (*batch, 3, dof) or None).
+
+        One pose pass over the frames with mass and the joints' frames. The Jacobian is summed
+        per joint over its subtree: a revolute joint j (axis ``a_j`` through ``p_j``) moves the
+        centre of mass by ``a_j x (s_j - M_j p_j)``, a prismatic one by ``M_j a_j``, with
+        ``M_j``, ``s_j`` the subtree's weight and weighted sum of positions (weights ``m / M``);
+        mimic joints' columns go into their masters' times the multiplier."""
+        k = self._com_tensors()
+        q = self.as_q(q)
+        batch = q.shape[:-1]
+        K = k["w"].numel()
+        if K == 0:  # no coordinate moves any mass
+            com = k["c0"].expand(*batch, 3) + q.sum(-1, keepdim=True) * 0  # keeps NaN, graph
+            return com, (q.new_zeros(*batch, 3, self.dof) if want_jac else None)
+        if want_jac and not k["joints"]:
+            T, J = self.fk_and_jacobian(q, frame=k["names"][:K], point=k["c"])
+            Jc = torch.einsum("...kid,k->...id", J[..., :3, :], k["w"])
+        else:
+            T, Jc = self.fk(q, frame=k["names"]), None
+        # frame-major (F, *batch, 4, 4): large batches come as a view of a frame-major buffer
+        T = T.movedim(-3, 0)
+        ones = (1,) * len(batch)
+
+        def apply(Tx, v):  # (n, *batch, 4, 4) poses applied to (n, 3) points
+            vv = v.view(-1, *ones, 3)
+            R = Tx[..., :3, :3]
+            out = torch.addcmul(Tx[..., :3, 3], R[..., 0], vv[..., 0, None])
+            out = torch.addcmul(out, R[..., 1], vv[..., 1, None])
+            return torch.addcmul(out, R[..., 2], vv[..., 2, None])
+
+        pos = apply(T[:K], k["c"])  # (K, *batch, 3) the frames' centres of mass
+        com = torch.tensordot(k["w"], pos, dims=1) + k["c0"]
+        if want_jac and Jc is None:
+            Tj = T.index_select(0, k["joint_pos"])  # (n, *batch, 4, 4)
+            R = Tj[..., :3, :3]
+            u = k["u"].view(-1, *ones, 3)
+            a = torch.addcmul(torch.addcmul(R[..., 0] * u[..., 0, None], R[..., 1],
+                                            u[..., 1, None]), R[..., 2], u[..., 2, None])
+            p = apply(Tj, k["o"])  # joint origins
+            s = torch.tensordot(k["D"], pos, dims=1)  # subtree sums of w p
+            Msub = k["Msub"].view(-1, *ones, 1)
+            rev = k["rev"].view(-1, *ones, 1)
+            col = torch.where(rev, torch.linalg.cross(a, s - Msub * p, dim=-1), Msub * a)
+            Jc = torch.tensordot(col, k["S"], dims=([0], [0]))  # (*batch, 3, dof)
+        return com, Jc
 
 
 def _shift_jacobian(J, T, point):

@@ -62,7 +62,8 @@ EXAMPLE_ROBOT_DATA = {
     "panda_full": ("panda_description/urdf/panda.urdf", None, "panda_hand", True),
     "tiago_dual": ("tiago_description/robots/tiago_dual.urdf", None, None, True),
     "talos": ("talos_data/robots/talos_full_v2.urdf", None, None, True),
-    "g1": ("g1_description/urdf/g1_29dof_with_hand_rev_1_0.urdf", None, None, True),
+    "g1": ("g1_description/urdf/g1_29dof_rev_1_0.urdf", None, None, True),
+    "g1_with_hand": ("g1_description/urdf/g1_29dof_with_hand_rev_1_0.urdf", None, None, True),
     "allegro_right": ("allegro_hand_description/urdf/allegro_right_hand.urdf", None, None, True),
     "allegro_left": ("allegro_hand_description/urdf/allegro_left_hand.urdf", None, None, True),
 }
@@ -216,12 +217,41 @@ def parse_urdf(text: str):
             with quiet():
                 model = URDF.from_xml_string(_strip_non_kinematic(data))
         except Exception:
+            _check_joint_types(data)  # a typo in a joint type: say which types there are
             raise URDFParseError(f"could not parse the URDF: {exc}") from exc
+        # the stripped text has no <inertial>: read the masses from the original text
+        model._difik_inertials = _inertials_from_xml(data)
     if not model.links:
         raise URDFParseError("could not parse the URDF: it has no <link> elements")
     if not model.joints and len(model.links) <= 1:
         raise URDFParseError("the URDF has no joints, so it has no kinematic chain")
     return model
+
+
+#: Every joint type the URDF format knows (difik's own: :data:`SUPPORTED_JOINTS`).
+URDF_JOINT_TYPES = SUPPORTED_JOINTS + ("floating", "planar")
+
+
+def _check_joint_types(text: str) -> None:
+    """Raise a URDFParseError naming the first ``<joint type=...>`` that is no URDF joint type,
+    with the valid types and the closest one (the parser's own message names neither)."""
+    for m in re.finditer(r"<joint\b([^>]*)>", text):
+        attrs = dict(re.findall(r"(\w+)\s*=\s*[\"']([^\"']*)[\"']", m.group(1)))
+        jtype = attrs.get("type")
+        if jtype is None or jtype in URDF_JOINT_TYPES:
+            continue
+        close = difflib.get_close_matches(jtype.strip().lower(), URDF_JOINT_TYPES, n=1,
+                                          cutoff=0.7)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        err = URDFParseError(
+            f"joint {attrs.get('name', '?')!r} has type {jtype!r}, which is not a URDF joint "
+            f"type{hint}; difik supports {', '.join(SUPPORTED_JOINTS[:-1])} and "
+            f"{SUPPORTED_JOINTS[-1]} joints (URDF also has floating and planar ones, which "
+            f"difik does not support on the chain)")
+        err.joint, err.joint_type = attrs.get("name"), jtype
+        err.suggestion = close[0] if close else None
+        err.supported = SUPPORTED_JOINTS
+        raise err
 
 
 NON_KINEMATIC = ("visual", "collision", "inertial", "material", "transmission", "gazebo")
@@ -236,6 +266,50 @@ def _strip_non_kinematic(text: str) -> str:
             if isinstance(child.tag, str) and child.tag in NON_KINEMATIC:
                 parent.remove(child)
     return ET.tostring(root, encoding="unicode")
+
+
+def _inertials_from_xml(text: str) -> dict[str, tuple[float, np.ndarray]]:
+    """``{link: (mass [kg], centre of mass (3,) in the link frame [m])}`` for every ``<link>``
+    with an ``<inertial>``, read from the URDF text itself (float64 from the strings)."""
+    import xml.etree.ElementTree as ET
+
+    out = {}
+    for link in ET.fromstring(text).findall("link"):
+        ine = link.find("inertial")
+        name = link.get("name")
+        if ine is None or name is None:
+            continue
+        mass = ine.find("mass")
+        origin = ine.find("origin")
+        try:
+            m = float(mass.get("value", 0.0)) if mass is not None else 0.0
+            xyz = origin.get("xyz") if origin is not None else None
+            c = np.array([float(v) for v in xyz.split()] if xyz else [0.0, 0.0, 0.0])
+        except ValueError as exc:
+            raise URDFParseError(f"link {name!r} has an unreadable <inertial>: {exc}") from exc
+        if c.shape != (3,):
+            raise URDFParseError(f"link {name!r}: <inertial><origin xyz=> needs 3 numbers")
+        out[name] = (m, c)
+    return out
+
+
+def link_inertials(model) -> dict[str, tuple[float, np.ndarray]]:
+    """``{link: (mass [kg], centre of mass (3,) in the link frame [m])}`` for every link of the
+    parsed URDF with an ``<inertial>`` (the inertial's rotation does not move the centre of mass)."""
+    raw = getattr(model, "_difik_inertials", None)
+    if raw is not None:
+        return raw
+    out = {}
+    for link in model.links:
+        ine = getattr(link, "inertial", None)
+        if ine is None:
+            continue
+        m = 0.0 if getattr(ine, "mass", None) is None else float(ine.mass)
+        o = getattr(ine, "origin", None)
+        xyz = getattr(o, "xyz", None) if o is not None else None
+        c = np.zeros(3) if xyz is None else np.array([float(v) for v in xyz], dtype=np.float64)
+        out[link.name] = (m, c)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -729,6 +803,12 @@ def build_tree_spec(model, base: str | None = None, ee: str | None = None,
     elif ee not in frames:
         raise UnknownLinkError(ee, frames, what="end-effector link")
     mimic = tuple(MimicJoint(n, *resolved[n]) for n in names if n in resolved)
+    # each link's <inertial> belongs to its own frame (links fixed to another are frames too)
+    inertials = link_inertials(model)
+    frame_mass = np.array([inertials[f][0] if f in inertials else 0.0 for f in frames],
+                          dtype=np.float64)
+    frame_com = np.array([inertials[f][1] if frame_mass[i] != 0 else np.zeros(3)
+                          for i, f in enumerate(frames)], dtype=np.float64).reshape(-1, 3)
     return TreeSpec(
         base=base, ee=ee, coord_names=tuple(coords),
         coord_types=tuple(joints_by_name[n].type for n in coords),
@@ -740,4 +820,5 @@ def build_tree_spec(model, base: str | None = None, ee: str | None = None,
         frame_names=tuple(frames), frame_parent=np.array(frame_parent, dtype=np.int64),
         frame_joint=np.array([-1 if o is None else pos[o] for o in frame_joint_name],
                              dtype=np.int64),
-        frame_offset=np.stack(frame_off), mimic=mimic, velocity=velocity)
+        frame_offset=np.stack(frame_off), mimic=mimic, velocity=velocity,
+        frame_mass=frame_mass, frame_com=frame_com)

@@ -21,7 +21,7 @@ FILES = sorted(glob.glob(str(example_robot_data_dir() / "**" / "*.urdf"), recurs
 NOT_ROBOTS = ("ur3.urdf", "quadrotor_base.urdf", "iris_simple.urdf")  # a stub, rigid bodies
 # Its psyonic hands' mimic joints name masters without their "Left_"/"Right_" prefix.
 BROKEN_MIMIC = ("alex_psyonic_hands.urdf",)
-TREES = ["baxter", "allegro_right", "allegro_left", "talos", "g1", "tiago_dual", "panda_full"]
+TREES = ["baxter", "allegro_right", "allegro_left", "talos", "g1", "g1_with_hand", "tiago_dual", "panda_full"]
 
 
 def _points(n, seed):

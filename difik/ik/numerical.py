@@ -435,6 +435,12 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         target raises, naming its batch index; no row is solved);
         InvalidArgumentError: a bad option, NaN/inf in ``q0``/``q_ref``, a bad ``rotation``.
     """
+    if getattr(robot, "floating", False):  # the solvers see a fixed-base lifted robot
+        from . import floating
+
+        return floating.solve(solve, robot, target, q0, q_ref, options, generator, kind=kind,
+                              rotation=rotation, weights=weights, world=world,
+                              self_collision=self_collision, margin=margin, **overrides)
     t_start = time.perf_counter()
     opt = resolve_options(options, _DEFAULT_OPTIONS, overrides, "IK")
     if generator is not None and not isinstance(generator, torch.Generator):
@@ -452,10 +458,14 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights,
                         t_start)
     if result is not None:
+        _hold_unused(robot, result, target, q0, q_ref)
         return result
     problem = build_problem(robot, target, q0, q_ref=q_ref, kind=kind, rotation=rotation,
                             weights=weights)
     result = solve_problem(robot, problem, opt, generator, t_start)
+    _hold_unused(robot, result, problem.seeds[:, 0] if problem.seeds.shape[1] else None,
+                 None if problem.q_ref is None else problem.q_ref, frames=problem.frames,
+                 batch=problem.batch)
     terms, q_ref_t = _gradient_inputs(problem, opt)
     if torch.is_grad_enabled() and (any(t[2].requires_grad for t in terms) or (
             q_ref_t is not None and q_ref_t.requires_grad)):  # implicit gradient (implicit.py)
@@ -467,6 +477,42 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
 
 
 _DEFAULT_OPTIONS = IKOptions()
+
+
+def unused_coordinates(robot, frames) -> np.ndarray:
+    """``(dof,)`` bool: the coordinates that move none of ``frames`` (None: the end effector)."""
+    key = tuple(frames) if frames is not None else (robot.ee,)
+    cache = robot.__dict__.setdefault("_unused_coords", {})
+    hit = cache.get(key)
+    if hit is None:
+        hit = np.ones(robot.dof, dtype=bool)
+        for f in key:
+            hit[robot.chain(f).coord] = False
+        cache[key] = hit
+    return hit
+
+
+def _hold_unused(robot, result, target, q0=None, q_ref=None, frames=None, batch=None):
+    """Coordinates that no target depends on keep their start: ``q0`` (its first seed), else
+    ``q_ref``, else the neutral configuration (0 clamped into the limits), instead of whatever
+    value a random seed left them at (a two-hand solve must not move the feet). Exact: those
+    coordinates move none of the targets, so the errors and ``success`` stand."""
+    if frames is None and batch is None:  # the single-call path: the raw arguments
+        frames = list(target) if isinstance(target, dict) else None
+        start = q0 if q0 is not None else q_ref
+        start = None if start is None else robot.clamp(robot.as_q(start))
+    else:
+        start = target if target is not None else q_ref  # (N, dof) seeds[:, 0] or (N, dof)
+        if start is not None:
+            start = start.reshape(*batch, robot.dof)
+    unused = unused_coordinates(robot, frames)
+    if not unused.any():
+        return
+    mask = torch.as_tensor(unused, device=robot.device)
+    if start is None:
+        start = robot.neutral()
+    start = start.to(dtype=result.q.dtype, device=result.q.device)
+    result.q = torch.where(mask, start, result.q)
 
 
 def solve_problem(robot, problem: IKProblem, opt: IKOptions, generator, t_start: float):

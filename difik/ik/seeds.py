@@ -131,7 +131,10 @@ def sampler(robot, generator, lower=None, upper=None):
     distribution and generator stream, without its per-call tensor conversions); ``lower``,
     ``upper``: the limits as float64 numpy arrays when the caller has them already."""
     lo = robot.lower.detach().cpu().double().numpy() if lower is None else lower
-    span = (robot.upper.detach().cpu().double().numpy() if upper is None else upper) - lo
+    hi = robot.upper.detach().cpu().double().numpy() if upper is None else upper
+    # Coordinates without finite limits (a floating base's virtual joints) are never drawn: 0.
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    lo, span = np.where(bounded, lo, 0.0), np.where(bounded, hi - lo, 0.0)
     dof = len(lo)
 
     def sample(k):
