@@ -3,7 +3,7 @@
 The conventions (shapes, Jacobian frame, units) are documented once, in :mod:`difik.robot`.
 """
 
-from . import collision, errors, ik, learn, reference
+from . import collision, errors, ik, learn, mjcf, reference
 from .errors import (
     AmbiguousEndEffectorError,
     CheckpointError,
@@ -22,7 +22,7 @@ from .robot import Robot, load
 from .urdf import known_names as known_robots
 from .world import World
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "AmbiguousEndEffectorError",

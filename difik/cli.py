@@ -2,6 +2,7 @@
 
     difik robots                 list the robots difik.load knows, with dof, base and end effector
     difik check ROBOT [--n N]    FK and Jacobian against Pinocchio on N random configurations
+                                 (an MJCF robot: every body and site against MuJoCo)
     difik fk ROBOT Q1 Q2 ...     the end-effector pose (or --frame LINK's) at one configuration
     difik view ROBOT [--port P] [--host H] [--target FRAME ...]
                                  serve the browser viewer (extra `viz`) and print its URL
@@ -15,22 +16,43 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import torch
 
 
 def main(argv=None) -> int:
+    """Run the ``difik`` command; returns its exit status. A reader that stops early
+    (``difik robots | head``) ends it quietly, as Python's "Note on SIGPIPE" advises: the rest
+    of the output goes to devnull, status 1, no traceback."""
+    try:
+        rc = _main(argv)
+        sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+        return rc
+    except BrokenPipeError:
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError, AttributeError):  # a stdout without a file descriptor
+            pass
+        return 1
+
+
+def _main(argv=None) -> int:
     import difik
 
     ap = argparse.ArgumentParser(prog="difik", description="difik: differentiable kinematics")
     sub = ap.add_subparsers(dest="cmd", required=True)
     sub.add_parser("robots", help="list the known robots")
-    c = sub.add_parser("check", help="compare FK and Jacobian with Pinocchio")
+    c = sub.add_parser("check", help="compare FK and Jacobian with Pinocchio (MJCF: MuJoCo)")
     c.add_argument("robot", help="a known name, a URDF path or URDF text")
     c.add_argument("--ee", default=None)
     c.add_argument("--base", default=None)
     c.add_argument("--n", type=int, default=1000)
+    c.add_argument("--floating", action="store_true",
+                   help="put the base on a free flyer (checked against Pinocchio's "
+                        "JointModelFreeFlyer, at random base poses)")
     f = sub.add_parser("fk", help="end-effector pose at one configuration")
     f.add_argument("robot")
     f.add_argument("q", type=float, nargs="+")
@@ -60,11 +82,27 @@ def main(argv=None) -> int:
                 print(f"{name:16s} dof={r.dof:<3d} {what}")
             return 0
         if args.cmd == "check":
-            robot = difik.load(args.robot, ee=args.ee, base=args.base)
-            err = difik.reference.compare(robot, robot.sample(args.n, torch.Generator().manual_seed(0)))
-            print(f"{robot}\nmax |difik - Pinocchio| over {args.n} configurations (float64): "
-                  f"position {err['fk_pos']:.1e} m, rotation {err['fk_rot']:.1e}, "
-                  f"Jacobian {err['jacobian']:.1e}")
+            robot = difik.load(args.robot, ee=args.ee, base=args.base,
+                               floating=True if args.floating else None)
+            if robot.source_format == "mjcf":  # MuJoCo is the reference of an MJCF robot
+                err = difik.mjcf.check_against_mujoco(robot, args.n)
+                print(f"{robot}\nmax |difik - MuJoCo| over {args.n} configurations (float64), "
+                      f"every body and site: position {err['fk_pos']:.1e} m, rotation "
+                      f"{err['fk_rot']:.1e}, Jacobian {err['jacobian']:.1e}"
+                      + (f", centre of mass {err['com']:.1e} m" if "com" in err else ""))
+                return 0 if max(err.values()) < 1e-12 else 1
+            gen = torch.Generator().manual_seed(0)
+            q = robot.sample(args.n, gen)
+            if robot.floating:  # random base poses too (sample() keeps the base at neutral)
+                q[:, :3] = torch.randn(args.n, 3, generator=gen, dtype=torch.float64)
+                quat = torch.randn(args.n, 4, generator=gen, dtype=torch.float64)
+                q[:, 3:7] = quat / quat.norm(dim=-1, keepdim=True)
+            err = difik.reference.compare(robot, q)
+            print(f"{robot}\nmax |difik - Pinocchio| over {args.n} configurations (float64), "
+                  f"every frame: position {err['fk_pos']:.1e} m, rotation {err['fk_rot']:.1e}, "
+                  f"Jacobian {err['jacobian']:.1e} (at "
+                  + (f"the end effector {robot.ee}" if robot.ee else
+                     f"the {len(robot.leaves)} leaves") + ")")
             return 0 if max(err.values()) < 1e-12 else 1
         if args.cmd == "view":
             return _view(args)
@@ -124,7 +162,6 @@ def _train_parser(sub) -> None:
 
 def _train(args) -> int:
     import json
-    import os
 
     import difik
 
@@ -134,6 +171,10 @@ def _train(args) -> int:
     device = args.device
     if device == "cuda":
         device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    if device is not None:  # a device this machine lacks: difik's message, before DDP starts
+        from .robot import as_device
+
+        device = as_device(device)
     distributed = budget.init_distributed(device)
     try:
         robot = difik.load(args.robot, ee=args.ee)

@@ -30,11 +30,11 @@ class UnknownRobotError(DifikError, KeyError):
 
 
 class RobotFileNotFoundError(DifikError, FileNotFoundError):
-    """A URDF path that does not exist."""
+    """A URDF (or MJCF: ``what="MJCF file"``) path that does not exist; ``hint`` is appended."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, what: str = "URDF file", hint: str = ""):
         self.path = path
-        super().__init__(f"URDF file not found: {path}")
+        super().__init__(f"{what} not found: {path}{hint}")
 
     def __str__(self) -> str:
         return self.args[0]
