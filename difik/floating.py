@@ -333,6 +333,7 @@ class FloatingRobot(Robot):
             pt = self._points_arg(point, T.shape[-3] if many else 1, not many)
             d = d + (T[..., :3, :3] @ (pt if many else pt[0])[..., None])[..., 0]
         Tw = _homogeneous(R, p) @ T
+        R = R.expand(*T.shape[:-2], 3, 3)
         Jw = torch.cat([R @ J[..., :3, :], R @ J[..., 3:, :]], -2)
         base_lin = torch.cat([R, -_skew((R @ d[..., None])[..., 0]) @ R], -1)
         base_ang = torch.cat([torch.zeros_like(R), R], -1)

@@ -49,7 +49,9 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
         source: a bundled robot name (``robots/``, e.g. ``"planar_3link"``), an example-robot-data
             name (``"panda"``, ``"baxter"``, ... see ``difik.known_robots()``), a path to a URDF
             file, or URDF text; or an MJCF (:mod:`difik.mjcf`, extra ``mjcf``): a ``.xml`` file
-            whose root is ``<mujoco>``, MJCF text, a ``mujoco.MjModel``, ``"menagerie:NAME"``.
+            whose root is ``<mujoco>``, MJCF text, a ``mujoco.MjModel``, ``"menagerie:NAME"``; or a
+            pytorch-kinematics ``Chain`` (the whole tree) or ``SerialChain`` (the chain to its
+            last frame), with pytorch-kinematics' own numbers (:mod:`difik.pk_chain`).
         ee: end-effector link: the robot is the chain from ``base`` to it (only its joints are
             coordinates). Default: the named robot's default chain; for a URDF with one leaf,
             the chain to it; else the whole tree (every movable joint but mimic ones), whose
@@ -77,8 +79,11 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
     """
     if floating is not None and not isinstance(floating, bool):
         raise InputTypeError(f"floating must be True, False or None, got {floating!r}")
-    from . import mjcf
+    from . import mjcf, pk_chain
 
+    if pk_chain.is_pk_chain(source):  # a pytorch-kinematics Chain / SerialChain as it is
+        return pk_chain.load(source, ee=ee, base=base, dtype=dtype, device=device,
+                             floating=floating)
     if mjcf.is_mjcf_source(source):  # MJCF never reaches the URDF parser
         return mjcf.load(source, ee=ee, base=base, dtype=dtype, device=device, floating=floating)
     src = resolve_source(source)
@@ -120,11 +125,14 @@ def floating_root(model):
     if not free:
         return None
     root = root_link(model)
-    if len(free) > 1 or free[0].parent != root:
+    from_root = [j for j in model.joints if j.parent == root]
+    if len(free) > 1 or free[0].parent != root or len(from_root) > 1:
         where = ", ".join(f"{j.name!r} ({j.parent} -> {j.child})" for j in free)
         raise UnsupportedJointError(free[0].name, "floating", detail=(
-            f"difik floats the root only: one floating joint from the root link {root!r}; this "
-            f"URDF has {where}"))
+            f"difik floats the root only: one floating joint, the only joint of the root link "
+            f"{root!r} (a world link); this URDF has {where}"
+            + (f" beside {len(from_root) - 1} other joint(s) of {root!r}"
+               if len(from_root) > 1 and free[0].parent == root else "")))
     O = free[0].origin
     if O is not None and (np.any(np.asarray(getattr(O, "xyz", [0, 0, 0]) or [0, 0, 0]) != 0) or
                           np.any(np.asarray(getattr(O, "rpy", [0, 0, 0]) or [0, 0, 0]) != 0)):
@@ -715,7 +723,8 @@ class Robot:
         attached to its nearest ancestor among the frames, as :mod:`difik.collision` holds it.
         Differentiable in ``q``, batched, in the robot's dtype and device. Pinocchio's
         ``centerOfMass`` on a fixed-base model leaves out the universe body (the root link and
-        what is fixed to it); difik counts them, like MuJoCo's world-body subtree.
+        what is fixed to it); difik counts them, like MuJoCo's world-body subtree. ``q`` is the
+        fixed-base tree's: a floating base composes this with its pose.
 
         Raises:
             InvalidArgumentError: the model has no ``<inertial>`` masses (total mass 0), or a
@@ -793,8 +802,8 @@ class Robot:
         """The constants of :meth:`_com` in the robot's dtype and device (cached); raises
         without masses.
 
-        ``names``: the frames posed (those with mass, then the owners of joints); ``mass_pos``
-        (K,) their rows, ``w`` (K,) the weights ``m_k / M``, ``wc`` (K, 3) ``w_k c_k``, ``c0``
+        ``names``: the frames posed (the K with mass first, then the owners of joints),
+        ``w`` (K,) the weights ``m_k / M``, ``wc`` (K, 3) ``w_k c_k``, ``c0``
         (3,) the part no coordinate moves. Per tree joint j (mimic ones included), posed from a
         frame ``f`` it owns (``X_j = T_f O_f^-1``): ``joint_pos`` (n,) the row of ``f``, ``u``/``o``
         (n, 3) the z axis and origin of ``O_f^-1``, ``D`` (n, K) ``w_k`` where j moves frame k,
@@ -832,8 +841,8 @@ class Robot:
             for f in owner:
                 rows.setdefault(f, len(rows))
         names = tuple(t.frame_names[f] for f in rows)
-        out = dict(names=names, mass_pos=torch.arange(len(frames), device=self.device),
-                   w=torch.as_tensor(w, **kw), wc=torch.as_tensor(w[:, None] * tab["c"], **kw),
+        out = dict(names=names, w=torch.as_tensor(w, **kw),
+                   wc=torch.as_tensor(w[:, None] * tab["c"], **kw),
                    c=torch.as_tensor(tab["c"], **kw),
                    c0=torch.as_tensor(tab["c_fixed"] / M, **kw), joints=joints)
         if joints and frames:
@@ -872,7 +881,7 @@ class Robot:
             T, J = self.fk_and_jacobian(q, frame=k["names"][:K], point=k["c"])
             Jc = torch.einsum("...kid,k->...id", J[..., :3, :], k["w"])
         else:
-            T, Jc = self.fk(q, frame=k["names"]), None
+            T, Jc = self.fk(q, frame=k["names"] if want_jac else k["names"][:K]), None
         # frame-major (F, *batch, 4, 4): large batches come as a view of a frame-major buffer
         T = T.movedim(-3, 0)
         ones = (1,) * len(batch)

@@ -33,6 +33,7 @@ import numpy as np
 
 from .errors import (
     AmbiguousEndEffectorError,
+    InputTypeError,
     InvalidArgumentError,
     RobotFileNotFoundError,
     UnknownLinkError,
@@ -158,9 +159,10 @@ def resolve_source(source) -> URDFSource:
     if isinstance(source, os.PathLike):
         return _read_file(Path(source))
     if not isinstance(source, str):
-        raise TypeError(
-            f"robot source must be a name, a path or URDF text (str), not {type(source).__name__}"
-        )
+        raise InputTypeError(
+            f"difik.load takes a robot name, a path to a URDF or MJCF file, URDF or MJCF text "
+            f"(str), a pytorch_kinematics Chain or SerialChain, or a mujoco.MjModel; got "
+            f"{type(source).__name__}")
     if source.lstrip().startswith("<"):
         return URDFSource(text=source, name=_robot_name_from_text(source))
     if source in bundled_names():
@@ -295,7 +297,7 @@ def _inertials_from_xml(text: str) -> dict[str, tuple[float, np.ndarray]]:
 
 def link_inertials(model) -> dict[str, tuple[float, np.ndarray]]:
     """``{link: (mass [kg], centre of mass (3,) in the link frame [m])}`` for every link of the
-    parsed URDF with an ``<inertial>`` (the inertial's rotation does not move the centre of mass)."""
+    parsed URDF with an ``<inertial>`` (its rotation does not move the centre of mass)."""
     raw = getattr(model, "_difik_inertials", None)
     if raw is not None:
         return raw
@@ -332,6 +334,9 @@ def rpy_to_matrix(rpy) -> np.ndarray:
 
 
 def origin_matrix(origin) -> np.ndarray:
+    matrix = getattr(origin, "matrix", None)
+    if matrix is not None:  # a 4x4 given as numbers (a pytorch-kinematics chain: difik.pk_chain)
+        return np.array(matrix, dtype=np.float64)
     T = np.eye(4)
     if origin is not None:
         if origin.rpy is not None:

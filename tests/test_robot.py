@@ -147,10 +147,15 @@ def test_several_leaves_load_the_whole_tree_and_fk_asks_for_a_frame():
 
 
 def test_unsupported_joint_on_chain():
-    text = ("<robot name='f'><link name='a'/><link name='b'/><joint name='free' type='floating'>"
-            "<parent link='a'/><child link='b'/></joint></robot>")
+    # A floating joint below the root is refused (one from the root link is a free flyer:
+    # tests/test_floating.py).
+    text = ("<robot name='f'><link name='a'/><link name='b'/><link name='c'/>"
+            "<joint name='j' type='revolute'><parent link='a'/><child link='b'/>"
+            "<axis xyz='0 0 1'/><limit lower='-1' upper='1' effort='1' velocity='1'/></joint>"
+            "<joint name='free' type='floating'>"
+            "<parent link='b'/><child link='c'/></joint></robot>")
     with pytest.raises(errors.UnsupportedJointError, match="floating"):
-        difik.load(text, ee="b")
+        difik.load(text, ee="c")
 
 
 def test_chain_without_movable_joint():

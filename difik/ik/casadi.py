@@ -519,6 +519,11 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                              f"{type(robot).__name__}")
+    if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
+        from . import floating
+
+        return floating.solve(solve_casadi, robot, target, q0, q_ref, options, kind=kind,
+                              rotation=rotation)
     opt = options if options is not None else CasadiOptions()
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")

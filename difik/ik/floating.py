@@ -186,8 +186,29 @@ def _chart(robot, q0, q_ref, batch):
 def _map_targets(target, p0, R0, kind):
     if isinstance(target, dict):
         kinds = kind if isinstance(kind, dict) else {}
-        return {f: _target_in_chart(v, p0, R0, kinds.get(f)) for f, v in target.items()}
+        out = {}
+        for f, v in target.items():
+            if f == "com_xy":  # a horizontal point: the chart turns about z only (see solve)
+                t = v if isinstance(v, torch.Tensor) else torch.as_tensor(
+                    np.asarray(v, dtype=np.float64))
+                t = t.to(dtype=p0.dtype, device=p0.device)
+                if t.dim() == 0 or t.shape[-1] != 2:
+                    raise ShapeError("target['com_xy']", tuple(t.shape), "(*batch, 2): the "
+                                     "centre of mass's horizontal projection (x, y)")
+                t3 = torch.cat([t, torch.zeros_like(t[..., :1])], -1)
+                out[f] = _target_in_chart(t3, p0, R0, "position")[..., :2]
+            else:
+                out[f] = _target_in_chart(v, p0, R0, kinds.get(f))
+        return out
     return _target_in_chart(target, p0, R0, kind)
+
+
+def _yaw_only(R0):
+    """The rotation about z closest to ``R0``'s heading: ``Rz(atan2(R[1, 0], R[0, 0]))``."""
+    yaw = torch.atan2(R0[..., 1, 0], R0[..., 0, 0])
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    o, i = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([c, -s, o, s, c, o, o, o, i], -1).reshape(*yaw.shape, 3, 3)
 
 
 def _batch_of(target):
@@ -207,6 +228,9 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
     L = lifted(robot)
     batch = _batch_of(target)
     p0, R0, quat0 = _chart(robot, q0, q_ref, batch)
+    if isinstance(target, dict) and "com_xy" in target:
+        # The horizontal projection stays horizontal in a chart that turns about z alone.
+        R0 = _yaw_only(R0)
     tgt = _map_targets(target, p0, R0, kind)
     if q0 is not None:
         q0_ = robot.as_q(q0, "q0")

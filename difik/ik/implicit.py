@@ -129,11 +129,15 @@ def _as_term(t) -> Term:
 
 
 def _fk_and_jacobian(robot, q, frame):
-    return robot.fk_and_jacobian(q, frame=frame)
+    from .com import fk_and_jacobian
+
+    return fk_and_jacobian(robot, q, frame)
 
 
 def _fk(robot, q, frame):
-    return robot.fk(q, frame=frame)
+    from .com import fk
+
+    return fk(robot, q, frame)
 
 
 class _Plan:

@@ -294,7 +294,8 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
             rotation that is not orthonormal (to :data:`difik.geometry.ORTHONORMAL_TOL`) or a
             reflection, a bad bottom row.
         InvalidArgumentError: NaN/inf in ``q0`` or ``q_ref``, a bad ``rotation``/``weights``.
-        InputTypeError: a non-numeric target or ``q0``, or ``robot`` not a :class:`difik.Robot`.
+        InputTypeError: a non-numeric target or ``q0``, a float16/bfloat16 target (use
+            float32 or float64), or ``robot`` not a :class:`difik.Robot`.
     """
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
@@ -311,17 +312,22 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
         if known is None:
             raise InvalidArgumentError("several frames need a robot with named frames "
                                        "(robot.frames); this one has only its end effector")
-        missing = [f for f in frames if f not in known]
+        from . import com
+
+        missing = [f for f in frames if f not in known and not com.is_com(robot, f)]
         if missing:
             from ..errors import UnknownLinkError
-            raise UnknownLinkError(missing[0], known)
+            raise UnknownLinkError(missing[0], list(known) + [com.COM, com.COM_XY])
         rot = _per_frame(rotation, frames, "rotation", _check_rotation)
         wts = _per_frame(weights, frames, "weights", _check_weight)
         kind_of = kind if isinstance(kind, dict) else {f: kind for f in frames}
         ts, kinds = {}, []
         for f in frames:
-            t, k = as_target(target[f], robot.dtype, robot.device, name=f"target[{f!r}]",
-                             kind=kind_of.get(f))
+            if com.is_com(robot, f):  # the centre of mass: a point
+                t, k = com.as_target(target[f], f, robot.dtype, robot.device), "position"
+            else:
+                t, k = as_target(target[f], robot.dtype, robot.device, name=f"target[{f!r}]",
+                                 kind=kind_of.get(f))
             ts[f], _ = t, kinds.append(k)
         shapes = [tuple(ts[f].shape[:-2] if k == "pose" else ts[f].shape[:-1])
                   for f, k in zip(frames, kinds)]
@@ -400,6 +406,8 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
             ``solve(robot, T_k, q0=q_prev, q_ref=q_prev)`` per step.
         options: :class:`IKOptions` (defaults: 1e-5 m, 1e-4 rad, 4 seeds, ...).
         generator: a CPU ``torch.Generator`` for the random seeds (reproducible results).
+            None: torch's global generator, so ``torch.manual_seed(s)`` before a call makes its
+            answer reproducible too (a passed generator's answers do not depend on it).
         kind: "pose" or "position": how to read the target; needed for a ``(..., 3, 3)`` tensor
             (rows of positions), which is refused as ambiguous otherwise. A dict per frame for
             several frames.
@@ -434,6 +442,12 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
         ShapeError, InvalidTargetError, InputTypeError: see :func:`build_problem` (a NaN/inf
         target raises, naming its batch index; no row is solved);
         InvalidArgumentError: a bad option, NaN/inf in ``q0``/``q_ref``, a bad ``rotation``.
+
+    Cost of the first call: the first solve on a robot compiles its CasADi SX loop and builds
+    its seed table (65536 configurations), about 0.3 s for a Panda (more on a busy CPU); both
+    are cached on the robot, so later calls take ~0.15 ms per pose. A new robot object
+    (``difik.load`` again, ``robot.to(...)``) or new tolerances, damping or target layout
+    compile again: warm up with one call before timing or before a control loop starts.
     """
     if getattr(robot, "floating", False):  # the solvers see a fixed-base lifted robot
         from . import floating
@@ -485,8 +499,13 @@ def unused_coordinates(robot, frames) -> np.ndarray:
     cache = robot.__dict__.setdefault("_unused_coords", {})
     hit = cache.get(key)
     if hit is None:
+        from .com import is_com
+
         hit = np.ones(robot.dof, dtype=bool)
         for f in key:
+            if is_com(robot, f):  # the centre of mass: every coordinate may move it
+                hit[:] = False
+                break
             hit[robot.chain(f).coord] = False
         cache[key] = hit
     return hit

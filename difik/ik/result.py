@@ -85,7 +85,9 @@ def evaluate(robot, target, kind: str, q: torch.Tensor, pos_tol: float, rot_tol:
             if judged:
                 success &= rot_err <= rot_tol
             return pos_err, rot_err, success
-        T = robot.fk(q, frame=list(frames))  # (*batch, F, 4, 4)
+        from .com import fk as frames_fk
+
+        T = frames_fk(robot, q, list(frames))  # (*batch, F, 4, 4), the CoM's too
         pos, rot = [], []
         success = inside & finite
         for i, f in enumerate(frames):

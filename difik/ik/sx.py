@@ -710,6 +710,10 @@ def frame_kinematics(robot, frame):
     from ..casadi_kinematics import import_casadi, symbolic_kinematics
 
     ca = import_casadi()
+    from . import com
+
+    if com.is_com(robot, frame):
+        return com.symbolic(robot, frame)
     sk = None
     if frame == robot.ee:
         try:
@@ -764,7 +768,13 @@ class FramesTable:
     def __init__(self, robot, frames, kinds):
         cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
         self.tables, self.coords, self.kinds = [], [], list(kinds)
+        from . import com
+
         for f in frames:
+            if com.is_com(robot, f):  # no table: the frames' chains seed the coordinates
+                self.tables.append(None)
+                self.coords.append(np.zeros(0, dtype=np.int64))
+                continue
             t = cache.get(("seed_table", f))
             if t is None:
                 t = cache[("seed_table", f)] = seeds.SeedTable(robot, _FrameFK(robot, f))
@@ -780,6 +790,8 @@ class FramesTable:
         out = np.empty((N, k, len(self.mid)))
         out[:] = self.mid
         for i in reversed(range(len(self.tables))):
+            if self.tables[i] is None:
+                continue
             t = tgt[:, 12 * i:12 * i + 12]
             R_t = t[:, 3:].reshape(N, 3, 3) if self.kinds[i] == "pose" else None
             near = self.tables[i].nearest(np.ascontiguousarray(t[:, :3]), R_t, k, w)

@@ -387,6 +387,11 @@ class Tracker:
         if not isinstance(robot, Robot):
             raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                                  f"{type(robot).__name__}")
+        if robot.floating:
+            raise InvalidArgumentError(
+                "the Tracker does not support floating-base robots yet (its velocity box and "
+                "posture pull are written for joint coordinates): use difik.ik.solve(robot, T, "
+                "q0=q_prev) per step, or fix the base (difik.load(..., floating=False))")
         from .numerical import resolve_options
 
         opt = resolve_options(options, TrackerOptions(), overrides, "Tracker")

@@ -1,0 +1,263 @@
+"""Floating bases against Pinocchio's free flyer: FK, Jacobians, integrate/difference, IK."""
+
+import math
+import re
+
+import numpy as np
+import pytest
+import torch
+
+import difik
+from difik.floating import matrix_to_quat, quat_exp, quat_to_matrix
+from difik.reference import Reference
+
+pin = pytest.importorskip("pinocchio")
+
+G1_FEET_HANDS = ["left_ankle_roll_link", "right_ankle_roll_link", "left_rubber_hand",
+                 "right_rubber_hand"]
+
+
+@pytest.fixture(scope="module")
+def g1():
+    return difik.load("g1", floating=True)
+
+
+def random_q(robot, n, seed=0, spread=1.0):
+    """Joints uniform in their limits, a random base pose (any orientation, a random scale of
+    the quaternion: difik normalises it)."""
+    gen = torch.Generator().manual_seed(seed)
+    q = robot.sample(n, generator=gen)
+    q[:, :3] = spread * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    quat = torch.randn(n, 4, generator=gen, dtype=torch.float64)
+    q[:, 3:7] = quat * (0.5 + torch.rand(n, 1, generator=gen, dtype=torch.float64))
+    return q
+
+
+@pytest.mark.parametrize("name", ["g1", "talos", "panda"])
+def test_every_frame_and_jacobian_against_pinocchio_free_flyer(name):
+    robot = difik.load(name, floating=True)
+    assert robot.floating and robot.nq == robot.n_joints + 7 and robot.nv == robot.n_joints + 6
+    q = random_q(robot, 6, seed=1)
+    frames = robot.leaves if robot.ee is None else [robot.ee, robot.frames[1]]
+    err = difik.reference.compare(robot, q, jacobian_frames=frames)
+    assert err["fk_pos"] < 1e-12 and err["fk_rot"] < 1e-12 and err["jacobian"] < 1e-12, err
+    pts = [[0.05, -0.1, 0.2]] * len(frames)
+    err = difik.reference.compare(robot, q, jacobian_frames=frames, points=pts)
+    assert err["jacobian"] < 1e-12, err
+
+
+def test_shapes_and_the_base_frame(g1):
+    q = random_q(g1, 3)
+    assert g1.fk(q, frame="pelvis").shape == (3, 4, 4)
+    assert g1.jacobian(q, frame=G1_FEET_HANDS).shape == (3, 4, 6, g1.nv)
+    assert g1.jacobian(q[0], frame="pelvis").shape == (6, g1.nv)
+    T = g1.fk(q, frame="pelvis")
+    R = quat_to_matrix(q[:, 3:7])
+    assert torch.allclose(T[:, :3, :3], R, atol=1e-15) and torch.equal(T[:, :3, 3], q[:, :3])
+    # The base's own Jacobian: R_b for the linear velocity from the body twist, R_b for w.
+    J = g1.jacobian(q, frame="pelvis")
+    assert torch.allclose(J[:, :3, :3], R, atol=1e-15)
+    assert torch.allclose(J[:, 3:, 3:6], R, atol=1e-15)
+    assert J[:, :, 6:].abs().max() == 0
+    assert g1.joint_names[:7] == ["base_x", "base_y", "base_z", "base_qx", "base_qy", "base_qz",
+                                  "base_qw"]
+    assert len(g1.velocity_names) == g1.nv and g1.velocity_limits.shape == (g1.nv,)
+
+
+def test_the_quaternion_is_normalised_wherever_it_is_read(g1):
+    q = random_q(g1, 4)
+    q2 = q.clone()
+    q2[:, 3:7] *= 3.7
+    assert torch.allclose(g1.frame_poses(q), g1.frame_poses(q2), atol=1e-14)
+    assert torch.allclose(g1.jacobian(q, frame="left_rubber_hand"),
+                          g1.jacobian(q2, frame="left_rubber_hand"), atol=1e-14)
+    bad = q.clone()
+    bad[0, 3:7] = 0
+    assert torch.isnan(g1.fk(bad, frame="pelvis")[0, :3]).all()
+    assert not bool(g1.within_limits(bad)[0]) and bool(g1.within_limits(q).all())
+    c = g1.clamp(q2)
+    assert torch.allclose(c[:, 3:7].norm(dim=-1), torch.ones(4, dtype=torch.float64))
+
+
+def test_jacobian_matches_finite_differences_along_integrate(g1):
+    """The Jacobian's columns are the velocities of Pinocchio's integrate (body twist)."""
+    q = random_q(g1, 3, seed=4)
+    gen = torch.Generator().manual_seed(5)
+    v = torch.randn(3, g1.nv, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    for f in ("left_rubber_hand", "pelvis"):
+        T1 = g1.fk(g1.integrate(q, h * v), frame=f)
+        T0 = g1.fk(g1.integrate(q, -h * v), frame=f)
+        J = g1.jacobian(q, frame=f)
+        dp = (T1[:, :3, 3] - T0[:, :3, 3]) / (2 * h)
+        assert torch.allclose(dp, (J[:, :3] @ v[..., None])[..., 0], atol=1e-8)
+        dR = (T1[:, :3, :3] - T0[:, :3, :3]) / (2 * h)
+        W = dR @ g1.fk(q, frame=f)[:, :3, :3].transpose(-1, -2)
+        w = torch.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
+        assert torch.allclose(w, (J[:, 3:] @ v[..., None])[..., 0], atol=1e-8)
+
+
+def test_integrate_difference_and_neutral_against_pinocchio(g1):
+    ref = Reference(g1)
+    q = random_q(g1, 40, seed=2)
+    q[:, 3:7] /= q[:, 3:7].norm(dim=-1, keepdim=True)
+    gen = torch.Generator().manual_seed(3)
+    v = 2 * torch.randn(40, g1.nv, generator=gen, dtype=torch.float64)
+    q1 = g1.integrate(q, v)
+    d = g1.difference(q, q1)
+    for b in range(40):
+        qp = pin.integrate(ref.model, ref.q_pin(q[b].numpy()), v[b].numpy())
+        assert np.abs(qp - ref.q_pin(q1[b].numpy())).max() < 1e-13  # the quaternion's sign too
+        dp = pin.difference(ref.model, ref.q_pin(q[b].numpy()), qp)
+        assert np.abs(dp - d[b].numpy()).max() < 1e-11
+    # integrate(q, difference(q, q1)) is q1 (the pose: the quaternion up to sign)
+    back = g1.integrate(q, d)
+    assert torch.allclose(g1.frame_poses(back), g1.frame_poses(q1), atol=1e-12)
+    assert torch.allclose(q1[:, 3:7].norm(dim=-1), torch.ones(40, dtype=torch.float64),
+                          atol=1e-15)
+    n = g1.neutral()
+    assert np.abs(ref.q_pin(n.numpy()) - pin.neutral(ref.model)).max() == 0
+    assert torch.equal(g1.sample(5)[:, :7], n[:7].expand(5, 7))
+    with pytest.raises(difik.ShapeError, match="nv = 35"):
+        g1.integrate(q, v[:, :-1])
+
+
+def test_rotations_round_trip():
+    gen = torch.Generator().manual_seed(0)
+    w = 3 * torch.randn(500, 3, generator=gen, dtype=torch.float64)
+    w[:5] *= 1e-9
+    w[5] = torch.tensor([math.pi, 0, 0])
+    quat = quat_exp(w)
+    R = quat_to_matrix(quat)
+    back = matrix_to_quat(R)
+    assert torch.allclose(quat_to_matrix(back), R, atol=1e-14)
+    assert torch.allclose(back.abs(), quat.abs(), atol=1e-14)
+
+
+def test_a_urdf_floating_joint_floats_like_pinocchio():
+    panda = difik.load("panda")
+    head = re.search(r"<robot[^>]*>", panda.urdf).group(0)
+    text = panda.urdf.replace(
+        head, head + "<link name=\"world\"/><joint name=\"free\" type=\"floating\">"
+        "<parent link=\"world\"/><child link=\"panda_link0\"/></joint>", 1)
+    assert "\"free\"" in text
+    r = difik.load(text, ee="panda_hand")
+    assert r.floating and r.base == "panda_link0" and r.nq == 14
+    err = difik.reference.compare(r, random_q(r, 4))
+    assert max(err.values()) < 1e-12, err
+    with pytest.raises(difik.InvalidArgumentError, match="already floats"):
+        difik.load(text, ee="panda_hand", floating=True)
+    fixed = difik.load(text, ee="panda_hand", floating=False)
+    assert not fixed.floating and fixed.dof == 7
+    with pytest.raises(difik.InputTypeError, match="floating"):
+        difik.load("panda", floating="yes")
+
+
+def test_whole_body_ik_on_the_g1(g1):
+    """Both feet and both hands as poses from the neutral start; the base moves on SE(3)."""
+    gen = torch.Generator().manual_seed(7)
+    n = 6
+    q = g1.sample(n, generator=gen)
+    q[:, :3] = 0.2 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    q[:, 3:7] = quat_exp(0.3 * torch.randn(n, 3, generator=gen, dtype=torch.float64))
+    P = g1.fk(q, frame=G1_FEET_HANDS)
+    target = {f: P[:, i] for i, f in enumerate(G1_FEET_HANDS)}
+    res = difik.ik.solve(g1, target, q0=g1.neutral(), generator=torch.Generator().manual_seed(0))
+    assert res.q.shape == (n, g1.nq)
+    assert res.success.float().mean() >= 5 / 6
+    assert torch.allclose(res.q[:, 3:7].norm(dim=-1), torch.ones(n, dtype=torch.float64),
+                          atol=1e-15)
+    # the flags are true: FK of the answer
+    got = g1.fk(res.q, frame=G1_FEET_HANDS)
+    for i in range(4):
+        pos = (got[:, i, :3, 3] - P[:, i, :3, 3]).norm(dim=-1)
+        assert torch.allclose(pos, res.pos_err[:, i], atol=1e-12)
+        assert bool((pos[res.success] <= 1e-5).all())
+    assert bool(g1.within_limits(res.q).all())
+
+
+def test_a_base_turned_far_from_the_start(g1):
+    """Targets whose base is turned by 2.5 rad (and pitched past the chart's 90 degrees)."""
+    q = g1.neutral().expand(2, g1.nq).clone()
+    q[0, 3:7] = quat_exp(torch.tensor([0.0, 0.0, 2.5], dtype=torch.float64))
+    q[1, 3:7] = quat_exp(torch.tensor([0.0, 1.9, 0.0], dtype=torch.float64))
+    q[:, :3] = torch.tensor([0.5, -0.3, 0.8])
+    P = g1.fk(q, frame=G1_FEET_HANDS)
+    res = difik.ik.solve(g1, {f: P[:, i] for i, f in enumerate(G1_FEET_HANDS)},
+                         q0=g1.neutral(), generator=torch.Generator().manual_seed(1))
+    assert bool(res.success.all()), res
+
+
+def test_feet_hold_while_an_unreachable_hand_reaches(g1):
+    q0 = g1.neutral()
+    P = g1.fk(q0, frame=G1_FEET_HANDS)
+    far = P[2].clone()
+    far[:3, 3] += torch.tensor([3.0, 0.0, 0.0], dtype=torch.float64)  # out of reach
+    target = {G1_FEET_HANDS[0]: P[0], G1_FEET_HANDS[1]: P[1], G1_FEET_HANDS[2]: far[:3, 3],
+              G1_FEET_HANDS[3]: P[3]}
+    res = difik.ik.solve(g1, target, q0=q0, weights={G1_FEET_HANDS[0]: 1e3,
+                                                     G1_FEET_HANDS[1]: 1e3},
+                         num_seeds=0, restarts=False)
+    assert not bool(res.success)
+    assert float(res.pos_err[0]) < 1e-4 and float(res.pos_err[1]) < 1e-4
+    assert float(res.pos_err[2]) > 1.0
+
+
+def test_a_target_gradient_flows_through_the_floating_answer(g1):
+    """d FK(q*(t)) / d t = I for a reachable position target: the implicit gradient through
+    the lifted chart back onto the free flyer."""
+    q0 = g1.neutral()
+    P = g1.fk(q0, frame=G1_FEET_HANDS)
+    hand = (P[2, :3, 3] + torch.tensor([0.05, 0.02, -0.03], dtype=torch.float64)).requires_grad_()
+    target = {G1_FEET_HANDS[0]: P[0], G1_FEET_HANDS[1]: P[1], G1_FEET_HANDS[2]: hand,
+              G1_FEET_HANDS[3]: P[3]}
+    res = difik.ik.solve(g1, target, q0=q0)
+    assert bool(res.success)
+    p = g1.fk(res.q, frame=G1_FEET_HANDS[2])[:3, 3]
+    rows = [torch.autograd.grad(p[i], hand, retain_graph=True)[0] for i in range(3)]
+    assert torch.allclose(torch.stack(rows), torch.eye(3, dtype=torch.float64), atol=1e-6)
+
+
+def test_unused_coordinates_keep_their_start():
+    """A two-hand Talos solve without q0 leaves the legs at neutral (not at a random seed)."""
+    talos = difik.load("talos")
+    q = talos.sample(3, generator=torch.Generator().manual_seed(2))
+    frames = ["gripper_left_base_link", "gripper_right_base_link"]
+    P = talos.fk(q, frame=frames)
+    res = difik.ik.solve(talos, {f: P[:, i] for i, f in enumerate(frames)},
+                         generator=torch.Generator().manual_seed(0))
+    assert bool(res.success.all())
+    legs = [i for i, n in enumerate(talos.joint_names) if "leg" in n]
+    assert legs and res.q[:, legs].abs().max() == 0
+    q0 = talos.sample(1, generator=torch.Generator().manual_seed(9))[0]
+    res = difik.ik.solve(talos, {f: P[0, i] for i, f in enumerate(frames)}, q0=q0)
+    assert torch.equal(res.q[legs], q0[legs])
+
+
+def test_floating_ik_bad_inputs(g1):
+    P = g1.fk(g1.neutral(), frame="left_rubber_hand")
+    q0 = g1.neutral().clone()
+    q0[3:7] = 0
+    with pytest.raises(difik.InvalidArgumentError, match="quaternion"):
+        difik.ik.solve(g1, {"left_rubber_hand": P}, q0=q0)
+    with pytest.raises(difik.InvalidArgumentError, match="floating"):
+        difik.ik.solve(g1, {"left_rubber_hand": P}, world=difik.World().add_sphere(
+            "s", center=(2, 0, 0), radius=0.1))
+    with pytest.raises(difik.ShapeError):
+        difik.ik.solve(g1, {"left_rubber_hand": P}, q0=g1.neutral()[:-1])
+
+
+def test_casadi_moves_the_floating_base_too():
+    robot = difik.load("panda", floating=True)
+    q = robot.sample(2, generator=torch.Generator().manual_seed(0))
+    q[:, :3] = torch.tensor([0.1, -0.2, 0.3])
+    T = robot.fk(q)
+    res = difik.ik.solve_casadi(robot, T, q0=robot.neutral())
+    assert bool(res.success.all())
+    assert torch.allclose(robot.fk(res.q), T, atol=1e-6)
+    assert torch.allclose(res.q[:, 3:7].norm(dim=-1), torch.ones(2, dtype=torch.float64))
+
+
+def test_the_tracker_refuses_a_floating_robot_clearly(g1):
+    with pytest.raises(difik.InvalidArgumentError, match="floating"):
+        difik.ik.Tracker(g1, g1.neutral())
