@@ -90,6 +90,8 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target", kind: st
             that is not orthonormal to ``ORTHONORMAL_TOL`` (or is a reflection), or a bottom row
             that is not ``[0, 0, 0, 1]``.
         InvalidArgumentError: ``kind`` not None, "pose" or "position".
+        InputTypeError: a target that is not real numeric, or a float16/bfloat16 one (not
+            supported: use float32 or float64).
     """
     from .errors import InvalidArgumentError
 
@@ -104,6 +106,14 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target", kind: st
     if target.dtype == torch.bool or target.is_complex() or not (
             target.is_floating_point() or target.dtype in (torch.int32, torch.int64)):
         raise InputTypeError(f"{name} must be real numeric, got dtype {target.dtype}")
+    if target.dtype in (torch.float16, torch.bfloat16):
+        # Their rounding (relative 5e-4 and 4e-3) leaves a rotation far outside ORTHONORMAL_TOL:
+        # name the dtype rather than call the user's rotation "not orthonormal".
+        raise InputTypeError(
+            f"{name} has dtype {target.dtype}: float16 and bfloat16 targets are not supported "
+            f"(their rounding, 5e-4 and 4e-3 relative, leaves a rotation far from orthonormal "
+            f"at {ORTHONORMAL_TOL:g}); pass float32 or float64 targets, e.g. {name}.double() "
+            f"(the robot computes in {dtype})")
     t = target.to(dtype=dtype, device=device)
     shape = tuple(t.shape)
     is_pose = t.dim() >= 2 and shape[-2:] == (4, 4)

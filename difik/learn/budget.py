@@ -34,9 +34,9 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from ..errors import CheckpointError, InvalidArgumentError
+from . import progress as _progress
 from .checkpoint import load_checkpoint_dict, load_model, save
 from .data import generator, position_normalisation
 from .metrics import evaluate_fk
@@ -270,7 +270,10 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
             time are restored and the run continues the same schedule up to ``minutes`` in
             total (its architecture options win over ``config``'s; the budget and the
             checkpoint interval are taken from ``config``).
-        progress: a tqdm bar over the budget (rank 0 only).
+        progress: a tqdm bar over the budget (rank 0 only) where stderr is a terminal or in a
+            notebook; elsewhere (a log file) plain lines through ``log``, every 30 s (or a
+            sixth of the budget), each with the true step count. False: no bar, and a plain
+            line a minute (or at half the budget) through ``log``.
         device: where to train (default: the robot's).
         log: where rank 0's messages go (``print``; None: nowhere).
 
@@ -350,18 +353,27 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
             return
         save(model, out, extra={"train_state": {
             "optimizer": opt.state_dict(), "step": step, "elapsed_s": elapsed,
-            "samples": samples, "config": cfg.to_dict(), "world_size": world}})
+            "samples": samples, "config": cfg.to_dict(), "world_size": world}}, robot=robot)
 
     say(f"difik train {kind} {robot.name}: {cfg.minutes:g} min budget, "
         f"{sum(p.numel() for p in model.parameters())} parameters, batch {cfg.batch_size} x "
         f"{world} rank(s), {torch.get_num_threads()} thread(s), device {dev}"
         + (f", resumed at step {step} ({elapsed0:.0f} s)" if state is not None else ""))
-    bar = tqdm(total=round(budget), initial=min(round(elapsed0), round(budget)), unit="s",
-               desc=f"train {kind} {robot.name}", disable=not progress or rank != 0,
-               dynamic_ncols=True, leave=True)
+    if rank != 0:
+        mode, every = "off", 0.0
+    elif progress:
+        mode = "bar" if _progress.interactive() else ("lines" if log is not None else "off")
+        every = min(_progress.LINE_EVERY_S, budget / 6)
+    else:  # no bar; a log still gets a line a minute
+        mode = "lines" if log is not None else "off"
+        every = min(_progress.QUIET_LINE_EVERY_S, budget / 2)
+    bar = _progress.Progress(round(budget), initial=min(round(elapsed0), round(budget)),
+                             unit="s", desc=f"train {kind} {robot.name}", mode=mode,
+                             every_s=every, write=lambda text: say(text, flush=True))
     t0 = time.perf_counter() - elapsed0
-    last_ckpt = last_log = last_print = time.perf_counter()
+    last_ckpt = last_log = time.perf_counter()
     run_loss, run_n = 0.0, 0
+    line_loss, line_n, last_loss = 0.0, 0, math.nan  # since the last plain line
     flag = torch.zeros(2, dtype=torch.float64, device=dev)
     model.train()
     while True:
@@ -385,24 +397,32 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
         samples += int(cfg.batch_size) * world
         run_loss += float(data_loss)
         run_n += 1
+        line_loss += float(data_loss)
+        line_n += 1
         now = time.perf_counter()
         if now - last_log >= cfg.log_every_s:
             history.train_loss.append(run_loss / run_n)
             history.lr.append(lr)
             history.epoch_time_s.append(now - t0)
-            bar.set_postfix(loss=f"{run_loss / run_n:.3g}", lr=f"{lr:.2g}", step=step)
-            if not progress and now - last_print >= 60.0:  # a log file's progress lines
-                say(f"  {now - t0:6.0f} s  step {step}  loss {run_loss / run_n:.3g}  "
-                    f"lr {lr:.2g}", flush=True)
-                last_print = now
+            bar.postfix(step=step, loss=f"{run_loss / run_n:.3g}", lr=f"{lr:.2g}")
             run_loss, run_n, last_log = 0.0, 0, now
-        bar.update(max(0, min(round(now - t0), round(budget)) - bar.n))
+        if bar.due():
+            last_loss = line_loss / line_n
+            bar.update(min(now - t0, budget), step=step, loss=f"{last_loss:.3g}",
+                       lr=f"{lr:.2g}")
+            line_loss, line_n = 0.0, 0
+        else:
+            bar.update(min(round(now - t0), round(budget)))
         if now - last_ckpt >= cfg.checkpoint_every_s:
             model.eval()
             checkpoint(now - t0)
             model.train()
             last_ckpt = now
-    bar.close()
+    final = dict(step=step)
+    if step:  # the loss since the last line (or the last line's), the last learning rate
+        last_loss = line_loss / line_n if line_n else last_loss
+        final.update(loss=f"{last_loss:.3g}", lr=f"{lr:.2g}")
+    bar.close(min(round(time.perf_counter() - t0), round(budget)), **final)
     model.eval()
     history.train_time_s = min(time.perf_counter() - t0, max(budget, elapsed0))
     history.config.update(steps=step, samples=samples)
@@ -455,6 +475,14 @@ def format_report(report: dict, kind: str) -> str:
                 f"{100 * r['jac_rel']:.2f}%{ang}")
     lines = []
     for key, r in report.items():
+        div = r["diversity_rad"]
+        if div is not None and math.isfinite(div):
+            div = f"diversity {div:.3f} rad"
+        elif r["K"] < 2:
+            div = "diversity n/a (one hypothesis per target)"
+        else:  # hypothesis_report's NaN: no target with two good hypotheses to compare
+            div = (f"diversity n/a (no target has two of its {r['K']} hypotheses within 10 mm "
+                   f"& 2 deg)")
         lines.append(
             f"held-out IK ({r['n']} targets, seed {EVAL_SEED}), {r['steps']} built-in "
             f"Gauss-Newton steps: answer position mean {r['pos_mean_mm']:.3f} mm / median "
@@ -463,6 +491,5 @@ def format_report(report: dict, kind: str) -> str:
             f"{r['rot_p90_deg']:.3f}; inside limits {100 * r['inside_limits']:.1f}%; within 10 mm "
             f"& 2 deg {100 * r['within_10mm_2deg']:.1f}%; all {r['K']} hypotheses: mean "
             f"{r['all_pos_mean_mm']:.3f} mm / {r['all_rot_mean_deg']:.3f} deg, "
-            f"{r['good_per_target']:.2f} within 10 mm & 2 deg per target, diversity "
-            f"{r['diversity_rad']:.3f} rad")
+            f"{r['good_per_target']:.2f} within 10 mm & 2 deg per target, {div}")
     return "\n".join(lines)

@@ -2,8 +2,9 @@
 
 Both use the same loop: Adam, an ``ExponentialLR`` decay of the learning rate by ``gamma`` per
 epoch (with ``max_time_s``: a cosine over that time budget instead, see ``_fit``), mini-batches of a fixed dataset (``batch_size=None``: full batch), the training and
-validation loss recorded every epoch in a :class:`History`, and a tqdm bar (``progress=False``
-turns it off).
+validation loss recorded every epoch in a :class:`History`, and a tqdm bar in a terminal or a
+notebook, plain lines to stderr elsewhere (every 30 s and at the end; ``progress=False`` turns
+both off).
 
 Losses (both in [m^2], so that a position-only loss is exactly ``torch.nn.MSELoss``):
 
@@ -33,10 +34,10 @@ from dataclasses import dataclass, field
 
 import torch
 from torch.func import jacfwd, vmap
-from tqdm.auto import tqdm
 
 from ..errors import InvalidArgumentError
 from ..geometry import as_target, skew
+from . import progress as _progress
 from .data import fk_data, generator, ik_targets, position_normalisation, split_indices
 from .models import FKNet, IKNet, target_error
 
@@ -249,10 +250,15 @@ def _fit(model, batch_loss, evaluate, n_train: int, cfg, progress: bool, desc: s
     with torch.no_grad():
         history.initial_val_loss = evaluate()[0]
     t0 = time.perf_counter()  # the budget is the training's, not the first evaluation's
-    bar = tqdm(range(int(cfg.epochs)), desc=desc, disable=not progress, leave=False,
-               dynamic_ncols=True)
+    mode = ("bar" if _progress.interactive() else "lines") if progress else "off"
+    every = _progress.LINE_EVERY_S if not timed else min(_progress.LINE_EVERY_S,
+                                                         cfg.max_time_s / 6)
+    bar = _progress.Progress(int(cfg.epochs), desc=desc, unit="epoch", mode=mode,
+                             every_s=every, leave=False)
+    label, unit = metric_label(metric)
     step = 0
-    for _ in bar:
+    figures = {}
+    for epoch in range(int(cfg.epochs)):
         model.train()
         perm = torch.randperm(n_train, generator=shuffle) if bs < n_train else torch.arange(n_train)
         total, count = 0.0, 0
@@ -282,14 +288,26 @@ def _fit(model, batch_loss, evaluate, n_train: int, cfg, progress: bool, desc: s
         history.val_metric.append(val_metric)
         history.lr.append(lr)
         history.epoch_time_s.append(time.perf_counter() - t0)
-        bar.set_postfix(train=f"{total / count:.3g}", val=f"{val_loss:.3g}",
-                        **{metric.replace("_m", ""): f"{val_metric:.3g}"})
+        el = time.perf_counter() - t0
+        figures = {"time": f"{el:.{0 if el >= 10 else 1}f} s", "train": f"{total / count:.3g}",
+                   "val": f"{val_loss:.3g}", label: f"{val_metric:.3g}{unit}"}
+        bar.update(epoch + 1, **figures)
         if timed and time.perf_counter() - t0 > cfg.max_time_s:
             history.stopped_early = len(history) < cfg.epochs
             break
-    bar.close()
+    bar.close(len(history), **figures)
     history.train_time_s = time.perf_counter() - t0
     return history
+
+
+def metric_label(metric: str) -> tuple[str, str]:
+    """``(label, unit)`` of a metric name: its unit suffix split off (``"val_pos_median_m"`` ->
+    ``("val_pos_median", " m")``), so that the bar shows ``val_pos_median=0.012 m``."""
+    for suffix, unit in (("_m2", " m^2"), ("_mm", " mm"), ("_m", " m"), ("_rad", " rad"),
+                         ("_deg", " deg")):
+        if metric.endswith(suffix) and len(metric) > len(suffix):
+            return metric[:-len(suffix)], unit
+    return metric, ""
 
 
 def _loss_unit(scale, axes) -> float:
@@ -363,7 +381,9 @@ def train_fk(robot, config: FKConfig | None = None, *, progress: bool = True, de
         robot: a :class:`difik.Robot`; labels come from its ``fk`` (and ``jacobian``).
         config: an :class:`FKConfig`; ``overrides`` replace its fields
             (``train_fk(robot, epochs=10, jacobian_weight=1.0)``).
-        progress: show a tqdm bar.
+        progress: show a tqdm bar (a terminal or a notebook); where stderr is neither (a log
+            file, CI), plain lines there instead: one every 30 s and the last epoch's figures.
+            False: nothing.
         device: where to train (default: the robot's); the robot is moved with ``robot.to``.
 
     Returns:
