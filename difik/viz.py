@@ -303,6 +303,8 @@ class Viewer:
         if q is None:  # the middle of the limits (continuous joints: zero)
             q = torch.where(robot.continuous, torch.zeros_like(robot.lower),
                             (robot.lower + robot.upper) / 2)
+            if robot.floating:  # the base at its neutral pose (a free flyer has no middle)
+                q = torch.cat([robot.neutral()[:7], q[7:]])
         self.q = robot.as_q(q).detach().to(torch.float64).cpu().numpy().copy()
         if self.q.ndim != 1:
             raise ShapeError("q", self.q.shape, f"({robot.dof},) for one configuration")
@@ -311,9 +313,14 @@ class Viewer:
             robot, urdf_dir, yourdfpy, trimesh)
         if targets is None:
             ee = getattr(robot, "ee", None)
-            targets = [ee] if ee is not None and trajectory is None else []
+            targets = [ee] if ee is not None and trajectory is None and not robot.floating \
+                else []
         elif isinstance(targets, str):
             targets = [targets]
+        if targets and robot.floating:
+            raise InvalidArgumentError(
+                "drag targets drive a Tracker, which does not take floating-base robots yet: "
+                "view the robot without targets= (its sliders move the base and the joints)")
         chains = {f: self._target_chain(f) for f in targets}  # bad names fail before serving
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: we print our own URL
             self.server = viser.ViserServer(host=host, port=port, verbose=False,
@@ -367,6 +374,9 @@ class Viewer:
         if sliders:
             with gui.add_folder("Joints"):
                 lo, hi = robot.lower.cpu().numpy(), robot.upper.cpu().numpy()
+                # A floating base's position has no limits: a slider 2 m either side of it.
+                lo = np.where(np.isfinite(lo), lo, self.q - 2.0)
+                hi = np.where(np.isfinite(hi), hi, self.q + 2.0)
                 for i, name in enumerate(robot.joint_names):
                     s = gui.add_slider(name, min=float(lo[i]), max=float(hi[i]),
                                        step=float((hi[i] - lo[i]) / 1000),

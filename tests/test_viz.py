@@ -346,3 +346,20 @@ def test_target_drag_follows_like_a_teleoperated_arm():
         T_here[2, 3] += 0.005
         res = viewer.move_target("panda_hand", T_here)
         assert bool(res.success) and np.abs(viewer.q - q_slid).max() < 0.05
+
+
+def test_a_floating_robot_is_drawn_where_its_base_is():
+    """The G1 on a free flyer: the pelvis drawn at q's base pose, sliders for the base's
+    position (2 m either way) and every joint; drag targets are refused (the Tracker does not
+    take floating robots yet)."""
+    g1 = difik.load("g1", floating=True)
+    q = g1.neutral().clone()
+    q[:3] = torch.tensor([0.4, -0.2, 0.9], dtype=torch.float64)
+    with viz.view(g1, q=q, port=0) as viewer:
+        assert len(viewer.sliders) == g1.nq and viewer.targets == {}
+        np.testing.assert_allclose(viewer._frame_handles["pelvis"].position, [0.4, -0.2, 0.9],
+                                   atol=1e-6)
+        np.testing.assert_allclose(viewer._frame_handles["left_rubber_hand"].position,
+                                   g1.fk(q, frame="left_rubber_hand")[:3, 3].numpy(), atol=1e-6)
+    with pytest.raises(difik.InvalidArgumentError, match="floating"):
+        viz.view(g1, port=0, targets="left_rubber_hand")

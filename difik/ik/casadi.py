@@ -557,7 +557,9 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     n_random = opt.n_starts - (1 if q0_np is not None else 0)
     gen = torch.Generator().manual_seed(int(opt.seed))
     u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
-    random_starts = (lower + u * (upper - lower))[:, :n_random]
+    bounded = np.isfinite(lower) & np.isfinite(upper)  # a floating base's chart: starts at 0
+    random_starts = (np.where(bounded, lower, 0.0) + u * np.where(bounded, upper - lower, 0.0)
+                     )[:, :n_random]
 
     q_out = np.zeros((n, dof))
     status, iterations = [], np.zeros(n, dtype=np.int64)
