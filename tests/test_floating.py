@@ -261,3 +261,21 @@ def test_casadi_moves_the_floating_base_too():
 def test_the_tracker_refuses_a_floating_robot_clearly(g1):
     with pytest.raises(difik.InvalidArgumentError, match="floating"):
         difik.ik.Tracker(g1, g1.neutral())
+
+
+@pytest.mark.parametrize("name", ["g1", "talos"])
+def test_centre_of_mass_against_pinocchio_free_flyer(name):
+    """With a free flyer every link is a body of Pinocchio's model, so pin.centerOfMass and
+    pin.jacobianCenterOfMass count what difik counts."""
+    robot = difik.load(name, floating=True)
+    ref = Reference(robot)
+    q = random_q(robot, 4, seed=11)
+    c, Jc = robot.com(q), robot.com_jacobian(q)
+    assert c.shape == (4, 3) and Jc.shape == (4, 3, robot.nv)
+    for b in range(4):
+        qp = ref.q_pin(q[b].numpy())
+        c_ref = pin.centerOfMass(ref.model, ref.data, qp)
+        J_ref = ref._coords(np.vstack([pin.jacobianCenterOfMass(ref.model, ref.data, qp),
+                                       np.zeros((3, ref.model.nv))]))[:3]
+        assert np.abs(c[b].numpy() - c_ref).max() < 1e-12
+        assert np.abs(Jc[b].numpy() - J_ref).max() < 1e-12
