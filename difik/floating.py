@@ -25,7 +25,8 @@ import math
 import numpy as np
 import torch
 
-from .errors import InputTypeError, InvalidArgumentError, ShapeError
+from .errors import ShapeError
+from .geometry import skew as _skew
 from .robot import Robot
 
 BASE_COORDS = ("base_x", "base_y", "base_z", "base_qx", "base_qy", "base_qz", "base_qw")
@@ -91,12 +92,6 @@ def quat_exp(w: torch.Tensor) -> torch.Tensor:
     s = torch.where(small, 0.5 - t2 / 48, torch.sin(0.5 * t) / t)
     c = torch.where(small, 1 - t2 / 8, torch.cos(0.5 * t))
     return torch.cat([w * s[..., None], c[..., None]], -1)
-
-
-def _skew(v: torch.Tensor) -> torch.Tensor:
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(*v.shape[:-1], 3, 3)
 
 
 def _exp_coefficients(t2: torch.Tensor):
@@ -220,9 +215,9 @@ class FloatingRobot(Robot):
 
     @property
     def collision(self):
-        from .errors import DifikError
+        from .errors import InvalidArgumentError
 
-        raise NotImplementedError(
+        raise InvalidArgumentError(
             "collision models of floating-base robots are not supported yet: load the robot "
             "with a fixed base for collision checks")
 
@@ -359,9 +354,3 @@ def _homogeneous(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     bottom = torch.zeros(*R.shape[:-2], 1, 4, dtype=R.dtype, device=R.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], -2)
-
-
-def check_floating_argument(floating):
-    if floating is not None and not isinstance(floating, bool):
-        raise InputTypeError(f"floating must be True, False or None, got {floating!r}")
-    return floating

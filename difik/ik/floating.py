@@ -58,7 +58,6 @@ def lifted_tree(tree):
     parent = np.concatenate([np.arange(-1, 5), np.where(tree.joint_parent < 0, 5,
                                                         tree.joint_parent + n6)])
     frame_joint = np.where(tree.frame_joint < 0, 5, tree.frame_joint + n6)
-    F = len(tree.frame_names)
     mass = None if tree.frame_mass is None else np.concatenate([[0.0], tree.frame_mass])
     com = None if tree.frame_com is None else np.concatenate([np.zeros((1, 3)), tree.frame_com])
     inf = np.full(6, np.inf)
