@@ -29,6 +29,19 @@ from difik.reference import Reference
 from difik.urdf import quiet
 
 
+def header() -> str:
+    """The versions and threads the numbers below were measured with."""
+    from importlib import metadata
+
+    try:
+        pk_version = metadata.version("pytorch-kinematics")
+    except metadata.PackageNotFoundError:
+        pk_version = "not installed"
+    return (f"# torch {torch.__version__} ({torch.get_num_threads()} threads, CPU capability "
+            f"{torch.backends.cpu.get_cpu_capability()}), pytorch-kinematics {pk_version}, "
+            f"difik {difik.__version__}; {os.cpu_count()} CPU cores")
+
+
 def rate(fn, n_items: int, min_time: float = 0.5, max_reps: int = 2000) -> float:
     """Items per second of ``fn()``, best of repeated timings after a warm-up."""
     fn()
@@ -79,6 +92,7 @@ TREE_FRAMES = {
               "right_sole_link"],
     "g1_with_hand": ["left_hand_palm_link", "right_hand_palm_link", "left_ankle_roll_link",
            "right_ankle_roll_link"],
+    "panda_full": ["panda_leftfinger", "panda_rightfinger", "panda_hand_tcp"],
 }
 
 
@@ -162,19 +176,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    print(header())
     if args.section in ("chain", "all"):
         chain_section(args.robot, args.batches or [1, 1000, 100000])
     if args.section in ("tree", "all"):
-        if args.section == "tree":
-            print(f"# {os.cpu_count()} CPU cores, torch {torch.__version__} with "
-                  f"{torch.get_num_threads()} threads")
         tree_section(args.trees, args.batches or [1, 1000, 10000])
 
 
 def chain_section(robot_name, batches):
     base = difik.load(robot_name)
-    print(f"# {robot_name} ({base.dof} dof, {base.base} -> {base.ee}); {os.cpu_count()} CPU cores, "
-          f"torch {torch.__version__} with {torch.get_num_threads()} threads")
+    print(f"# {robot_name} ({base.dof} dof, {base.base} -> {base.ee})")
     pin_fk, pin_jac = pinocchio_rates(base, 20000)
     rows = []
     for dtype in (torch.float32, torch.float64):

@@ -36,11 +36,18 @@ from .urdf import ChainSpec
 
 #: Batches at least this large use the structure-of-arrays path.
 SOA_MIN_BATCH = 256
-#: The tree kernel's large-batch pass runs chunks of at most FRAME_CHUNK configurations and
-#: CACHE_BYTES of working set (within a last-level cache; measured best near 2048 on Talos and
-#: the Allegro hand: smaller chunks pay more per-op overhead, larger ones miss the cache).
+#: The tree kernel's large-batch pass runs chunks of FRAME_CHUNK configurations, longer ones (up
+#: to MAX_FRAME_CHUNK) while its joint slots take at most SLOT_BYTES, and at most CACHE_BYTES of
+#: working set with the output (within a last-level cache). Each op of the pass costs a fixed
+#: overhead per chunk, which small trees (few slots) spread over longer chunks; larger trees miss
+#: the cache sooner. Measured (float32, one thread, batch 10k): Talos best at 2048, Baxter and the
+#: Allegro hand near 4096, the SO-101 as a tree and the Panda with its fingers at 8192.
 FRAME_CHUNK = 2048
+MAX_FRAME_CHUNK = 8192
+SLOT_BYTES = 6 << 20
 CACHE_BYTES = 1 << 24
+#: The frame pass's rows are FRAME_CHUNK + SLOT_PAD long (see _FramePass).
+SLOT_PAD = 32
 #: Outputs above this size get their own mapping with transparent huge pages (below): glibc's
 #: largest threshold for mapping a block anew; smaller blocks are reused from its heap.
 HUGE_MIN_BYTES = 1 << 25
@@ -384,6 +391,7 @@ class _TreePlan:
         self.parent_slot = [pos[int(tree.joint_parent[j])] for j in order]  # 0: the base
         self._gathers = {}
         self._passes = {}
+        self._frame_runs = None
 
     def _prev_len(self, k):
         if k == 0:
@@ -403,6 +411,12 @@ class _TreePlan:
                 self._gathers.clear()
             self._gathers[Bn] = g
         return g
+
+    def frame_runs(self) -> list:
+        """The frames in runs of evenly stepping slots (:func:`_strided_runs`), cached."""
+        if self._frame_runs is None:
+            self._frame_runs = _strided_runs([int(v) for v in self.frame_pos])
+        return self._frame_runs
 
     def frame_pass(self, C: int) -> _FramePass:
         """The large-batch pass over chunks of ``C`` configurations, one per thread (it works in
@@ -539,19 +553,22 @@ class TreeKernel:
         chunks sized for the CPU's last-level cache, written straight into a frame-major output
         returned as a ``(B, F, 4, 4)`` view (each frame's ``(B, 4, 4)`` block contiguous)."""
         Bn = q.shape[0]
-        th = plan.theta(q)
         if Bn < SOA_MIN_BATCH:
-            return self._finish(plan, self._small(plan, th), 4, want_jac, points)
+            return self._finish(plan, self._small(plan, plan.theta(q)), 4, want_jac, points)
         if want_jac or (torch.is_grad_enabled() and q.requires_grad):
-            return self._finish(plan, self._large(plan, th), 3, want_jac, points)
+            return self._finish(plan, self._large(plan, plan.theta(q)), 3, want_jac, points)
         F = len(plan.frames)
         T = empty_output((F, Bn, 4, 4), q.dtype, q.device)
-        per_config = ((1 + plan.n) * 13 + F * 16) * q.element_size()  # slots, output
-        chunk = max(SOA_MIN_BATCH, min(Bn, FRAME_CHUNK, CACHE_BYTES // per_config))
-        c, s = torch.cos(th), torch.sin(th)
+        # slots, the chunk's joint values, cosines and sines, its output
+        slots = (1 + plan.n) * _FramePass.ROWS * q.element_size()
+        per_config = slots + (3 * plan.n + F * 16) * q.element_size()
+        chunk = min(MAX_FRAME_CHUNK, max(FRAME_CHUNK, SLOT_BYTES // slots))
+        chunk = max(SOA_MIN_BATCH, min(Bn, chunk, CACHE_BYTES // per_config))
+        # one check for the whole batch: the passes may then select joints with a GEMM
+        finite = q.device.type == "cpu" and plan.plain and math.isfinite(float(q.sum()))
         for b0 in range(0, Bn, chunk):
             b1 = min(Bn, b0 + chunk)
-            plan.frame_pass(b1 - b0).run(th[:, b0:b1], c[:, b0:b1], s[:, b0:b1], T[:, b0:b1])
+            plan.frame_pass(b1 - b0).run(q[b0:b1], T[:, b0:b1], finite)
         return T.transpose(0, 1), None
 
     def _finish(self, plan, X, rows, want_jac, points):
@@ -610,60 +627,138 @@ def _runs(src: list) -> list:
     return out
 
 
+def _strided_runs(src: list) -> list:
+    """Cover ``range(len(src))`` with runs ``(start, stride, count, first, step)``: items
+    ``start + stride i`` (``i < count``) whose values are ``first + step i`` (``step >= 0``), in
+    few runs. The frames of a hand are such runs across its fingers (each finger's k-th link
+    sits on the k-th level's joints, consecutive slots), which :func:`_runs`, taking only
+    consecutive items, splits at every finger. Greedy (the longest run over the items not yet
+    covered, first), or :func:`_runs` where that gives fewer runs."""
+    n = len(src)
+    free = [True] * n
+    out = []
+    left = n
+    while left:
+        best = None  # (count, -start, -stride, step): the longest run, the first, the densest
+        for i in range(n):
+            if not free[i]:
+                continue
+            if best is None:
+                best = (1, -i, -1, 0)
+            for j in range(i + 1, n):
+                if not free[j] or src[j] < src[i]:
+                    continue
+                stride, step = j - i, src[j] - src[i]
+                k = 2
+                while (i + k * stride < n and free[i + k * stride]
+                       and src[i + k * stride] == src[i] + k * step):
+                    k += 1
+                best = max(best, (k, -i, -stride, step))
+        count, i, stride, step = best[0], -best[1], -best[2], best[3]
+        for k in range(count):
+            free[i + k * stride] = False
+        left -= count
+        out.append((i, stride, count, src[i], step))
+    plain = [(a, 1, b - a, first, step) for a, b, first, step in _runs(src)]
+    return sorted(out) if len(out) < len(plain) else plain
+
+
 class _FramePass:
     """The large-batch pass for the poses of a plan's frames, in place, over chunks of ``C``
     configurations (no autograd).
 
     Joint poses are kept as a structure of arrays: slot ``j`` (0 the base, ``1 + i`` the plan's
-    joint ``i``) is 13 rows of ``C``, rows ``3 k + r`` holding ``T_j[r, k]`` for the top three
-    rows of the pose and row 12 ones, so that
+    joint ``i``) is 18 rows of ``Cp = C + SLOT_PAD``: rows ``3 k + r`` hold ``T_j[r, k]`` for the
+    top three rows of the pose, rows 12-17 scratch (row 12 ones when the frames read it), so that
 
-    - a joint's constant offset is a GEMM ``P^T (4x4) @ S_parent (4, 3C)`` over long rows,
+    - a joint's constant offset is one GEMM ``P6 (6x4) @ S_parent (4, 3Cp)`` over long rows,
       one batched GEMM for a level's joints wherever their parents' slots step evenly (siblings
-      of one parent included: step 0);
-    - its turn is four multiply-adds on contiguous rows (columns 0 and 1 of the pose), batched
-      over the level.
+      of one parent included: step 0), written into whole slots (a contiguous output: MKL's
+      batched path; a strided one costs a loop over the batch). ``P6`` is ``P^T`` with two more
+      rows, column 1 and minus column 0 of the new pose, into the scratch rows;
+    - the turn of a level's revolute joints is then two ops on contiguous rows,
+      ``(col0, col1) = (col0, col1) c + (col1, -col0) s`` (without the scratch rows it took
+      five: a temporary and a copy back). At the first level the parent is the base: columns 2 and
+      3 (revolute joints) or 0-2 (prismatic ones) are constants, written once, and the turn or
+      slide reads the constant offset itself;
+    - a prismatic joint slides: column 3 += q column 2;
+    - the chunk's joint values are one GEMM too, ``Sel (n, dof) @ q^T`` (it transposes as it
+      selects: a third of the cost of a transposing copy and a gather) when there are no mimic
+      joints and ``q`` is finite (``0 * nan`` would spread a NaN to every joint of the
+      configuration); else the gather;
+    - rows are ``Cp`` long, not ``C``: at ``C = 2048`` rows 8 KB apart map to the same cache sets
+      (the GEMMs ran ~10-25% slower); the padding columns are computed and never read out.
 
     The frames then come out of batched GEMMs that transpose as they multiply, read straight
     from the slots (one GEMM per run of evenly stepping slots): each frame's ``(C, 16)`` block
     of the output is ``S_j^T (C, 13) @ W_f``, with ``W_f`` the frame offset spread over the rows
-    (``W[(k, s), (r, c')] = delta(s, r) O_f[k, c']``); the ones row gives the bottom row
-    ``(0, 0, 0, 1)`` exactly. The shapes are measured choices (MKL on this project's CPUs): a
-    ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``; float32 GEMMs are fastest with
-    16 output columns, float64 ones with 12 (then the bottom row is one strided copy); reading
-    the slots in runs beats gathering them into one batch (4-12% on the named trees)."""
+    (``W[(k, s), (r, c')] = delta(s, r) O_f[k, c']``); the ones row (row 12, refilled over the
+    scratch first) gives the bottom row ``(0, 0, 0, 1)`` exactly. The shapes are measured choices
+    (MKL on this project's CPUs): a ``(4x4)@(4xN)`` GEMM runs 6x faster than ``(Nx4)@(4x4)``;
+    float32 GEMMs are fastest with 16 output columns, float64 ones with 12 (then the bottom row
+    is one strided copy); reading the slots in runs beats gathering them into one batch (4-12%
+    on the named trees); runs across fingers (:func:`_strided_runs`) take fewer GEMM calls (the
+    Allegro hand's 21 frames: 6 instead of 9)."""
+
+    #: Rows per slot: 12 pose, 6 scratch (the first of them the ones row of the frames).
+    ROWS = 18
 
     def __init__(self, plan, C: int, dtype, device):
         kw = dict(dtype=dtype, device=device)
         n, F = plan.n, len(plan.frames)
-        self.C = C
-        # slot j: rows 0-11 its pose (column k, row r at 3 k + r), row 12 ones (for the frames)
-        S = self.S = torch.zeros(1 + n, 13, C, **kw)
+        self.C, self.plan = C, plan
+        R = self.ROWS
+        Cp = self.Cp = C + SLOT_PAD
+        S = self.S = torch.zeros(1 + n, R, Cp, **kw)
         S[:, 12] = 1.0
         S[0, 0] = S[0, 4] = S[0, 8] = 1.0  # the base: identity
-        self.tmp = torch.empty(n, 3, C, **kw)
-        Pt = plan.P.transpose(1, 2)
-        slot, row = 13 * C, 3 * C
+        # the chunk's joint values, cosines, sines (written in the first C columns)
+        self.th, self.c, self.s = (torch.zeros(n, Cp, **kw) for _ in range(3))
+        self.c[:, C:] = 1.0
+        self.select = None  # the joint values as one GEMM: CPU, no mimic joints
+        if plan.plain and torch.device(device).type == "cpu" and n:
+            Sel = torch.zeros(n, plan.S.shape[1], **kw)
+            Sel[torch.arange(n), plan.coord] = 1.0
+            self.select = Sel
+        Pt = plan.P.transpose(1, 2)  # (n, 4, 4): row c' = column c' of P
+        P6 = torch.cat([Pt, Pt[:, 1:2], -Pt[:, 0:1]], 1)  # (n, 6, 4)
+        slot, row = R * Cp, 3 * Cp
 
-        def poses(first, count, step):  # (count, 4, 3C): the poses of slots first + step i
+        def poses_in(first, count, step):  # (count, 4, 3Cp): the poses of slots first + step i
             return S.as_strided((count, 4, row), (step * slot, row, 1), first * slot)
 
         self.levels = []
+        n0 = 0  # joints of the first level: their scratch rows are never written
         for k, (lo, mid, hi, _par) in enumerate(plan.levels):
-            gemms = []
-            if k == 0:  # parents: the base, so the pose is the constant offset
-                gemms.append((None, Pt[lo:hi, :, :3, None].expand(hi - lo, 4, 3, C),
-                              poses(1 + lo, hi - lo, 1).view(hi - lo, 4, 3, C)))
+            L = mid - lo
+            gemms, turn, slide = [], None, None
+            cs = (self.c[lo:mid].view(L, 1, 1, Cp), self.s[lo:mid].view(L, 1, 1, Cp))
+            xy = S[1 + lo:1 + mid, 0:6].view(L, 2, 3, Cp)
+            col3, col2 = S[1 + mid:1 + hi, 9:12], S[1 + mid:1 + hi, 6:9]
+            th = self.th[mid:hi].view(hi - mid, 1, Cp)
+            if k == 0:  # parents: the base, so the pose is the constant offset, turned
+                n0 = hi
+                # (n, 6, 3, 1): the rows of P6 are the new columns, their first 3 entries the
+                # pose's rows when the parent is the identity
+                Pc = P6[:, :, :3, None]
+                if mid > lo:  # columns 2, 3 constant; (col0, col1) = (P0, P1) c + (P1, -P0) s
+                    S[1 + lo:1 + mid, 6:12] = Pc[lo:mid, 2:4].expand(L, 2, 3, Cp).reshape(L, 6, Cp)
+                    turn = (True, xy, Pc[lo:mid, 0:2], Pc[lo:mid, 4:6], *cs)
+                if hi > mid:  # columns 0-2 constant; column 3 = P3 + q P2
+                    S[1 + mid:1 + hi, 0:9] = \
+                        Pc[mid:hi, 0:3].expand(hi - mid, 3, 3, Cp).reshape(hi - mid, 9, Cp)
+                    slide = (True, col3, Pc[mid:hi, 3], Pc[mid:hi, 2], th)
             else:
                 par = [plan.parent_slot[j] for j in range(lo, hi)]
                 for a, b, first, step in _runs(par):
-                    gemms.append((Pt[lo + a:lo + b], poses(first, b - a, step),
-                                  poses(1 + lo + a, b - a, 1)))
-            turn = (S[1 + lo:1 + mid, 0:3], S[1 + lo:1 + mid, 3:6], lo, mid,
-                    self.tmp[:mid - lo]) if mid > lo else None
-            slide = (S[1 + mid:1 + hi, 9:12], S[1 + mid:1 + hi, 6:9], mid, hi) \
-                if hi > mid else None
+                    gemms.append((P6[lo + a:lo + b], poses_in(first, b - a, step),
+                                  S[1 + lo + a:1 + lo + b].view(b - a, 6, row)))
+                if mid > lo:
+                    turn = (False, xy, None, S[1 + lo:1 + mid, 12:18].view(L, 2, 3, Cp), *cs)
+                if hi > mid:
+                    slide = (False, col3, None, col2, th)
             self.levels.append((gemms, turn, slide))
+        self.ones = S[1 + n0:, 12] if n > n0 else None  # refilled over the GEMMs' scratch
         O = plan.O.to(torch.float64)
         W = torch.zeros(F, 4, 3, 4, 4, dtype=torch.float64)  # (f, k, s, r, c')
         for r in range(3):
@@ -674,32 +769,56 @@ class _FramePass:
         W = (W if self.full else W[:, :12, :12].contiguous()).to(**kw)
         K = 13 if self.full else 12
         # the frames in runs of evenly stepping slots: one GEMM each, straight from the slots
-        self.frames = [(a, b, S.as_strided((b - a, C, K), (step * slot, 1, C), first * slot),
-                        W[a:b]) for a, b, first, step in _runs([int(v) for v in plan.frame_pos])]
+        # into evenly spaced frames of the output
+        self.frames = [
+            (a, a + stride * (count - 1) + 1, stride,
+             S.as_strided((count, C, K), (step * slot, 1, Cp), first * slot),
+             W[a:a + stride * (count - 1) + 1:stride].contiguous())
+            for a, stride, count, first, step in plan.frame_runs()]
         self.bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], **kw).expand(F, C, 4)
 
-    def run(self, th, c, s, out):
-        """th, c, s (n, C): joint values, cosines, sines -> out (F, C, 4, 4), written."""
+    def _theta(self, q, finite: bool):
+        """q (C, dof) -> the first C columns of self.th (n, Cp): every planned joint's value."""
+        plan, th = self.plan, self.th[:, :self.C]
+        if self.select is not None and finite:
+            # exact (one 1 per row, zeros elsewhere; a -0.0 comes out +0.0)
+            torch.mm(self.select, q.t(), out=th)
+        elif plan.plain:
+            th.copy_(q.index_select(1, plan.coord).t())
+        else:
+            torch.addcmul(plan.offset[:, None], q.index_select(1, plan.coord).t(),
+                          plan.scale[:, None], out=th)
+
+    def run(self, q, out, finite: bool = False):
+        """q (C, dof): the chunk's configurations -> out (F, C, 4, 4), written. ``finite``: q is
+        known to be finite (the joint values may then come from the selecting GEMM)."""
+        C = self.C
+        self._theta(q, finite)
+        th = self.th[:, :C]
+        torch.cos(th, out=self.c[:, :C])
+        torch.sin(th, out=self.s[:, :C])
         for gemms, turn, slide in self.levels:
             for A, src, dst in gemms:
-                if A is None:
-                    dst.copy_(src)
+                torch.bmm(A, src, out=dst)
+            if turn is not None:  # (col0, col1) <- (col0, col1) c + (col1, -col0) s
+                const, xy, base, other, c, s = turn
+                if const:
+                    torch.mul(base, c, out=xy).addcmul_(other, s)
                 else:
-                    torch.bmm(A, src, out=dst)
-            if turn is not None:  # columns 0, 1 <- c col0 + s col1, c col1 - s col0
-                x, y, lo, mid, tmp = turn
-                cj, sj = c[lo:mid, None], s[lo:mid, None]
-                torch.mul(x, cj, out=tmp).addcmul_(y, sj)
-                y.mul_(cj).addcmul_(x, sj, value=-1.0)
-                x.copy_(tmp)
+                    xy.mul_(c).addcmul_(other, s)
             if slide is not None:  # column 3 += q column 2
-                t, z, mid, hi = slide
-                t.addcmul_(z, th[mid:hi, None])
-        flat = out.view(-1, self.C, 16)
+                const, t, t0, z, q_j = slide
+                if const:
+                    torch.addcmul(t0, z, q_j, out=t)
+                else:
+                    t.addcmul_(z, q_j)
+        if self.ones is not None:
+            self.ones.fill_(1.0)
+        flat = out.view(-1, C, 16)
         if self.full:
-            for a, b, A, W in self.frames:
-                torch.bmm(A, W, out=flat[a:b])
+            for a, b, stride, A, W in self.frames:
+                torch.bmm(A, W, out=flat[a:b:stride])
         else:
-            for a, b, A, W in self.frames:
-                torch.bmm(A, W, out=flat[a:b, :, :12])
+            for a, b, stride, A, W in self.frames:
+                torch.bmm(A, W, out=flat[a:b:stride, :, :12])
             out[:, :, 3].copy_(self.bottom)

@@ -479,3 +479,61 @@ def test_freed_large_outputs_are_reused_only_when_every_view_is_gone(monkeypatch
     del b, z
     gc.collect()
     assert kinematics._pool_bytes == 0  # over the budget: unmapped, not kept
+
+
+def test_strided_runs_cover_every_item_in_few_runs():
+    # runs across fingers: the k-th link of every finger on consecutive slots of level k
+    fp = [0, 1, 5, 9, 13, 13, 2, 6, 10, 14, 14, 3, 7, 11, 15, 15, 4, 8, 12, 16, 16]
+    runs = kinematics._strided_runs(fp)
+    assert len(runs) == 6 < len(kinematics._runs(fp))
+    covered = sorted(a + stride * k for a, stride, count, _, _ in runs for k in range(count))
+    assert covered == list(range(len(fp)))
+    for a, stride, count, first, step in runs:
+        assert step >= 0 and [fp[a + stride * k] for k in range(count)] == [
+            first + step * k for k in range(count)]
+    assert kinematics._strided_runs([]) == []
+    # never more runs than consecutive runs
+    for src in ([3, 3, 3, 1, 2], [0, 1, 2, 3], [5, 4, 3, 2], [0, 0, 1, 1, 2, 2]):
+        assert len(kinematics._strided_runs(src)) <= len(kinematics._runs(src))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("source", ["allegro_right", "panda_full", "tiago_dual", 0, 3, 5, 8])
+def test_frame_pass_matches_the_small_batch_pass_on_more_trees(robots, monkeypatch, source,
+                                                               dtype):
+    # The frame pass's first level (constant columns, turns and slides read from the offsets),
+    # its two-op turns, the joint values from the selecting GEMM (no mimic joints) or the gather
+    # (mimic joints: random trees), runs of frames across fingers; chunks with a shorter tail.
+    if isinstance(source, int):
+        robot = difik.load(random_tree(source), dtype=dtype)
+    else:
+        robot = robots(source, dtype)
+    monkeypatch.setattr(kinematics, "CACHE_BYTES", 1)
+    q = robot.sample(kinematics.SOA_MIN_BATCH * 2 + 9, generator=torch.Generator().manual_seed(7))
+    tol = 1e-14 if dtype == torch.float64 else 2e-6
+    with torch.no_grad():
+        T = robot.frame_poses(q)
+        small = torch.cat([robot.frame_poses(q[b0:b0 + 100]) for b0 in range(0, len(q), 100)])
+    torch.testing.assert_close(T, small, atol=tol, rtol=0)
+    assert torch.equal(T[..., 3, :], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype).expand_as(
+        T[..., 3, :]))
+
+
+def test_frame_pass_keeps_nan_in_its_configuration_and_its_joints(robots):
+    # A NaN (or inf) joint value makes the frames it moves NaN, in its configuration only: the
+    # selecting GEMM (0 * nan = nan) is not used for such a batch.
+    robot = robots("allegro_right", torch.float32)
+    q = robot.sample(600, generator=torch.Generator().manual_seed(8))
+    with torch.no_grad():
+        clean = robot.frame_poses(q)
+        j = robot.joint_names.index("joint_5.0")
+        q[5, j], q[7, j] = float("nan"), float("inf")
+        T = robot.frame_poses(q)
+    moved = [i for i, f in enumerate(robot.frames) if j in robot.chain(f).coord.tolist()]
+    still = [i for i in range(len(robot.frames)) if i not in moved]
+    assert moved and still
+    for b in (5, 7):
+        assert torch.isnan(T[b, moved, :3]).any(dim=(-1, -2)).all()
+        assert torch.equal(T[b, still], clean[b, still])
+    others = [b for b in range(len(q)) if b not in (5, 7)]
+    assert torch.equal(T[others], clean[others])
