@@ -304,11 +304,10 @@ class FloatingRobot(Robot):
 
     def fk(self, q, frame=None) -> torch.Tensor:
         """``T_world_frame``: ``q (*batch, nq)`` -> ``(*batch, 4, 4)`` or ``(*batch, F, 4, 4)``
-        for a list of frames (as :meth:`Robot.fk`, with the base's pose in front)."""
+        for a list of frames (as :meth:`Robot.fk`, with the base's pose in front; a list may
+        come back as a strided view, ``.contiguous()`` makes it dense)."""
         p, R, qj = self.split(q)
-        T = self.fixed.fk(qj, frame)
-        Tb = _homogeneous(R, p)
-        return (Tb[..., None, :, :] if T.dim() > Tb.dim() else Tb) @ T
+        return _in_world(_homogeneous(R, p), self.fixed.fk(qj, frame))
 
     def jacobian(self, q, frame=None, point=None) -> torch.Tensor:
         """``(*batch, 6, nv)`` (or ``(*batch, F, 6, nv)``): rows ``[v; w]`` in the world at the
@@ -320,18 +319,25 @@ class FloatingRobot(Robot):
         p, R, qj = self.split(q)
         T, J = self.fixed.fk_and_jacobian(qj, frame, point)
         many = T.dim() > p.dim() + 1
-        if many:
-            p, R = p[..., None, :], R[..., None, :, :]
-        # The point's offset from the base origin, in the base frame.
+        # The point's offset from the base origin, in the base frame: (*batch, [F,] 3).
         d = T[..., :3, 3]
         if point is not None:
             pt = self._points_arg(point, T.shape[-3] if many else 1, not many)
             d = d + (T[..., :3, :3] @ (pt if many else pt[0])[..., None])[..., 0]
-        Tw = _homogeneous(R, p) @ T
-        R = R.expand(*T.shape[:-2], 3, 3)
-        Jw = torch.cat([R @ J[..., :3, :], R @ J[..., 3:, :]], -2)
-        base_lin = torch.cat([R, -_skew((R @ d[..., None])[..., 0]) @ R], -1)
-        base_ang = torch.cat([torch.zeros_like(R), R], -1)
+        Tb = _homogeneous(R, p)
+        Tw = _in_world(Tb, T)
+        if many and J.dim() == 4 and J.stride(0) == 1 and J.shape[0] > 1:
+            return Tw, _jacobian_batch_inner(R, d, J)
+        # Joint columns: both row blocks rotated into the world, one batched product.
+        n = J.shape[-1]
+        Jr = J.reshape(*J.shape[:-2], 2, 3, n)  # (..., [F,] 2, 3, n)
+        Jw = _in_world(Tb, Jr, rows=3).reshape(J.shape)
+        # Base columns: v_base -> R (linear), w_base -> -[R d]x R (linear) and R (angular).
+        Rf = R[..., None, :, :].expand(*T.shape[:-2], 3, 3) if many else R
+        w = (Rf @ d[..., None])[..., 0]
+        cols = torch.linalg.cross(Rf.transpose(-1, -2), w[..., None, :].expand_as(Rf))
+        base_lin = torch.cat([Rf, cols.transpose(-1, -2)], -1)  # R e_k x ... = -[w]x R e_k
+        base_ang = torch.cat([torch.zeros_like(Rf), Rf], -1)
         return Tw, torch.cat([torch.cat([base_lin, base_ang], -2), Jw], -1)
 
     def com(self, q) -> torch.Tensor:
@@ -347,6 +353,54 @@ class FloatingRobot(Robot):
         Jc = self.fixed.com_jacobian(qj)
         base = torch.cat([R, -_skew((R @ c[..., None])[..., 0]) @ R], -1)
         return torch.cat([base, R @ Jc], -1)
+
+
+def _in_world(Tb: torch.Tensor, X: torch.Tensor, rows: int = 4) -> torch.Tensor:
+    """``Tb @ X`` with the base pose ``Tb (*batch, 4, 4)`` and ``X (*batch, [F, ...,] r, k)``:
+    poses (``rows=4``: ``Tb @ T``) or vectors (``rows=3``: ``R_b @ x``) of any number of frames,
+    as one batched product ``(B, r, r) @ (B, r, F k)``: many small matrix products, and a
+    broadcast ``matmul`` over them copies its operands per product (10x slower on the G1)."""
+    M = Tb if rows == 4 else Tb[..., :3, :3]
+    batch = Tb.shape[:-2]
+    if X.dim() == Tb.dim():  # one frame
+        return M @ X
+    inner = X.shape[len(batch):-2]  # the frame (and row-block) axes
+    k = X.shape[-1]
+    B = math.prod(batch)
+    Xs = X.reshape(B, -1, rows, k).permute(0, 2, 1, 3).reshape(B, rows, -1)
+    out = torch.bmm(M.reshape(B, rows, rows), Xs)  # (B, rows, F k)
+    return out.reshape(B, rows, -1, k).permute(0, 2, 1, 3).reshape(*batch, *inner, rows, k)
+
+
+def _jacobian_batch_inner(R, d, J):
+    """The floating Jacobian ``(B, F, 6, 6 + n)`` from the fixed one ``J (B, F, 6, n)`` when the
+    batch is its innermost axis in memory (the tree kernel's large-batch layout, ``(F, n, 6, B)``
+    underneath): every product is a multiply-add over contiguous ``B``-long rows, and the
+    answer has the same layout (a strided view, like the fixed robot's)."""
+    B, F, _, n = J.shape
+    Js = J.permute(1, 3, 2, 0)  # (F, n, 6, B), contiguous when the layout is as expected
+    Rs = R.permute(1, 2, 0)  # (3, 3, B): Rs[i, j] = R[:, i, j]
+    ds = d.permute(1, 2, 0)  # (F, 3, B)
+    out = torch.empty(F, 6 + n, 6, B, dtype=J.dtype, device=J.device)
+    for blk in (0, 3):  # v rows, w rows: R @ J rows
+        src = Js[:, :, blk:blk + 3, :]
+        dst = out[:, 6:, blk:blk + 3, :]
+        for i in range(3):
+            torch.mul(src[:, :, 0, :], Rs[i, 0], out=dst[:, :, i, :])
+            dst[:, :, i, :].addcmul_(src[:, :, 1, :], Rs[i, 1])
+            dst[:, :, i, :].addcmul_(src[:, :, 2, :], Rs[i, 2])
+    # w = R d (the point's offset in the world), then the base twist's columns.
+    w = Rs[None, :, 0] * ds[:, 0:1] + Rs[None, :, 1] * ds[:, 1:2] + Rs[None, :, 2] * ds[:, 2:3]
+    out[:, :6].zero_()
+    for c in range(3):
+        col = Rs[:, c]  # (3, B): R e_c
+        out[:, c, :3, :] = col  # v_base -> R
+        out[:, 3 + c, 3:, :] = col  # w_base -> R (angular)
+        # w_base -> R e_c x w (linear)
+        out[:, 3 + c, 0, :] = col[1] * w[:, 2] - col[2] * w[:, 1]
+        out[:, 3 + c, 1, :] = col[2] * w[:, 0] - col[0] * w[:, 2]
+        out[:, 3 + c, 2, :] = col[0] * w[:, 1] - col[1] * w[:, 0]
+    return out.permute(3, 0, 2, 1)
 
 
 def _homogeneous(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
