@@ -279,3 +279,15 @@ def test_centre_of_mass_against_pinocchio_free_flyer(name):
                                        np.zeros((3, ref.model.nv))]))[:3]
         assert np.abs(c[b].numpy() - c_ref).max() < 1e-12
         assert np.abs(Jc[b].numpy() - J_ref).max() < 1e-12
+
+
+def test_large_batches_take_the_same_answers_as_single_configurations(g1):
+    """Large batches run the tree kernel's frame-major pass and the floating Jacobian's
+    batch-innermost products: the same numbers as one configuration at a time."""
+    q = random_q(g1, 4096, seed=12)
+    P = g1.frame_poses(q)
+    T, J = g1.fk_and_jacobian(q, frame=g1.leaves, point=[0.01, 0.02, -0.03])
+    for b in (0, 1777, 4095):
+        assert torch.allclose(P[b], g1.frame_poses(q[b]), atol=1e-14)
+        Tb, Jb = g1.fk_and_jacobian(q[b], frame=g1.leaves, point=[0.01, 0.02, -0.03])
+        assert torch.allclose(T[b], Tb, atol=1e-14) and torch.allclose(J[b], Jb, atol=1e-14)
