@@ -27,6 +27,15 @@ Sections (``--sections``, default all; e.g. ``--sections single tracking`` for a
   (positions), each solved as one several-frame IK, as a batch and one target per call.
 - ``sizes``: the cost per target of one cold-start Panda solve against the batch size, from a
   single ``(4, 4)`` target to 5000, and which loop ran (no cliff where the loops hand over).
+- ``compiled``: one target per call on the SX loop's two backends in one process, CasADi's
+  virtual machine against the compiled C of :mod:`difik.ik.jit` (Panda pose, Baxter's two
+  grippers, SO-101 best effort, the G1's feet and hands from its neutral, the Tracker's tick on
+  the Panda circle), alternating; medians, compile times, and whether the answers are identical.
+
+``--jit`` (default ``eager``) sets ``DIFIK_SX_JIT`` for the other sections: ``eager`` compiles
+each kernel before its first call (the steady state of a machine with a C compiler), ``off``
+keeps CasADi's virtual machine, ``lazy`` is the library's default (the VM until a kernel has
+been used for a while, then compiled in the background, or at once from the disk cache).
 
 1. *Side by side*: ``--n`` random reachable pose targets (FK of uniform configurations inside the
    limits, fixed seed, float64, CPU), the same for every solver. Each solver's answers are verified
@@ -494,7 +503,125 @@ def several_frames(n: int, seed: int) -> dict:
     return out
 
 
-SECTIONS = ("single", "tracking", "best-effort", "frames", "sizes", "batch", "casadi", "trac")
+G1_FRAMES = ["left_ankle_roll_link", "right_ankle_roll_link", "left_rubber_hand",
+             "right_rubber_hand"]
+
+
+def compiled_problems(n: int, seed: int) -> dict:
+    """The single-call problems of the ``compiled`` section: ``{name: (robot, [target], kw)}``."""
+    out = {}
+    panda = difik.load("panda")
+    _, T = random_targets(panda, n, seed)
+    out["Panda pose, cold start"] = (panda, [T[i] for i in range(n)], {})
+    baxter = difik.load("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    T = baxter.fk(baxter.sample(n, torch.Generator().manual_seed(seed + 1)), frame=frames)
+    out["Baxter two grippers (poses)"] = (
+        baxter, [{f: T[i, j] for j, f in enumerate(frames)} for i in range(n)], {})
+    so101 = difik.load("so101")
+    _, T = random_targets(so101, n, seed + 2)
+    T = rotated(T, 0.05, seed + 3)
+    out["SO-101 pose, rotation='best_effort'"] = (so101, [T[i] for i in range(n)],
+                                                 {"rotation": "best_effort"})
+    g1 = difik.load("g1", floating=True)
+    P = g1.fk(g1.sample(n, torch.Generator().manual_seed(seed + 4)), frame=G1_FRAMES)
+    out["G1 feet and hands (4 poses), q0 = neutral"] = (
+        g1, [{f: P[i, j] for j, f in enumerate(G1_FRAMES)} for i in range(n)],
+        {"q0": g1.neutral()})
+    return out
+
+
+def compiled(n: int, seed: int, reps: int) -> dict:
+    """One target per call on the SX loop's two backends in one process: CasADi's virtual
+    machine and the compiled C of :mod:`difik.ik.jit` (the same kernels, targets and random
+    streams), alternating ``reps`` times; medians over every call. The answers must be
+    identical (q, iterations)."""
+    import numpy as np
+
+    from difik.ik import jit, sx
+
+    out = {}
+    for name, (robot, targets, kw) in compiled_problems(n, seed).items():
+        t0 = time.perf_counter()
+        ik.solve(robot, targets[0], **kw)  # builds the kernels
+        build_s = time.perf_counter() - t0
+        kerns = sx.kernels(robot)
+        t0 = time.perf_counter()
+        ok = all(k.use_backend("c") for k in kerns)
+        wait_s = time.perf_counter() - t0
+        compile_s = [k.jit.compile_s for k in kerns]
+        row = {"n": n, "kernel_build_s": build_s, "compiled": ok,
+               "compile_s": None if any(c is None for c in compile_s) else sum(compile_s),
+               "wait_s": wait_s, "instructions": sum(sum(f.n_instructions() for f in
+                                                         k.jit._sx.values()) for k in kerns),
+               "flags": " ".join(kerns[0].jit.flags) if ok else ""}
+        if not ok:
+            out[name] = row
+            why = "no C compiler" if jit.compiler() is None else (
+                "DIFIK_SX_JIT=0" if jit.mode() == "off" else "the compile failed")
+            print(f"- {name}: no compiled backend ({why}): the VM alone")
+            continue
+        wall, cpu, answers = {"vm": [], "c": []}, {"vm": [], "c": []}, {}
+        for _ in range(reps):
+            for b in ("vm", "c"):
+                for k in kerns:
+                    k.use_backend(b)
+                got = []
+                for i, t in enumerate(targets):
+                    g = torch.Generator().manual_seed(seed + i)
+                    t0, c0 = time.perf_counter(), time.thread_time()
+                    r = ik.solve(robot, t, generator=g, **kw)
+                    cpu[b].append(time.thread_time() - c0)
+                    wall[b].append(time.perf_counter() - t0)
+                    got.append((r.q, r.iterations, r.success))
+                answers.setdefault(b, got)
+        same = all(torch.equal(a[0], c[0]) and torch.equal(a[1], c[1])
+                   for a, c in zip(answers["vm"], answers["c"]))
+        row.update({f"{b}_ms_median": 1e3 * float(np.median(wall[b])) for b in wall})
+        row.update({f"{b}_cpu_ms_median": 1e3 * float(np.median(cpu[b])) for b in cpu})
+        row["identical"] = same
+        row["success"] = float(np.mean([bool(a[2].all()) for a in answers["c"]]))
+        out[name] = row
+        cs = row["compile_s"]
+        print(f"- {name}: {row['instructions']} instructions ({row['flags']}), compile "
+              f"{'cached' if cs is None else f'{cs:.1f} s'}, kernel build "
+              f"{build_s:.1f} s", flush=True)
+    # the Tracker's tick: the Panda circle of benchmarks/tracking.py, both backends
+    panda = difik.load("panda")
+    q0 = panda.clamp(torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64))
+    T0 = panda.fk(q0)
+    a = 2 * math.pi * torch.arange(1000, dtype=torch.float64) / 1000
+    T = T0.expand(1000, 4, 4).clone()
+    T[:, 0, 3] += 0.15 * (torch.cos(a) - 1)
+    T[:, 1, 3] += 0.15 * torch.sin(a)
+    tr = ik.Tracker(panda, q0=q0, dt=0.01)
+    tr.step(T[0])
+    progs = list(tr._programs.values())
+    ok = all(p.use_backend("c") for p in progs)
+    wall, qs = {"vm": [], "c": []}, {}
+    for _ in range(reps if ok else 0):
+        for b in ("vm", "c"):
+            for p in progs:
+                p.use_backend(b)
+            tr.reset(q0)
+            got = []
+            for k in range(len(T)):
+                t0 = time.perf_counter()
+                got.append(tr.step(T[k]).q)
+                wall[b].append(time.perf_counter() - t0)
+            qs.setdefault(b, torch.stack(got))
+    if ok:
+        out["Tracker tick, Panda circle (1000 ticks)"] = {
+            "n": len(T), "compiled": True, "identical": torch.equal(qs["vm"], qs["c"]),
+            "vm_ms_median": 1e3 * float(np.median(wall["vm"])),
+            "c_ms_median": 1e3 * float(np.median(wall["c"])), "success": 1.0,
+            "compile_s": progs[0].jit.compile_s,
+            "instructions": sum(f.n_instructions() for f in progs[0].jit._sx.values())}
+    return out
+
+
+SECTIONS = ("single", "tracking", "best-effort", "frames", "sizes", "batch", "casadi", "trac",
+            "compiled")
 
 
 def main(argv=None):
@@ -522,7 +649,14 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=300, help="steps of the tracking replays")
     ap.add_argument("--best-n", type=int, default=100, help="SO-101 best-effort targets")
     ap.add_argument("--frames-n", type=int, default=100, help="Baxter / Allegro targets")
+    ap.add_argument("--compiled-n", type=int, default=50,
+                    help="targets per problem of the compiled-against-VM section")
+    ap.add_argument("--compiled-reps", type=int, default=3,
+                    help="alternations of the two backends in the compiled section")
+    ap.add_argument("--jit", choices=["eager", "off", "lazy"], default="eager",
+                    help="DIFIK_SX_JIT for the sections (see the module docs)")
     args = ap.parse_args(argv)
+    os.environ["DIFIK_SX_JIT"] = args.jit
     if args.quick:
         args.n, args.trac_n, args.sequential = min(args.n, 200), min(args.trac_n, 1000), \
             min(args.sequential, 20)
@@ -536,7 +670,7 @@ def main(argv=None):
     print(f"# IK benchmark: {args.robot} ({robot.dof} joints), float64, CPU "
           f"({platform.processor() or platform.machine()}), torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, {os.cpu_count()} cores, load average "
-          f"{load[0]:.2f} at the start")
+          f"{load[0]:.2f} at the start, DIFIK_SX_JIT={args.jit}")
     report = {"robot": args.robot, "threads": torch.get_num_threads(), "load_average": load,
               "side_by_side": {}, "trac_ik": None}
     run_sections(args, robot, report)
@@ -631,6 +765,23 @@ def run_sections(args, robot, report):
         print(markdown_table(["batch", "ms/target", "loop", "success"],
                              [[r["batch"], f"{r['ms_per_target']:.3f}", r["path"],
                                f"{100 * r['success']:.1f}%"] for r in rows]))
+    if "compiled" in sec:
+        print(f"\n## Compiled C against CasADi's virtual machine: one target per call, "
+              f"{args.compiled_n} targets x {args.compiled_reps} alternations, medians\n")
+        c = compiled(args.compiled_n, args.seed + 900, args.compiled_reps)
+        report["compiled"] = c
+        rows = []
+        for k, v in c.items():
+            if "c_ms_median" not in v:
+                rows.append([k, "", "", "", "no compiled backend", ""])
+                continue
+            rows.append([k, f"{v['vm_ms_median']:.3f}", f"{v['c_ms_median']:.3f}",
+                         f"{v['vm_ms_median'] / v['c_ms_median']:.1f}x",
+                         "yes" if v["identical"] else "NO",
+                         "cached" if v["compile_s"] is None else f"{v['compile_s']:.1f}"])
+        print()
+        print(markdown_table(["problem", "VM ms/call median", "C ms/call median", "speed-up",
+                              "identical answers", "compile [s]"], rows))
     if "batch" in sec:
         batch_section(args, robot, report)
     if "casadi" in sec and args.casadi_n:

@@ -2,6 +2,7 @@
 front end against the general path, and its inputs."""
 
 import threading
+import warnings
 
 import numpy as np
 import pytest
@@ -272,3 +273,206 @@ def test_the_two_loops_take_the_same_steps(robots):
     assert res.extra["path"] == "lean" and bool(res.success.all())
     torch.testing.assert_close(res.q, q_torch, rtol=0, atol=1e-10)
     torch.testing.assert_close(res.iterations, it_torch, rtol=0, atol=0)
+
+
+# -- the compiled backend (difik.ik.jit): the same answers as the VM, and the VM as the fallback
+
+from difik.ik import jit
+
+needs_cc = pytest.mark.skipif(jit.compiler() is None or jit.mode() == "off",
+                              reason="no C compiler (or DIFIK_SX_JIT=0): the VM alone")
+
+
+def on_backend(robot, backend):
+    ks = sx.kernels(robot)
+    assert ks
+    for k in ks:
+        assert k.use_backend(backend), f"{backend} unavailable: {k.jit.state}"
+
+
+def both_backends(robot, calls):
+    """``calls()`` -> list of IKResult, on the VM and then compiled (same generators)."""
+    calls()  # build the kernels
+    out = {}
+    for b in ("vm", "c"):
+        on_backend(robot, b)
+        out[b] = calls()
+    on_backend(robot, "vm")
+    return out["vm"], out["c"]
+
+
+def assert_same(vm, c):
+    assert len(vm) == len(c)
+    for a, b in zip(vm, c):
+        torch.testing.assert_close(b.q, a.q, rtol=0, atol=0)
+        assert torch.equal(b.iterations, a.iterations)
+        assert torch.equal(b.success, a.success)
+        assert torch.equal(b.extra["seeds_used"], a.extra["seeds_used"])
+        torch.testing.assert_close(b.pos_err, a.pos_err, rtol=0, atol=1e-15)
+        torch.testing.assert_close(b.rot_err, a.rot_err, rtol=0, atol=1e-15)
+
+
+@needs_cc
+@pytest.mark.parametrize("case", ["pose", "position", "batch", "best_effort", "q_ref"])
+def test_compiled_and_vm_give_the_same_answers(robots, case):
+    # Cold starts with restarts (Panda poses, SO-101 positions), a batch with restarts and
+    # growth, best effort (SO-101: candidates compared), q_ref (warm, SO-101 positions).
+    name = "panda" if case in ("pose", "batch") else "so101"
+    robot = robots(name)
+    q = robot.sample(12, gen(50))
+    T = robot.fk(q)
+    if case == "pose":
+        def calls():
+            return [ik.solve(robot, T[i], generator=gen(60 + i)) for i in range(12)]
+    elif case == "position":
+        def calls():
+            return [ik.solve(robot, T[i, :3, 3], generator=gen(60 + i)) for i in range(12)]
+    elif case == "batch":
+        def calls():
+            return [ik.solve(robot, T, generator=gen(60))]
+    elif case == "best_effort":
+        from difik.geometry import skew
+
+        turn = torch.linalg.matrix_exp(skew(0.05 * torch.randn(12, 3, generator=gen(51),
+                                                                 dtype=torch.float64)))
+        T = T.clone()
+        T[:, :3, :3] = T[:, :3, :3] @ turn
+
+        def calls():
+            return [ik.solve(robot, T[i], rotation="best_effort", generator=gen(60 + i))
+                    for i in range(12)]
+    else:
+        q0 = robot.clamp(q + 0.1)
+
+        def calls():
+            return [ik.solve(robot, T[i, :3, 3], q0=q0[i], q_ref=q0[i]) for i in range(12)]
+    vm, c = both_backends(robot, calls)
+    assert_same(vm, c)
+    assert float(torch.cat([r.success.reshape(-1) for r in vm]).float().mean()) >= 11 / 12
+
+
+@needs_cc
+def test_compiled_and_vm_agree_on_a_floating_humanoid_with_several_frames():
+    # The G1 (floating base: the lifted tree) with both hands as positions from its neutral.
+    import difik
+
+    g1 = difik.load("g1", floating=True)
+    hands = ["left_rubber_hand", "right_rubber_hand"]
+    P = g1.fk(g1.sample(4, gen(52)), frame=hands)[..., :3, 3]
+
+    def calls():
+        return [ik.solve(g1, {f: P[i, j] for j, f in enumerate(hands)}, q0=g1.neutral(),
+                         generator=gen(70 + i)) for i in range(4)]
+
+    vm, c = both_backends(g1, calls)
+    assert_same(vm, c)
+
+
+@needs_cc
+@pytest.mark.parametrize("name, rotation", [("panda", "full"), ("so101", "best_effort")])
+def test_compiled_and_vm_trackers_take_the_same_ticks(robots, name, rotation):
+    from test_ik_tracker import circle
+
+    robot = robots(name)
+    if name == "panda":
+        q0 = robot.clamp(torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
+                                      dtype=torch.float64))
+    else:
+        q0 = robot.clamp((robot.lower + robot.upper) / 2)
+    T = circle(robot.fk(q0), 0.1 if name == "panda" else 0.04, 100, 1)
+    out = {}
+    for b in ("vm", "c"):
+        tr = ik.Tracker(robot, q0=q0, dt=0.01, rotation=rotation)
+        tr.step(T[0])
+        for prog in tr._programs.values():
+            assert prog.use_backend(b)
+        tr.reset(q0)
+        out[b] = [tr.step(T[k]) for k in range(len(T))]
+    for a, c in zip(out["vm"], out["c"]):
+        torch.testing.assert_close(c.q, a.q, rtol=0, atol=0)
+        assert torch.equal(c.iterations, a.iterations) and torch.equal(c.success, a.success)
+        torch.testing.assert_close(c.pos_err, a.pos_err, rtol=0, atol=1e-15)
+
+
+def fresh_kernel(robot):
+    """A new kernel (not the robot's cached one): a new library, asked for the first time."""
+    return sx.Kernel(robot, False, IKOptions(), ref=False)
+
+
+@needs_cc
+def test_a_compiled_library_is_cached_on_disk(robots, tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFIK_CACHE_DIR", str(tmp_path))
+    robot = robots("planar_3link")
+    k1 = fresh_kernel(robot)
+    assert k1.backend == "vm" and k1.jit.state == "new"  # nothing cached, nothing compiled
+    assert k1.use_backend("c") and k1.jit.compile_s > 0
+    assert [p.name for p in tmp_path.glob("*.so")] == [k1.jit.path.name]
+    k2 = fresh_kernel(robot)  # a second process: found at once, no compile
+    assert k2.backend == "c" and k2.jit.compile_s is None and k2.jit.path == k1.jit.path
+    monkeypatch.setenv("DIFIK_SX_CFLAGS", "-O0 -ffp-contract=off")  # other flags: another file
+    k3 = fresh_kernel(robot)
+    assert k3.backend == "vm" and k3.jit._target() != k1.jit.path
+
+
+@needs_cc
+def test_the_compile_starts_in_the_background_once_it_pays(robots, tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFIK_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(jit, "COMPILE_AFTER_S", 0.0)
+    robot = robots("planar_3link")
+    kern = fresh_kernel(robot)
+    p = robot.fk(robot.sample(2, gen(53)))[:, :3, 3].numpy()
+    tgt = np.zeros((1, 12))
+    q = []
+    for i in range(2):
+        tgt[0, :3] = p[i]
+        out = sx.solve(kern, tgt, np.zeros((1, 0, 3)), None, IKOptions(),
+                       kern.sampler(gen(54)))
+        q.append((kern.backend, out[0]))  # the backend the next call starts with
+        if i == 0:
+            assert kern.jit.state in ("queued", "built", "loaded")
+            kern.jit._done.wait(120)
+    assert [b for b, _ in q] == ["vm", "c"]
+
+
+def test_no_compiler_means_the_vm_silently(robots, monkeypatch, recwarn):
+    monkeypatch.setattr(jit, "_compiler", False)
+    robot = robots("planar_3link")
+    kern = fresh_kernel(robot)
+    assert not kern.use_backend("c") and kern.backend == "vm" and kern.jit.state == "failed"
+    assert not [w for w in recwarn if "difik" in str(w.message)]
+
+
+@pytest.mark.parametrize("failure", ["compiler", "cache"])
+def test_a_failed_compile_falls_back_to_the_vm_with_one_warning(robots, tmp_path, monkeypatch,
+                                                                failure):
+    if failure == "compiler":  # a compiler that exits 1
+        monkeypatch.setattr(jit, "_compiler", ("/bin/false", "false 1.0"))
+        monkeypatch.setenv("DIFIK_CACHE_DIR", str(tmp_path))
+    else:  # a cache directory that cannot be made (a file is in the way)
+        monkeypatch.setattr(jit, "_compiler", jit.compiler() or ("/bin/false", "false 1.0"))
+        (tmp_path / "file").write_text("")
+        monkeypatch.setenv("DIFIK_CACHE_DIR", str(tmp_path / "file" / "sx"))
+    monkeypatch.setattr(jit, "_warned", False)
+    monkeypatch.setenv("DIFIK_SX_JIT", "1")
+    robot = robots("planar_3link")
+    p = robot.fk(robot.sample(3, gen(55)))[:, :3, 3]
+    want = [ik.solve(robot, p[i], generator=gen(56 + i)) for i in range(3)]
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        kerns = [fresh_kernel(robot) for _ in range(2)]  # two libraries fail: one warning
+        used = [k.use_backend("c") for k in kerns]
+    assert used == [False, False] and [k.backend for k in kerns] == ["vm", "vm"]
+    assert [k.jit.state for k in kerns] == ["failed", "failed"]
+    ours = [w for w in record if "difik" in str(w.message)]
+    assert len(ours) == 1 and issubclass(ours[0].category, RuntimeWarning)
+    assert "virtual machine" in str(ours[0].message)
+    got = [ik.solve(robot, p[i], generator=gen(56 + i)) for i in range(3)]  # still solved
+    for a, b in zip(want, got):
+        torch.testing.assert_close(b.q, a.q, rtol=0, atol=0)
+
+
+def test_jit_off_by_environment(robots, monkeypatch):
+    monkeypatch.setenv("DIFIK_SX_JIT", "0")
+    assert jit.mode() == "off"
+    kern = fresh_kernel(robots("planar_3link"))
+    assert kern.backend == "vm" and not kern.use_backend("c")

@@ -516,21 +516,26 @@ def _hold_unused(robot, result, target, q0=None, q_ref=None, frames=None, batch=
     ``q_ref``, else the neutral configuration (0 clamped into the limits), instead of whatever
     value a random seed left them at (a two-hand solve must not move the feet). Exact: those
     coordinates move none of the targets, so the errors and ``success`` stand."""
-    if frames is None and batch is None:  # the single-call path: the raw arguments
+    single = frames is None and batch is None  # the single-call path: the raw arguments
+    if single:
         frames = list(target) if isinstance(target, dict) else None
+    unused = unused_coordinates(robot, frames)
+    if not unused.any():  # (a chain: every coordinate moves the end effector)
+        return
+    if single:
         start = q0 if q0 is not None else q_ref
         start = None if start is None else robot.clamp(robot.as_q(start))
     else:
         start = target if target is not None else q_ref  # (N, dof) seeds[:, 0] or (N, dof)
         if start is not None:
             start = start.reshape(*batch, robot.dof)
-    unused = unused_coordinates(robot, frames)
-    if not unused.any():
-        return
-    mask = torch.as_tensor(unused, device=robot.device)
-    if start is None:
-        start = robot.neutral()
-    start = start.to(dtype=result.q.dtype, device=result.q.device)
+    held = robot.__dict__.setdefault("_unused_held", {})
+    key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
+    if key not in held:  # the mask and the neutral values, as tensors once
+        held[key] = (torch.as_tensor(unused, device=result.q.device),
+                     robot.neutral().to(dtype=result.q.dtype, device=result.q.device))
+    mask, neutral = held[key]
+    start = neutral if start is None else start.to(dtype=result.q.dtype, device=result.q.device)
     result.q = torch.where(mask, start, result.q)
 
 

@@ -9,10 +9,14 @@ the acceptance test, with ``q_ref`` the null-space step towards it and its stopp
 the robot's own float64 constants (:func:`difik.casadi_kinematics.symbolic_kinematics`: one
 symbolic chain per target frame, stacked for several frames, trees and mimic joints included),
 unrolled over a block of iterations and mapped over the rows. CasADi evaluates it in its SX
-virtual machine (no compiler, no code generation: the PyPI wheel alone), through its buffer
-interface on numpy memory: ~2000 instructions, 3-10 us (the machine's phase) per row and
-iteration on Panda, one call per block. Python decides between blocks: which targets are done,
-which seeds restart, which targets get more seeds, which best-effort answers to compare.
+virtual machine (the PyPI wheel alone), through its buffer interface on numpy memory: ~2000
+instructions, 3-10 us (the machine's phase) per row and iteration on Panda, one call per block.
+Where a C compiler exists, :mod:`difik.ik.jit` compiles the single iteration, the seeds'
+evaluation and the errors (CasADi's code generation, a disk cache, in the background once a
+kernel has been used for a while) and the blocks chain the compiled iteration: the same
+operations in the same order, 3-7x faster a row (:attr:`Kernel.backend` says which runs).
+Python decides between blocks: which targets are done, which seeds restart, which targets get
+more seeds, which best-effort answers to compare.
 
 This loop and the PyTorch loop of :mod:`difik.ik.numerical` (large plain batches, CUDA) are the
 two implementations of one step rule: same step, damping rule, safeguards and constants
@@ -43,11 +47,12 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 
 from ..errors import InvalidArgumentError
-from . import seeds
+from . import jit, seeds
 
 #: The step rule's constants (the PyTorch loop of :mod:`difik.ik.numerical` has the same ones).
 #: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
@@ -595,7 +600,8 @@ class Kernel:
                 self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
         # the first block of a solve: every row a fresh seed, so its first iteration is the
         # seeds' evaluation alone
-        x = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])(X, *ins[1:])
+        self._evaluate = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])
+        x = self._evaluate(X, *ins[1:])
         for i in range(2, max(FIRST, FIRST_WARM) + 1):
             x = self._one(x, *ins[1:])
             if i in (FIRST, FIRST_WARM):
@@ -618,16 +624,82 @@ class Kernel:
                 outs.append(ca.SX(0.0))
         self._errors = ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)])
         self._local = threading.local()
+        # compiled C where a compiler exists (difik.ik.jit): the iteration, the seeds'
+        # evaluation and the errors; the blocks chain them (the same operations as the VM's
+        # unrolled blocks, in the same order)
+        self.jit = jit.Library("ik", {"ik_iteration": self._one, "ik_evaluate": self._evaluate,
+                                      "ik_errors": self._errors})
+        self._c = None  # the compiled functions in use (None: the VM)
+        self._gen = 0  # bumped when the functions in use change: workspaces rebind
+        self._force_vm = False
+        m = jit.mode()
+        if m != "off":
+            self._use_c(self.jit.start(wait=True) if m == "eager" else self.jit.cached())
+
+    def _use_c(self, ready: bool):
+        c = self.jit.functions if ready and not self._force_vm else None
+        if c is not self._c:
+            self._c = c
+            self._gen += 1
+
+    def jit_poll(self, vm_s: float = 0.0):
+        """Between solves: switch to the compiled functions once they are loaded; count
+        ``vm_s`` seconds spent in the VM towards the compile (:meth:`difik.ik.jit.Library.spent`)."""
+        lib = self.jit
+        if self._c is None and not self._force_vm:
+            if vm_s:
+                lib.spent(vm_s)
+            if lib.state == "built":
+                self._use_c(lib.poll() is not None)
+
+    @property
+    def backend(self) -> str:
+        """``"c"`` (compiled, :mod:`difik.ik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
+        return "vm" if self._c is None else "c"
+
+    def use_backend(self, backend: str) -> bool:
+        """Evaluate in ``"vm"`` or ``"c"`` from now on (``"c"`` compiles first, waiting; False
+        where it cannot: no compiler, ``DIFIK_SX_JIT=0``, a compile error). Tests, benchmarks."""
+        if backend not in ("vm", "c"):
+            raise InvalidArgumentError(f"backend must be 'vm' or 'c', got {backend!r}")
+        self._force_vm = backend == "vm"
+        ready = not self._force_vm and self.jit.start(wait=True)
+        self._use_c(ready)
+        return self.backend == backend
 
     def _mapped(self, which: str, rows: int):
-        key = (which, rows)
+        c = self._c
+        key = (which, rows, c is not None)
         fm = self._maps.get(key)
         if fm is None:
-            f = self._errors if which == "errors" else self._blocks[which]
-            fm = self._maps[key] = f.map(rows) if rows > 1 else f
+            if c is not None:
+                fm = self._maps[key] = self._chained(c, which, rows)
+            else:
+                f = self._errors if which == "errors" else self._blocks[which]
+                fm = self._maps[key] = f.map(rows) if rows > 1 else f
             if len(self._maps) > 96:  # a bounded cache of row counts
                 self._maps.pop(next(iter(self._maps)))
         return fm
+
+    def _chained(self, c, which, rows: int):
+        """The compiled block ``which`` over ``rows`` rows: the mapped iteration (the seeds'
+        evaluation first for a first block) called that many times, in CasADi's MX."""
+        ca = self.ca
+        if which == "errors":
+            return c["ik_errors"].map(rows) if rows > 1 else c["ik_errors"]
+        one, ev = c["ik_iteration"], c["ik_evaluate"]
+        if rows > 1:
+            one, ev = one.map(rows), ev.map(rows)
+        if which == 1:
+            return one
+        ins = [ca.MX.sym(one.name_in(i), one.size1_in(i), one.size2_in(i))
+               for i in range(one.n_in())]
+        x, k = ins[0], which
+        if isinstance(which, tuple):  # ("first", k): the evaluation, then k - 1 iterations
+            x, k = ev(x, *ins[1:]), which[1] - 1
+        for _ in range(k):
+            x = one(x, *ins[1:])
+        return ca.Function("ik_block", ins, [x])
 
     def sampler(self, generator):
         """k -> (k, n) configurations uniform inside the limits (:func:`difik.ik.seeds.sampler` over
@@ -649,6 +721,9 @@ class Kernel:
         (``(N, F)`` each for several frames, ``tgt (N, 12 F)``)."""
         N = q.shape[0]
         cache = self._local.__dict__.setdefault("errors", {})
+        if cache.get("gen") != self._gen:
+            cache.clear()
+            cache["gen"] = self._gen
         ws = cache.get(N)
         if ws is None:
             ws = np.empty((N, self.n)), np.empty((N, 12 * self.F)), np.empty((N, 2 * self.F))
@@ -657,8 +732,8 @@ class Kernel:
                 buf.set_arg(i, memoryview(a))
             buf.set_res(0, memoryview(ws[2]))
             ws = cache[N] = ws + (buf, trigger)
-            if len(cache) > 16:
-                cache.pop(next(iter(cache)))
+            if len(cache) > 17:
+                cache.pop(next(k for k in cache if k != "gen"))
         ws[0][:] = q
         ws[1][:] = tgt
         ws[4]()
@@ -680,6 +755,7 @@ class Rows:
         self.q_ref = np.zeros((R, kern.n)) if kern.ref else None
         self.cur = 0
         self._trig = {}
+        self._gen = kern._gen
 
     def _bind(self, which, a):
         buf, trigger = self.kern._mapped(which, self.R).buffer()
@@ -698,6 +774,9 @@ class Rows:
     def run(self, iterations):
         """Advance the rows by ``iterations`` (a key of the kernel's blocks: 1, BLOCK, FIRST,
         ``("first", k)``); returns the new state."""
+        if self._gen != self.kern._gen:  # the kernel changed backends: bind anew
+            self._trig.clear()
+            self._gen = self.kern._gen
         entry = self._trig.get((iterations, self.cur))
         (entry[1] if entry is not None else self._bind(iterations, self.cur))()
         self.cur = 1 - self.cur
@@ -724,6 +803,17 @@ def frame_kinematics(robot, frame):
     if sk is None:
         sk = symbolic_kinematics(robot, frame=frame)
     return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+
+
+def kernels(robot) -> list:
+    """The :class:`Kernel` objects built for ``robot`` so far (a floating robot's are its lifted
+    robot's): e.g. ``for k in kernels(robot): k.use_backend("c")`` before timing."""
+    from . import floating
+
+    if getattr(robot, "floating", False):
+        robot = floating.lifted(robot)
+    cache = robot.__dict__.get("_difik_ik_fk_cache", {})
+    return [k for key, k in cache.items() if isinstance(key, tuple) and key and key[0] == "sx"]
 
 
 def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=None,
@@ -826,6 +916,14 @@ def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
     Returns:
         q (N, n), iterations (N,), extra dict (loop_iterations, evaluations, seeds_used (N,)).
     """
+    if kern._c is None:
+        kern.jit_poll()  # compiled since the last call?
+    if kern._c is None:  # the VM: its time counts towards the compile
+        t0 = time.perf_counter()
+        with np.errstate(all="ignore"):
+            out = _solve(kern, tgt, seeds0, q_ref, opt, sample, table)
+        kern.jit_poll(time.perf_counter() - t0)
+        return out
     with np.errstate(all="ignore"):
         return _solve(kern, tgt, seeds0, q_ref, opt, sample, table)
 
@@ -891,6 +989,13 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         c = X[sel, L.cost]
         if modes:
             c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
+        if N == 1:  # one target: best_per_target's choice (the first least rank), unsorted
+            c = np.where(np.isnan(c), np.inf, c)
+            j = int(np.argmin(c))
+            if c[j] < best_rank[0]:
+                i = np.flatnonzero(sel)[j]
+                q_out[0], iters_out[0], best_rank[0] = X[i, L.q], int(X[i, L.it]), c[j]
+            return
         p, idx, c = seeds.best_per_target(pid[sel], c)
         idx = np.nonzero(sel)[0][idx]
         win = c < best_rank[p]
@@ -947,7 +1052,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
             met &= fin
             full = cands >= opt.candidates
             full[pid[met]] = True
-            done_t = np.unique(pid[fin])
+            done_t = np.unique(pid[fin]) if N > 1 else np.zeros(1, np.int64)
             solved[done_t[full[done_t]]] = True
             again = fin & ~solved[pid]
             if again.any():  # a done row restarts from a random seed for another answer
@@ -1010,8 +1115,11 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         if warm or loop < _GROW_AFTER:
             continue
         if modes:
-            want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
-            open_ = np.nonzero(want)[0]
+            if N == 1:  # band is 0 or 1: no row of the target in its band
+                open_ = np.zeros(int(not solved[0] and X[:, L.band].sum() == 0), np.int64)
+            else:
+                want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
+                open_ = np.nonzero(want)[0]
             rows_cap = TAIL_ROWS
         else:
             if loop >= _LONG_AFTER:

@@ -41,8 +41,10 @@ kept when it lowers ``|e|^2`` (the posture iteration: when ``|e|`` stays within
 
 The whole tick (the evaluation at ``q_prev`` and two iterations, the answer's errors) is one CasADi
 SX function evaluated by CasADi's virtual machine on preallocated numpy memory (the machinery of
-:mod:`difik.ik.sx`); further single iterations run only when the answer is not yet within the
-tolerances and the last one made progress (``max_iterations`` in all).
+:mod:`difik.ik.sx`), or its compiled C where a C compiler exists (:mod:`difik.ik.jit`: the same
+answers, loaded from the disk cache or compiled in the background once the tracker has run a
+while); further single iterations run only when the answer is not yet within the tolerances and
+the last one made progress (``max_iterations`` in all).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
 from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
+from . import jit
 from .result import IKResult
 from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_kinematics
 
@@ -285,18 +288,48 @@ class _Program:
         self.post = np.zeros(n)
         self.push = np.zeros(n)
         self.out = {k: np.zeros(self.width) for k in self.fn}
+        self.ptol, self.rtol = opt.pos_tol, opt.rot_tol
+        self.judged = [k == "pose" and not b for k, b in zip(kinds, best)]
+        # compiled C where a compiler exists (difik.ik.jit), the VM until it is loaded
+        self.jit = jit.Library("tracker", {"tracker_" + k: f for k, f in self.fn.items()})
+        self._c, self._force_vm = None, False
+        self._bind(self.fn)
+        m = jit.mode()
+        if m != "off" and (self.jit.start(wait=True) if m == "eager" else self.jit.cached()):
+            self.use_backend("c")
+
+    def _bind(self, fns):
         self._bufs = {}
-        for k, f in self.fn.items():
+        for k, f in fns.items():
             buf, trig = f.buffer()
             for i, a in enumerate((self.X, self.q_prev, self.tgt, self.post, self.push)):
                 buf.set_arg(i, memoryview(a))
             buf.set_res(0, memoryview(self.out[k]))
             self._bufs[k] = (buf, trig)  # the buffer keeps the binding alive
-        self.ptol, self.rtol = opt.pos_tol, opt.rot_tol
-        self.judged = [k == "pose" and not b for k, b in zip(kinds, best)]
+
+    @property
+    def backend(self) -> str:
+        """``"c"`` (compiled, :mod:`difik.ik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
+        return "vm" if self._c is None else "c"
+
+    def use_backend(self, backend: str) -> bool:
+        """Evaluate in ``"vm"`` or ``"c"`` (compiled first, waiting; False where it cannot)."""
+        self._force_vm = backend != "c"
+        c = self.jit.functions if backend == "c" and self.jit.start(wait=True) else None
+        self._c = c
+        self._bind(self.fn if c is None else {k: c["tracker_" + k] for k in self.fn})
+        return self.backend == backend
 
     def run(self, which):
+        if self._c is not None:
+            self._bufs[which][1]()
+            return self.out[which]
+        t0 = time.perf_counter()
         self._bufs[which][1]()
+        lib = self.jit
+        lib.spent(time.perf_counter() - t0)  # the VM's time counts towards the compile
+        if lib.state == "built" and not self._force_vm and lib.poll() is not None:
+            self.use_backend("c")
         return self.out[which]
 
 
