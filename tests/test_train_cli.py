@@ -222,6 +222,11 @@ def test_pretrained_panda_models_load_and_answer():
     t = ik_targets(robot, 200, seed=EVAL_SEED + 1)
     m = evaluate_ik(ik, robot, targets=t)
     assert m.within_limits == 1.0 and m.pos_mean < 6.66e-3 and m.rot_mean < math.radians(2.03)
+    # The net alone (no step on the FK): below IKFlow's published 6.66 mm / 2.03 deg (shipped:
+    # 5.59 mm / 1.27 deg on 2000 targets; loose on these 200).
+    alone = evaluate_ik(lambda target: ik(target, steps=0), robot, targets=t)
+    assert alone.within_limits == 1.0 and alone.pos_mean < 6.66e-3
+    assert alone.rot_mean < math.radians(1.6)
     fk = pretrained("panda", kind="fk")
     assert evaluate_fk(fk, robot, n=200, seed=EVAL_SEED + 1).pos_mae < 2e-3
 
