@@ -17,7 +17,14 @@ obstacles as coal shapes attached to the world, the self-collision pairs of
   ``world=, self_collision=True``: success, answers flagged success that coal finds in
   collision (must be 0), inside the limits, time relative to the plain solve (goal <= 5x).
 - ``single``: the same targets one call at a time (median; goal <= 5x a plain single call).
-- ``casadi``: ``solve_casadi`` with the same world on 20 targets (goal >= 95%, 0 dishonest).
+- ``casadi``: ``solve_casadi`` with the same world on 20 targets (goal >= 95%, 0 dishonest):
+  IPOPT with hard clearance constraints on the sphere model.
+
+Every collision-aware success is judged on the returned ``q`` by difik's sphere model; coal then
+checks it on the meshes ("dishonest": a success coal finds in collision). The targets come from
+configurations coal finds clear, but the spheres enclose the meshes by ~1 cm, so some targets
+cannot be met on the spheres at all: the ``ik`` section says how many failures difik proves out
+of reach, and the success among the targets whose source configuration is clear on the spheres.
 
 cuRobo publishes (GPU, Franka, batch of 100): collision-free IK in 2.73 ms at 100% against
 2.60 ms without collisions; quoted beside difik's CPU figures.
@@ -194,6 +201,20 @@ def section_ik(n: int, seed: int, single_n: int) -> dict:
                      "inside_limits": bool(robot.within_limits(res.q).all()),
                      "ms_per_target": 1e3 * t / n}
     out["time_ratio"] = t_safe / t_plain
+    # why the collision-aware failures fail: the targets come from configurations clear on
+    # coal's meshes, but the spheres enclose the meshes by ~1 cm
+    d_src = difik.collision.min_distance(robot, q_true, world=world, self_collision=True)
+    src_clear = (d_src >= 0).numpy()
+    ok = safe.success.numpy()
+    proven = int(safe.extra.get("infeasible", 0))
+    out["analysis"] = {"source_clear_on_spheres": int(src_clear.sum()),
+                       "failures": int((~ok).sum()),
+                       "proven_out_of_reach": proven,
+                       "failures_with_clear_source": int((~ok & src_clear).sum()),
+                       "success_not_proven_out_of_reach": float(ok.sum() / max(n - proven, 1)),
+                       "success_clear_source": float(ok[src_clear].mean()),
+                       "repaired": int(safe.extra.get("repaired", 0)),
+                       "plain_too_close": int(safe.extra.get("in_collision_before", 0))}
     # one call at a time
     k = min(single_n, n)
     ms_p, ms_s, ok_s, hit_s = [], [], 0, 0
@@ -220,13 +241,26 @@ def section_casadi(n: int, seed: int) -> dict:
     world = table_world()
     q_true, T, coal_ref = ik_targets(robot, world, n, seed)
     t0 = time.perf_counter()
+    from difik.ik.casadi import build_casadi_clearance_ik
+
+    build_casadi_clearance_ik(robot, world, True)  # the NLP, built once per robot and world
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
     res = ik.solve_casadi(robot, T, world=world, self_collision=True)
     t = time.perf_counter() - t0
     q = res.q.numpy()
     coal_hit = (coal_ref.world_distance(q) <= 0) | (coal_ref.self_distance(q) <= 0)
     ok = res.success.numpy()
+    src_clear = (difik.collision.min_distance(robot, q_true, world=world, self_collision=True)
+                 >= 0).numpy()
     return {"n": n, "success": float(ok.mean()), "dishonest": int((ok & coal_hit).sum()),
-            "ms_per_target": 1e3 * t / n}
+            "inside_limits": bool(robot.within_limits(res.q).all()),
+            "min_distance_min_of_successes": float(res.min_distance[res.success].min())
+            if ok.any() else float("nan"),
+            "constrained": int(res.extra["constrained"].sum()),
+            "source_clear_on_spheres": int(src_clear.sum()),
+            "success_clear_source": float(ok[src_clear].mean()) if src_clear.any() else 1.0,
+            "ms_per_target": 1e3 * t / n, "build_s": t_build}
 
 
 def main(argv=None):
@@ -269,6 +303,18 @@ def main(argv=None):
                   f"{v['dishonest']:10d} {str(v['inside_limits']):>14s} "
                   f"{v['ms_per_target']:10.3f}")
         print(f"  time, collision-aware / plain: {r['time_ratio']:.2f}x (goal <= 5x)")
+        a = r["analysis"]
+        print(f"  the collision-aware failures ({a['failures']}): {a['proven_out_of_reach']} "
+              "proven out of reach on the sphere model (hand spheres in an obstacle at the "
+              "target pose, or the last joint's sweep), "
+              f"{a['failures_with_clear_source']} with a source configuration clear on the "
+              f"spheres ({a['source_clear_on_spheres']} of {args.ik_n} sources are: the spheres "
+              "enclose the meshes by ~1 cm)")
+        print(f"  success among targets not proven out of reach: "
+              f"{100 * a['success_not_proven_out_of_reach']:.1f}%; among targets whose source "
+              f"is clear on the spheres: {100 * a['success_clear_source']:.1f}% (goal >= 99%); "
+              f"{a['plain_too_close']} plain answers too close on the spheres, "
+              f"{a['repaired']} repaired")
         if "single" in args.sections:
             s = r["single"]
             print(f"  one call at a time ({s['n']} targets): plain {s['plain_ms_median']:.3f} ms, "
@@ -278,9 +324,14 @@ def main(argv=None):
     if "casadi" in args.sections:
         try:
             c = report["casadi"] = section_casadi(args.casadi_n, args.seed + 20)
-            print(f"solve_casadi with the world and self-collision, {c['n']} targets: success "
-                  f"{100 * c['success']:.1f}% (goal >= 95%), dishonest {c['dishonest']}, "
-                  f"{c['ms_per_target']:.1f} ms/target\n")
+            print(f"solve_casadi with the world and self-collision (hard constraints), "
+                  f"{c['n']} targets: success {100 * c['success']:.1f}% (goal >= 95%), "
+                  f"dishonest {c['dishonest']}, inside limits {c['inside_limits']}, "
+                  f"{c['constrained']} needed the constraints, "
+                  f"{c['ms_per_target']:.1f} ms/target (the NLP built once: "
+                  f"{c['build_s']:.1f} s); success among the {c['source_clear_on_spheres']} "
+                  f"targets whose source is clear on the spheres: "
+                  f"{100 * c['success_clear_source']:.1f}%\n")
         except (TypeError, NotImplementedError, difik.errors.DifikError) as exc:
             print(f"solve_casadi with collisions: not available ({exc})\n")
     print("cuRobo (published, GPU): " + "; ".join(f"{k}: {v}" for k, v in CUROBO.items()))

@@ -229,6 +229,104 @@ class World:
         out = torch.cat(cols, -1)
         return out if pk["order"] is None else out[..., pk["order"]]
 
+    def signed_distance_numpy(self, x: np.ndarray, gradient: bool = False):
+        """float64 numpy twin of :meth:`signed_distance` (the CPU IK's collision checks):
+        ``x (M, 3)`` -> ``d (M, len(world))`` [m], and with ``gradient=True`` also
+        ``grad (M, len(world), 3)``, each obstacle's unit gradient in ``x`` (the direction that
+        increases the distance fastest; at a point where it is not unique, e.g. the centre of a
+        ball, one of them or zero). Same formulas as the torch fields (pinned by the tests),
+        each kind of obstacle at once."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise ShapeError("x", x.shape, "(M, 3) array of points [m]")
+        kinds = self._numpy_fields()
+        M = x.shape[0]
+        if len(kinds) == 1 and kinds[0][0] is None:  # one kind, in order
+            return kinds[0][1](x, gradient)
+        d = np.empty((M, len(self)))
+        g = np.empty((M, len(self), 3)) if gradient else None
+        for cols, f in kinds:
+            if gradient:
+                d[:, cols], g[:, cols] = f(x, True)
+            else:
+                d[:, cols] = f(x, False)
+        return (d, g) if gradient else d
+
+    def signed_distance_numpy_one(self, x: np.ndarray, obstacle: np.ndarray) -> np.ndarray:
+        """``(M,)`` the signed distance of each point ``x (M, 3)`` to its own obstacle
+        ``obstacle (M,)`` (indices into ``names``), each obstacle's field on its points only."""
+        d = np.empty(x.shape[0])
+        fields = self._single_fields()
+        for k in np.unique(obstacle).tolist():
+            m = obstacle == k
+            d[m] = fields[k](x[m], False)[:, 0]
+        return d
+
+    def _single_fields(self) -> list:
+        fields = self._packed.get("numpy_one")
+        if fields is None:
+            fields = self._packed["numpy_one"] = [_numpy_field(type(o), [o]) for o in self]
+        return fields
+
+    def _numpy_fields(self) -> list:
+        """Per kind of obstacle: its columns (None: all, in order) and ``f(x (M, 3),
+        gradient) -> d (M, n)`` (and ``grad (M, n, 3)``), float64."""
+        fields = self._packed.get("numpy")
+        if fields is None:
+            fields = []
+            names = self.names
+            for kind in KINDS:
+                obs = [o for o in self if isinstance(o, kind)]
+                if obs:
+                    cols = np.array([names.index(o.name) for o in obs], dtype=np.int64)
+                    fields.append((cols, _numpy_field(kind, obs)))
+            if len(fields) == 1:
+                fields = [(None, fields[0][1])]
+            self._packed["numpy"] = fields
+        return fields
+
+    def signed_distance_casadi(self, x) -> list:
+        """CasADi twin of :meth:`signed_distance` (the IPOPT constraints of
+        :func:`difik.ik.solve_casadi`): ``x`` a CasADi ``(3, M)`` expression (points as
+        columns) -> one expression per obstacle, in ``names`` order, whose columns are the
+        points' signed distances [m]: ``(1, M)`` for a box, sphere, capsule or half-space,
+        ``(P, M)`` for a point cloud (a column's least entry is its distance; the caller takes a
+        smooth minimum). Square roots are guarded so that their derivatives stay finite where
+        the argument vanishes (inside a box, at a centre)."""
+        import casadi as ca
+
+        M = x.shape[1]
+
+        def safe_norm(v):  # column norms (1, M)
+            n2 = ca.sum1(v * v)
+            return ca.sqrt(ca.fmax(n2, 1e-300)) * (n2 > 0)
+
+        def col(a):
+            return ca.repmat(ca.DM(np.asarray(a, dtype=np.float64).reshape(3, 1)), 1, M)
+
+        out = []
+        for o in self:
+            if isinstance(o, Box):
+                local = ca.mtimes(ca.DM(o.rotation).T, x - col(o.center))
+                qv = ca.fabs(local) - col(0.5 * o.size)
+                inside = ca.fmin(ca.fmax(qv[0, :], ca.fmax(qv[1, :], qv[2, :])), 0)
+                out.append(safe_norm(ca.fmax(qv, 0)) + inside)
+            elif isinstance(o, Sphere):
+                out.append(safe_norm(x - col(o.center)) - o.radius)
+            elif isinstance(o, Capsule):
+                d = o.p1 - o.p0
+                L2 = float(d @ d)
+                rel = x - col(o.p0)
+                if L2 > 0:
+                    t = ca.fmin(ca.fmax(ca.mtimes(ca.DM(d).T, rel) / L2, 0), 1)  # (1, M)
+                    rel = rel - ca.mtimes(ca.DM(d), t)
+                out.append(safe_norm(rel) - o.radius)
+            elif isinstance(o, HalfSpace):
+                out.append(ca.mtimes(ca.DM(o.normal).T, x) - o.offset)
+            else:  # Points
+                out.append(ca.vertcat(*[safe_norm(x - col(p)) for p in o.points]) - o.radius)
+        return out
+
     def _tensors(self, dtype, device) -> dict:
         """The obstacles as tensors by kind, and the permutation back to insertion order."""
         key = (dtype, torch.device(device))
@@ -261,6 +359,92 @@ class World:
                        else torch.as_tensor(perm, dtype=torch.long, device=device))
         self._packed[key] = pk
         return pk
+
+
+# --------------------------------------------------------------------------------------------
+# Signed distance fields (numpy, float64: the CPU IK's checks)
+# --------------------------------------------------------------------------------------------
+
+
+def _unit(v, n):
+    return v / np.where(n > 0, n, 1.0)[..., None]
+
+
+def _numpy_field(kind, obs):
+    """``f(x (M, 3), gradient) -> d (M, n)`` (and ``grad (M, n, 3)``) of the obstacles
+    ``obs`` of one kind."""
+    if kind is Box:
+        c = np.array([o.center for o in obs])
+        R_cat = np.concatenate([o.rotation for o in obs], 1)  # (3, 3 B): [R_1 | R_2 ...]
+        off = np.einsum("bk,bkj->bj", c, np.array([o.rotation for o in obs])).reshape(-1)
+        h = np.array([0.5 * o.size for o in obs])
+        Rs = np.array([o.rotation for o in obs])
+        nb = len(obs)
+
+        def box(x, gradient):
+            local = (x @ R_cat - off).reshape(-1, nb, 3)  # R_b^T (x - c_b)
+            qv = np.abs(local) - h
+            qp = np.maximum(qv, 0.0)
+            out = np.sqrt((qp * qp).sum(-1))
+            d = out + np.minimum(qv.max(-1), 0.0)
+            if not gradient:
+                return d
+            sgn = np.where(local >= 0, 1.0, -1.0)
+            g_in = np.zeros_like(local)
+            np.put_along_axis(g_in, qv.argmax(-1)[..., None], 1.0, -1)
+            gl = np.where((out > 0)[..., None], sgn * qp / np.where(out > 0, out, 1.0)[..., None],
+                          sgn * g_in)
+            return d, np.einsum("bjk,mbk->mbj", Rs, gl)
+        return box
+    if kind is Sphere:
+        c = np.array([o.center for o in obs])
+        r = np.array([o.radius for o in obs])
+
+        def sphere(x, gradient):
+            v = x[:, None, :] - c
+            n = np.sqrt((v * v).sum(-1))
+            return (n - r, _unit(v, n)) if gradient else n - r
+        return sphere
+    if kind is Capsule:
+        p0 = np.array([o.p0 for o in obs])
+        dd = np.array([o.p1 - o.p0 for o in obs])
+        r = np.array([o.radius for o in obs])
+        L2 = (dd * dd).sum(-1)
+
+        def capsule(x, gradient):
+            rel = x[:, None, :] - p0
+            t = np.clip((rel * dd).sum(-1) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+            rel = rel - np.where(L2 > 0, t, 0.0)[..., None] * dd
+            n = np.sqrt((rel * rel).sum(-1))
+            return (n - r, _unit(rel, n)) if gradient else n - r
+        return capsule
+    if kind is HalfSpace:
+        nrm = np.array([o.normal for o in obs])
+        off = np.array([o.offset for o in obs])
+
+        def halfspace(x, gradient):
+            d = x @ nrm.T - off
+            return (d, np.broadcast_to(nrm, (x.shape[0], *nrm.shape))) if gradient else d
+        return halfspace
+    clouds = [(o.points, (o.points * o.points).sum(-1), o.radius) for o in obs]
+
+    def points(x, gradient):
+        M = x.shape[0]
+        d = np.empty((M, len(clouds)))
+        g = np.empty((M, len(clouds), 3)) if gradient else None
+        for k, (pts, p2, r) in enumerate(clouds):
+            idx = np.empty(M, dtype=np.int64)
+            rows = max(1, POINTS_CHUNK // max(len(pts), 1))
+            for s in range(0, M, rows):
+                xs = x[s:s + rows]
+                idx[s:s + rows] = ((xs * xs).sum(-1)[:, None] + p2 - 2.0 * xs @ pts.T).argmin(-1)
+            v = x - pts[idx]
+            n = np.sqrt((v * v).sum(-1))
+            d[:, k] = n - r
+            if gradient:
+                g[:, k] = _unit(v, n)
+        return (d, g) if gradient else d
+    return points
 
 
 # --------------------------------------------------------------------------------------------

@@ -297,6 +297,68 @@ def test_signed_distance_gradients_are_finite_and_match_finite_differences():
     assert torch.isfinite(y.grad).all()
 
 
+def _every_kind_world():
+    R = np.linalg.qr(np.random.default_rng(16).normal(size=(3, 3)))[0]
+    R = R * np.sign(np.linalg.det(R))
+    return (difik.World()
+            .add_box("b", center=(0.1, 0.2, 0.3), size=(0.3, 0.2, 0.1), rotation=R)
+            .add_sphere("s", center=(0, 0, 0), radius=0.2)
+            .add_capsule("c", p0=(0, 0, 0), p1=(0, 0.5, 0.5), radius=0.05)
+            .add_capsule("dot", p0=(0.3, 0, 0), p1=(0.3, 0, 0), radius=0.05)
+            .add_halfspace("h", normal=(1, 1, 0), offset=0.1)
+            .add_points("p", np.random.default_rng(17).random((50, 3)), radius=0.02)
+            .add_box("b2", center=(-0.2, 0, 0), size=(0.1, 0.1, 0.1)))
+
+
+def test_numpy_fields_match_the_torch_fields_and_their_gradients():
+    """The CPU IK's numpy twin of World.signed_distance: values and unit gradients against the
+    torch fields and autograd, every kind, inside and outside; one obstacle at a time too."""
+    w = _every_kind_world()
+    x = torch.as_tensor(np.random.default_rng(18).normal(size=(400, 3)) * 0.4,
+                        dtype=torch.float64).requires_grad_(True)
+    d = w.signed_distance(x)
+    g = torch.stack([torch.autograd.grad(d[:, k].sum(), x, retain_graph=True)[0]
+                     for k in range(d.shape[1])], 1)
+    dn, gn = w.signed_distance_numpy(x.detach().numpy(), gradient=True)
+    assert np.allclose(dn, d.detach().numpy(), rtol=0, atol=1e-12)
+    assert np.allclose(gn, g.numpy(), rtol=0, atol=1e-12)
+    assert np.array_equal(w.signed_distance_numpy(x.detach().numpy()), dn)
+    which = np.random.default_rng(19).integers(0, len(w), 400)
+    one = w.signed_distance_numpy_one(x.detach().numpy(), which)
+    assert np.allclose(one, dn[np.arange(400), which], rtol=0, atol=1e-15)
+    with pytest.raises(errors.ShapeError):
+        w.signed_distance_numpy(np.zeros((4, 2)))
+
+
+def test_casadi_fields_match_the_torch_fields_and_their_gradients():
+    """The IPOPT constraints' twin: CasADi expressions of the same fields (a point cloud as one
+    row per point, whose least entry is the distance), values and derivatives."""
+    import casadi as ca
+
+    w = _every_kind_world()
+    x = np.random.default_rng(20).normal(size=(60, 3)) * 0.4
+    sym = ca.SX.sym("x", 3, 1)
+    exprs = w.signed_distance_casadi(sym)
+    assert len(exprs) == len(w) and exprs[5].shape == (50, 1)
+    mins = ca.vertcat(*[ca.mmin(e) for e in exprs])
+    f = ca.Function("f", [sym], [mins, ca.jacobian(mins, sym)])
+    xt = torch.tensor(x, requires_grad=True)
+    d = w.signed_distance(xt)
+    g = torch.stack([torch.autograd.grad(d[:, k].sum(), xt, retain_graph=True)[0]
+                     for k in range(d.shape[1])], 1)
+    for i in range(len(x)):
+        v, J = f(x[i])
+        assert np.allclose(np.asarray(v).ravel(), d[i].detach().numpy(), atol=1e-12)
+        assert np.allclose(np.asarray(J), g[i].numpy(), atol=1e-9)
+    # finite derivatives where a square root's argument vanishes (a ball's centre, a box's
+    # inside, a capsule's axis)
+    J0 = np.asarray(f(np.array([0.0, 0.0, 0.0]))[1])
+    assert np.isfinite(J0).all()
+    # columns of points at once
+    X = ca.SX.sym("X", 3, 4)
+    assert w.signed_distance_casadi(X)[0].shape == (1, 4)
+
+
 # --------------------------------------------------------------------------------------------
 # Robot distances
 # --------------------------------------------------------------------------------------------

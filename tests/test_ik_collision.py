@@ -1,6 +1,9 @@
 """Collision-aware IK: difik.ik.solve and difik.ik.Tracker with world= and self_collision=True,
 checked by the sphere model and by coal's exact mesh distances."""
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
@@ -134,3 +137,186 @@ def test_tracker_moves_the_elbow_out_of_an_obstacle_in_the_null_space(panda):
         q_prev = res.q
     assert bool(res.success) and float(res.min_distance) > 0.01
     assert float(res.pos_err) <= POS_TOL and float(res.rot_err) <= ROT_TOL
+
+
+# --------------------------------------------------------------------------------------------
+# The CPU path: the sphere model in CasADi SX and numpy
+# --------------------------------------------------------------------------------------------
+
+
+def _every_kind_world():
+    cloud = np.random.default_rng(21).normal(size=(40, 3)) * 0.05 + [0.3, -0.3, 0.4]
+    return (difik.World()
+            .add_box("table", center=(0.55, 0.0, 0.1), size=(0.6, 1.0, 0.04))
+            .add_box("tilted", center=(0.3, 0.3, 0.6), size=(0.1, 0.2, 0.3),
+                     rotation=[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+            .add_sphere("ball", center=(0.35, 0.35, 0.55), radius=0.08)
+            .add_capsule("rod", p0=(0.4, -0.4, 0.0), p1=(0.4, -0.4, 0.8), radius=0.03)
+            .add_halfspace("floor", normal=(0, 0, 1), offset=-0.05)
+            .add_points("cloud", cloud, radius=0.01))
+
+
+def test_cpu_sphere_model_is_the_torch_model(panda):
+    """Sphere centres (SX), least distances (numpy, broad phase) and the near pairs against
+    difik.collision in float64; pair gradients against finite differences."""
+    from difik.ik import clearance as C
+
+    w = _every_kind_world()
+    kin, ps = C._kinematics(panda), C._pair_set(panda, w, True)
+    q = panda.sample(400, gen(11))
+    X = kin.positions(q.numpy())
+    assert np.allclose(X, panda.collision.sphere_positions(q).numpy(), rtol=0, atol=1e-14)
+    d = difik.collision.min_distance(panda, q, world=w, self_collision=True).numpy()
+    assert np.allclose(ps.min(X), d, rtol=0, atol=1e-12)
+    V = ps.values(X)
+    assert V.shape == (400, ps.P) and np.allclose(V.min(1), d, rtol=0, atol=1e-12)
+    for thr in (0.0, 0.02):
+        dm, ri, k, dd = ps.near(X, thr, exact=False)
+        rows, pairs = np.nonzero(V < thr)
+        assert np.array_equal(np.sort(rows * ps.P + pairs), np.sort(ri * ps.P + k))
+        assert np.allclose(dd, V[ri, k], rtol=0, atol=0)
+        assert np.allclose(dm, np.minimum(V.min(1), thr), rtol=0, atol=0)
+    # gradients of the near pairs (self and world) by central differences
+    task = kin.task([None], ["pose"], [1.0], 0.3)
+    tgt = np.zeros((20, 12))
+    _, _, Xr, P, JA = task(q[:20].numpy(), tgt)
+    ri, k = np.nonzero(ps.values(Xr) < 0.05)
+    assert (k < ps.Ps).any() and (k >= ps.Ps).any()
+    g = ps.gradients(ri, k, Xr, P, JA)
+    h, fd = 1e-6, np.zeros_like(g)
+    for j in range(panda.dof):
+        qp, qm = q[:20].numpy().copy(), q[:20].numpy().copy()
+        qp[:, j] += h
+        qm[:, j] -= h
+        fd[:, j] = (ps.values(kin.positions(qp))[ri, k]
+                    - ps.values(kin.positions(qm))[ri, k]) / (2 * h)
+    assert np.allclose(g, fd, rtol=0, atol=1e-6)
+
+
+def test_float32_robot_and_batch_shapes_through_the_cpu_path(panda, world, cases):
+    T, _ = cases
+    r32 = difik.load("panda", dtype=torch.float32)
+    res = ik.solve(r32, T[:4].float().reshape(2, 2, 4, 4), world=world, self_collision=True,
+                   generator=gen(12))
+    assert res.q.dtype == torch.float32 and res.min_distance.dtype == torch.float32
+    assert res.q.shape == (2, 2, 7) and res.min_distance.shape == (2, 2)
+    d = difik.collision.min_distance(panda, res.q.double().reshape(4, 7), world=world,
+                                     self_collision=True)
+    assert bool((res.success.reshape(4) <= (d >= 0)).all())  # success only where clear
+    assert torch.allclose(res.min_distance.reshape(4).double(), d, atol=1e-6)
+
+
+def test_position_targets_with_collisions(panda, world, cases):
+    T, _ = cases
+    res = ik.solve(panda, T[:, :3, 3], world=world, self_collision=True, generator=gen(13))
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True)
+    torch.testing.assert_close(res.min_distance, d, rtol=0, atol=1e-12)
+    pos = (panda.fk(res.q)[:, :3, 3] - T[:, :3, 3]).norm(dim=-1)
+    assert bool((res.success == ((pos <= POS_TOL) & (d >= 0))).all())
+    assert float(res.success.double().mean()) >= 0.75
+
+
+def test_a_hand_pose_inside_an_obstacle_is_proven_out_of_reach(panda):
+    """The hand's spheres sit where the target puts them: a target with the hand inside a box
+    fails at once, counted in extra["infeasible"], its flags honest."""
+    q = torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64)
+    T = panda.fk(q)
+    w = difik.World().add_box("block", center=tuple(T[:3, 3].tolist()), size=(0.03,) * 3)
+    res = ik.solve(panda, T, world=w)
+    assert not bool(res.success) and res.extra["infeasible"] == 1
+    assert float(res.min_distance) < 0
+    assert float(res.pos_err) <= POS_TOL  # the plain answer stands, on its target
+
+
+def test_the_proofs_never_rule_out_a_target_with_a_clear_configuration(panda, world):
+    """Soundness of the two proofs (pinned spheres, the last joint's sweep): targets of
+    configurations clear on the sphere model, the hand low over the table, are never ruled
+    out, whatever the plain answer."""
+    from difik.ik import clearance as C
+    from difik.ik import numerical
+
+    q = panda.sample(30000, gen(14))
+    T = panda.fk(q)
+    top = 0.12
+    low = (T[:, 2, 3] - top < 0.12) & ((T[:, 0, 3] - 0.55).abs() < 0.28) & \
+        (T[:, 1, 3].abs() < 0.48)
+    q, T = q[low], T[low]
+    d = difik.collision.min_distance(panda, q, world=world, self_collision=True)
+    T = T[d >= 0][:60]
+    assert len(T) >= 40
+    plain = ik.solve(panda, T, generator=gen(15))
+    problem = numerical.build_problem(panda, T)
+    opt = numerical._DEFAULT_OPTIONS
+    kin, ps = C._kinematics(panda), C._pair_set(panda, world, True)
+    qa = plain.q.numpy()
+    idx = np.arange(len(qa))
+    tgt = C._target_rows(problem, idx)[0]
+    on = plain.success.numpy()
+    assert not C._pinned_out(panda, problem, opt, qa, tgt, on, kin, ps, 0.0).any()
+    assert not C._swept_out(panda, problem, opt, qa[on], tgt[on], kin, ps, 0.0).any()
+    # the bounds the sweep rests on: the swung link is panda_link6, about the last joint
+    assert C._swing(panda, panda.ee)[0] == 6 and C._swing(panda, panda.ee)[-1] == ["panda_link6"]
+
+
+# --------------------------------------------------------------------------------------------
+# solve_casadi with collisions
+# --------------------------------------------------------------------------------------------
+
+
+def test_solve_casadi_keeps_clear_and_says_so(panda, world, cases):
+    """Hard clearance constraints in IPOPT: the answers' clearance recomputed on the sphere
+    model, success only where clear and on the target, coal's exact meshes clear where it
+    says so."""
+    T, _ = cases
+    res = ik.solve_casadi(panda, T[:5], world=world, self_collision=True)
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True)
+    torch.testing.assert_close(res.min_distance, d, rtol=0, atol=1e-12)
+    Tq = panda.fk(res.q)
+    pos = (Tq[:, :3, 3] - T[:5, :3, 3]).norm(dim=-1)
+    ok = (pos <= 1e-6) & (res.rot_err <= 1e-5) & (d >= 0) & panda.within_limits(res.q)
+    assert bool((res.success == ok).all())
+    assert float(res.success.double().mean()) >= 0.8
+    assert bool(res.extra["constrained"].any())  # their unconstrained answers collide
+    cw, cs = coal_clearance(panda, world, res.q[res.success].numpy())
+    assert (cw > 0).all() and (cs > 0).all()
+
+
+def test_solve_casadi_margin_and_the_constraints_bound_the_distances(panda, world, cases):
+    from difik.ik.casadi import CasadiOptions, build_casadi_clearance_ik
+
+    T, _ = cases
+    res = ik.solve_casadi(panda, T[:2], world=world, self_collision=True, margin=0.01)
+    assert bool((res.min_distance[res.success] >= 0.01).all())
+    assert bool(res.success.any())
+    # the symbolic constraints: one per link pair and (link, obstacle), a soft minimum that
+    # lower-bounds the sphere model's distance by at most soft_min * log(pairs)
+    prob = build_casadi_clearance_ik(panda, world, True)
+    dist = difik.collision.distances(panda, panda.sample(30, gen(16)), world=world,
+                                     self_collision=True)
+    names = list(dist.pairs)
+    assert sorted(map(tuple, prob.names)) == sorted(map(tuple, names))
+    q = panda.sample(30, gen(16))
+    g = np.stack([np.asarray(prob.constraints(qi.numpy())).ravel() for qi in q])
+    exact = difik.collision.distances(panda, q, world=world, self_collision=True)
+    col = [names.index(tuple(n)) for n in prob.names]
+    e = exact.values.numpy()[:, col]
+    tau = CasadiOptions().soft_min
+    assert (g <= e + 1e-12).all() and (g >= e - tau * math.log(256) - 1e-12).all()
+
+
+def test_solve_casadi_bad_collision_arguments(panda, world):
+    T = panda.fk(panda.sample(1, gen(17)))[0]
+    with pytest.raises(InvalidArgumentError, match="margin"):
+        ik.solve_casadi(panda, T, world=world, margin=-0.01)
+    with pytest.raises(InvalidArgumentError, match="margin"):
+        ik.solve_casadi(panda, T, margin=0.01)
+    with pytest.raises(InputTypeError, match="World"):
+        ik.solve_casadi(panda, T, world=[("box", 1)])
+    with pytest.raises(InputTypeError, match="self_collision"):
+        ik.solve_casadi(panda, T, self_collision="yes")
+    with pytest.raises(InvalidArgumentError, match="q_ref"):
+        ik.solve_casadi(panda, T, world=world, q_ref=torch.zeros(7, dtype=torch.float64))
+    with pytest.raises(InvalidArgumentError, match="frames|q_ref"):
+        ik.solve_casadi(panda, {"panda_hand": T}, world=world)
+    with pytest.raises(InvalidArgumentError, match="best_effort"):
+        ik.solve_casadi(panda, T, world=world, rotation="best_effort")

@@ -69,6 +69,25 @@ to ``q_ref`` use the wrapped angle difference on continuous joints (:func:`joint
 ``success``, ``pos_err`` and ``rot_err`` are recomputed from the returned ``q`` by
 :func:`difik.ik.result.evaluate`; IPOPT's ``return_status`` of the solve that produced each answer
 is kept in ``IKResult.status``.
+
+*Clearance* (``world=``, ``self_collision=True``, ``margin=``): the pose-error problem with hard
+inequality constraints on the robot's sphere model (:class:`CasadiClearanceIK`)::
+
+    min_q  pose cost     s.t.  lower <= q <= upper,   s_k(q) >= margin
+
+one constraint per checked link pair and per (moving link, obstacle): ``s_k`` the soft minimum
+``m - tau log sum exp((m - d_i) / tau)`` of its sphere distances ``d_i`` (sphere-sphere, or a
+sphere against the obstacle's exact field: box, sphere, capsule, half-space, point cloud), all
+symbolic (the spheres posed by the symbolic FK of their anchor frames). The soft minimum is
+smooth (IPOPT gets exact first and second derivatives, where a plain minimum switches between
+pairs), and it lies below the least distance by at most ``tau log(pairs)``
+(``CasadiOptions.soft_min``, 1 mm: ~5 mm at worst over a link pair's 256 sphere pairs, ~1 mm
+where a few pairs are near), so an answer that meets the constraints is clear on the sphere
+model, which is itself conservative. The box field is non-smooth only inside the box, where no
+answer stays. Every constraint is present for every start (no active set to refresh): the NLP
+is built once per robot, world and pairs (seconds, cached) and the constraints cost ~70k SX
+instructions per evaluation. ``min_distance`` and ``success`` are recomputed on the sphere
+model from the returned ``q``, never taken from IPOPT.
 """
 
 from __future__ import annotations
@@ -118,6 +137,12 @@ class CasadiOptions:
         constr_viol_tol: IPOPT ``constr_viol_tol`` of the constrained q_ref problem [m, -].
         max_iter: IPOPT ``max_iter`` per solve.
         verbose: IPOPT's console output (print_level 5) instead of silence.
+        clearance_starts: with ``world=`` / ``self_collision=True``: starts of the constrained
+            problem per target whose unconstrained answer is too close (its answer, then the
+            seed table's clear entries nearest the target, then the random starts).
+        soft_min: with ``world=`` / ``self_collision=True``: the smoothing length [m] of the
+            soft minimum over a link pair's sphere distances (one constraint per link pair; a
+            lower bound of the least distance, within ``soft_min * log(pairs)`` of it).
         ipopt: extra IPOPT options as ``(("name", value), ...)`` (a dict is accepted; names get
             the ``ipopt.`` prefix), applied to every NLP after the ones above.
     """
@@ -137,17 +162,20 @@ class CasadiOptions:
     constr_viol_tol: float = 1e-11
     max_iter: int = 300
     verbose: bool = False
+    clearance_starts: int = 8
+    soft_min: float = 1e-3
     ipopt: tuple = ()
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "rot_weight", "penalty", "tol", "acceptable_tol",
-                     "ref_tol", "constr_viol_tol"):
+                     "ref_tol", "constr_viol_tol", "soft_min"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v > 0):
                 raise InvalidArgumentError(f"CasadiOptions.{name} must be a finite number > 0, "
                                            f"got {v!r}")
         for name, least in (("n_starts", 1), ("q_ref_candidates", 1), ("max_iter", 1),
+                            ("clearance_starts", 1),
                             ("seed", 0), ("acceptable_iter", 0), ("refine_iterations", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
@@ -166,6 +194,7 @@ class CasadiOptions:
     def _nlp_key(self) -> tuple:
         """The fields baked into the NLPs (the cache key); the rest are per-call."""
         per_call = {"pos_tol", "rot_tol", "n_starts", "q_ref_candidates", "seed",
+                    "clearance_starts",
                     "refine_iterations"}
         return tuple((f.name, getattr(self, f.name)) for f in fields(self)
                      if f.name not in per_call)
@@ -415,6 +444,124 @@ def build_casadi_ik(robot, kind: str = "pose", options: CasadiOptions | None = N
 
 
 # ------------------------------------------------------------------------------------------------
+# Clearance constraints
+# ------------------------------------------------------------------------------------------------
+
+
+def _soft_min(ca, v, tau: float):
+    """``m - tau log sum exp((m - v_k) / tau)`` with ``m = min v``: a smooth lower bound of
+    ``min v`` (within ``tau log len(v)`` of it). The shift ``m`` cancels exactly in value and in
+    every derivative (the expression's derivative in ``m`` is identically zero), so the
+    non-smooth ``mmin`` only keeps the exponentials <= 1."""
+    if v.numel() == 1:
+        return v
+    m = ca.mmin(v)
+    return m - tau * ca.log(ca.sum1(ca.exp((m - v) / tau)))
+
+
+class CasadiClearanceIK:
+    """The pose-error NLP of :class:`CasadiIK` with hard clearance constraints::
+
+        min_q  pose cost     s.t.  lower <= q <= upper,   s_k(q) >= margin  for every checked pair
+
+    ``s_k`` is the soft minimum (:func:`_soft_min`, length ``options.soft_min``) of a link pair's
+    sphere distances ``|c_i - c_j| - r_i - r_j`` (the self-collision pairs of
+    :func:`difik.collision.pairs`) or of a moving link's spheres against one obstacle
+    (``sdf(c_i) - r_i``, :meth:`difik.World.signed_distance_casadi`), all from the same sphere
+    model (``robot.collision``) posed by the symbolic FK of the spheres' anchor frames
+    (:func:`difik.casadi_kinematics.symbolic_kinematics` with ``frame=``). One smooth
+    constraint per link pair and per (link, obstacle): a lower bound of the least distance, so
+    a point that meets them is clear on the sphere model; exact first and second derivatives.
+
+    Attributes:
+        base: the :class:`CasadiIK` whose cost, parameters, bounds and refinement it shares.
+        names: the constraints' pairs (``(link_a, link_b)`` then ``(link, obstacle)``).
+    """
+
+    def __init__(self, robot, kind: str, options: CasadiOptions, world, self_pairs):
+        from ..casadi_kinematics import symbolic_kinematics as sym_fk
+        from .clearance import _kinematics
+
+        base = self.base = build_casadi_ik(robot, kind, options)
+        ca = self._ca = base._ca
+        q = base.kinematics.q
+        r64 = _kinematics(robot).robot
+        model = r64.collision
+        poses = []
+        for a in model.anchor_frames:
+            sk = sym_fk(r64, frame=a, name=f"anchor_{len(poses)}")
+            poses.append(ca.Function(f"difik_anchor_{len(poses)}", [sk.q], [sk.p, sk.R])(q))
+        local = model._local_np
+        anchor = model.sphere_anchor.cpu().numpy()
+        r = model.sphere_radius.cpu().double().numpy()
+        X = ca.horzcat(*[poses[a][0] + ca.mtimes(poses[a][1], ca.DM(local[i]))
+                         for i, a in enumerate(anchor.tolist())])  # (3, S)
+        tau = float(options.soft_min)
+        g, names = [], []
+        link = model.sphere_link.cpu().numpy()
+        if self_pairs:  # every sphere pair at once, then a soft minimum per link pair
+            I, J, seg = model.self_sphere_pairs(self_pairs)
+            D = X[:, I.tolist()] - X[:, J.tolist()]
+            d = ca.sqrt(ca.sum1(D * D)) - ca.DM(r[I] + r[J]).T  # (1, pairs)
+            for k, pair in enumerate(self_pairs):
+                g.append(_soft_min(ca, d[0, np.flatnonzero(seg == k).tolist()].T, tau))
+                names.append(tuple(pair))
+        if world is not None and len(world):
+            checked = [n for n in model.links if model.moving[n]]
+            W = np.concatenate([np.flatnonzero(link == model.link_index(n)) for n in checked])
+            sd = world.signed_distance_casadi(X[:, W.tolist()])  # per obstacle (rows, |W|)
+            rW = ca.DM(r[W]).T
+            for o, name in zip(sd, world.names):
+                o = o - ca.repmat(rW, o.shape[0], 1)
+                for n in checked:
+                    cols = np.flatnonzero(link[W] == model.link_index(n)).tolist()
+                    g.append(_soft_min(ca, ca.vec(o[:, cols]), tau))
+                    names.append((n, name))
+        self.names = names
+        self.n_constraints = len(g)
+        gv = ca.vertcat(*g) if g else ca.SX(0, 1)
+        self.constraints = ca.Function("difik_clearance", [q], [gv])
+        self._solver = ca.nlpsol("difik_ik_clearance", "ipopt",
+                                 {"x": q, "p": base._p, "f": base._cost, "g": gv},
+                                 base._ipopt(options.ref_tol, options.constr_viol_tol))
+
+    def solve(self, x0, p, margin: float):
+        """The constrained pose-error problem from ``x0`` with every constraint ``>= margin``
+        (plus :data:`CLEARANCE_SLACK`): ``(q, status, iters)``."""
+        base = self.base
+        lbg = np.full(self.n_constraints, margin + CLEARANCE_SLACK)
+        return base._run(self._solver, x0, p, lbg=lbg, ubg=np.full(self.n_constraints, np.inf))
+
+
+#: Added to ``margin`` in the IPOPT constraints [m]: IPOPT meets inequalities to its constraint
+#: tolerance, the answer is judged on the sphere model at ``margin`` itself.
+CLEARANCE_SLACK = 1e-6
+
+_CLEAR_CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
+
+
+def build_casadi_clearance_ik(robot, world=None, self_collision: bool = True, kind: str = "pose",
+                              options: CasadiOptions | None = None) -> CasadiClearanceIK:
+    """The cached :class:`CasadiClearanceIK` of ``robot``, ``world`` (as it is now: a changed
+    world builds again) and its self-collision pairs (``self_collision``), for ``kind``."""
+    from .. import collision
+
+    options = options if options is not None else CasadiOptions()
+    key = (robot.fingerprint, kind, options._nlp_key(), id(world),
+           None if world is None else world._version, bool(self_collision))
+    hit = _CLEAR_CACHE.get(key)
+    if hit is not None and hit[0] is world:
+        _CLEAR_CACHE.move_to_end(key)
+        return hit[1]
+    pairs = tuple(collision.self_pairs(robot).pairs) if self_collision else ()
+    prob = CasadiClearanceIK(robot, kind, options, world, pairs)
+    _CLEAR_CACHE[key] = (world, prob)
+    while len(_CLEAR_CACHE) > 8:
+        _CLEAR_CACHE.popitem(last=False)
+    return prob
+
+
+# ------------------------------------------------------------------------------------------------
 # Helpers
 # ------------------------------------------------------------------------------------------------
 
@@ -467,7 +614,8 @@ def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | 
 
 def solve_casadi(robot, target, q0=None, q_ref=None,
                  options: CasadiOptions | None = None, *, kind: str | None = None,
-                 rotation: str = "full") -> IKResult:
+                 rotation: str = "full", world=None, self_collision: bool = False,
+                 margin: float = 0.0) -> IKResult:
     """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
 
     Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
@@ -495,6 +643,22 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             the first ``q_ref_candidates`` starts that reach the position (the least rotation
             error wins). ``success`` then judges the position only; ``rot_err`` is what remains.
             Not combined with ``q_ref``.
+        world: a :class:`difik.World` of obstacles in the base frame: hard constraints keep
+            every moving link at least ``margin`` from each obstacle (:class:`CasadiClearanceIK`:
+            one smooth constraint per link and obstacle on the robot's sphere model).
+        self_collision: the same for the robot's self-collision pairs
+            (:func:`difik.collision.pairs`). With ``world`` or ``self_collision``: pose or
+            position targets of the end effector, without ``q_ref`` or best effort.
+        margin: the clearance [m] (>= 0) the constraints keep and ``success`` requires.
+
+    With ``world`` or ``self_collision`` each target is first solved without the constraints
+    (as above); an answer that meets the tolerances and is ``margin`` clear on the sphere model
+    is kept (the constraints are inactive there, so it is an answer of the constrained problem
+    too). Otherwise the constrained NLP runs from up to ``clearance_starts`` starts: that
+    answer, the seed table's entries nearest the target that are clear, then the random starts;
+    each IPOPT answer is refined by Gauss-Newton on the pose only where that keeps it clear, and
+    the first that meets the tolerances and the clearance wins (else the clear answer of least
+    pose cost, else the least violation).
 
     Returns:
         :class:`IKResult`: ``q (*batch, dof)`` inside the limits (continuous joints wrapped to
@@ -504,7 +668,11 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         the answer, or ``"Start_Meets_Tolerances"`` when the answer is a start that already met
         the tolerances and was only refined); ``time_s``. ``extra`` holds ``starts`` and
         ``solves`` (IPOPT calls) per target, and with ``q_ref`` also ``q_ref_distance``
-        (:func:`joint_distance` of the answer: the baseline cost).
+        (:func:`joint_distance` of the answer: the baseline cost). With ``world`` or
+        ``self_collision``: ``min_distance (*batch,)`` [m], the least sphere-model distance of
+        the returned ``q`` over the checked pairs (recomputed, not IPOPT's), which ``success``
+        requires to be ``>= margin``; ``extra["constrained"]`` says which targets needed the
+        constrained problem.
 
     Raises:
         ShapeError: a target of another shape, or ``q0``/``q_ref`` of the wrong width or batch.
@@ -519,6 +687,28 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                              f"{type(robot).__name__}")
+    clear = world is not None or self_collision is not False
+    if clear or margin != 0.0:
+        from .clearance import _check_margin
+
+        margin = _check_margin(margin)
+        if world is not None:
+            from ..world import World
+
+            if not isinstance(world, World):
+                raise InputTypeError(f"world must be a difik.World or None, got "
+                                     f"{type(world).__name__}")
+        if not isinstance(self_collision, bool):
+            raise InputTypeError(f"self_collision must be a bool, got {self_collision!r}")
+        if not clear:
+            raise InvalidArgumentError("margin= needs world= or self_collision=True (the "
+                                       "clearance it keeps is from obstacles or between links)")
+        if robot.floating or isinstance(target, dict) or q_ref is not None or \
+                rotation != "full":
+            raise InvalidArgumentError(
+                "solve_casadi with world= / self_collision=True takes pose or position targets "
+                "of the end effector of a fixed-base robot, without q_ref or rotation="
+                "'best_effort' (difik.ik.solve takes several frames with collisions)")
     if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
         from . import floating
 
@@ -591,6 +781,10 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
                                    opt.q_ref_candidates, opt.refine_iterations)
             q_out[b], st, iterations[b], n_starts_used[b], n_solves[b] = res
             status.append(st)
+        if clear:
+            _, constrained = _clear_answers(
+                robot, prob, opt, targets, kind, q_out, status, iterations, n_starts_used,
+                n_solves, random_starts, check, project, world, self_collision, margin)
 
     # The answer in the robot's dtype/device, exactly inside the limits, and evaluated honestly.
     q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
@@ -600,6 +794,17 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
                                          best=[best_effort])
     extra = {"starts": torch.as_tensor(n_starts_used).reshape(batch),
              "solves": torch.as_tensor(n_solves).reshape(batch)}
+    min_distance = None
+    if clear:  # measured on the sphere model at the returned q
+        from .clearance import _kinematics, _pair_set
+
+        qm = q.detach().reshape(n, dof).cpu().double().numpy()
+        dm = _pair_set(robot, world, self_collision).min(_kinematics(robot).positions(qm)) \
+            if n else np.zeros(0)
+        success = success & torch.as_tensor(dm >= margin, device=success.device).reshape(batch)
+        min_distance = torch.as_tensor(dm, dtype=robot.dtype, device=robot.device).reshape(batch)
+        extra["constrained"] = torch.as_tensor(constrained if n else np.zeros(0, bool)
+                                               ).reshape(batch)
     if q_ref_np is not None:
         extra["q_ref_distance"] = joint_distance(
             robot, q, torch.as_tensor(q_ref_np, dtype=torch.float64).reshape(*batch, dof))
@@ -613,7 +818,75 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
                     iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
-                    extra=extra)
+                    extra=extra, min_distance=min_distance)
+
+
+def _clear_answers(robot, prob, opt, targets, kind, q_out, status, iterations, n_starts_used,
+                   n_solves, random_starts, check, project, world, self_collision, margin):
+    """The answers of :func:`solve_casadi` kept ``margin`` clear (its docstring): ``q_out`` and
+    the per-target records are updated in place for the targets that needed the constrained
+    NLP; returns the sphere-model clearance of every answer and which were constrained."""
+    from .clearance import _kinematics, _pair_set
+
+    kin, pairs = _kinematics(robot), _pair_set(robot, world, self_collision)
+    n = len(q_out)
+    dist = pairs.min(kin.positions(q_out)) if n else np.zeros(0)
+    constrained = np.zeros(n, dtype=bool)
+    todo = [b for b in range(n) if not (dist[b] >= margin and check(q_out[b], b)[0])]
+    if not todo:
+        return dist, constrained
+    cprob = build_casadi_clearance_ik(robot, world, self_collision, kind, opt)
+    table = _clear_table_seeds(robot, targets[todo], kind, kin, pairs, margin)
+
+    def clearance(q):
+        return float(pairs.min(kin.positions(q[None]))[0])
+
+    for t, b in enumerate(todo):
+        constrained[b] = True
+        p = prob.params(targets[b])
+        starts = [q_out[b]] + list(table[t]) + list(random_starts[b])
+        best = None  # (rank, q, status, iters, d): rank (not clear, not ok, cost)
+        k = 0
+        for k, x0 in enumerate(starts[:opt.clearance_starts]):
+            q, st, it = cprob.solve(x0, p, margin)
+            n_solves[b] += 1
+            if not np.all(np.isfinite(q)):
+                continue
+            q = project(q)
+            if opt.refine_iterations:  # the pose's last digits, where that keeps it clear
+                q_r = project(prob.refine(q, p, opt.refine_iterations)[0])
+                if clearance(q_r) >= margin and check(q_r, b)[1] <= check(q, b)[1]:
+                    q = q_r
+            ok, cost = check(q, b)
+            d = clearance(q)
+            rank = (d < margin, not ok, cost if d >= margin else -d)
+            if best is None or rank < best[0]:
+                best = (rank, q, st, it, d)
+            if ok and d >= margin:
+                break
+        n_starts_used[b] += k + 1
+        if best is not None and (best[0][0] is False or dist[b] < best[4]):
+            q_out[b], status[b], iterations[b], dist[b] = best[1], best[2], best[3], best[4]
+    return dist, constrained
+
+
+def _clear_table_seeds(robot, targets, kind, kin, pairs, margin, count: int = 8):
+    """``(k, count', dof)`` seed-table entries nearest each target that are clear by 1 cm on
+    the sphere model (nearest first; fewer where fewer are), as starts."""
+    from .seeds import fk_function, seed_table
+
+    k = len(targets)
+    table = seed_table(robot, fk_function(robot))
+    if kind == "pose":
+        near = table.nearest(np.ascontiguousarray(targets[:, :3, 3]), targets[:, :3, :3], 32)
+    else:
+        near = table.nearest(np.ascontiguousarray(targets), None, 32)
+    C = near.shape[1]
+    d = pairs.min(kin.positions(near.reshape(-1, near.shape[-1]))).reshape(k, C)
+    out = []
+    for t in range(k):
+        out.append(near[t][d[t] >= margin + 0.01][:count])
+    return out
 
 
 #: ``IKResult.status`` of an answer that is a start which already met the tolerances (no solve).

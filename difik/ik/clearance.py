@@ -1,31 +1,62 @@
-"""Collision-aware IK: clearance as one more residual of the damped least-squares step.
+"""Collision-aware IK: clearance as more residuals of the damped least-squares step.
 
 :func:`difik.ik.solve` with ``world=`` or ``self_collision=True`` first solves the targets as
 usual (the SX loop or the PyTorch loop), then measures every answer's clearance with the
 robot's sphere model (:mod:`difik.collision`, conservative: a positive sphere distance is a true
-clearance of the URDF's collision geometry). Answers closer than ``margin`` to an obstacle or to
-another link go to the loop below, with the answer itself and fresh random seeds as its rows.
+clearance of the URDF's collision geometry). Most answers are clear and stand as they are; the
+ones closer than ``margin`` to an obstacle or to another link go to the penalty loop below.
 
-Each row minimises the stacked residual ``r(q) = [e(q); c(q)]``: ``e`` the weighted task error of
-:func:`difik.ik.solve` and
+Each row of the loop minimises the stacked residual ``r(q) = [e(q); w_c v(q)]``: ``e`` the
+weighted task error of :func:`difik.ik.solve` and
 
-    c(q) = w_c |max(0, margin + band - d(q))|,           d(q) = the checked pairs' distances
+    v_k(q) = max(0, margin + band - d_k(q))           d_k = a sphere pair's signed distance
 
-the norm of the pairs' violations of ``margin + band`` (``band`` [m] keeps the exit off the
-margin; ``w_c`` weighs clearance against the task). A configuration with ``r = 0`` meets the
-target and keeps every pair at least ``margin + band`` apart, so the Gauss-Newton iteration on
-``r`` (projected onto the joint limits, damping ``mu |r|^2 + floor`` as in the plain loop, a
-step kept only when it lowers ``|r|^2``) is a penalty method whose exit is verified: ``success``
-is recomputed from the returned ``q``, by FK for the task and by the sphere model for the
-clearance, and a target no row clears fails honestly with the row of least residual.
+one hinge per sphere pair (robot-robot over the self-collision link pairs, robot-obstacle over
+the moving links' spheres), active only where the pair is closer than ``margin + band``
+(``band`` [m] keeps the exit off the margin; ``w_c`` weighs clearance against the task). A
+configuration with ``r = 0`` meets the target and keeps every pair at least ``margin + band``
+apart, so the Gauss-Newton iteration on ``r`` (projected onto the joint limits, damping
+``mu |r|^2 + floor`` as in the plain loop, a step kept only when it lowers ``|r|^2``) is a
+penalty method whose exit is verified: ``success`` is recomputed from the returned ``q``, by FK
+for the task and by the sphere model for the clearance, and a target no row clears fails
+honestly with the row of least residual. A row that stalls while clear (a pair held between
+``margin`` and ``margin + band`` by a target that needs it there) takes steps on the task alone,
+each kept only if it lowers the task error and stays ``margin`` clear; a stalled row that is not
+clear leaves.
 
-``c``'s gradient is ``-w_c sum_k v_k grad d_k / |v|`` (``v`` the violations), one autograd pass
-over the sphere model per iteration for every row at once.
+The rows of a target come in two stages (:data:`STAGES`): first the plain answer itself (on
+the target already: the loop mostly moves it through the null space and the task's slack) and
+the seed table's entries nearest the target, those clear by 1 cm first; then, for the targets
+still open, their rows carried on with more of those entries. A target leaves once one of its
+rows meets everything.
+
+**Targets out of reach.** Some targets cannot be met with the clearance on the sphere model at
+all (the spheres enclose the meshes by ~1 cm, so a hand pose a few mm over a table can be clear
+for the meshes and not for the spheres). Two cheap proofs skip the loop for them (they fail,
+with the plain answer): (1) the spheres rigid with a pose target's frame (a Panda's hand,
+fingers and ``panda_link7``) sit where the target puts them, within ``pos_tol + rot_tol |x -
+p_frame|`` for any answer within the tolerances: if there they are closer than ``margin`` to an
+obstacle, or to a link that stands still with them, by more than twice that, nothing reaches
+it (:func:`_pinned_out`); (2) with the frame on its target, the links between the chain's last
+two joints (``panda_link6``) are a function of the last joint alone: an interval sweep of its
+range rules every value out (:func:`_swept_out`) or leaves the target to the loop.
+``IKResult.extra["infeasible"]`` counts them.
+
+**The CPU path** (every robot on the CPU, any dtype: the arithmetic runs in float64): the sphere
+centres, the task error and Jacobian, and the sphere anchors' origins and Jacobians of a row are
+one CasADi SX function of ``q`` (:class:`SphereKinematics`, from the robot's own constants,
+mapped over the rows through its buffer interface as the SX loop does); the distances of every
+sphere pair and the gradients of the active ones are numpy (:class:`PairSet`: a pair's
+gradient is its unit direction applied as a wrench ``[u; r x u]`` to each sphere's anchor
+Jacobian), so a check is one SX call and a few array operations, without autograd. A robot on
+CUDA runs :func:`solve_rows` instead, the same loop on the torch sphere model through autograd
+(the :class:`difik.ik.Tracker` uses it too, inside its velocity box).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 import torch
@@ -156,7 +187,7 @@ REPAIR_SEEDS = 7
 
 
 #: Seed-table entries nearest each target that the seeds are chosen from, by their clearance.
-TABLE_CANDIDATES = 64
+_TORCH_CANDIDATES = 64
 
 
 def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
@@ -178,7 +209,7 @@ def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
             p_t = problem.p_target.reshape(n, 3)[bad].detach().cpu().double().numpy()
             R_t = None if problem.R_target is None else \
                 problem.R_target.reshape(n, 3, 3)[bad].detach().cpu().double().numpy()
-            near = table.nearest(p_t, R_t, TABLE_CANDIDATES)
+            near = table.nearest(p_t, R_t, _TORCH_CANDIDATES)
         else:
             tgt = np.zeros((k, 12 * len(problem.frames)))
             for i, (f, kd) in enumerate(zip(problem.frames, problem.kinds)):
@@ -190,7 +221,7 @@ def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
                 else:
                     tgt[:, 12 * i:12 * i + 3] = t
             near = sx.frames_table(robot, problem.frames, problem.kinds).nearest_rows(
-                tgt, TABLE_CANDIDATES)
+                tgt, _TORCH_CANDIDATES)
     except Exception:  # no table for this robot (a float32/CUDA robot is fine: random seeds)
         return rows
     cand = torch.as_tensor(near, dtype=robot.dtype, device=robot.device)  # (k, C, dof)
@@ -223,10 +254,935 @@ def distance_function(robot, world, self_collision: bool):
     return fn
 
 
+# --------------------------------------------------------------------------------------------
+# The CPU path: sphere centres and task rows in CasADi SX, distances and the step in numpy
+# --------------------------------------------------------------------------------------------
+
+
+def _bucket(R: int) -> int:
+    """The row count a mapped function is built for (a few sizes serve every count)."""
+    if R <= 8:
+        return R
+    if R <= 64:
+        return -(-R // 8) * 8
+    if R <= 512:
+        return -(-R // 32) * 32
+    return -(-R // 128) * 128
+
+
+class _Mapped:
+    """A CasADi Function of one row (column-vector inputs, one column-vector output) evaluated
+    over the rows of numpy arrays through its buffer interface, as :class:`difik.ik.sx.Rows`
+    does: the map over a bucket of row counts (:func:`_bucket`) and its buffers are made once
+    (per thread) and reused, so a call costs the arithmetic and a copy in and out."""
+
+    def __init__(self, f):
+        self.f = f
+        self.widths = [int(f.size1_in(i)) for i in range(f.n_in())]
+        self.out_width = int(f.size1_out(0))
+        self._local = threading.local()
+
+    def __call__(self, *args) -> np.ndarray:
+        R = args[0].shape[0]
+        if R == 0:
+            return np.zeros((0, self.out_width))
+        B = _bucket(R)
+        cache = self._local.__dict__.setdefault("ws", {})
+        ws = cache.get(B)
+        if ws is None:
+            fm = self.f.map(B) if B > 1 else self.f
+            ins = [np.zeros((B, w)) for w in self.widths]
+            out = np.zeros((B, self.out_width))
+            buf, trigger = fm.buffer()
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            buf.set_res(0, memoryview(out))
+            ws = cache[B] = (ins, out, buf, trigger)  # the buffer keeps the binding alive
+            if len(cache) > 48:
+                cache.pop(next(iter(cache)))
+        ins, out, _, trigger = ws
+        for a, x in zip(ins, args):
+            a[:R] = x
+        trigger()
+        return out[:R].copy()
+
+
+class SphereKinematics:
+    """The sphere centres of ``robot.collision`` as CasADi SX functions of ``q`` (float64, from
+    the robot's own constants through :func:`difik.ik.sx.frame_kinematics`), for the CPU path.
+
+    ``positions(q (R, dof)) -> (R, S, 3)`` [m] (the same centres as
+    :meth:`difik.collision.CollisionModel.sphere_positions`); :meth:`task` the rows of the
+    penalty loop: a target layout's weighted error and Jacobian (as the SX loop's), the centres,
+    and the anchors' origins and Jacobians (from which :meth:`PairSet.gradients` builds the
+    gradient of any pair's distance)."""
+
+    def __init__(self, robot64, model):
+        from ..casadi_kinematics import import_casadi
+        from . import sx
+
+        ca = self._ca = import_casadi()
+        self.robot = robot64
+        self.n = n = robot64.dof
+        self.S = model.num_spheres
+        self.A = len(model.anchor_frames)
+        self.sphere_anchor = model.sphere_anchor.cpu().numpy()
+        q = self._q = ca.SX.sym("q", n)
+        fk = [sx.frame_kinematics(robot64, a)(q) for a in model.anchor_frames]
+        # per anchor [R | p] row-major (12 numbers): the centres are one matrix product with
+        # the model's lift, in numpy (cheaper than 143 centres in the SX machine)
+        self._top = ca.vertcat(*[ca.vec(ca.horzcat(o[1], o[0]).T) for o in fk]) if fk else \
+            ca.SX(0, 1)
+        self._P = ca.vertcat(*[o[0] for o in fk]) if fk else ca.SX(0, 1)
+        self._JA = ca.vertcat(*[ca.vec(o[2].T) for o in fk]) if fk else ca.SX(0, 1)
+        self._lift = model._lift.cpu().double().numpy()  # (4 A, S)
+        self._positions = _Mapped(ca.Function("difik_anchors", [q], [self._top]))
+        self._tasks: dict = {}
+
+    def centres(self, top: np.ndarray) -> np.ndarray:
+        """``top (R, 12 A)`` (each anchor's ``[R | p]`` row-major) -> centres ``(R, S, 3)``."""
+        R = top.shape[0]
+        T = top.reshape(R, self.A, 3, 4).transpose(0, 2, 1, 3).reshape(R, 3, 4 * self.A)
+        return (T @ self._lift).transpose(0, 2, 1)
+
+    def positions(self, q: np.ndarray) -> np.ndarray:
+        """``q (R, dof)`` -> sphere centres ``(R, S, 3)`` in the base frame [m]."""
+        return self.centres(self._positions(q))
+
+    def task(self, frames, kinds, weights, rot_weight: float) -> "_TaskRows":
+        """The :class:`_TaskRows` of a target layout (cached): ``frames`` (None: the end
+        effector), ``kinds`` "pose" / "position" per frame, ``weights`` per frame."""
+        key = (tuple(frames), tuple(kinds), tuple(float(w) for w in weights), float(rot_weight))
+        t = self._tasks.get(key)
+        if t is None:
+            t = self._tasks[key] = _TaskRows(self, *key)
+        return t
+
+
+class _TaskRows:
+    """``(q (R, dof), tgt (R, 12 F)) -> e (R, m), J (R, m, dof), X (R, S, 3), P (R, A, 3),
+    JA (R, A, 6, dof)``: the weighted task error ``[w (p_t - p); w w_r log(R_t R^T)]`` per frame
+    and its Jacobian (the SX loop's rows, ``tgt`` in its layout: ``p_t | R_t`` row-major per
+    frame), the sphere centres, the anchors' origins and Jacobians (rows ``[v; w]``)."""
+
+    def __init__(self, kin: SphereKinematics, frames, kinds, weights, rot_weight):
+        from . import sx
+
+        ca, q = kin._ca, kin._q
+        self.kin, self.F = kin, len(frames)
+        tgt = ca.SX.sym("target", 12 * self.F)
+        es, Js = [], []
+        self.blocks = []  # (offset, pose?, position weight, rotation weight)
+        o = 0
+        for i, (f, k, w) in enumerate(zip(frames, kinds, weights)):
+            p, R, J = sx.frame_kinematics(kin.robot, kin.robot.ee if f is None else f)(q)
+            t = tgt[12 * i:12 * i + 12]
+            es.append(w * (t[0:3] - p))
+            Js.append(w * J[0:3, :])
+            if k == "pose":
+                R_t = ca.reshape(t[3:12], 3, 3).T
+                es.append(w * rot_weight * sx._log3(ca, ca.mtimes(R_t, R.T)))
+                Js.append(w * rot_weight * J[3:6, :])
+            self.blocks.append((o, k == "pose", w, w * rot_weight))
+            o += 6 if k == "pose" else 3
+        self.m = o
+        e, J = ca.vertcat(*es), ca.vertcat(*Js)
+        out = ca.vertcat(e, ca.vec(J.T), kin._top, kin._JA)
+        self._f = _Mapped(ca.Function("difik_clearance_rows", [q, tgt], [out]))
+
+    def __call__(self, q, tgt):
+        kin, m, n = self.kin, self.m, self.kin.n
+        out = self._f(q, tgt)
+        R = out.shape[0]
+        o = 0
+        e = out[:, o:o + m]
+        o += m
+        J = out[:, o:o + m * n].reshape(R, m, n)
+        o += m * n
+        top = out[:, o:o + 12 * kin.A]
+        o += 12 * kin.A
+        X = kin.centres(top)
+        P = top.reshape(R, kin.A, 3, 4)[:, :, :, 3]
+        JA = out[:, o:].reshape(R, kin.A, 6, n)
+        return e, J, X, P, JA
+
+    def within(self, e, pos_tol, rot_tol):
+        """``(R,)`` every frame within the tolerances (errors unweighted; a hair inside them,
+        so that the final check by FK agrees)."""
+        ok = np.ones(len(e), dtype=bool)
+        for o, pose, wp, wr in self.blocks:
+            ok &= (e[:, o:o + 3] ** 2).sum(-1) <= (wp * pos_tol * (1 - 1e-9)) ** 2
+            if pose:
+                ok &= (e[:, o + 3:o + 6] ** 2).sum(-1) <= (wr * rot_tol * (1 - 1e-9)) ** 2
+        return ok
+
+
+class PairSet:
+    """The sphere pairs behind the checked link pairs, in numpy (float64): every sphere pair of
+    the self-collision link pairs (``Ps`` of them: ``I``, ``J``), then every (moving sphere,
+    obstacle) pair of the world (pair ``Ps + w O + o`` for the ``w``-th sphere of ``W`` and
+    obstacle ``o``). The least value over a link pair's sphere pairs is
+    :func:`difik.collision.distances`'s value for it, so ``min`` is
+    :func:`difik.collision.min_distance`.
+
+    **Broad phase** (the self pairs: thousands of sphere pairs, of which a few are ever close).
+    Each link, and each cluster of about :data:`CLUSTER` of its spheres, has a representative
+    sphere and the radius ``B`` around its centre that holds them (they are rigid together),
+    so the least distance of a link pair, or of a pair of clusters, lies between a lower bound
+    ``|x_a - x_b| - B_a - B_b`` and an upper bound (the representatives' own distance). A level
+    (link pairs, their cluster pairs, their sphere pairs) goes on only where its lower bound is
+    below the threshold asked for (and, for the exact least distance, below the least upper
+    bound found so far): a handful of cluster pairs per configuration on a Panda, and the same
+    least distance as the full computation. The world's distances (a sphere per moving link
+    sphere and obstacle, ~400 on a Panda in a table scene) are computed in full."""
+
+    def __init__(self, model, world, self_pairs: tuple):
+        r = model.sphere_radius.cpu().double().numpy()
+        local = model._local_np
+        link = model.sphere_link.cpu().numpy()
+        self.anchor = model.sphere_anchor.cpu().numpy()
+        self.sphere_link = link
+        self.links = list(model.links)
+        self.world = world if world is not None and len(world) else None
+        self.O = len(self.world) if self.world is not None else 0
+        cat = (lambda x: np.concatenate(x) if x else np.zeros(0, dtype=np.int64))
+        # the world: every sphere of a moving link against every obstacle
+        if self.world is not None:
+            self.W = np.flatnonzero([model.moving[model.links[li]] for li in link])
+        else:
+            self.W = np.zeros(0, dtype=np.int64)
+        self.rW = r[self.W]
+        self.wl = np.unique(link[self.W])  # the moving links; their spheres' places in W:
+        self.w_pad = _pad_groups(np.searchsorted(self.wl, link[self.W]), len(self.wl),
+                                 len(self.W))
+        self.W_ext, self.rW_ext = np.r_[self.W, 0], np.r_[self.rW, -np.inf]
+        # clusters of each link's spheres, each with its representative and radius
+        clusters = []  # (link index, member spheres)
+        for li in range(len(model.links)):
+            for m in _clusters(local, np.flatnonzero(link == li)):
+                clusters.append((li, m))
+        self.rep = np.zeros(len(clusters), dtype=np.int64)
+        self.B = np.zeros(len(clusters))
+        for c, (_, m) in enumerate(clusters):
+            self.rep[c], self.B[c] = _ball(local, r, m)
+        self.r_rep = r[self.rep]
+        self.cluster_link = np.array([li for li, _ in clusters], dtype=np.int64)
+        of_link: dict[int, list] = {}
+        for c, (li, _) in enumerate(clusters):
+            of_link.setdefault(li, []).append(c)
+        # cluster pairs of every link pair (the groups), their sphere pairs padded
+        I, J, seg, ga, gb, parent = [], [], [], [], [], []
+        for p_, (a, b) in enumerate(self_pairs):
+            for ca in of_link.get(model.link_index(a), []):
+                for cb in of_link.get(model.link_index(b), []):
+                    ma, mb = clusters[ca][1], clusters[cb][1]
+                    I.append(np.repeat(ma, len(mb)))
+                    J.append(np.tile(mb, len(ma)))
+                    seg.append(np.full(len(ma) * len(mb), len(ga)))
+                    ga.append(ca)
+                    gb.append(cb)
+                    parent.append(p_)
+        self.I, self.J, seg = cat(I), cat(J), cat(seg)
+        self.rsum = r[self.I] + r[self.J]
+        self.Ps = len(self.I)
+        self.ga, self.gb = np.array(ga, dtype=np.int64), np.array(gb, dtype=np.int64)
+        self.Gs = len(ga)
+        self.I_ext, self.J_ext = np.r_[self.I, 0], np.r_[self.J, 0]
+        self.rsum_ext = np.r_[self.rsum, -np.inf]  # the padding pair: +inf
+        self.self_pad = _pad_groups(seg, self.Gs, self.Ps)
+        self.P = self.Ps + len(self.W) * self.O
+        # the level above: a ball per link, the link pairs and their cluster pairs
+        L = len(model.links)
+        self.rep_L, self.B_L = np.zeros(L, dtype=np.int64), np.zeros(L)
+        for li in range(L):
+            mine = np.flatnonzero(link == li)
+            if len(mine):
+                self.rep_L[li], self.B_L[li] = _ball(local, r, mine)
+        self.r_rep_L = r[self.rep_L]
+        self.la = np.array([model.link_index(a) for a, _ in self_pairs], dtype=np.int64)
+        self.lb = np.array([model.link_index(b) for _, b in self_pairs], dtype=np.int64)
+        self.Gls = len(self_pairs)
+        parent = np.array(parent, dtype=np.int64)
+        self.child_pad = _pad_groups(parent, self.Gls, -1)
+
+    # ------------------------------------------------------------------ all pairs
+
+    def world_values(self, X: np.ndarray) -> np.ndarray:
+        """``(R, |W| O)`` the world pairs' signed distances [m]."""
+        R = X.shape[0]
+        if not self.O or not len(self.W):
+            return np.zeros((R, 0))
+        d = self.world.signed_distance_numpy(X[:, self.W].reshape(-1, 3))
+        return (d.reshape(R, len(self.W), self.O) - self.rW[:, None]).reshape(R, -1)
+
+    def values(self, X: np.ndarray) -> np.ndarray:
+        """``X (R, S, 3)`` -> ``(R, P)`` signed distances [m] of every sphere pair (no broad
+        phase)."""
+        diff = X[:, self.I] - X[:, self.J]
+        own = np.sqrt(np.einsum("rpk,rpk->rp", diff, diff)) - self.rsum
+        return np.concatenate([own, self.world_values(X)], 1)
+
+    # ------------------------------------------------------------------ broad phase
+
+    def near(self, X: np.ndarray, thr: float = -math.inf, exact: bool = True):
+        """The least distance ``(R,)`` of every row (+inf when nothing is checked) and the
+        sphere pairs closer than ``thr``: ``(rows, pairs, distances)``, sorted by row. With
+        ``exact=False`` only what may be closer than ``thr`` is computed, and the least
+        distance is exact only where it is below ``thr`` (else ``thr``)."""
+        R = X.shape[0]
+        rows, ks, ds = [], [], []
+        best = np.full(R, math.inf if exact else float(thr))
+        lim = None
+        if self.O and len(self.wl):
+            # (link, obstacle) bounds from the links' balls, then their spheres
+            x = X[:, self.rep_L[self.wl]].reshape(-1, 3)
+            sd = self.world.signed_distance_numpy(x).reshape(R, len(self.wl), self.O)
+            lbw = (sd - self.B_L[self.wl][:, None]).reshape(R, -1)
+            if exact:
+                best = (sd - self.r_rep_L[self.wl][:, None]).reshape(R, -1).min(1)
+                ri, gw = np.nonzero(lbw < np.maximum(best, thr)[:, None])
+            else:
+                ri, gw = np.nonzero(lbw < thr)
+            if len(ri):
+                o = gw % self.O
+                ww = self.w_pad[gw // self.O]  # (C, N) places in W (pad: len(W))
+                C, N = ww.shape
+                d = self.world.signed_distance_numpy_one(
+                    X[ri[:, None], self.W_ext[ww]].reshape(-1, 3), np.repeat(o, N)
+                ).reshape(C, N) - self.rW_ext[ww]
+                np.minimum.at(best, ri, d.min(1))
+                ci, pj = np.nonzero(d < thr)
+                if len(ci):
+                    rows.append(ri[ci])
+                    ks.append(self.Ps + ww[ci, pj] * self.O + o[ci])
+                    ds.append(d[ci, pj])
+        del lim
+        if self.Gls:
+            # link pairs
+            xr = X[:, self.rep_L]
+            dv = xr[:, self.la] - xr[:, self.lb]
+            n = np.sqrt(np.einsum("rgk,rgk->rg", dv, dv))
+            lbL = n - (self.B_L[self.la] + self.B_L[self.lb])
+            if exact:
+                np.minimum(best, (n - (self.r_rep_L[self.la] + self.r_rep_L[self.lb])).min(1),
+                           out=best)
+                ri, gl = np.nonzero(lbL < np.maximum(best, thr)[:, None])
+            else:
+                ri, gl = np.nonzero(lbL < thr)
+            # their cluster pairs
+            ch = self.child_pad[gl]
+            m = ch >= 0
+            ri, gi = np.broadcast_to(ri[:, None], ch.shape)[m], ch[m]
+            a, b = self.ga[gi], self.gb[gi]
+            dv = X[ri, self.rep[a]] - X[ri, self.rep[b]]
+            n = np.sqrt(np.einsum("ck,ck->c", dv, dv))
+            if exact:
+                np.minimum.at(best, ri, n - (self.r_rep[a] + self.r_rep[b]))
+                keep = n - (self.B[a] + self.B[b]) < np.maximum(best, thr)[ri]
+            else:
+                keep = n - (self.B[a] + self.B[b]) < thr
+            # their sphere pairs
+            r_, kk = ri[keep], self.self_pad[gi[keep]]  # (C, K)
+            if len(r_):
+                dv = X[r_[:, None], self.I_ext[kk]] - X[r_[:, None], self.J_ext[kk]]
+                d = np.sqrt(np.einsum("cpk,cpk->cp", dv, dv)) - self.rsum_ext[kk]
+                np.minimum.at(best, r_, d.min(1))
+                ci, pj = np.nonzero(d < thr)
+                if len(ci):
+                    rows.append(r_[ci])
+                    ks.append(kk[ci, pj])
+                    ds.append(d[ci, pj])
+        e = np.zeros(0, dtype=np.int64)
+        if not rows:
+            return best, e, e, np.zeros(0)
+        rows, ks, ds = np.concatenate(rows), np.concatenate(ks), np.concatenate(ds)
+        order = np.argsort(rows, kind="stable")
+        return best, rows[order], ks[order], ds[order]
+
+    def min(self, X: np.ndarray) -> np.ndarray:
+        """``(R,)`` the least distance [m] (+inf when nothing is checked)."""
+        return self.near(X)[0]
+
+    def pinned_min(self, X: np.ndarray, pinned: set, fixed: set) -> np.ndarray:
+        """``(R,)`` the least distance over the pairs that a target pins: a sphere of a link of
+        ``pinned`` (rigid with a frame whose pose is the target) against an obstacle, or
+        against a link of ``pinned`` or of ``fixed`` (rigid with the base); +inf when there is
+        none."""
+        R = X.shape[0]
+        out = np.full(R, math.inf)
+        if not pinned:
+            return out
+        link_of = np.array([self.links[li] for li in self.cluster_link])
+        pin = np.isin(link_of, list(pinned))
+        still = pin | np.isin(link_of, list(fixed))
+        g = np.flatnonzero((pin[self.ga] & still[self.gb]) | (still[self.ga] & pin[self.gb]))
+        if len(g):
+            kk = self.self_pad[g].reshape(-1)
+            dv = X[:, self.I_ext[kk]] - X[:, self.J_ext[kk]]
+            d = np.sqrt(np.einsum("rpk,rpk->rp", dv, dv)) - self.rsum_ext[kk]
+            out = np.minimum(out, d.min(1))
+        sphere_pin = np.isin(np.array(self.links)[self.sphere_link], list(pinned))
+        if self.O and sphere_pin[self.W].any():
+            w = np.flatnonzero(sphere_pin[self.W])
+            sd = self.world.signed_distance_numpy(X[:, self.W[w]].reshape(-1, 3))
+            d = sd.reshape(R, len(w), self.O) - self.rW[w][None, :, None]
+            out = np.minimum(out, d.reshape(R, -1).min(1))
+        return out
+
+    # ------------------------------------------------------------------ gradients
+
+    def gradients(self, ri, k, X, P, JA) -> np.ndarray:
+        """``(K, dof)`` the gradient in ``q`` of sphere pairs ``k`` of rows ``ri``: a pair's
+        distance moves with the unit direction ``u`` between its spheres (or the obstacle's
+        gradient), which acts on each sphere's anchor as the wrench ``[u; (x - p_a) x u]``
+        against the anchor's Jacobian ``[v; w]``."""
+        K = len(ri)
+        g = np.zeros((K, JA.shape[-1]))
+        self_ = k < self.Ps
+        if self_.any():
+            r_, kk = ri[self_], k[self_]
+            i, j = self.I[kk], self.J[kk]
+            diff = X[r_, i] - X[r_, j]
+            nrm = np.sqrt((diff * diff).sum(-1, keepdims=True))
+            u = diff / np.where(nrm > 0, nrm, 1.0)
+            g[self_] = self._pull(r_, i, u, X, P, JA) - self._pull(r_, j, u, X, P, JA)
+        if (~self_).any():
+            r_, kk = ri[~self_], k[~self_] - self.Ps
+            s, o = self.W[kk // self.O], kk % self.O
+            x = X[r_, s]
+            u = self.world.signed_distance_numpy(x, gradient=True)[1][np.arange(len(o)), o]
+            g[~self_] = self._pull(r_, s, u, X, P, JA)
+        return g
+
+    def _pull(self, rows, spheres, u, X, P, JA):
+        a = self.anchor[spheres]
+        v = X[rows, spheres] - P[rows, a]
+        f = np.empty((len(u), 6))
+        f[:, :3] = u
+        f[:, 3] = v[:, 1] * u[:, 2] - v[:, 2] * u[:, 1]  # v x u
+        f[:, 4] = v[:, 2] * u[:, 0] - v[:, 0] * u[:, 2]
+        f[:, 5] = v[:, 0] * u[:, 1] - v[:, 1] * u[:, 0]
+        return (f[:, None, :] @ JA[rows, a])[:, 0]  # (K, dof)
+
+
+#: Spheres per cluster of the broad phase (a link's spheres are split into groups this size).
+CLUSTER = 4
+
+
+def _clusters(local: np.ndarray, members: np.ndarray) -> list:
+    """A link's spheres ``members`` split into about ``len / CLUSTER`` groups of nearby centres
+    (k-means from farthest-point seeds; deterministic)."""
+    k = max(1, round(len(members) / CLUSTER))
+    if len(members) == 0:
+        return []
+    if k == 1:
+        return [members]
+    c = local[members]
+    seeds = [0]
+    for _ in range(k - 1):
+        d = np.linalg.norm(c[:, None] - c[seeds][None], axis=-1).min(1)
+        seeds.append(int(d.argmax()))
+    cent = c[seeds]
+    for _ in range(10):
+        lab = np.linalg.norm(c[:, None] - cent[None], axis=-1).argmin(1)
+        cent = np.array([c[lab == j].mean(0) if (lab == j).any() else cent[j] for j in range(k)])
+    return [members[lab == j] for j in range(k) if (lab == j).any()]
+
+
+def _ball(local, r, members) -> tuple[int, float]:
+    """The member sphere whose centre needs the smallest ball around it to hold every member
+    sphere, and that ball's radius (the members are rigid together)."""
+    c = local[members]
+    need = (np.linalg.norm(c[:, None] - c[None], axis=-1) + r[members][None]).max(1)
+    k = int(need.argmin())
+    return int(members[k]), float(need[k])
+
+
+def _pad_groups(seg: np.ndarray, G: int, pad: int) -> np.ndarray:
+    """``(G, K)`` the members of each group (``seg`` gives each member's group), padded with
+    ``pad``."""
+    counts = np.bincount(seg, minlength=G) if len(seg) else np.zeros(G, dtype=np.int64)
+    out = np.full((G, max(int(counts.max()) if G else 0, 1)), pad, dtype=np.int64)
+    for g in range(G):
+        m = np.flatnonzero(seg == g)
+        out[g, :len(m)] = m
+    return out
+
+
+def _kinematics(robot) -> SphereKinematics:
+    """The robot's :class:`SphereKinematics` (cached on it; built from a float64 CPU copy)."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    kin = cache.get("clearance_spheres")
+    if kin is None:
+        r64 = robot if (robot.dtype == torch.float64 and robot.device.type == "cpu") else \
+            robot.to(torch.float64, "cpu")
+        kin = cache["clearance_spheres"] = SphereKinematics(r64, r64.collision)
+    return kin
+
+
+def _pair_set(robot, world, self_collision: bool) -> PairSet:
+    """The :class:`PairSet` of a world and the robot's pairs (cached on the robot while the
+    world is unchanged)."""
+    from .. import collision
+
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    sets = cache.setdefault("clearance_pairs", {})
+    key = (id(world), None if world is None else world._version, bool(self_collision))
+    hit = sets.get(key)
+    if hit is not None and hit[0] is world:
+        return hit[1]
+    model = _kinematics(robot).robot.collision
+    pairs = tuple(collision.self_pairs(robot, model=model).pairs) if self_collision else ()
+    ps = PairSet(model, world, pairs)
+    sets[key] = (world, ps)
+    while len(sets) > 8:
+        sets.pop(next(iter(sets)))
+    return ps
+
+
+def _rigid_with(robot, frame) -> set:
+    """The collision links rigid with ``frame`` (no coordinate moves them relative to it: the
+    links past the last joint of a chain), found numerically over a few configurations (cached
+    on the robot)."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    key = ("clearance_rigid", frame)
+    hit = cache.get(key)
+    if hit is None:
+        kin = _kinematics(robot)
+        r64, model = kin.robot, kin.robot.collision
+        q = r64.sample(4, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            Tf = r64.fk(q, frame=frame)  # (4, 4, 4)
+            Ta = r64.fk(q, frame=model.anchor_frames)  # (4, A, 4, 4)
+        rel = torch.linalg.solve(Tf[:, None], Ta)  # T_frame_anchor
+        still = (rel - rel[:1]).abs().amax((0, 2, 3)) < 1e-9
+        hit = {n for n in model.links if bool(still[model.anchor_frames.index(model.anchor[n])])}
+        cache[key] = hit
+    return hit
+
+
+def _pose_frames(robot, problem):
+    """The frames whose target is a full pose (None: the end effector), their rows of the
+    targets' layout."""
+    if problem.frames is None:
+        return [(robot.ee, 0)] if problem.kind == "pose" and not problem.best[0] else []
+    return [(f, i) for i, (f, k, b) in enumerate(zip(problem.frames, problem.kinds,
+                                                     problem.best)) if k == "pose" and not b]
+
+
+def _slack(opt, X, tgt, frames) -> np.ndarray:
+    """``(k,)`` how far an answer within the tolerances can have a sphere rigid with a pose
+    frame from where an answer ``X (k, S, 3)`` on the target has it: ``pos_tol + rot_tol
+    |x - p_frame|`` (twice that between two answers), over every sphere and pose frame."""
+    reach = np.zeros(len(X))
+    for _, i in frames:
+        p_t = tgt[:, 12 * i:12 * i + 3]
+        reach = np.maximum(reach, np.linalg.norm(X - p_t[:, None], axis=-1).max(1))
+    return opt.pos_tol + opt.rot_tol * (reach + opt.pos_tol) + 1e-9
+
+
+def _pinned_out(robot, problem, opt, q, tgt, on, kin, pairs, margin) -> np.ndarray:
+    """``(k,)``: targets no configuration meets with the clearance because of the spheres
+    rigid with a pose target's frame (:func:`_rigid_with`): any answer within the tolerances
+    has them within ``slack`` (:func:`_slack`) of where the plain answer ``q (k, dof)`` (on
+    the target where ``on``) has them, and there they are closer than ``margin - 2 slack`` to
+    an obstacle or to a link that stands still with them (rigid with the frame or the
+    base)."""
+    frames = _pose_frames(robot, problem)
+    out = np.zeros(len(q), dtype=bool)
+    if not frames or not on.any():
+        return out
+    pinned = set()
+    for f, _ in frames:
+        pinned |= _rigid_with(robot, f)
+    X = kin.positions(q)
+    fixed = {n for n in pairs.links if not kin.robot.collision.moving[n]}
+    slack = _slack(opt, X, tgt, frames)
+    return on & (pairs.pinned_min(X, pinned, fixed) + 2 * slack < margin)
+
+
+#: The sweep of :func:`_swept_out`: intervals of the last joint's range at the start, and how
+#: many times an undecided interval is halved at most.
+SWEEP_START, SWEEP_LEVELS = 16, 8
+
+
+def _swing(robot, frame):
+    """The last joint of ``frame``'s chain and the collision links whose pose relative to
+    ``frame`` depends on that joint alone while their pose in the base frame does not (the
+    links between the chain's last two joints), found numerically (cached): ``(coordinate,
+    scale, offset, revolute, P_last, links)`` (the joint takes ``scale q + offset``, ``P_last``
+    the chain's constant transform after it), or None."""
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    key = ("clearance_swing", frame)
+    if key in cache:
+        return cache[key]
+    kin = _kinematics(robot)
+    r64, model = kin.robot, kin.robot.collision
+    ch = r64.chain(frame)
+    out = None
+    if ch.spec is not None and len(ch.coord):
+        j = int(ch.coord[-1])
+        g = torch.Generator().manual_seed(1)
+        q = r64.sample(4, g)
+        q2 = r64.sample(4, g)
+        q2[:, j] = q[:, j]  # every coordinate but j moved
+        q3 = q.clone()
+        q3[:, j] = r64.sample(4, g)[:, j]  # j alone moved
+        with torch.no_grad():
+            def rel(x):
+                return torch.linalg.solve(r64.fk(x, frame=frame)[:, None],
+                                          r64.fk(x, frame=model.anchor_frames))
+            Ta, Ta3 = r64.fk(q, frame=model.anchor_frames), r64.fk(q3, frame=model.anchor_frames)
+            only_j = (rel(q) - rel(q2)).abs().amax((0, 2, 3)) < 1e-9
+            base_still = (Ta - Ta3).abs().amax((0, 2, 3)) < 1e-9
+            moved = (rel(q) - rel(q3)).abs().amax((0, 2, 3)) > 1e-9
+        ok = only_j & base_still & moved
+        links = [n for n in model.links if bool(ok[model.anchor_frames.index(model.anchor[n])])]
+        if links:
+            out = (j, float(ch.scale[-1]), float(ch.offset[-1]), bool(ch.spec.is_revolute[-1]),
+                   np.asarray(ch.spec.P[-1], dtype=np.float64), links)
+    cache[key] = out
+    return out
+
+
+def _swept_out(robot, problem, opt, q, tgt, kin, pairs, margin) -> np.ndarray:
+    """``(k,)``: pose targets ``T_t (k, 4, 4)`` of ``frame`` that no configuration meets with
+    the clearance because of the links its chain's last joint swings about it
+    (:func:`_swing`). With the frame on its target those links' spheres are a function of the
+    joint's value alone (``T_t P_last^-1 Z(theta)^-1 T_pre^-1 x``, ``Z`` the joint's motion
+    along its z axis, ``T_pre`` the joint's frame); the joint's range is cut into intervals,
+    and an interval is ruled out when at its middle a swung sphere is closer than ``margin``
+    to an obstacle or to a sphere of ``still`` (rigid with the frame or the base) by more than
+    the sphere can move within the interval (``rho w / 2``, ``rho`` its distance from the axis)
+    and the tolerances' ``slack``; an undecided interval is halved, up to
+    :data:`SWEEP_LEVELS` times. Every interval ruled out: the target is out of reach.
+    ``q (k, dof)`` are configurations on the targets ``tgt (k, 12)`` (the layout of
+    :func:`_target_rows`)."""
+    k = len(q)
+    out = np.zeros(k, dtype=bool)
+    frames = _pose_frames(robot, problem)
+    if problem.frames is not None or not frames or k == 0:
+        return out
+    frame = robot.ee
+    sw = _swing(robot, frame)
+    if sw is None:
+        return out
+    X = kin.positions(q)
+    slack = _slack(opt, X, tgt, frames)
+    T_t = np.zeros((k, 4, 4))
+    T_t[:, :3, 3] = tgt[:, :3]
+    T_t[:, :3, :3] = tgt[:, 3:12].reshape(k, 3, 3)
+    T_t[:, 3, 3] = 1.0
+    still = _rigid_with(robot, frame) | {n for n in pairs.links
+                                          if not kin.robot.collision.moving[n]}
+    j, scale, offset, revolute, P_last, links = sw
+    r64, model = kin.robot, kin.robot.collision
+    lo, hi = float(r64.lower[j]), float(r64.upper[j])
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        lo, hi = -math.pi, math.pi
+    link_of = model.sphere_link.cpu().numpy()
+    r = model.sphere_radius.cpu().double().numpy()
+    swung = np.flatnonzero(np.isin(link_of, [pairs.links.index(n) for n in links]))
+    still_idx = np.flatnonzero(np.isin(link_of, [pairs.links.index(n) for n in still]))
+    sel = (np.isin(pairs.I, swung) & np.isin(pairs.J, still_idx)) | \
+        (np.isin(pairs.J, swung) & np.isin(pairs.I, still_idx))
+    I, J, rs = pairs.I[sel], pairs.J[sel], pairs.rsum[sel]
+    where = {s_: i for i, s_ in enumerate(swung.tolist())}
+    a_sw = np.isin(I, swung)
+    sw_end = np.where(a_sw, I, J)
+    st_end = np.where(a_sw, J, I)
+    sw_col = np.array([where[s_] for s_ in sw_end.tolist()], dtype=np.int64)
+    in_w = np.isin(swung, pairs.W)
+    # the swung spheres in the joint's own frame, fixed: T_pre^-1 x with T_pre = T_f(q)
+    # P_last^-1 Z(theta_q)^-1
+    with torch.no_grad():
+        Tf = r64.fk(torch.from_numpy(q), frame=frame).numpy()  # (k, 4, 4)
+    P_inv = np.linalg.inv(P_last)
+    th_q = scale * q[:, j] + offset
+
+    def Z(th):  # (..., 4, 4) the joint's motion
+        T = np.zeros((*np.shape(th), 4, 4))
+        T[..., :, :] = np.eye(4)
+        if revolute:
+            c, s_ = np.cos(th), np.sin(th)
+            T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s_, s_, c
+        else:
+            T[..., 2, 3] = th
+        return T
+
+    T_pre = Tf @ P_inv @ np.linalg.inv(Z(th_q))
+    Y = np.einsum("kij,ksj->ksi", np.linalg.inv(T_pre)[:, :3, :3], X[:, swung]) + \
+        np.linalg.inv(T_pre)[:, None, :3, 3]  # (k, n1, 3)
+    A = T_t @ P_inv  # (k, 4, 4)
+    rho = np.linalg.norm(Y[..., :2], axis=-1).max(1) if revolute else np.zeros(k)
+    # intervals (target, centre, width) still open
+    width = (hi - lo) / SWEEP_START
+    tb = np.repeat(np.arange(k), SWEEP_START)
+    c = np.tile(lo + width * (np.arange(SWEEP_START) + 0.5), k)
+    alive = np.ones(k, dtype=bool)  # no interval found that may hold an answer
+    for level in range(SWEEP_LEVELS + 1):
+        if not len(tb):
+            break
+        M = A[tb] @ np.linalg.inv(Z(scale * c + offset))  # (n, 4, 4)
+        Xs = np.einsum("nij,nsj->nsi", M[:, :3, :3], Y[tb]) + M[:, None, :3, 3]  # (n, n1, 3)
+        d = np.full(len(tb), math.inf)
+        if pairs.O and in_w.any():
+            sd = pairs.world.signed_distance_numpy(Xs[:, in_w].reshape(-1, 3))
+            sd = sd.reshape(len(tb), -1, pairs.O) - r[swung[in_w]][None, :, None]
+            d = np.minimum(d, sd.reshape(len(tb), -1).min(1))
+        if len(I):
+            dv = Xs[:, sw_col] - X[tb][:, st_end]
+            d = np.minimum(d, (np.sqrt(np.einsum("npk,npk->np", dv, dv)) - rs).min(1))
+        move = (rho[tb] * abs(scale) * width / 2) if revolute else abs(scale) * width / 2
+        ruled_out = d + move + 3 * slack[tb] < margin
+        undecided = ~ruled_out
+        # a middle that is clear itself no halving rules out: its target may be reachable
+        hopeful = d + 3 * slack[tb] >= margin
+        alive[tb[hopeful]] = False
+        if level == SWEEP_LEVELS:
+            alive[tb[undecided]] = False
+            break
+        undecided &= alive[tb]
+        tb, c = tb[undecided], c[undecided]
+        width /= 2
+        tb, c = np.repeat(tb, 2), (c[:, None] + np.array([-width / 2, width / 2])).reshape(-1)
+    return alive
+
+
+#: The penalty loop's stages for a target whose plain answer is too close: seed-table entries
+#: added per target (the clear ones near the target first) and the stage's iterations. The
+#: plain answer is the first row; a target leaves once one of its rows meets everything, and
+#: the next stage carries on the open targets' rows with more seeds (after the sweep of
+#: :func:`_swept_out`, which takes out targets shown to be out of reach).
+STAGES = ((3, 10), (8, 16))
+#: Seed-table entries nearest each target whose clearance is measured to pick the seeds from.
+TABLE_CANDIDATES = 12
+#: A row that lowered its cost by less than this fraction for PATIENCE steps in a row is stalled:
+#: it tries the task alone (if it is clear), then leaves.
+PROGRESS, PATIENCE = 1e-3, 5
+
+
+class _Repair:
+    """The penalty loop of the CPU path over rows of several targets (see the module docs)."""
+
+    def __init__(self, task: _TaskRows, pairs: PairSet, opt, margin, band, weight, lower,
+                 upper):
+        self.task, self.pairs, self.opt = task, pairs, opt
+        self.margin, self.thr, self.w2 = margin, margin + band, weight * weight
+        self.lower, self.upper = lower, upper
+        self.floor = math.sqrt(np.finfo(np.float64).eps) * 1e-2
+
+    def evaluate(self, q, tgt):
+        """Per row: task cost, hinge cost, their normal-equation pieces ``(H, b)`` each, the
+        task error and the least distance."""
+        e, J, X, P, JA = self.task(q, tgt)
+        dmin, ri, k, d = self.pairs.near(X, self.thr, exact=False)  # exact below thr
+        R, n = q.shape
+        Hh = np.zeros((R, n, n))
+        bh = np.zeros((R, n))
+        ch = np.zeros(R)
+        if len(ri):
+            g = self.pairs.gradients(ri, k, X, P, JA)
+            vv = self.thr - d
+            starts = np.flatnonzero(np.r_[True, ri[1:] != ri[:-1]])
+            rows = ri[starts]
+            Hh[rows] = np.add.reduceat(g[:, :, None] * g[:, None, :], starts, 0)
+            bh[rows] = np.add.reduceat(g * vv[:, None], starts, 0)
+            ch[rows] = np.add.reduceat(vv * vv, starts)
+        Jt = J.transpose(0, 2, 1)
+        Ht = Jt @ J
+        bt = (Jt @ e[:, :, None])[:, :, 0]
+        ct = (e * e).sum(1)
+        return [ct, ch, Ht, Hh, bt, bh, e, dmin]
+
+    def run(self, q, tgt, pid, iterations):
+        """Rows ``q (R, dof)`` with targets ``tgt (R, 12 F)`` of targets ``pid (R,)``: returns
+        ``q (R, dof)``, ``ok (R,)`` and the penalty cost ``(R,)`` of each row's last point."""
+        opt, w2 = self.opt, self.w2
+        R, n = q.shape
+        q = q.copy()
+        q_out, ok_out, cost_out = q.copy(), np.zeros(R, dtype=bool), np.full(R, np.inf)
+        live = np.arange(R)
+        st = self.evaluate(q, tgt)
+        mu = np.full(R, float(opt.damping))
+        slow = np.zeros(R, dtype=np.int64)
+        polish = np.zeros(R, dtype=bool)  # the task alone, kept clear
+        lo, hi = self.lower, self.upper
+        eye = np.eye(n)
+        for it in range(iterations + 1):
+            ct, ch, Ht, Hh, bt, bh, e, dmin = st
+            cost = np.where(polish, ct, ct + w2 * ch)
+            done = self.task.within(e, opt.pos_tol, opt.rot_tol) & (dmin >= self.margin)
+            q_out[live], cost_out[live] = q, ct + w2 * ch
+            ok_out[live[done]] = True
+            leave = np.isin(pid[live], pid[live[done]]) | (slow >= PATIENCE) & polish
+            # a stalled row that is clear tries the task alone; one that is not leaves
+            stalled = (slow >= PATIENCE) & ~polish
+            go_polish = stalled & (dmin >= self.margin)
+            leave |= stalled & ~go_polish
+            polish = polish | go_polish
+            slow[go_polish] = 0
+            if it == iterations or leave.all():
+                break
+            if leave.any():
+                keep = ~leave
+                live, q, mu, slow, polish = live[keep], q[keep], mu[keep], slow[keep], polish[keep]
+                st = [a[keep] for a in st]
+                ct, ch, Ht, Hh, bt, bh, e, dmin = st
+                cost = cost[keep]
+            pm = polish[:, None, None]
+            H = np.where(pm, Ht, Ht + w2 * Hh)
+            b = np.where(polish[:, None], bt, bt + w2 * bh)
+            lam = mu * cost + self.floor
+            H = H + lam[:, None, None] * eye
+            # joints on a bound whose descent direction points out of the box are held
+            held = ((q <= lo) & (b < 0)) | ((q >= hi) & (b > 0))
+            if held.any():
+                f = (~held).astype(np.float64)
+                H = H * f[:, :, None] * f[:, None, :] + (1 - f)[:, :, None] * eye
+                b = b * f
+            dq = np.linalg.solve(H, b[..., None])[..., 0]
+            big = np.abs(dq).max(-1, keepdims=True)
+            dq *= opt.max_step / np.maximum(big, opt.max_step)
+            q_c = np.minimum(np.maximum(q + dq, lo), hi)
+            sc = self.evaluate(q_c, tgt[live])
+            cost_c = np.where(polish, sc[0], sc[0] + w2 * sc[1])
+            acc = cost_c < cost
+            acc &= ~polish | (sc[7] >= self.margin)
+            q = np.where(acc[:, None], q_c, q)
+            st = [np.where(acc.reshape(-1, *([1] * (a.ndim - 1))), c, a) for a, c in zip(st, sc)]
+            gain = np.where(acc, cost - cost_c, 0.0)
+            slow = np.where(gain > PROGRESS * cost, 0, slow + 1)
+            mu = np.where(acc, np.maximum(mu / 3, 1e-12), np.minimum(mu * 4, 1e3))
+        ct, ch = st[0], st[1]
+        q_out[live], cost_out[live] = q, ct + w2 * ch
+        return q_out, ok_out, cost_out
+
+
+def _table_seeds(robot, problem, bad, tgt_bad, kin, pairs, margin, count):
+    """``(k, count, dof)`` seed-table entries near each target of ``bad`` (float64 numpy):
+    of the :data:`TABLE_CANDIDATES` nearest, the ones clear by 1 cm above ``margin`` first
+    (nearest first), then the others (nearest first); None when the robot has no table."""
+    from . import sx
+    from .seeds import fk_function, seed_table
+
+    k = len(bad)
+    try:
+        if problem.frames is None:
+            table = seed_table(robot, fk_function(robot))
+            R_t = None if problem.R_target is None else tgt_bad[:, 3:12].reshape(k, 3, 3)
+            near = table.nearest(np.ascontiguousarray(tgt_bad[:, :3]), R_t, TABLE_CANDIDATES)
+        else:
+            near = sx.frames_table(robot, problem.frames, problem.kinds).nearest_rows(
+                tgt_bad, TABLE_CANDIDATES)
+    except Exception:  # no table for this robot: random seeds only
+        return None
+    C = near.shape[1]
+    lim = margin + 0.01
+    d = pairs.near(kin.positions(near.reshape(-1, near.shape[-1])), lim, exact=False)[0]
+    key = np.where(d.reshape(k, C) >= lim, 0, C) + np.arange(C)[None, :]
+    order = np.argsort(key, 1)[:, :count]
+    return np.take_along_axis(near, order[..., None], 1)
+
+
+def _target_rows(problem, idx):
+    """``(k, 12 F)`` the targets ``idx`` in the SX loop's layout, the frames, their kinds for
+    the penalty loop (a best-effort pose is a position there) and weights."""
+    n = problem.n
+    batch = problem.batch
+    if problem.frames is None:
+        tgt = np.zeros((len(idx), 12))
+        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy().reshape(n, 3)[idx]
+        pose = problem.R_target is not None and not problem.best[0]
+        if problem.R_target is not None:
+            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)[idx]
+        return tgt, [None], ["pose" if pose else "position"], [1.0]
+    F = len(problem.frames)
+    tgt = np.zeros((len(idx), 12 * F))
+    kinds = []
+    for i, (f, k, b) in enumerate(zip(problem.frames, problem.kinds, problem.best)):
+        t = problem.target[f].detach().cpu().double().numpy()
+        if k == "pose":
+            t = t.reshape(n, 4, 4)[idx]
+            tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
+            tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(len(idx), 9)
+        else:
+            tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)[idx]
+        kinds.append("position" if k == "position" or b else "pose")
+    del batch
+    return tgt, list(problem.frames), kinds, list(problem.weights)
+
+
+def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, weight):
+    """The penalty loop for targets ``bad`` (indices into ``q (N, dof)``, the plain answers):
+    returns their new rows ``(k, dof)``, whether each met everything, and which were shown to
+    be out of reach (module docs)."""
+    from .seeds import sampler
+
+    k, dof = len(bad), robot.dof
+    tgt_all, frames, kinds, weights = _target_rows(problem, bad)
+    task = kin.task(frames, kinds, weights, opt.rot_weight)
+    lower = kin.robot.lower.cpu().numpy()
+    upper = kin.robot.upper.cpu().numpy()
+    best_q = q[bad].copy()
+    ok = np.zeros(k, dtype=bool)
+    # the plain answers on their targets whose pinned spheres collide: out of reach
+    e = task(best_q, tgt_all)[0]
+    on = task.within(e, opt.pos_tol, opt.rot_tol)
+    out = _pinned_out(robot, problem, opt, best_q, tgt_all, on, kin, pairs, margin)
+    open_ = np.flatnonzero(~out)
+    if not len(open_):
+        return best_q, ok, out
+    from .numerical import unused_coordinates
+
+    # coordinates that move no target start where the plain answer holds them (q0, q_ref or
+    # the neutral posture) in every row, and move only as far as clearance asks (no task
+    # row pulls on them; a two-hand solve moves a finger off the other finger, not the feet)
+    hold = unused_coordinates(robot, problem.frames)
+    loop = _Repair(task, pairs, opt, margin, band, weight, lower, upper)
+    sample = sampler(kin.robot, generator, lower, upper)
+    n_table = sum(st[0] for st in STAGES)
+    table = _table_seeds(robot, problem, open_, tgt_all[open_], kin, pairs, margin, n_table)
+    if table is None:
+        table = sample(len(open_) * n_table).reshape(len(open_), n_table, dof)
+    if hold.any():  # the seeds keep the held coordinates where the plain answers have them
+        table[:, :, hold] = best_q[open_][:, None, hold]
+    where = np.full(k, -1, dtype=np.int64)
+    where[open_] = np.arange(len(open_))
+    rows = best_q[open_][:, None]  # the rows carried into the next stage, per open target
+    used = 0
+    for s_, (n_new, iterations) in enumerate(STAGES):
+        if s_ == 1:  # targets the first stage left open that a sweep shows out of reach
+            sw = np.zeros(len(open_), dtype=bool)
+            at = np.flatnonzero(on[open_])  # (its premise: the plain answer on the target)
+            sw[at] = _swept_out(robot, problem, opt, q[bad][open_[at]], tgt_all[open_[at]],
+                                kin, pairs, margin)
+            out[open_[sw]] = True
+            rows, open_ = rows[~sw], open_[~sw]
+        if not len(open_):
+            break
+        rows = np.concatenate([rows, table[where[open_], used:used + n_new]], 1)
+        used += n_new
+        S = rows.shape[1]
+        pid = np.repeat(open_, S)
+        q_r, ok_r, cost_r = loop.run(rows.reshape(-1, dof), tgt_all[pid], pid, iterations)
+        q_r, ok_r, cost_r = (a.reshape(len(open_), S, *a.shape[1:]) for a in (q_r, ok_r, cost_r))
+        # per target: a row that met everything (least cost), else the least cost
+        rank = np.where(ok_r, -1.0 / (1.0 + cost_r), cost_r)
+        j = rank.argmin(1)
+        ar = np.arange(len(open_))
+        best_q[open_] = q_r[ar, j]
+        done = ok_r[ar, j]
+        ok[open_[done]] = True
+        rows, open_ = q_r[~done], open_[~done]
+    return best_q, ok, out
+
+
 def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, world,
           self_collision, margin, t_start):
-    """:func:`difik.ik.solve` with clearance: the plain solve, then the penalty loop for the
-    answers closer than ``margin`` (see the module docs)."""
+    """:func:`difik.ik.solve` with clearance: the plain solve, the answers' clearance measured
+    on the sphere model, then the penalty loop for the answers closer than ``margin`` (see the
+    module docs)."""
     import time
 
     from ..errors import InputTypeError, InvalidArgumentError
@@ -248,6 +1204,76 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
         raise InvalidArgumentError("gradients through the collision-aware solve are not "
                                    "implemented: pass targets that do not require grad (or "
                                    "solve without world=/self_collision=)")
+    if robot.device.type != "cpu":
+        return _solve_torch(robot, target, q0, q_ref, opt, generator, kind=kind,
+                            rotation=rotation, weights=weights, world=world,
+                            self_collision=self_collision, margin=margin, t_start=t_start)
+    problem = None
+    plain = numerical._solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation,
+                                 weights, t_start)
+    if plain is None:
+        problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
+                                          rotation=rotation, weights=weights)
+        plain = numerical.solve_problem(robot, problem, opt, generator, t_start)
+        numerical._hold_unused(robot, plain, problem.seeds[:, 0] if problem.seeds.shape[1]
+                               else None, problem.q_ref, frames=problem.frames,
+                               batch=problem.batch)
+        batch = tuple(problem.batch)
+    else:
+        numerical._hold_unused(robot, plain, target, q0, q_ref)
+        batch = tuple(plain.success.shape)
+    dof = robot.dof
+    kin = _kinematics(robot)
+    pairs = _pair_set(robot, world, self_collision)
+    q = plain.q.detach().reshape(-1, dof).cpu().double().numpy()
+    N = q.shape[0]
+    dmin = pairs.min(kin.positions(q)) if N else np.zeros(0)
+    bad = np.flatnonzero(~(dmin >= margin))
+    n_close, repaired, n_hopeless = len(bad), 0, 0
+    if len(bad):
+        if problem is None:
+            problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
+                                              rotation=rotation, weights=weights)
+        q_new, ok, hopeless = _repair(robot, problem, opt, generator, q, bad, kin, pairs,
+                                      margin, BAND, CLEARANCE_WEIGHT)
+        n_hopeless = int(hopeless.sum())
+        q = q.copy()
+        q[bad] = q_new
+        repaired = int(ok.sum())
+        dmin = dmin.copy()
+        dmin[bad] = pairs.min(kin.positions(q_new))  # measured on the returned q
+        q_out = torch.as_tensor(q, dtype=robot.dtype).reshape(*batch, dof)
+        if robot.dtype != torch.float64:  # measured on the q returned, in its dtype
+            dmin[bad] = pairs.min(kin.positions(q_out.reshape(-1, dof)[bad].double().numpy()))
+        pos_err, rot_err, success = evaluate(
+            robot, problem.target, problem.kind, q_out, opt.pos_tol, opt.rot_tol,
+            frames=problem.frames, kinds=problem.kinds, best=problem.best)
+    else:  # the plain answers stand: their flags were recomputed by the plain solve
+        q_out = plain.q
+        pos_err, rot_err, success = plain.pos_err, plain.rot_err, plain.success
+    dmin = np.asarray(dmin, dtype=np.float64).reshape(batch)
+    clear = torch.from_numpy(np.asarray(dmin >= margin))  # judged in float64
+    dmin_t = torch.from_numpy(dmin)
+    if robot.dtype != torch.float64:
+        dmin_t = dmin_t.to(robot.dtype)
+    extra = dict(plain.extra)
+    extra.update(in_collision_before=n_close, repaired=repaired, infeasible=n_hopeless)
+    return IKResult(q=q_out, success=success & clear, pos_err=pos_err,
+                    rot_err=rot_err, iterations=plain.iterations, pos_tol=opt.pos_tol,
+                    rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra,
+                    min_distance=dmin_t)
+
+
+def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, world,
+                 self_collision, margin, t_start):
+    """The collision-aware solve of a robot off the CPU (CUDA): the plain solve, then
+    :func:`solve_rows` (the sphere model through autograd) for the answers closer than
+    ``margin``, from the answer, seed-table entries and random seeds."""
+    import time
+
+    from . import numerical
+    from .result import IKResult, evaluate
+
     problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
                                       rotation=rotation, weights=weights)
     plain = numerical.solve_problem(robot, problem, opt, generator, t_start)
