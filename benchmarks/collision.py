@@ -1,7 +1,7 @@
 """Collision benchmark: difik's sphere model and collision-aware IK beside coal's exact meshes.
 
     python benchmarks/collision.py [--sections distances ik single casadi] [--n 400]
-                                   [--ik-n 300] [--json out.json]
+                                   [--ik-n 300] [--jit eager|off|lazy] [--json out.json]
 
 The reference is Pinocchio's geometry model of the same URDF on coal (hpp-fcl), which the ``pin``
 wheel ships: the URDF's collision meshes, exact distances (``pin.computeDistances``), the
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -180,8 +181,10 @@ def section_ik(n: int, seed: int, single_n: int) -> dict:
     robot = difik.load("panda")
     world = table_world()
     q_true, T, coal_ref = ik_targets(robot, world, n, seed)
-    ik.solve(robot, T[:4])  # warm-up
-    ik.solve(robot, T[:4], world=world, self_collision=True)
+    # warm-up on the same batch (both solvers build their row-count-specific maps once)
+    ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
+    ik.solve(robot, T, world=world, self_collision=True,
+             generator=torch.Generator().manual_seed(seed + 1))
     out = {}
     t0 = time.perf_counter()
     plain = ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
@@ -273,11 +276,17 @@ def main(argv=None):
     ap.add_argument("--casadi-n", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json")
+    ap.add_argument("--jit", choices=["eager", "off", "lazy"], default="eager",
+                    help="DIFIK_SX_JIT for the solves (as benchmarks/ik.py): eager compiles the "
+                         "SX functions of both the plain and the collision-aware solve to C "
+                         "before they run, where a C compiler exists")
     args = ap.parse_args(argv)
+    os.environ["DIFIK_SX_JIT"] = args.jit
     torch.set_num_threads(1)
     report = {}
-    print(f"difik collision benchmark: torch {torch.__version__}, one thread; the reference is "
-          "coal on the URDF's collision meshes (exact)\n")
+    print(f"difik collision benchmark: torch {torch.__version__}, one thread, "
+          f"DIFIK_SX_JIT={args.jit}; the reference is coal on the URDF's collision meshes "
+          f"(exact); load {os.getloadavg()[0]:.2f} at the start\n")
     if "distances" in args.sections:
         d = report["distances"] = section_distances(args.n, args.seed)
         print(f"Distances, {d['n']} random Panda configurations, table + post + ball:")

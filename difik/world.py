@@ -370,6 +370,12 @@ def _unit(v, n):
     return v / np.where(n > 0, n, 1.0)[..., None]
 
 
+def _dot3(a, b):
+    """``a . b`` over a last axis of size 3, written out (numpy's reductions over a size-3 axis
+    cost ~100 ns per output, several times the three products)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _numpy_field(kind, obs):
     """``f(x (M, 3), gradient) -> d (M, n)`` (and ``grad (M, n, 3)``) of the obstacles
     ``obs`` of one kind."""
@@ -385,8 +391,8 @@ def _numpy_field(kind, obs):
             local = (x @ R_cat - off).reshape(-1, nb, 3)  # R_b^T (x - c_b)
             qv = np.abs(local) - h
             qp = np.maximum(qv, 0.0)
-            out = np.sqrt((qp * qp).sum(-1))
-            d = out + np.minimum(qv.max(-1), 0.0)
+            out = np.sqrt(_dot3(qp, qp))
+            d = out + np.minimum(np.maximum(np.maximum(qv[..., 0], qv[..., 1]), qv[..., 2]), 0.0)
             if not gradient:
                 return d
             sgn = np.where(local >= 0, 1.0, -1.0)
@@ -402,7 +408,7 @@ def _numpy_field(kind, obs):
 
         def sphere(x, gradient):
             v = x[:, None, :] - c
-            n = np.sqrt((v * v).sum(-1))
+            n = np.sqrt(_dot3(v, v))
             return (n - r, _unit(v, n)) if gradient else n - r
         return sphere
     if kind is Capsule:
@@ -413,9 +419,9 @@ def _numpy_field(kind, obs):
 
         def capsule(x, gradient):
             rel = x[:, None, :] - p0
-            t = np.clip((rel * dd).sum(-1) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+            t = np.clip(_dot3(rel, dd) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
             rel = rel - np.where(L2 > 0, t, 0.0)[..., None] * dd
-            n = np.sqrt((rel * rel).sum(-1))
+            n = np.sqrt(_dot3(rel, rel))
             return (n - r, _unit(rel, n)) if gradient else n - r
         return capsule
     if kind is HalfSpace:
@@ -437,9 +443,9 @@ def _numpy_field(kind, obs):
             rows = max(1, POINTS_CHUNK // max(len(pts), 1))
             for s in range(0, M, rows):
                 xs = x[s:s + rows]
-                idx[s:s + rows] = ((xs * xs).sum(-1)[:, None] + p2 - 2.0 * xs @ pts.T).argmin(-1)
+                idx[s:s + rows] = (_dot3(xs, xs)[:, None] + p2 - 2.0 * xs @ pts.T).argmin(-1)
             v = x - pts[idx]
-            n = np.sqrt((v * v).sum(-1))
+            n = np.sqrt(_dot3(v, v))
             d[:, k] = n - r
             if gradient:
                 g[:, k] = _unit(v, n)

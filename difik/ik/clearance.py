@@ -57,11 +57,13 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import torch
 
 from ..geometry import log_so3
+from ..world import _dot3
 
 #: Default weight of the clearance row [task units per m] and the band above the margin [m].
 CLEARANCE_WEIGHT = 1.0
@@ -274,36 +276,56 @@ class _Mapped:
     """A CasADi Function of one row (column-vector inputs, one column-vector output) evaluated
     over the rows of numpy arrays through its buffer interface, as :class:`difik.ik.sx.Rows`
     does: the map over a bucket of row counts (:func:`_bucket`) and its buffers are made once
-    (per thread) and reused, so a call costs the arithmetic and a copy in and out."""
+    (per thread) and reused, so a call costs the arithmetic and a copy in and out. Compiled to
+    C where a compiler exists, as the SX loop's functions are (:mod:`difik.ik.jit`: the disk
+    cache, the background compile past :data:`difik.ik.jit.COMPILE_AFTER_S` in the VM,
+    ``DIFIK_SX_JIT``); the VM until then, and for good without a compiler."""
 
-    def __init__(self, f):
+    def __init__(self, f, name: str):
+        from . import jit
+
         self.f = f
         self.widths = [int(f.size1_in(i)) for i in range(f.n_in())]
         self.out_width = int(f.size1_out(0))
         self._local = threading.local()
+        self._fname = f.name()
+        self.lib = jit.Library(name, {self._fname: f})
+        self._c = None  # the compiled Function in use (None: the VM)
+        m = jit.mode()
+        if m != "off" and (self.lib.start(wait=True) if m == "eager" else self.lib.cached()):
+            self._c = self.lib.functions[self._fname]
 
     def __call__(self, *args) -> np.ndarray:
         R = args[0].shape[0]
         if R == 0:
             return np.zeros((0, self.out_width))
+        if self._c is None and self.lib.state == "built" and self.lib.poll() is not None:
+            self._c = self.lib.functions[self._fname]  # compiled meanwhile: switch over
+        c = self._c
         B = _bucket(R)
         cache = self._local.__dict__.setdefault("ws", {})
-        ws = cache.get(B)
+        ws = cache.get((B, c is not None))
         if ws is None:
-            fm = self.f.map(B) if B > 1 else self.f
+            f = self.f if c is None else c
+            fm = f.map(B) if B > 1 else f
             ins = [np.zeros((B, w)) for w in self.widths]
             out = np.zeros((B, self.out_width))
             buf, trigger = fm.buffer()
             for i, a in enumerate(ins):
                 buf.set_arg(i, memoryview(a))
             buf.set_res(0, memoryview(out))
-            ws = cache[B] = (ins, out, buf, trigger)  # the buffer keeps the binding alive
+            ws = cache[B, c is not None] = (ins, out, buf, trigger)  # (keeps the binding)
             if len(cache) > 48:
                 cache.pop(next(iter(cache)))
         ins, out, _, trigger = ws
         for a, x in zip(ins, args):
             a[:R] = x
-        trigger()
+        if c is None:
+            t0 = time.perf_counter()
+            trigger()
+            self.lib.spent(time.perf_counter() - t0)
+        else:
+            trigger()
         return out[:R].copy()
 
 
@@ -336,7 +358,8 @@ class SphereKinematics:
         self._P = ca.vertcat(*[o[0] for o in fk]) if fk else ca.SX(0, 1)
         self._JA = ca.vertcat(*[ca.vec(o[2].T) for o in fk]) if fk else ca.SX(0, 1)
         self._lift = model._lift.cpu().double().numpy()  # (4 A, S)
-        self._positions = _Mapped(ca.Function("difik_anchors", [q], [self._top]))
+        self._positions = _Mapped(ca.Function("difik_anchors", [q], [self._top]),
+                                  "clearance_anchors")
         self._tasks: dict = {}
 
     def centres(self, top: np.ndarray) -> np.ndarray:
@@ -388,7 +411,8 @@ class _TaskRows:
         self.m = o
         e, J = ca.vertcat(*es), ca.vertcat(*Js)
         out = ca.vertcat(e, ca.vec(J.T), kin._top, kin._JA)
-        self._f = _Mapped(ca.Function("difik_clearance_rows", [q, tgt], [out]))
+        self._f = _Mapped(ca.Function("difik_clearance_rows", [q, tgt], [out]),
+                          "clearance_rows")
 
     def __call__(self, q, tgt):
         kin, m, n = self.kin, self.m, self.kin.n
@@ -467,6 +491,18 @@ class PairSet:
             self.rep[c], self.B[c] = _ball(local, r, m)
         self.r_rep = r[self.rep]
         self.cluster_link = np.array([li for li, _ in clusters], dtype=np.int64)
+        # the world's clusters: per moving link its clusters, per cluster its places in W
+        place = np.full(len(r), len(self.W), dtype=np.int64)
+        place[self.W] = np.arange(len(self.W))
+        moving_cl = [c for c, (li, _) in enumerate(clusters) if li in set(self.wl.tolist())]
+        self.wl_clusters = _pad_groups(
+            np.searchsorted(self.wl, self.cluster_link[moving_cl]), len(self.wl), -1)
+        self.wl_clusters = np.where(self.wl_clusters >= 0,
+                                    np.asarray(moving_cl + [-1])[self.wl_clusters], -1)
+        sizes = max([len(m) for _, m in clusters] + [1])
+        self.cw_pad = np.full((len(clusters), sizes), len(self.W), dtype=np.int64)
+        for c, (_, m) in enumerate(clusters):
+            self.cw_pad[c, :len(m)] = place[m]
         of_link: dict[int, list] = {}
         for c, (li, _) in enumerate(clusters):
             of_link.setdefault(li, []).append(c)
@@ -519,7 +555,7 @@ class PairSet:
         """``X (R, S, 3)`` -> ``(R, P)`` signed distances [m] of every sphere pair (no broad
         phase)."""
         diff = X[:, self.I] - X[:, self.J]
-        own = np.sqrt(np.einsum("rpk,rpk->rp", diff, diff)) - self.rsum
+        own = np.sqrt(_dot3(diff, diff)) - self.rsum
         return np.concatenate([own, self.world_values(X)], 1)
 
     # ------------------------------------------------------------------ broad phase
@@ -543,9 +579,21 @@ class PairSet:
                 ri, gw = np.nonzero(lbw < np.maximum(best, thr)[:, None])
             else:
                 ri, gw = np.nonzero(lbw < thr)
+            if len(ri):  # the links' clusters, then the clusters' spheres
+                ch = self.wl_clusters[gw // self.O]  # (C, K) cluster ids (pad: -1)
+                m = ch >= 0
+                ri = np.broadcast_to(ri[:, None], ch.shape)[m]
+                o = np.broadcast_to((gw % self.O)[:, None], ch.shape)[m]
+                cl = ch[m]
+                sdc = self.world.signed_distance_numpy_one(X[ri, self.rep[cl]], o)
+                if exact:
+                    np.minimum.at(best, ri, sdc - self.r_rep[cl])
+                    keep = sdc - self.B[cl] < np.maximum(best, thr)[ri]
+                else:
+                    keep = sdc - self.B[cl] < thr
+                ri, o = ri[keep], o[keep]
+                ww = self.cw_pad[cl[keep]]  # (C, N) places in W (pad: len(W))
             if len(ri):
-                o = gw % self.O
-                ww = self.w_pad[gw // self.O]  # (C, N) places in W (pad: len(W))
                 C, N = ww.shape
                 d = self.world.signed_distance_numpy_one(
                     X[ri[:, None], self.W_ext[ww]].reshape(-1, 3), np.repeat(o, N)
@@ -561,7 +609,7 @@ class PairSet:
             # link pairs
             xr = X[:, self.rep_L]
             dv = xr[:, self.la] - xr[:, self.lb]
-            n = np.sqrt(np.einsum("rgk,rgk->rg", dv, dv))
+            n = np.sqrt(_dot3(dv, dv))
             lbL = n - (self.B_L[self.la] + self.B_L[self.lb])
             if exact:
                 np.minimum(best, (n - (self.r_rep_L[self.la] + self.r_rep_L[self.lb])).min(1),
@@ -575,7 +623,7 @@ class PairSet:
             ri, gi = np.broadcast_to(ri[:, None], ch.shape)[m], ch[m]
             a, b = self.ga[gi], self.gb[gi]
             dv = X[ri, self.rep[a]] - X[ri, self.rep[b]]
-            n = np.sqrt(np.einsum("ck,ck->c", dv, dv))
+            n = np.sqrt(_dot3(dv, dv))
             if exact:
                 np.minimum.at(best, ri, n - (self.r_rep[a] + self.r_rep[b]))
                 keep = n - (self.B[a] + self.B[b]) < np.maximum(best, thr)[ri]
@@ -585,7 +633,7 @@ class PairSet:
             r_, kk = ri[keep], self.self_pad[gi[keep]]  # (C, K)
             if len(r_):
                 dv = X[r_[:, None], self.I_ext[kk]] - X[r_[:, None], self.J_ext[kk]]
-                d = np.sqrt(np.einsum("cpk,cpk->cp", dv, dv)) - self.rsum_ext[kk]
+                d = np.sqrt(_dot3(dv, dv)) - self.rsum_ext[kk]
                 np.minimum.at(best, r_, d.min(1))
                 ci, pj = np.nonzero(d < thr)
                 if len(ci):
@@ -619,7 +667,7 @@ class PairSet:
         if len(g):
             kk = self.self_pad[g].reshape(-1)
             dv = X[:, self.I_ext[kk]] - X[:, self.J_ext[kk]]
-            d = np.sqrt(np.einsum("rpk,rpk->rp", dv, dv)) - self.rsum_ext[kk]
+            d = np.sqrt(_dot3(dv, dv)) - self.rsum_ext[kk]
             out = np.minimum(out, d.min(1))
         sphere_pin = np.isin(np.array(self.links)[self.sphere_link], list(pinned))
         if self.O and sphere_pin[self.W].any():
@@ -643,7 +691,7 @@ class PairSet:
             r_, kk = ri[self_], k[self_]
             i, j = self.I[kk], self.J[kk]
             diff = X[r_, i] - X[r_, j]
-            nrm = np.sqrt((diff * diff).sum(-1, keepdims=True))
+            nrm = np.sqrt(_dot3(diff, diff))[:, None]
             u = diff / np.where(nrm > 0, nrm, 1.0)
             g[self_] = self._pull(r_, i, u, X, P, JA) - self._pull(r_, j, u, X, P, JA)
         if (~self_).any():
@@ -932,7 +980,7 @@ def _swept_out(robot, problem, opt, q, tgt, kin, pairs, margin) -> np.ndarray:
             d = np.minimum(d, sd.reshape(len(tb), -1).min(1))
         if len(I):
             dv = Xs[:, sw_col] - X[tb][:, st_end]
-            d = np.minimum(d, (np.sqrt(np.einsum("npk,npk->np", dv, dv)) - rs).min(1))
+            d = np.minimum(d, (np.sqrt(_dot3(dv, dv)) - rs).min(1))
         move = (rho[tb] * abs(scale) * width / 2) if revolute else abs(scale) * width / 2
         ruled_out = d + move + 3 * slack[tb] < margin
         undecided = ~ruled_out
@@ -1183,7 +1231,6 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
     """:func:`difik.ik.solve` with clearance: the plain solve, the answers' clearance measured
     on the sphere model, then the penalty loop for the answers closer than ``margin`` (see the
     module docs)."""
-    import time
 
     from ..errors import InputTypeError, InvalidArgumentError
     from . import numerical
@@ -1269,7 +1316,6 @@ def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, we
     """The collision-aware solve of a robot off the CPU (CUDA): the plain solve, then
     :func:`solve_rows` (the sphere model through autograd) for the answers closer than
     ``margin``, from the answer, seed-table entries and random seeds."""
-    import time
 
     from . import numerical
     from .result import IKResult, evaluate
