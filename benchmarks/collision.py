@@ -20,11 +20,14 @@ obstacles as coal shapes attached to the world, the self-collision pairs of
 - ``casadi``: ``solve_casadi`` with the same world on 20 targets (goal >= 95%, 0 dishonest):
   IPOPT with hard clearance constraints on the sphere model.
 
-Every collision-aware success is judged on the returned ``q`` by difik's sphere model; coal then
-checks it on the meshes ("dishonest": a success coal finds in collision). The targets come from
-configurations coal finds clear, but the spheres enclose the meshes by ~1 cm, so some targets
-cannot be met on the spheres at all: the ``ik`` section says how many failures difik proves out
-of reach, and the success among the targets whose source configuration is clear on the spheres.
+Every collision-aware success is judged on the returned ``q`` by difik's model: the spheres,
+and where they are closer than the margin, coal on the convex hulls of the collision elements
+(the narrow phase, :mod:`difik.narrow`); coal then checks it on the meshes themselves
+("dishonest": a success coal finds in collision). The targets come from configurations coal
+finds clear on the meshes; the spheres enclose the meshes by ~1 cm, the hulls by a fraction of
+a millimetre, so a handful of targets may not be met on difik's model at all: the ``ik``
+section says how many failures difik proves out of reach on it, and the success among the
+targets whose source configuration is clear on it.
 
 cuRobo publishes (GPU, Franka, batch of 100): collision-free IK in 2.73 ms at 100% against
 2.60 ms without collisions; quoted beside difik's CPU figures.
@@ -137,6 +140,10 @@ def section_distances(n: int, seed: int) -> dict:
     cw = coal_ref.world_distance(q.numpy())
     cs = coal_ref.self_distance(q.numpy())
     t_coal = time.perf_counter() - t0
+    t0 = time.perf_counter()  # the narrow phase on every pair (the IK asks it near contact only)
+    hw = difik.collision.min_distance(robot, q, world=world, self_collision=False,
+                                      hulls_below=1.0).numpy()
+    t_hull = time.perf_counter() - t0
     dw, ds = dw.numpy(), ds.numpy()
     hit = cs <= 0
     # conservative: never above coal's clearance; in penetration (coal < 0: depths differ in
@@ -148,6 +155,9 @@ def section_distances(n: int, seed: int) -> dict:
             "coal_self_collisions": int(hit.sum()),
             "flagged": float((ds[hit] <= 0).mean()) if hit.any() else float("nan"),
             "false_alarms": float((ds[~hit] <= 0).mean()),
+            "hulls_conservative": float(np.where(cw > 0, hw <= cw + 1e-9, hw <= 1e-9).mean()),
+            "hulls_median_gap_m": float(np.median(cw - hw)),
+            "ms_per_config_hulls_world": 1e3 * t_hull / n,
             "ms_per_config_difik": 1e3 * (t_world + t_self) / n,
             "ms_per_config_coal": 1e3 * t_coal / n}
 
@@ -206,11 +216,12 @@ def section_ik(n: int, seed: int, single_n: int) -> dict:
     out["time_ratio"] = t_safe / t_plain
     # why the collision-aware failures fail: the targets come from configurations clear on
     # coal's meshes, but the spheres enclose the meshes by ~1 cm
-    d_src = difik.collision.min_distance(robot, q_true, world=world, self_collision=True)
+    d_src = difik.collision.min_distance(robot, q_true, world=world, self_collision=True,
+                                         hulls_below=0.0)
     src_clear = (d_src >= 0).numpy()
     ok = safe.success.numpy()
     proven = int(safe.extra.get("infeasible", 0))
-    out["analysis"] = {"source_clear_on_spheres": int(src_clear.sum()),
+    out["analysis"] = {"source_clear_on_model": int(src_clear.sum()),
                        "failures": int((~ok).sum()),
                        "proven_out_of_reach": proven,
                        "failures_with_clear_source": int((~ok & src_clear).sum()),
@@ -254,14 +265,14 @@ def section_casadi(n: int, seed: int) -> dict:
     q = res.q.numpy()
     coal_hit = (coal_ref.world_distance(q) <= 0) | (coal_ref.self_distance(q) <= 0)
     ok = res.success.numpy()
-    src_clear = (difik.collision.min_distance(robot, q_true, world=world, self_collision=True)
-                 >= 0).numpy()
+    src_clear = (difik.collision.min_distance(robot, q_true, world=world, self_collision=True,
+                                              hulls_below=0.0) >= 0).numpy()
     return {"n": n, "success": float(ok.mean()), "dishonest": int((ok & coal_hit).sum()),
             "inside_limits": bool(robot.within_limits(res.q).all()),
             "min_distance_min_of_successes": float(res.min_distance[res.success].min())
             if ok.any() else float("nan"),
             "constrained": int(res.extra["constrained"].sum()),
-            "source_clear_on_spheres": int(src_clear.sum()),
+            "source_clear_on_model": int(src_clear.sum()),
             "success_clear_source": float(ok[src_clear].mean()) if src_clear.any() else 1.0,
             "ms_per_target": 1e3 * t / n, "build_s": t_build}
 
@@ -294,6 +305,10 @@ def main(argv=None):
               f"coal finds contact ({d['world_contacts_coal']}), difik <= 0), "
               f"coal - difik median {100 * d['median_gap_m']:.2f} cm (goal <= 2 cm), p90 "
               f"{100 * d['p90_gap_m']:.2f} cm")
+        print(f"  the narrow phase (coal on the convex hulls, where the IK finds the spheres "
+              f"too close): <= coal on {100 * d['hulls_conservative']:.1f}%, median "
+              f"{1e3 * d['hulls_median_gap_m']:.2f} mm below the meshes "
+              f"({d['ms_per_config_hulls_world']:.2f} ms a configuration on all world pairs)")
         print(f"  self-collision: coal finds {d['coal_self_collisions']}, difik flags "
               f"{100 * d['flagged']:.1f}% of them (goal >= 99%); difik flags "
               f"{100 * d['false_alarms']:.1f}% of the others")
@@ -314,14 +329,14 @@ def main(argv=None):
         print(f"  time, collision-aware / plain: {r['time_ratio']:.2f}x (goal <= 5x)")
         a = r["analysis"]
         print(f"  the collision-aware failures ({a['failures']}): {a['proven_out_of_reach']} "
-              "proven out of reach on the sphere model (hand spheres in an obstacle at the "
-              "target pose, or the last joint's sweep), "
-              f"{a['failures_with_clear_source']} with a source configuration clear on the "
-              f"spheres ({a['source_clear_on_spheres']} of {args.ik_n} sources are: the spheres "
-              "enclose the meshes by ~1 cm)")
+              "proven out of reach on difik's model (the links rigid with the hand in an "
+              "obstacle at the target pose, on the hulls), "
+              f"{a['failures_with_clear_source']} with a source configuration clear on "
+              f"difik's model ({a['source_clear_on_model']} of {args.ik_n} sources are: spheres, "
+              "and the hulls where the spheres touch)")
         print(f"  success among targets not proven out of reach: "
               f"{100 * a['success_not_proven_out_of_reach']:.1f}%; among targets whose source "
-              f"is clear on the spheres: {100 * a['success_clear_source']:.1f}% (goal >= 99%); "
+              f"is clear on difik's model: {100 * a['success_clear_source']:.1f}%; "
               f"{a['plain_too_close']} plain answers too close on the spheres, "
               f"{a['repaired']} repaired")
         if "single" in args.sections:
@@ -338,8 +353,8 @@ def main(argv=None):
                   f"dishonest {c['dishonest']}, inside limits {c['inside_limits']}, "
                   f"{c['constrained']} needed the constraints, "
                   f"{c['ms_per_target']:.1f} ms/target (the NLP built once: "
-                  f"{c['build_s']:.1f} s); success among the {c['source_clear_on_spheres']} "
-                  f"targets whose source is clear on the spheres: "
+                  f"{c['build_s']:.1f} s); success among the {c['source_clear_on_model']} "
+                  f"targets whose source is clear on difik's model: "
                   f"{100 * c['success_clear_source']:.1f}%\n")
         except (TypeError, NotImplementedError, difik.errors.DifikError) as exc:
             print(f"solve_casadi with collisions: not available ({exc})\n")

@@ -1,12 +1,12 @@
-"""Learned FK and IK against the chain: the shipped Panda models beside IKFlow, refinement,
-training time; optionally difik's library defaults retrained.
+"""Learned FK and IK against the chain: every shipped model (Panda, UR5, SO-101) beside
+IKFlow, refinement, training time; optionally difik's library defaults retrained.
 
     python benchmarks/learned.py [--quick] [--n 2000] [--refine-targets 1000] [--json out.json]
     python benchmarks/learned.py --library-defaults [--robots panda planar_2r ...]
     python benchmarks/learned.py --fk-study 4
 
-Default: the models shipped with difik (``difik.learn.pretrained("panda")`` and ``kind="fk"``),
-evaluated on held-out data (FK of uniform configurations drawn with ``difik.learn.EVAL_SEED``,
+Default: the models shipped with difik (``difik.learn.pretrained(name)`` and ``kind="fk"`` for
+every name of ``difik.learn.pretrained.available()``), evaluated on held-out data (FK of uniform configurations drawn with ``difik.learn.EVAL_SEED``,
 a seed the training streams never use):
 
 - IK: the answer (best of K hypotheses by FK) with and without the model's built-in
@@ -147,84 +147,121 @@ def print_tables(fk: list[dict], ik: list[dict]):
 
 
 def shipped(args) -> dict:
-    """The shipped Panda models on held-out data, IKFlow beside them, and the refinement."""
+    """Every shipped model on held-out data, IKFlow beside the Panda's, and the refinement."""
+    from difik.learn.pretrained import available  # noqa: PLC0415
+
+    names = sorted({name for name, _ in available()}, key=lambda x: (x != "panda", x))
+    kinds = set(available())
+    n = args.n or (500 if args.quick else 2000)
+    n_ref = args.refine_targets or (50 if args.quick else 1000)
+    t0 = time.perf_counter()
+    out = {}
+    ik_rows_, fk_rows_, info = [], [], {}
+    for name in names:
+        robot = difik.load(name)
+        out[name] = {}
+        if (name, "ik") in kinds:
+            ik = learn.pretrained(name)
+            info[name, "ik"] = _training(name, "ik", robot)
+            targets = learn.ik_targets(robot, n, seed=learn.EVAL_SEED, target=ik.target)
+            rows = {}
+            for steps in sorted({0, ik.refine_steps}):
+                t1 = time.perf_counter()
+                rows[steps] = learn.hypothesis_report(ik, robot, targets, steps=steps)
+                rows[steps]["time_s"] = time.perf_counter() - t1
+                ik_rows_.append((name, ik.target, steps, rows[steps]))
+            out[name]["ik"] = {str(k): v for k, v in rows.items()}
+        if (name, "fk") in kinds:
+            fk = learn.pretrained(name, kind="fk")
+            info[name, "fk"] = _training(name, "fk", robot)
+            fkm = learn.held_out_report(fk, robot, n=n)
+            fk_rows_.append((name, fk.config["hidden"], fkm))
+            out[name]["fk"] = fkm
+
+    print(f"\n### Learned IK: {n} held-out reachable targets per robot (seed {learn.EVAL_SEED})\n")
+    print("'net alone' is the model's answer with steps=0 (the best of its K hypotheses by FK, "
+          "no numerical refinement); the next row adds its built-in Gauss-Newton steps on the "
+          "exact FK.\n")
+    print("| robot | model | target | mean pos [mm] | median | p90 | mean rot [deg] | median | p90 "
+          "| inside limits | within 10 mm & 2 deg | all K: mean pos [mm] / rot [deg] | "
+          "good hyp./target | diversity [rad] | time [ms/target] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, target, steps, r in ik_rows_:
+        label = (f"difik net alone (K={r['K']}, best by FK)" if steps == 0 else
+                 f"difik net + {steps} built-in Gauss-Newton steps (K={r['K']})")
+        rot = (f"{r['rot_mean_deg']:.3f} | {r['rot_median_deg']:.3f} | {r['rot_p90_deg']:.3f}"
+               if target == "pose" else "- | - | -")
+        all_rot = f"{r['all_rot_mean_deg']:.2f}" if target == "pose" else "-"
+        print(f"| {name} | {label} | {target} | {r['pos_mean_mm']:.3f} | "
+              f"{r['pos_median_mm']:.3f} | {r['pos_p90_mm']:.3f} | {rot} | "
+              f"{100 * r['inside_limits']:.1f}% | {100 * r['within_10mm_2deg']:.1f}% | "
+              f"{r['all_pos_mean_mm']:.2f} / {all_rot} | {r['good_per_target']:.2f} | "
+              f"{r['diversity_rad']:.3f} | {1e3 * r['time_s'] / n:.3f} |")
+    for label, (p, rr) in IKFLOW_PANDA.items():
+        print(f"| panda | {label} | pose | {p} | - | - | {rr} | - | - | 100% | - | (its figures "
+              f"average all sampled solutions) | - | - | - |")
+    print("\n(IKFlow publishes no UR5 or SO-101 model; its Panda figures are quoted, not run.)")
+
+    print(f"\n### Learned FK: {n} held-out configurations per robot\n")
+    print("| robot | model | pos MAE [mm] | median | max | rot mean [deg] | median | lin. Jacobian "
+          "rel. err | ang. Jacobian rel. err |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, hidden, fkm in fk_rows_:
+        rot = (f"{fkm['rot_mean_deg']:.3f} | {fkm['rot_median_deg']:.3f}"
+               if fkm["rot_mean_deg"] is not None else "- | -")
+        ang = (f"{100 * fkm['jac_rel_angular']:.2f}%" if fkm["jac_rel_angular"] is not None
+               else "-")
+        print(f"| {name} | difik FK net {hidden} | {fkm['pos_mae_mm']:.3f} | "
+              f"{fkm['pos_median_mm']:.3f} | {fkm['pos_max_mm']:.2f} | {rot} | "
+              f"{100 * fkm['jac_rel']:.2f}% | {ang} |")
+
+    print("\n### Training (stored in each checkpoint)\n")
+    for (name, kind), tr in info.items():
+        print(f"- {name} {kind}: {tr.get('train_minutes', float('nan')):.1f} min, "
+              f"{tr.get('samples', '?')} samples, {tr.get('threads', '?')} thread(s) on "
+              f"{tr.get('machine', '?')}; `{tr.get('command', '?')}`")
+
+    refine = {}
+    for name in names:
+        if (name, "ik") not in kinds:
+            continue
+        robot = difik.load(name)
+        ik = learn.pretrained(name)
+        rt = learn.ik_targets(robot, n_ref, seed=learn.EVAL_SEED + 1, target=ik.target)
+        gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+        ref_rows = []
+
+        def add(label, res):
+            ref_rows.append(dict(method=label, success=res.success_rate,
+                                 iters_mean=float(res.iterations.float().mean()),
+                                 evals=res.extra["evaluations"] / n_ref, time_s=res.time_s))
+
+        add("solver, default random seeding", difik.ik.solve(robot, rt, generator=gen()))
+        steps = ik.refine_steps
+        ik.refine_steps = 0
+        add("net alone as seed + solver", learn.refine(robot, ik, rt, generator=gen()))
+        ik.refine_steps = steps
+        add(f"net + {steps} GN steps as seed + solver", learn.refine(robot, ik, rt,
+                                                                     generator=gen()))
+        print(f"\n### Refinement, {name}: {n_ref} {ik.target} targets, difik.ik.solve at "
+              f"1e-5 m / 1e-4 rad\n")
+        print("| seeding | success | iterations (mean) | FK+J evals / target | time [s] |")
+        print("|---|---|---|---|---|")
+        for r in ref_rows:
+            print(f"| {r['method']} | {100 * r['success']:.1f}% | {r['iters_mean']:.2f} | "
+                  f"{r['evals']:.1f} | {r['time_s']:.2f} |")
+        refine[name] = ref_rows
+    print(f"\n(evaluation {time.perf_counter() - t0:.0f} s)")
+    return {"models": out, "refine": refine,
+            "training": {f"{k[0]}/{k[1]}": v for k, v in info.items()},
+            "ikflow_published": IKFLOW_PANDA}
+
+
+def _training(name, kind, robot) -> dict:
     from difik.learn.checkpoint import load_checkpoint_dict  # noqa: PLC0415
     from difik.learn.pretrained import pretrained_path  # noqa: PLC0415
 
-    robot = difik.load("panda")
-    n = args.n or (500 if args.quick else 2000)
-    n_ref = args.refine_targets or (50 if args.quick else 1000)
-    ik = learn.pretrained("panda")
-    fk = learn.pretrained("panda", kind="fk")
-    info = {k: load_checkpoint_dict(pretrained_path("panda", k), robot).get("training", {})
-            for k in ("ik", "fk")}
-    targets = learn.ik_targets(robot, n, seed=learn.EVAL_SEED)
-    t0 = time.perf_counter()
-    rows = {}
-    for steps in (0, ik.refine_steps):
-        t1 = time.perf_counter()
-        rows[steps] = learn.hypothesis_report(ik, robot, targets, steps=steps)
-        rows[steps]["time_s"] = time.perf_counter() - t1
-    fkm = learn.held_out_report(fk, robot, n=n)
-
-    print(f"\n### Learned IK, Panda: {n} held-out reachable targets (seed {learn.EVAL_SEED})\n")
-    print("| model | mean pos [mm] | median | p90 | mean rot [deg] | median | p90 | inside limits "
-          "| within 10 mm & 2 deg | all K: mean pos [mm] / rot [deg] | good hyp./target | "
-          "diversity [rad] | time [ms/target] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for steps, r in rows.items():
-        label = (f"difik net alone (K={r['K']}, best by FK)" if steps == 0 else
-                 f"difik net + {steps} built-in Gauss-Newton steps (K={r['K']})")
-        print(f"| {label} | {r['pos_mean_mm']:.3f} | {r['pos_median_mm']:.3f} | "
-              f"{r['pos_p90_mm']:.3f} | {r['rot_mean_deg']:.3f} | {r['rot_median_deg']:.3f} | "
-              f"{r['rot_p90_deg']:.3f} | {100 * r['inside_limits']:.1f}% | "
-              f"{100 * r['within_10mm_2deg']:.1f}% | {r['all_pos_mean_mm']:.2f} / "
-              f"{r['all_rot_mean_deg']:.2f} | {r['good_per_target']:.2f} | "
-              f"{r['diversity_rad']:.3f} | {1e3 * r['time_s'] / n:.3f} |")
-    for label, (p, rr) in IKFLOW_PANDA.items():
-        print(f"| {label} | {p} | - | - | {rr} | - | - | 100% | - | (its figures average all "
-              f"sampled solutions) | - | - | - |")
-    tr = info["ik"]
-    print(f"\nIK training: {tr.get('train_minutes', float('nan')):.1f} min, "
-          f"{tr.get('samples', '?')} samples, {tr.get('threads', '?')} thread(s) on "
-          f"{tr.get('machine', '?')}; command: `{tr.get('command', '?')}`")
-
-    print(f"\n### Learned FK, Panda: {fkm['n']} held-out configurations\n")
-    print("| model | pos MAE [mm] | median | max | rot mean [deg] | median | lin. Jacobian rel. "
-          "err | ang. Jacobian rel. err |")
-    print("|---|---|---|---|---|---|---|---|")
-    print(f"| difik FK net {fk.config['hidden']} | {fkm['pos_mae_mm']:.3f} | "
-          f"{fkm['pos_median_mm']:.3f} | {fkm['pos_max_mm']:.2f} | {fkm['rot_mean_deg']:.3f} | "
-          f"{fkm['rot_median_deg']:.3f} | {100 * fkm['jac_rel']:.2f}% | "
-          f"{100 * fkm['jac_rel_angular']:.2f}% |")
-    tr = info["fk"]
-    print(f"\nFK training: {tr.get('train_minutes', float('nan')):.1f} min, "
-          f"{tr.get('samples', '?')} samples; command: `{tr.get('command', '?')}`")
-
-    rt = learn.ik_targets(robot, n_ref, seed=learn.EVAL_SEED + 1)
-    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
-    ref_rows = []
-
-    def add(label, res):
-        ref_rows.append(dict(method=label, success=res.success_rate,
-                             iters_mean=float(res.iterations.float().mean()),
-                             evals=res.extra["evaluations"] / n_ref, time_s=res.time_s))
-
-    add("solver, default random seeding", difik.ik.solve(robot, rt, generator=gen()))
-    steps = ik.refine_steps
-    ik.refine_steps = 0
-    add("net alone as seed + solver", learn.refine(robot, ik, rt, generator=gen()))
-    ik.refine_steps = steps
-    add(f"net + {steps} GN steps as seed + solver", learn.refine(robot, ik, rt, generator=gen()))
-    print(f"\n### Refinement, Panda: {n_ref} targets, difik.ik.solve at 1e-5 m / 1e-4 rad\n")
-    print("| seeding | success | iterations (mean) | FK+J evals / target | time [s] |")
-    print("|---|---|---|---|---|")
-    for r in ref_rows:
-        print(f"| {r['method']} | {100 * r['success']:.1f}% | {r['iters_mean']:.2f} | "
-              f"{r['evals']:.1f} | {r['time_s']:.2f} |")
-    print(f"\n(evaluation {time.perf_counter() - t0:.0f} s)")
-    return {"ik": {str(k): v for k, v in rows.items()}, "fk": fkm, "refine": ref_rows,
-            "training": info, "ikflow_published": IKFLOW_PANDA}
+    return load_checkpoint_dict(pretrained_path(name, kind), robot).get("training", {})
 
 
 def fk_study(minutes: float) -> dict:

@@ -979,10 +979,43 @@ def distances(robot, q, world: World | None = None, self_collision=True,
 
 
 def min_distance(robot, q, world: World | None = None, self_collision=True,
-                 include_fixed_links: bool = False, model: CollisionModel | None = None
-                 ) -> torch.Tensor:
+                 include_fixed_links: bool = False, model: CollisionModel | None = None,
+                 hulls_below: float | None = None) -> torch.Tensor:
     """``(*batch,)`` the smallest signed distance [m] over the checked pairs (negative:
     penetration; +inf when nothing is checked), differentiable in ``q``. Arguments as
-    :func:`distances`."""
-    return distances(robot, q, world=world, self_collision=self_collision,
-                     include_fixed_links=include_fixed_links, model=model).min
+    :func:`distances`, and:
+
+    Args:
+        hulls_below: a distance [m]: the link pairs (and link-obstacle pairs) that the spheres
+            put closer than this are measured again by coal on the convex hulls of their
+            collision elements (:mod:`difik.narrow`), and take the larger of the two values,
+            still a lower bound of the meshes' own distance and far tighter near contact
+            (point clouds keep their spheres). ``difik.ik.solve(..., margin=m)`` reports
+            ``min_distance`` with ``hulls_below=m``. Not differentiable: ``q`` must not require
+            grad; the robot's own pairs and model only (``model=None``,
+            ``include_fixed_links=False``).
+    """
+    if hulls_below is None:
+        return distances(robot, q, world=world, self_collision=self_collision,
+                         include_fixed_links=include_fixed_links, model=model).min
+    from .ik import clearance
+
+    below = float(hulls_below)
+    if not math.isfinite(below):
+        raise InvalidArgumentError(f"hulls_below must be a finite distance [m], got "
+                                   f"{hulls_below!r}")
+    if model is not None or include_fixed_links:
+        raise InvalidArgumentError("hulls_below= takes the robot's own collision model and "
+                                   "pairs (model=None, include_fixed_links=False)")
+    q = robot.as_q(q)
+    if q.requires_grad and torch.is_grad_enabled():
+        raise InvalidArgumentError("hulls_below= is not differentiable: pass a q that does "
+                                   "not require grad (or leave hulls_below=None)")
+    if world is not None and not isinstance(world, World):
+        raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
+    kin = clearance._kinematics(robot)
+    pairs = clearance._pair_set(robot, world, bool(self_collision))
+    nar = clearance._narrow(robot, kin, pairs)
+    q_np = q.detach().reshape(-1, robot.dof).cpu().double().numpy()
+    d = clearance._measure(pairs, nar, kin, below)(q_np)
+    return torch.as_tensor(d, dtype=robot.dtype, device=robot.device).reshape(q.shape[:-1])

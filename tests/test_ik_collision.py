@@ -42,15 +42,16 @@ def world():
 @pytest.fixture(scope="module")
 def cases(panda, world):
     """Targets of configurations the sphere model finds clear by 2 cm (so a clear answer exists)
-    whose plain IK answer is in collision by the same model."""
-    q = panda.sample(600, gen(1))
+    whose plain IK answer is in collision by the same model and by the convex hulls."""
+    q = panda.sample(2000, gen(1))
     d = difik.collision.min_distance(panda, q, world=world, self_collision=True)
-    q = q[d > 0.02][:120]
+    q = q[d > 0.02][:400]
     T = panda.fk(q)
     plain = ik.solve(panda, T, generator=gen(2))
-    dp = difik.collision.min_distance(panda, plain.q, world=world, self_collision=True)
-    hit = dp < 0
-    assert int(hit.sum()) >= 3, "the scene should put some plain answers in collision"
+    dp = difik.collision.min_distance(panda, plain.q, world=world, self_collision=True,
+                                      hulls_below=0.0)
+    hit = dp < 0  # in collision for the hulls too
+    assert int(hit.sum()) >= 8, "the scene should put some plain answers in collision"
     return T[hit][:8], plain
 
 
@@ -66,7 +67,8 @@ def test_answers_keep_clear_and_say_so(panda, world, cases):
     res = ik.solve(panda, T, world=world, self_collision=True, generator=gen(3))
     assert res.min_distance is not None and res.min_distance.shape == T.shape[:1]
     # the flags recomputed from the returned q
-    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True)
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True,
+                                     hulls_below=0.0)
     torch.testing.assert_close(res.min_distance, d, rtol=0, atol=1e-12)
     Tq = panda.fk(res.q)
     pos = (Tq[:, :3, 3] - T[:, :3, 3]).norm(dim=-1)
@@ -201,7 +203,7 @@ def test_float32_robot_and_batch_shapes_through_the_cpu_path(panda, world, cases
     assert res.q.dtype == torch.float32 and res.min_distance.dtype == torch.float32
     assert res.q.shape == (2, 2, 7) and res.min_distance.shape == (2, 2)
     d = difik.collision.min_distance(panda, res.q.double().reshape(4, 7), world=world,
-                                     self_collision=True)
+                                     self_collision=True, hulls_below=0.0)
     assert bool((res.success.reshape(4) <= (d >= 0)).all())  # success only where clear
     assert torch.allclose(res.min_distance.reshape(4).double(), d, atol=1e-6)
 
@@ -209,7 +211,8 @@ def test_float32_robot_and_batch_shapes_through_the_cpu_path(panda, world, cases
 def test_position_targets_with_collisions(panda, world, cases):
     T, _ = cases
     res = ik.solve(panda, T[:, :3, 3], world=world, self_collision=True, generator=gen(13))
-    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True)
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True,
+                                     hulls_below=0.0)
     torch.testing.assert_close(res.min_distance, d, rtol=0, atol=1e-12)
     pos = (panda.fk(res.q)[:, :3, 3] - T[:, :3, 3]).norm(dim=-1)
     assert bool((res.success == ((pos <= POS_TOL) & (d >= 0))).all())
@@ -269,7 +272,8 @@ def test_solve_casadi_keeps_clear_and_says_so(panda, world, cases):
     says so."""
     T, _ = cases
     res = ik.solve_casadi(panda, T[:5], world=world, self_collision=True)
-    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True)
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=True,
+                                     hulls_below=0.0)
     torch.testing.assert_close(res.min_distance, d, rtol=0, atol=1e-12)
     Tq = panda.fk(res.q)
     pos = (Tq[:, :3, 3] - T[:5, :3, 3]).norm(dim=-1)

@@ -86,8 +86,9 @@ where a few pairs are near), so an answer that meets the constraints is clear on
 model, which is itself conservative. The box field is non-smooth only inside the box, where no
 answer stays. Every constraint is present for every start (no active set to refresh): the NLP
 is built once per robot, world and pairs (seconds, cached) and the constraints cost ~70k SX
-instructions per evaluation. ``min_distance`` and ``success`` are recomputed on the sphere
-model from the returned ``q``, never taken from IPOPT.
+instructions per evaluation. ``min_distance`` and ``success`` are recomputed from the
+returned ``q``, never taken from IPOPT, as :func:`difik.ik.solve` does (the spheres, and coal on
+the convex hulls for the pairs the spheres put closer than ``margin``).
 """
 
 from __future__ import annotations
@@ -669,9 +670,11 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         the tolerances and was only refined); ``time_s``. ``extra`` holds ``starts`` and
         ``solves`` (IPOPT calls) per target, and with ``q_ref`` also ``q_ref_distance``
         (:func:`joint_distance` of the answer: the baseline cost). With ``world`` or
-        ``self_collision``: ``min_distance (*batch,)`` [m], the least sphere-model distance of
-        the returned ``q`` over the checked pairs (recomputed, not IPOPT's), which ``success``
-        requires to be ``>= margin``; ``extra["constrained"]`` says which targets needed the
+        ``self_collision``: ``min_distance (*batch,)`` [m], the least distance of the returned
+        ``q`` over the checked pairs (recomputed, not IPOPT's: the spheres, raised to the convex
+        hulls' distance where the spheres are below ``margin``, as
+        ``difik.collision.min_distance(..., hulls_below=margin)``), which ``success`` requires
+        to be ``>= margin``; ``extra["constrained"]`` says which targets needed the
         constrained problem.
 
     Raises:
@@ -796,11 +799,10 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
              "solves": torch.as_tensor(n_solves).reshape(batch)}
     min_distance = None
     if clear:  # measured on the sphere model at the returned q
-        from .clearance import _kinematics, _pair_set
+        from .clearance import measure_function
 
         qm = q.detach().reshape(n, dof).cpu().double().numpy()
-        dm = _pair_set(robot, world, self_collision).min(_kinematics(robot).positions(qm)) \
-            if n else np.zeros(0)
+        dm = measure_function(robot, world, self_collision, margin)(qm)
         success = success & torch.as_tensor(dm >= margin, device=success.device).reshape(batch)
         min_distance = torch.as_tensor(dm, dtype=robot.dtype, device=robot.device).reshape(batch)
         extra["constrained"] = torch.as_tensor(constrained if n else np.zeros(0, bool)
@@ -826,11 +828,12 @@ def _clear_answers(robot, prob, opt, targets, kind, q_out, status, iterations, n
     """The answers of :func:`solve_casadi` kept ``margin`` clear (its docstring): ``q_out`` and
     the per-target records are updated in place for the targets that needed the constrained
     NLP; returns the sphere-model clearance of every answer and which were constrained."""
-    from .clearance import _kinematics, _pair_set
+    from .clearance import _kinematics, _pair_set, measure_function
 
     kin, pairs = _kinematics(robot), _pair_set(robot, world, self_collision)
+    measure = measure_function(robot, world, self_collision, margin)
     n = len(q_out)
-    dist = pairs.min(kin.positions(q_out)) if n else np.zeros(0)
+    dist = measure(q_out)
     constrained = np.zeros(n, dtype=bool)
     todo = [b for b in range(n) if not (dist[b] >= margin and check(q_out[b], b)[0])]
     if not todo:
@@ -839,7 +842,7 @@ def _clear_answers(robot, prob, opt, targets, kind, q_out, status, iterations, n
     table = _clear_table_seeds(robot, targets[todo], kind, kin, pairs, margin)
 
     def clearance(q):
-        return float(pairs.min(kin.positions(q[None]))[0])
+        return float(measure(q[None])[0])
 
     for t, b in enumerate(todo):
         constrained[b] = True

@@ -3,8 +3,12 @@
 :func:`difik.ik.solve` with ``world=`` or ``self_collision=True`` first solves the targets as
 usual (the SX loop or the PyTorch loop), then measures every answer's clearance with the
 robot's sphere model (:mod:`difik.collision`, conservative: a positive sphere distance is a true
-clearance of the URDF's collision geometry). Most answers are clear and stand as they are; the
-ones closer than ``margin`` to an obstacle or to another link go to the penalty loop below.
+clearance of the URDF's collision geometry). Where the spheres put a link pair (or a link and an
+obstacle) closer than ``margin``, the **narrow phase** (:class:`Narrow`, :mod:`difik.narrow`:
+coal on the convex hulls of the collision elements, also conservative and far tighter) measures
+that pair again, and the larger value stands (:func:`_measure`; what ``min_distance`` reports and
+``success`` requires). Most answers are clear and stand as they are; the ones still closer than
+``margin`` go to the penalty loop below.
 
 Each row of the loop minimises the stacked residual ``r(q) = [e(q); w_c v(q)]``: ``e`` the
 weighted task error of :func:`difik.ik.solve` and
@@ -30,10 +34,13 @@ the seed table's entries nearest the target, those clear by 1 cm first; then, fo
 still open, their rows carried on with more of those entries. A target leaves once one of its
 rows meets everything.
 
-**Targets out of reach.** Some targets cannot be met with the clearance on the sphere model at
-all (the spheres enclose the meshes by ~1 cm, so a hand pose a few mm over a table can be clear
-for the meshes and not for the spheres). Two cheap proofs skip the loop for them (they fail,
-with the plain answer): (1) the spheres rigid with a pose target's frame (a Panda's hand,
+**Targets out of reach.** Some targets cannot be met with the clearance on difik's model at
+all. With the narrow phase (the default on the CPU), the pairs pinned by a pose target are judged
+on the hulls once (:func:`_pinned_hulls`): the loop leaves out the ones clear there and skips
+targets where one touches. Without it (no coal, ``DIFIK_NARROW=0``), the spheres enclose the
+meshes by ~1 cm, so a hand pose a few mm over a table can be clear for the meshes and not for
+the spheres, and two cheap proofs on the spheres skip the loop (they fail, with the plain
+answer): (1) the spheres rigid with a pose target's frame (a Panda's hand,
 fingers and ``panda_link7``) sit where the target puts them, within ``pos_tol + rot_tol |x -
 p_frame|`` for any answer within the tolerances: if there they are closer than ``margin`` to an
 obstacle, or to a link that stands still with them, by more than twice that, nothing reaches
@@ -428,6 +435,7 @@ class _TaskRows:
         X = kin.centres(top)
         P = top.reshape(R, kin.A, 3, 4)[:, :, :, 3]
         JA = out[:, o:].reshape(R, kin.A, 6, n)
+        self.last_top = top  # the anchors' [R | p] of the last call (the narrow phase's poses)
         return e, J, X, P, JA
 
     def within(self, e, pos_tol, rot_tol):
@@ -540,6 +548,16 @@ class PairSet:
         self.Gls = len(self_pairs)
         parent = np.array(parent, dtype=np.int64)
         self.child_pad = _pad_groups(parent, self.Gls, -1)
+        # link-level ids (the narrow phase's unit): the self link pairs, then (moving link,
+        # obstacle) as Gls + w O + o for the w-th link of wl; each sphere pair's id, and where
+        # each id's sphere pairs start (they are contiguous: pairs in order, spheres by link)
+        self.sp_link = parent[seg] if len(seg) else np.zeros(0, dtype=np.int64)
+        self.self_starts = np.flatnonzero(np.r_[True, np.diff(self.sp_link) != 0]) \
+            if self.Ps else np.zeros(0, dtype=np.int64)
+        self.w_starts = np.flatnonzero(np.r_[True, np.diff(link[self.W]) != 0]) \
+            if len(self.W) else np.zeros(0, dtype=np.int64)
+        self.W_rank = np.searchsorted(self.wl, link[self.W])  # (|W|,) place of its link in wl
+        self.G = self.Gls + len(self.wl) * self.O
 
     # ------------------------------------------------------------------ all pairs
 
@@ -651,6 +669,41 @@ class PairSet:
         """``(R,)`` the least distance [m] (+inf when nothing is checked)."""
         return self.near(X)[0]
 
+    # ------------------------------------------------------------------ link level
+
+    def link_values(self, X: np.ndarray) -> np.ndarray:
+        """``(R, G)`` the least sphere distance [m] of every link-level id (a self link pair,
+        then a moving link against an obstacle; no broad phase)."""
+        R = X.shape[0]
+        out = np.full((R, self.G), math.inf)
+        if self.Ps:
+            diff = X[:, self.I] - X[:, self.J]
+            own = np.sqrt(_dot3(diff, diff)) - self.rsum
+            out[:, self.sp_link[self.self_starts]] = np.minimum.reduceat(
+                own, self.self_starts, 1)
+        if self.O and len(self.W):
+            w = self.world_values(X).reshape(R, len(self.W), self.O)
+            out[:, self.Gls:] = np.minimum.reduceat(w, self.w_starts, 1).reshape(R, -1)
+        return out
+
+    def link_of_pairs(self, k: np.ndarray) -> np.ndarray:
+        """``(K,)`` the link-level id of sphere pairs ``k``."""
+        k = np.asarray(k, dtype=np.int64)
+        out = np.empty(len(k), dtype=np.int64)
+        s = k < self.Ps
+        out[s] = self.sp_link[k[s]]
+        kk = k[~s] - self.Ps
+        out[~s] = self.Gls + self.W_rank[kk // self.O] * self.O + kk % self.O
+        return out
+
+    def describe(self, g: int):
+        """Link-level id ``g`` as ``(link a, link b, None)`` or ``(link, None, obstacle
+        index)``."""
+        if g < self.Gls:
+            return self.links[self.la[g]], self.links[self.lb[g]], None
+        w, o = divmod(g - self.Gls, self.O)
+        return self.links[self.wl[w]], None, o
+
     def pinned_min(self, X: np.ndarray, pinned: set, fixed: set) -> np.ndarray:
         """``(R,)`` the least distance over the pairs that a target pins: a sphere of a link of
         ``pinned`` (rigid with a frame whose pose is the target) against an obstacle, or
@@ -711,6 +764,109 @@ class PairSet:
         f[:, 4] = v[:, 2] * u[:, 0] - v[:, 0] * u[:, 2]
         f[:, 5] = v[:, 0] * u[:, 1] - v[:, 1] * u[:, 0]
         return (f[:, None, :] @ JA[rows, a])[:, 0]  # (K, dof)
+
+
+class Narrow:
+    """The narrow phase of a :class:`PairSet` (:mod:`difik.narrow`): coal's distances between
+    the convex hulls of the links' collision elements, and of the obstacles, for the link-level
+    ids the spheres put too close. The hulls contain the meshes and the spheres contain them
+    too, so the larger of the two distances is still a lower bound of the meshes' own."""
+
+    def __init__(self, kin: "SphereKinematics", pairs: PairSet):
+        from .. import narrow
+
+        model = kin.robot.collision
+        self.kin, self.pairs = kin, pairs
+        self.hulls = narrow.hulls(model)
+        self.frames = list(model.anchor_frames)
+        self.anchor = [self.frames.index(model.anchor[n]) for n in pairs.links]
+        self.anchor_of = {n: a for n, a in zip(pairs.links, self.anchor)}
+        obs = [narrow.obstacle_shape(o) for o in pairs.world] if pairs.O else []
+        self.obstacles = obs
+        # ids the hulls can decide (a point cloud has no shape: its spheres stand)
+        self.has = np.ones(pairs.G, dtype=bool)
+        for g in range(pairs.Gls, pairs.G):
+            self.has[g] = obs[(g - pairs.Gls) % pairs.O] is not None
+        self.calls = 0
+
+    def anchors(self, q: np.ndarray) -> np.ndarray:
+        """``(R, A, 4, 4)`` the anchor frames' poses at ``q (R, dof)``."""
+        with torch.no_grad():
+            T = self.kin.robot.fk(torch.from_numpy(np.ascontiguousarray(q, dtype=np.float64)),
+                                  frame=self.frames)
+        return T.numpy()
+
+    def values(self, T: np.ndarray, rows: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        """``(K,)`` the hull distances [m] of link-level ids ``ids`` at rows ``rows`` of the
+        anchor poses ``T (R, A, 4, 4)``."""
+        out = np.empty(len(rows))
+        p, h = self.pairs, self.hulls
+        tf = _AnchorTransforms(T)
+        for i, (r, g) in enumerate(zip(rows.tolist(), ids.tolist())):
+            a, b, o = p.describe(g)
+            Ta = tf(r, self.anchor_of[a])
+            if b is not None:
+                out[i] = h.link_link(a, b, Ta, tf(r, self.anchor_of[b]))
+            else:
+                out[i] = h.link_obstacle(a, self.obstacles[o], Ta)
+        self.calls += len(rows)
+        return out
+
+    def link_values(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+        """``(R, G)`` per link-level id the sphere distance, raised to the hull distance where
+        the spheres are below ``below`` [m] (and the hulls can decide)."""
+        V = self.pairs.link_values(X)
+        ri, g = np.nonzero((V < below) & self.has[None, :])
+        if len(ri):
+            V[ri, g] = np.maximum(V[ri, g], self.values(self.anchors(q), ri, g))
+        return V
+
+    def min(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+        """``(R,)`` the least distance [m], the hulls' where the spheres are below ``below``
+        (+inf when nothing is checked)."""
+        if not self.pairs.G:
+            return np.full(len(q), math.inf)
+        return self.link_values(q, X, below).min(1)
+
+
+class _AnchorTransforms:
+    """``(row, anchor) -> coal transform`` of poses ``T (R, A, 3 or 4, 4)``, made once each."""
+
+    def __init__(self, T):
+        from ..narrow import transform
+
+        self.T, self.transform, self.made = T, transform, {}
+
+    def __call__(self, r: int, a: int):
+        key = (r, a)
+        t = self.made.get(key)
+        if t is None:
+            t = self.made[key] = self.transform(self.T[r, a])
+        return t
+
+
+def _narrow(robot, kin, pairs) -> "Narrow | None":
+    """The :class:`Narrow` of a :class:`PairSet` (cached on it), None without coal or when
+    ``DIFIK_NARROW=0``."""
+    import os
+
+    from .. import narrow
+
+    if not narrow.available() or os.environ.get("DIFIK_NARROW", "1") == "0":
+        return None
+    nar = pairs.__dict__.get("_narrow")
+    if nar is None:
+        nar = pairs.__dict__["_narrow"] = Narrow(kin, pairs)
+    return nar
+
+
+def _point_pull(u, p, origin, JA) -> np.ndarray:
+    """``(dof,)`` the rate of ``u . p`` for a point ``p`` rigid with an anchor at ``origin``
+    whose Jacobian is ``JA (6, dof)`` (rows ``[v; w]``): the wrench ``[u; (p - o) x u]``."""
+    v0, v1, v2 = (p - origin).tolist()
+    u0, u1, u2 = u.tolist()
+    f = np.array([u0, u1, u2, v1 * u2 - v2 * u1, v2 * u0 - v0 * u2, v0 * u1 - v1 * u0])
+    return f @ JA  # (np.cross costs ~50x the six products on 3-vectors)
 
 
 #: Spheres per cluster of the broad phase (a link's spheres are split into groups this size).
@@ -847,6 +1003,41 @@ def _pinned_out(robot, problem, opt, q, tgt, on, kin, pairs, margin) -> np.ndarr
     fixed = {n for n in pairs.links if not kin.robot.collision.moving[n]}
     slack = _slack(opt, X, tgt, frames)
     return on & (pairs.pinned_min(X, pinned, fixed) + 2 * slack < margin)
+
+
+def _pinned_hulls(robot, problem, opt, q, tgt, on, kin, pairs, nar, margin, band):
+    """:func:`_pinned_out` on the narrow phase: the pinned pairs (a link rigid with a pose
+    target's frame against an obstacle or a link that stands still with it) of the plain
+    answers ``q (k, dof)`` on their targets (``on``), judged on the hulls where the spheres are
+    within ``margin + band + 2 slack``. Returns ``out (k,)`` (a pinned pair closer than
+    ``margin - 2 slack``: no answer within the tolerances clears it on difik's model) and
+    ``exempt (k, G)`` (pinned pairs clear by ``2 slack`` above ``margin``: every answer on the
+    target keeps them clear, so the loop leaves them out)."""
+    k = len(q)
+    out = np.zeros(k, dtype=bool)
+    exempt = np.zeros((k, pairs.G), dtype=bool)
+    frames = _pose_frames(robot, problem)
+    if not frames or not on.any() or not pairs.G:
+        return out, exempt
+    pinned = set()
+    for f, _ in frames:
+        pinned |= _rigid_with(robot, f)
+    fixed = {n for n in pairs.links if not kin.robot.collision.moving[n]}
+    still = pinned | fixed
+    ids = np.zeros(pairs.G, dtype=bool)
+    for g in range(pairs.G):
+        a, b, _ = pairs.describe(g)
+        ids[g] = (a in pinned and (b is None or b in still)) or (b in pinned and a in still)
+    if not ids.any():
+        return out, exempt
+    rows = np.flatnonzero(on)
+    X = kin.positions(q[rows])
+    slack = _slack(opt, X, tgt[rows], frames)
+    V = nar.link_values(q[rows], X, margin + band + 2 * float(slack.max()))
+    V = np.where(ids[None, :], V, np.inf)
+    out[rows] = (V + 2 * slack[:, None] < margin).any(1)
+    exempt[rows] = ids[None, :] & (V - 2 * slack[:, None] >= margin)
+    return out, exempt
 
 
 #: The sweep of :func:`_swept_out`: intervals of the last joint's range at the start, and how
@@ -1008,6 +1199,13 @@ TABLE_CANDIDATES = 12
 #: A row that lowered its cost by less than this fraction for PATIENCE steps in a row is stalled:
 #: it tries the task alone (if it is clear), then leaves.
 PROGRESS, PATIENCE = 1e-3, 5
+#: A row on its target whose spheres are within this of ``margin`` [m] asks the narrow phase
+#: whether its hulls are clear (the spheres stick out of the Panda's meshes by 1-2 cm).
+HULL_ASK = 0.03
+#: From this stage on (0: the first), the loop's hinges of a link pair the hulls can decide are
+#: the hulls' own distance, with its gradient from the nearest points, where they are apart
+#: (:meth:`_Repair._hulls`); before it, the spheres' (cheaper, and most targets end there).
+HULL_STAGE = 1
 
 
 class _Repair:
@@ -1019,18 +1217,31 @@ class _Repair:
         self.margin, self.thr, self.w2 = margin, margin + band, weight * weight
         self.lower, self.upper = lower, upper
         self.floor = math.sqrt(np.finfo(np.float64).eps) * 1e-2
+        self.measure = None  # the narrow phase's judge of rows on the target (or None)
+        self.nar = None  # the narrow phase (Narrow), whose hulls stand in for their spheres
 
-    def evaluate(self, q, tgt):
+    def evaluate(self, q, tgt, exempt=None):
         """Per row: task cost, hinge cost, their normal-equation pieces ``(H, b)`` each, the
-        task error and the least distance."""
+        task error and the least distance (over the pairs not ``exempt (R, G)``)."""
         e, J, X, P, JA = self.task(q, tgt)
         dmin, ri, k, d = self.pairs.near(X, self.thr, exact=False)  # exact below thr
+        if exempt is not None and len(ri):
+            keep = ~exempt[ri, self.pairs.link_of_pairs(k)]
+            if not keep.all():
+                ri, k, d = ri[keep], k[keep], d[keep]
+                dmin = np.full(len(q), self.thr)
+                np.minimum.at(dmin, ri, d)
+        hull = None
+        if self.nar is not None and len(ri):  # the hulls stand in for their spheres
+            ri, k, d, dmin, hull = self._hulls(ri, k, d, X, P, JA)
         R, n = q.shape
         Hh = np.zeros((R, n, n))
         bh = np.zeros((R, n))
         ch = np.zeros(R)
         if len(ri):
             g = self.pairs.gradients(ri, k, X, P, JA)
+            if hull is not None:  # (k = -1: a hull pair, its gradient from its nearest points)
+                g[hull[0]] = hull[1]
             vv = self.thr - d
             starts = np.flatnonzero(np.r_[True, ri[1:] != ri[:-1]])
             rows = ri[starts]
@@ -1043,15 +1254,71 @@ class _Repair:
         ct = (e * e).sum(1)
         return [ct, ch, Ht, Hh, bt, bh, e, dmin]
 
-    def run(self, q, tgt, pid, iterations):
+    def _hulls(self, ri, k, d, X, P, JA):
+        """Replace the sphere pairs of every (row, link-level id) the hulls can decide by one
+        pair on the hulls (:class:`Narrow`) where the hulls are apart: its distance, and its
+        gradient from the nearest points (each a point of its link's anchor, the direction
+        between them as in :meth:`PairSet._pull`). Where the hulls touch, the spheres stay
+        (they push the links apart). Returns the new ``(ri, k, d)`` (hull pairs with ``k =
+        -1``), the least distance per row and ``(places, gradients)`` of the hull pairs."""
+        pairs, nar = self.pairs, self.nar
+        g = pairs.link_of_pairs(k)
+        cand = nar.has[g]
+        R = X.shape[0]
+        dmin = np.full(R, self.thr)
+        if not cand.any():
+            np.minimum.at(dmin, ri, d)
+            return ri, k, d, dmin, None
+        key = ri[cand] * pairs.G + g[cand]
+        uk = np.unique(key)
+        tf = _AnchorTransforms(self.task.last_top.reshape(R, -1, 3, 4))
+        dh = np.empty(len(uk))
+        grad = np.zeros((len(uk), JA.shape[-1]))
+        apart = np.zeros(len(uk), dtype=bool)
+        for i, kk in enumerate(uk.tolist()):
+            r, gg = divmod(kk, pairs.G)
+            a, b, o = pairs.describe(gg)
+            ia = nar.anchor_of[a]
+            if b is not None:
+                ib = nar.anchor_of[b]
+                dd, pa, pb = nar.hulls.link_link(a, b, tf(r, ia), tf(r, ib), points=True)
+            else:
+                dd, pa, pb = nar.hulls.link_obstacle(a, nar.obstacles[o], tf(r, ia),
+                                                     points=True)
+            dh[i] = dd
+            if not dd > 1e-9:
+                continue
+            apart[i] = True
+            u = (pa - pb) / dd  # moving pa along u opens the gap
+            grad[i] = _point_pull(u, pa, P[r, ia], JA[r, ia])
+            if b is not None:
+                grad[i] -= _point_pull(u, pb, P[r, ib], JA[r, ib])
+        nar.calls += len(uk)
+        decided = np.zeros(len(ri), dtype=bool)
+        pos = np.searchsorted(uk, key)
+        decided[np.flatnonzero(cand)[apart[pos]]] = True
+        ri_s, k_s, d_s = ri[~decided], k[~decided], d[~decided]
+        act = apart & (dh < self.thr)  # the hull pairs whose hinge is active
+        ri_h = uk[act] // pairs.G
+        ri = np.concatenate([ri_s, ri_h])
+        k = np.concatenate([k_s, np.full(len(ri_h), -1, dtype=np.int64)])
+        d = np.concatenate([d_s, dh[act]])
+        order = np.argsort(ri, kind="stable")
+        ri, k, d = ri[order], k[order], d[order]
+        np.minimum.at(dmin, ri, d)
+        places = np.flatnonzero(order >= len(ri_s))  # where the hull pairs went
+        return ri, k, d, dmin, (places, grad[act][order[places] - len(ri_s)])
+
+    def run(self, q, tgt, pid, iterations, exempt=None):
         """Rows ``q (R, dof)`` with targets ``tgt (R, 12 F)`` of targets ``pid (R,)``: returns
-        ``q (R, dof)``, ``ok (R,)`` and the penalty cost ``(R,)`` of each row's last point."""
+        ``q (R, dof)``, ``ok (R,)`` and the penalty cost ``(R,)`` of each row's last point.
+        ``exempt (R, G)``: the link-level ids each row leaves out (judged elsewhere)."""
         opt, w2 = self.opt, self.w2
         R, n = q.shape
         q = q.copy()
         q_out, ok_out, cost_out = q.copy(), np.zeros(R, dtype=bool), np.full(R, np.inf)
         live = np.arange(R)
-        st = self.evaluate(q, tgt)
+        st = self.evaluate(q, tgt, exempt)
         mu = np.full(R, float(opt.damping))
         slow = np.zeros(R, dtype=np.int64)
         polish = np.zeros(R, dtype=bool)  # the task alone, kept clear
@@ -1060,7 +1327,12 @@ class _Repair:
         for it in range(iterations + 1):
             ct, ch, Ht, Hh, bt, bh, e, dmin = st
             cost = np.where(polish, ct, ct + w2 * ch)
-            done = self.task.within(e, opt.pos_tol, opt.rot_tol) & (dmin >= self.margin)
+            on = self.task.within(e, opt.pos_tol, opt.rot_tol)
+            done = on & (dmin >= self.margin)
+            if self.measure is not None:  # on the target and near: clear for the hulls?
+                ask = np.flatnonzero(on & ~done & (dmin > self.margin - HULL_ASK))
+                if len(ask):
+                    done[ask] = self.measure(q[ask]) >= self.margin
             q_out[live], cost_out[live] = q, ct + w2 * ch
             ok_out[live[done]] = True
             leave = np.isin(pid[live], pid[live[done]]) | (slow >= PATIENCE) & polish
@@ -1093,7 +1365,7 @@ class _Repair:
             big = np.abs(dq).max(-1, keepdims=True)
             dq *= opt.max_step / np.maximum(big, opt.max_step)
             q_c = np.minimum(np.maximum(q + dq, lo), hi)
-            sc = self.evaluate(q_c, tgt[live])
+            sc = self.evaluate(q_c, tgt[live], None if exempt is None else exempt[live])
             cost_c = np.where(polish, sc[0], sc[0] + w2 * sc[1])
             acc = cost_c < cost
             acc &= ~polish | (sc[7] >= self.margin)
@@ -1161,10 +1433,13 @@ def _target_rows(problem, idx):
     return tgt, list(problem.frames), kinds, list(problem.weights)
 
 
-def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, weight):
+def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, weight,
+            nar=None):
     """The penalty loop for targets ``bad`` (indices into ``q (N, dof)``, the plain answers):
     returns their new rows ``(k, dof)``, whether each met everything, and which were shown to
-    be out of reach (module docs)."""
+    be out of reach (module docs). With a narrow phase ``nar`` (:class:`Narrow`) the pinned
+    pairs are judged on the hulls once (exempt from the loop where they are clear) and the
+    sphere sweep is not used (it is a proof on the spheres alone)."""
     from .seeds import sampler
 
     k, dof = len(bad), robot.dof
@@ -1177,7 +1452,12 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
     # the plain answers on their targets whose pinned spheres collide: out of reach
     e = task(best_q, tgt_all)[0]
     on = task.within(e, opt.pos_tol, opt.rot_tol)
-    out = _pinned_out(robot, problem, opt, best_q, tgt_all, on, kin, pairs, margin)
+    exempt = None
+    if nar is None:
+        out = _pinned_out(robot, problem, opt, best_q, tgt_all, on, kin, pairs, margin)
+    else:
+        out, exempt = _pinned_hulls(robot, problem, opt, best_q, tgt_all, on, kin, pairs, nar,
+                                    margin, band)
     open_ = np.flatnonzero(~out)
     if not len(open_):
         return best_q, ok, out
@@ -1188,11 +1468,18 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
     # row pulls on them; a two-hand solve moves a finger off the other finger, not the feet)
     hold = unused_coordinates(robot, problem.frames)
     loop = _Repair(task, pairs, opt, margin, band, weight, lower, upper)
+    measure = _measure(pairs, nar, kin, margin)
+    if nar is not None:
+        loop.measure = measure
     sample = sampler(kin.robot, generator, lower, upper)
     n_table = sum(st[0] for st in STAGES)
     table = _table_seeds(robot, problem, open_, tgt_all[open_], kin, pairs, margin, n_table)
     if table is None:
         table = sample(len(open_) * n_table).reshape(len(open_), n_table, dof)
+    elif table.shape[1] < n_table:  # the later stages past the table's candidates: random
+        more = n_table - table.shape[1]
+        table = np.concatenate([table, sample(len(open_) * more).reshape(len(open_), more, dof)],
+                               1)
     if hold.any():  # the seeds keep the held coordinates where the plain answers have them
         table[:, :, hold] = best_q[open_][:, None, hold]
     where = np.full(k, -1, dtype=np.int64)
@@ -1200,7 +1487,10 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
     rows = best_q[open_][:, None]  # the rows carried into the next stage, per open target
     used = 0
     for s_, (n_new, iterations) in enumerate(STAGES):
-        if s_ == 1:  # targets the first stage left open that a sweep shows out of reach
+        if nar is not None:  # the hull hinges from HULL_STAGE on (they cost ~0.1 ms a pair)
+            loop.nar = nar if s_ >= HULL_STAGE else None
+        if s_ == 1 and nar is None:  # targets the first stage left open that a sweep shows
+            # out of reach
             sw = np.zeros(len(open_), dtype=bool)
             at = np.flatnonzero(on[open_])  # (its premise: the plain answer on the target)
             sw[at] = _swept_out(robot, problem, opt, q[bad][open_[at]], tgt_all[open_[at]],
@@ -1213,7 +1503,8 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
         used += n_new
         S = rows.shape[1]
         pid = np.repeat(open_, S)
-        q_r, ok_r, cost_r = loop.run(rows.reshape(-1, dof), tgt_all[pid], pid, iterations)
+        q_r, ok_r, cost_r = loop.run(rows.reshape(-1, dof), tgt_all[pid], pid, iterations,
+                                     None if exempt is None else exempt[pid])
         q_r, ok_r, cost_r = (a.reshape(len(open_), S, *a.shape[1:]) for a in (q_r, ok_r, cost_r))
         # per target: a row that met everything (least cost), else the least cost
         rank = np.where(ok_r, -1.0 / (1.0 + cost_r), cost_r)
@@ -1221,9 +1512,39 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
         ar = np.arange(len(open_))
         best_q[open_] = q_r[ar, j]
         done = ok_r[ar, j]
+        if nar is not None and not done.all():  # on the target, and clear for the hulls?
+            t = np.flatnonzero(~done)
+            e_t = task(best_q[open_[t]], tgt_all[open_[t]])[0]
+            t = t[task.within(e_t, opt.pos_tol, opt.rot_tol)]
+            if len(t):
+                done[t] = measure(best_q[open_[t]]) >= margin
         ok[open_[done]] = True
         rows, open_ = q_r[~done], open_[~done]
     return best_q, ok, out
+
+
+def _measure(pairs, nar, kin, margin):
+    """``q (k, dof) -> (k,)`` the least distance that ``success`` judges: the spheres', and
+    where they are closer than ``margin`` the narrow phase's (when there is one)."""
+    def measure(q):
+        if not len(q):
+            return np.zeros(0)
+        X = kin.positions(q)
+        d = pairs.min(X)
+        low = ~(d >= margin)
+        if nar is not None and low.any():
+            d = d.copy()
+            d[low] = nar.min(q[low], X[low], margin)
+        return d
+
+    return measure
+
+
+def measure_function(robot, world, self_collision: bool, margin: float):
+    """:func:`_measure` of the robot's pairs with ``world`` (float64 numpy rows)."""
+    kin = _kinematics(robot)
+    pairs = _pair_set(robot, world, self_collision)
+    return _measure(pairs, _narrow(robot, kin, pairs), kin, margin)
 
 
 def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, world,
@@ -1274,27 +1595,34 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
     pairs = _pair_set(robot, world, self_collision)
     q = plain.q.detach().reshape(-1, dof).cpu().double().numpy()
     N = q.shape[0]
+    nar = _narrow(robot, kin, pairs)
+    measure = _measure(pairs, nar, kin, margin)
     dmin = pairs.min(kin.positions(q)) if N else np.zeros(0)
     bad = np.flatnonzero(~(dmin >= margin))
     n_close, repaired, n_hopeless = len(bad), 0, 0
+    if len(bad) and nar is not None:  # the hulls clear some of what the spheres do not
+        dmin = dmin.copy()
+        dmin[bad] = measure(q[bad])
+        bad = bad[~(dmin[bad] >= margin)]
     if len(bad):
         if problem is None:
             problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,
                                               rotation=rotation, weights=weights)
         q_new, ok, hopeless = _repair(robot, problem, opt, generator, q, bad, kin, pairs,
-                                      margin, BAND, CLEARANCE_WEIGHT)
+                                      margin, BAND, CLEARANCE_WEIGHT, nar)
         n_hopeless = int(hopeless.sum())
         q = q.copy()
         q[bad] = q_new
-        repaired = int(ok.sum())
         dmin = dmin.copy()
-        dmin[bad] = pairs.min(kin.positions(q_new))  # measured on the returned q
+        dmin[bad] = measure(q_new)  # measured on the returned q
         q_out = torch.as_tensor(q, dtype=robot.dtype).reshape(*batch, dof)
         if robot.dtype != torch.float64:  # measured on the q returned, in its dtype
-            dmin[bad] = pairs.min(kin.positions(q_out.reshape(-1, dof)[bad].double().numpy()))
+            dmin[bad] = measure(q_out.reshape(-1, dof)[bad].double().numpy())
         pos_err, rot_err, success = evaluate(
             robot, problem.target, problem.kind, q_out, opt.pos_tol, opt.rot_tol,
             frames=problem.frames, kinds=problem.kinds, best=problem.best)
+        repaired = int((success.reshape(-1)[torch.from_numpy(bad)].numpy()
+                        & (dmin[bad] >= margin)).sum())
     else:  # the plain answers stand: their flags were recomputed by the plain solve
         q_out = plain.q
         pos_err, rot_err, success = plain.pos_err, plain.rot_err, plain.success
