@@ -239,3 +239,20 @@ def test_pretrained_refuses_another_robot_and_unknown_names():
         pretrained("no_such_robot")
     with pytest.raises(InvalidArgumentError, match="kind"):
         pretrained("panda", kind="dynamics")
+
+
+def test_pretrained_ur5_ik_alone_within_its_goal():
+    """The UR5 IK net alone (steps=0) within the goal of 10 mm / 2 deg mean (shipped: 6.82 mm /
+    1.37 deg on 2000 held-out targets; loose on these 200), inside the limits; its steps bring it
+    under a millimetre."""
+    robot = difik.load("ur5")
+    ik = pretrained("ur5")
+    assert ik.target == "pose" and ik.refine_steps == 4
+    t = ik_targets(robot, 200, seed=EVAL_SEED + 1)
+    alone = evaluate_ik(lambda target: ik(target, steps=0), robot, targets=t)
+    assert alone.within_limits == 1.0 and alone.pos_mean < 10e-3
+    assert alone.rot_mean < math.radians(2.0)
+    refined = evaluate_ik(ik, robot, targets=t)
+    assert refined.within_limits == 1.0 and refined.pos_mean < 1e-3
+    with pytest.raises(CheckpointError, match="trained for robot"):
+        pretrained("ur5", robot=difik.load("panda"))
