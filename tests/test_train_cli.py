@@ -256,3 +256,17 @@ def test_pretrained_ur5_ik_alone_within_its_goal():
     assert refined.within_limits == 1.0 and refined.pos_mean < 1e-3
     with pytest.raises(CheckpointError, match="trained for robot"):
         pretrained("ur5", robot=difik.load("panda"))
+
+
+def test_pretrained_so101_ik_alone_reaches_positions():
+    """The SO-101 model takes positions (5 joints): the net alone within 5 mm mean (shipped:
+    1.14 mm on 2000 held-out targets; loose on these 200), inside the limits."""
+    robot = difik.load("so101")
+    ik = pretrained("so101")
+    assert ik.target == "position"
+    t = ik_targets(robot, 200, seed=EVAL_SEED + 1, target="position")
+    assert t.shape == (200, 3)
+    alone = evaluate_ik(lambda target: ik(target, steps=0), robot, targets=t)
+    assert alone.within_limits == 1.0 and alone.pos_mean < 3e-3
+    refined = evaluate_ik(ik, robot, targets=t)
+    assert refined.pos_mean < 0.5e-3

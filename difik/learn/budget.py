@@ -483,13 +483,17 @@ def format_report(report: dict, kind: str) -> str:
         else:  # hypothesis_report's NaN: no target with two good hypotheses to compare
             div = (f"diversity n/a (no target has two of its {r['K']} hypotheses within 10 mm "
                    f"& 2 deg)")
+        if r.get("target", "pose") == "position":  # no rotation to report
+            rot, good, all_rot = "position targets", "10 mm", ""
+        else:
+            rot = (f"rotation mean {r['rot_mean_deg']:.3f} deg / median "
+                   f"{r['rot_median_deg']:.3f} / p90 {r['rot_p90_deg']:.3f}")
+            good, all_rot = "10 mm & 2 deg", f" / {r['all_rot_mean_deg']:.3f} deg"
         lines.append(
             f"held-out IK ({r['n']} targets, seed {EVAL_SEED}), {r['steps']} built-in "
             f"Gauss-Newton steps: answer position mean {r['pos_mean_mm']:.3f} mm / median "
-            f"{r['pos_median_mm']:.3f} / p90 {r['pos_p90_mm']:.3f}; rotation mean "
-            f"{r['rot_mean_deg']:.3f} deg / median {r['rot_median_deg']:.3f} / p90 "
-            f"{r['rot_p90_deg']:.3f}; inside limits {100 * r['inside_limits']:.1f}%; within 10 mm "
-            f"& 2 deg {100 * r['within_10mm_2deg']:.1f}%; all {r['K']} hypotheses: mean "
-            f"{r['all_pos_mean_mm']:.3f} mm / {r['all_rot_mean_deg']:.3f} deg, "
-            f"{r['good_per_target']:.2f} within 10 mm & 2 deg per target, {div}")
+            f"{r['pos_median_mm']:.3f} / p90 {r['pos_p90_mm']:.3f}; {rot}; inside limits "
+            f"{100 * r['inside_limits']:.1f}%; within {good} {100 * r['within_10mm_2deg']:.1f}%; "
+            f"all {r['K']} hypotheses: mean {r['all_pos_mean_mm']:.3f} mm{all_rot}, "
+            f"{r['good_per_target']:.2f} within {good} per target, {div}")
     return "\n".join(lines)

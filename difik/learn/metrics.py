@@ -188,6 +188,8 @@ def evaluate_ik(model, robot, targets: torch.Tensor | None = None, n: int = 1000
     kind = getattr(model, "target", "pose")
     if targets is None:
         targets = ik_targets(robot, n, seed, kind)
+    else:  # the targets say (a plain callable has no .target)
+        kind = "pose" if tuple(targets.shape[-2:]) == (4, 4) else "position"
     with torch.no_grad():
         q = model(targets).to(dtype=robot.dtype, device=robot.device)
         T = robot.fk(q)
@@ -254,6 +256,7 @@ def hypothesis_report(model, robot, targets: torch.Tensor, steps: int | None = N
     deg = 180.0 / math.pi
     return {
         "n": int(pos.numel()), "steps": steps, "K": int(hyp.shape[1]),
+        "target": "pose" if targets.shape[-2:] == (4, 4) else "position",
         "pos_mean_mm": 1e3 * float(pos.mean()), "pos_median_mm": 1e3 * float(pos.median()),
         "pos_p90_mm": 1e3 * float(torch.quantile(pos, 0.9)),
         "rot_mean_deg": deg * float(rot.mean()), "rot_median_deg": deg * float(rot.median()),

@@ -15,7 +15,7 @@ from ..errors import InvalidArgumentError
 
 #: ``(robot name, kind) -> file name`` of the shipped checkpoints.
 PRETRAINED = {("panda", "ik"): "panda_ik.pt", ("panda", "fk"): "panda_fk.pt",
-              ("ur5", "ik"): "ur5_ik.pt"}
+              ("ur5", "ik"): "ur5_ik.pt", ("so101", "ik"): "so101_ik.pt"}
 
 CHECKPOINT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "checkpoints")
 
