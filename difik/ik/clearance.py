@@ -1005,6 +1005,42 @@ def _pinned_out(robot, problem, opt, q, tgt, on, kin, pairs, margin) -> np.ndarr
     return on & (pairs.pinned_min(X, pinned, fixed) + 2 * slack < margin)
 
 
+def _branches(robot, problem, opt, generator, tgt, q_plain, hold, measure, margin, sample):
+    """The plain solve of targets ``tgt (k, 12)`` (the SX layout; one frame, a pose or a
+    position, not best effort) from :data:`BRANCHES` random starts each: the answers on their
+    target that are clear (``measure(q) >= margin``), best first. Returns ``q (k, 1 +
+    BRANCH_ROWS, dof)`` (per target the clearest answer, then the next ones as seeds; answers
+    off the target rank last) and ``clear (k,)`` whether the first is on its target and clear;
+    None for other problems. Coordinates of ``hold`` keep ``q_plain``'s values."""
+    from . import numerical
+
+    if problem.frames is not None or problem.best[0]:
+        return None
+    k, M, dof = len(tgt), BRANCHES, robot.dof
+    if problem.R_target is not None:
+        T = np.tile(np.eye(4), (k, 1, 1))
+        T[:, :3, 3] = tgt[:, :3]
+        T[:, :3, :3] = tgt[:, 3:12].reshape(k, 3, 3)
+    else:
+        T = tgt[:, :3].copy()
+    q0 = sample(k * M).reshape(k, M, dof)
+    if hold.any():
+        q0[:, :, hold] = q_plain[:, None, hold]
+    r64 = _kinematics(robot).robot
+    res = numerical.solve(r64, torch.from_numpy(np.repeat(T, M, 0)),
+                          q0=torch.from_numpy(q0.reshape(k * M, dof)), options=opt,
+                          generator=generator)
+    q = res.q.numpy().reshape(k, M, dof)
+    on = res.success.numpy().reshape(k, M)
+    d = np.full((k, M), -np.inf)
+    if on.any():
+        d[on] = measure(q[on])
+    order = np.argsort(-d, 1, kind="stable")[:, :1 + BRANCH_ROWS]
+    q = np.take_along_axis(q, order[..., None], 1)
+    clear = np.take_along_axis(d, order[:, :1], 1)[:, 0] >= margin
+    return q, clear
+
+
 def _pinned_hulls(robot, problem, opt, q, tgt, on, kin, pairs, nar, margin, band):
     """:func:`_pinned_out` on the narrow phase: the pinned pairs (a link rigid with a pose
     target's frame against an obstacle or a link that stands still with it) of the plain
@@ -1206,6 +1242,10 @@ HULL_ASK = 0.03
 #: the hulls' own distance, with its gradient from the nearest points, where they are apart
 #: (:meth:`_Repair._hulls`); before it, the spheres' (cheaper, and most targets end there).
 HULL_STAGE = 1
+#: Before this stage, the targets still open get :data:`BRANCHES` plain solves from random
+#: starts (other IK branches: an answer among them may be clear as it is), and the clearest of
+#: them join the loop's rows (:func:`_branches`; the CPU path with the narrow phase).
+BRANCH_STAGE, BRANCHES, BRANCH_ROWS = 1, 16, 3
 
 
 class _Repair:
@@ -1499,6 +1539,17 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
             rows, open_ = rows[~sw], open_[~sw]
         if not len(open_):
             break
+        if s_ == BRANCH_STAGE and nar is not None:  # other IK branches of the plain solve
+            br = _branches(robot, problem, opt, generator, tgt_all[open_], best_q[open_], hold,
+                           measure, margin, sample)
+            if br is not None:
+                q_b, clear_b = br
+                best_q[open_[clear_b]] = q_b[clear_b, 0]
+                ok[open_[clear_b]] = True
+                rows = np.concatenate([rows, q_b[:, 1:]], 1)[~clear_b]
+                open_ = open_[~clear_b]
+                if not len(open_):
+                    break
         rows = np.concatenate([rows, table[where[open_], used:used + n_new]], 1)
         used += n_new
         S = rows.shape[1]
