@@ -270,3 +270,15 @@ def test_pretrained_so101_ik_alone_reaches_positions():
     assert alone.within_limits == 1.0 and alone.pos_mean < 3e-3
     refined = evaluate_ik(ik, robot, targets=t)
     assert refined.pos_mean < 0.5e-3
+
+
+def test_pretrained_fk_models_load_and_answer():
+    """Every shipped FK net: its held-out position MAE, loosely (shipped: Panda 1.30 mm, UR5
+    2.26 mm, SO-101 0.560 mm)."""
+    loose = {"panda": 2e-3, "ur5": 3.5e-3, "so101": 1e-3}
+    names = [n for n, k in available() if k == "fk"]
+    assert {"panda", "ur5", "so101"} <= set(names)
+    for name in names:
+        robot = difik.load(name)
+        fk = pretrained(name, kind="fk")
+        assert evaluate_fk(fk, robot, n=200, seed=EVAL_SEED + 1).pos_mae < loose[name]

@@ -1,5 +1,6 @@
-"""The learned models shipped with difik: ``pretrained("panda")`` and ``pretrained("panda",
-kind="fk")``.
+"""The learned models shipped with difik: ``pretrained("panda")``, ``pretrained("ur5")``,
+``pretrained("so101")`` (position targets) and ``pretrained(name, kind="fk")``
+(:func:`available` lists them).
 
 The checkpoints live in ``difik/learn/checkpoints/`` (package data), next to ``MODELS.md`` and
 ``figures.json``: the command that produced each one and the held-out figures it reaches. Each
@@ -15,7 +16,8 @@ from ..errors import InvalidArgumentError
 
 #: ``(robot name, kind) -> file name`` of the shipped checkpoints.
 PRETRAINED = {("panda", "ik"): "panda_ik.pt", ("panda", "fk"): "panda_fk.pt",
-              ("ur5", "ik"): "ur5_ik.pt", ("so101", "ik"): "so101_ik.pt"}
+              ("ur5", "ik"): "ur5_ik.pt", ("ur5", "fk"): "ur5_fk.pt",
+              ("so101", "ik"): "so101_ik.pt", ("so101", "fk"): "so101_fk.pt"}
 
 CHECKPOINT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "checkpoints")
 
