@@ -6,8 +6,11 @@ A table top, a post standing on it and a ball (``difik.World``, in the Panda's b
 targets are hand poses low over the table, taken from configurations that the sphere model
 finds clear; for each, ``difik.ik.solve`` runs without and with ``world=, self_collision=True``.
 The script prints both answers' success and clearance (``min_distance``, negative in
-penetration) and draws them (``table.png``: the arm's collision spheres and the obstacles, the
-plain answer on the left, the collision-aware one on the right).
+penetration, judged as the IK judges it: the spheres, and coal on the convex hulls of the
+collision meshes where the spheres touch) and draws them (``table.png``: the arm's collision
+spheres and the obstacles, the plain answer on the left, the collision-aware one on the right;
+red where the answer is in collision). The spheres stick out of the meshes by ~1 cm, so a clear
+answer's spheres may overlap the table in the picture.
 """
 
 import argparse
@@ -45,7 +48,8 @@ def targets(robot, world, k, seed=3):
         if not bool(keep.any()):
             continue
         plain = ik.solve(robot, T[keep], generator=g)
-        dp = difik.collision.min_distance(robot, plain.q, world=world, self_collision=True)
+        dp = difik.collision.min_distance(robot, plain.q, world=world, self_collision=True,
+                                          hulls_below=0.0)  # in collision for the hulls too
         for i in (dp < 0).nonzero().squeeze(-1).tolist():
             if len(out_T) < k:
                 out_T.append(T[keep][i])
@@ -85,7 +89,9 @@ def draw(robot, world, qs_plain, qs_safe, T, path):
                                 color="C3", alpha=0.3, lw=0)
         with torch.no_grad():
             X = model.sphere_positions(qs).numpy()  # (k, S, 3)
-            d = difik.collision.min_distance(robot, qs, world=world, self_collision=True)
+            # judged as the IK judges: the spheres, and the convex hulls where they touch
+            d = difik.collision.min_distance(robot, qs, world=world, self_collision=True,
+                                             hulls_below=0.0)
         R = model.sphere_radius.numpy()
         for k in range(len(qs)):
             hit = bool(d[k] < 0)
@@ -135,7 +141,8 @@ def main(argv=None):
     safe = ik.solve(robot, T, world=world, self_collision=True,
                     generator=torch.Generator().manual_seed(1))
     t_safe = time.perf_counter() - t0
-    dp = difik.collision.min_distance(robot, plain.q, world=world, self_collision=True)
+    dp = difik.collision.min_distance(robot, plain.q, world=world, self_collision=True,
+                                      hulls_below=0.0)
     print(f"\n{len(T)} hand targets over the table (plain {1e3 * t_plain / len(T):.1f} ms, "
           f"collision-aware {1e3 * t_safe / len(T):.1f} ms a target):")
     print(f"  {'target':>6s}  {'plain: success':>14s} {'clearance [mm]':>15s}   "

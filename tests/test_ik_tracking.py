@@ -304,11 +304,15 @@ def test_lean_chain_kinematics_match_the_kernel(robots, name):
     np.testing.assert_allclose(fk.fk(q.numpy()), T_ref.numpy(), atol=1e-14)
 
 
-def test_lean_and_batched_paths_both_succeed(robots):
+def test_lean_and_batched_paths_both_succeed(robots, monkeypatch):
     from difik.ik import numerical
 
     robot = robots("panda")
     T = robot.fk(robot.sample(numerical.LEAN_MAX_TARGETS + 1, gen(32)))
+    # a CPU robot runs every batch on the SX loop (no hand-over, no cliff) ...
+    assert ik.solve(robot, T, generator=gen(33)).extra["path"] == "lean"
+    # ... and the PyTorch loop where the CPU limit is set (as on CUDA past LEAN_MAX_TARGETS)
+    monkeypatch.setattr(numerical, "CPU_LEAN_MAX_TARGETS", numerical.LEAN_MAX_TARGETS)
     big = ik.solve(robot, T, generator=gen(33))
     small = ik.solve(robot, T[:8], generator=gen(33))
     assert big.extra["path"] == "batched" and small.extra["path"] == "lean"

@@ -40,10 +40,11 @@ converge: finite and inside the limits, so an unreachable target fails honestly,
 exception. ``success`` and the errors are recomputed from that ``q`` by
 :func:`difik.ik.result.evaluate`.
 
-Two loops implement this method. The PyTorch loop below runs large plain batches (one frame,
-rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS` targets) and CUDA-sized
-work, where its structure-of-arrays kernel streams over thousands of rows. Everything else runs
-the CPU loop of :mod:`difik.ik.sx`: each iteration of every row is one CasADi SX function
+Two loops implement this method. The PyTorch loop below runs large plain batches of a robot
+on CUDA (one frame, rotation in full, no ``q_ref``: more than :data:`LEAN_MAX_TARGETS`
+targets), where its structure-of-arrays kernel streams over thousands of rows. Everything else,
+every batch of a CPU robot included (:data:`CPU_LEAN_MAX_TARGETS`), runs the CPU loop of
+:mod:`difik.ik.sx`: each iteration of every row is one CasADi SX function
 evaluated by CasADi's virtual machine (a few microseconds per row and iteration, one call per
 block of iterations; a single Panda call ~0.2 ms), for chains and trees, one frame or several,
 ``q_ref`` and ``rotation="best_effort"``. ``extra["path"]`` says which loop ran ("batched" or
@@ -738,11 +739,15 @@ def _gradient_inputs(problem, opt):
     return terms, q_ref
 
 
-#: Plain problems (one frame, rotation in full, no q_ref) with more than this many targets run
-#: the PyTorch loop; everything else runs the SX loop. The SX loop's cost per target holds as
-#: the batch grows (a row costs its arithmetic) and the PyTorch loop's falls, so the hand-over
-#: sits where they meet (Panda: ~1000 targets), not where the SX loop is cheapest: no cliff.
+#: Plain problems (one frame, rotation in full, no q_ref) of a robot off the CPU (CUDA) with
+#: more than this many targets run the PyTorch loop; everything else runs the SX loop.
 LEAN_MAX_TARGETS = 1024
+#: The same limit for robots on the CPU (None: none). The SX loop's cost per target holds as
+#: the batch grows (a row costs its arithmetic); measured interleaved on a Panda (one thread,
+#: load ~3), it stays below the PyTorch loop's at every size to 8192 targets, compiled
+#: (0.17-0.24 ms against 0.53-1.0 ms a target) and in CasADi's VM (0.52-0.64 against
+#: 0.59-0.96), so a CPU batch never hands over: no cliff.
+CPU_LEAN_MAX_TARGETS = None
 
 
 def _solve(robot, problem, opt, generator):
@@ -753,7 +758,8 @@ def _solve(robot, problem, opt, generator):
         iterations = torch.zeros(0, dtype=torch.long, device=robot.device)
         return q, iterations, {"loop_iterations": 0, "evaluations": 0,
                                "seeds_used": iterations, "path": "none"}
-    if problem.plain and n > LEAN_MAX_TARGETS:
+    limit = LEAN_MAX_TARGETS if robot.device.type != "cpu" else CPU_LEAN_MAX_TARGETS
+    if problem.plain and limit is not None and n > limit:
         with torch_threads(opt.threads):
             q, it, extra = _solve_problem(problem, opt, generator)
         extra["path"] = "batched"
