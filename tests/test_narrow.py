@@ -150,3 +150,18 @@ def test_hull_distance_gradients_match_finite_differences(panda):
         np.testing.assert_allclose(g, fd, atol=1e-6)
         checked += 1
     assert checked == 3
+
+
+def test_the_narrow_measure_with_the_broad_phase_equals_every_pair(panda):
+    """Narrow.min (two broad-phase passes) against Narrow.min_full (every sphere pair), at
+    several thresholds, over configurations near and far from the obstacles."""
+    from difik.ik import clearance
+
+    world = _benchmark().table_world()
+    kin = clearance._kinematics(panda)
+    pairs = clearance._pair_set(panda, world, True)
+    nar = clearance._narrow(panda, kin, pairs)
+    q = panda.sample(200, torch.Generator().manual_seed(11)).numpy()
+    X = kin.positions(q)
+    for below in (-0.01, 0.0, 0.02, 0.1):
+        np.testing.assert_array_equal(nar.min(q, X, below), nar.min_full(q, X, below))

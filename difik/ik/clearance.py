@@ -821,12 +821,47 @@ class Narrow:
             V[ri, g] = np.maximum(V[ri, g], self.values(self.anchors(q), ri, g))
         return V
 
-    def min(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
-        """``(R,)`` the least distance [m], the hulls' where the spheres are below ``below``
-        (+inf when nothing is checked)."""
+    def min_full(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+        """:meth:`min` from every sphere pair (no broad phase; the reference of the tests)."""
         if not self.pairs.G:
             return np.full(len(q), math.inf)
         return self.link_values(q, X, below).min(1)
+
+    def min(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+        """``(R,)`` the least distance [m], the hulls' where the spheres are below ``below``
+        (+inf when nothing is checked): per link-level id the spheres' least distance, raised
+        to the hulls' where it is below ``below``, and the least of those. Two passes of the
+        broad phase (:meth:`PairSet.near`) instead of every sphere pair: the ids below
+        ``below`` (raised), then every sphere pair below the least raised value ``m`` of its row,
+        whose id was not raised (any id not listed is at least ``below``, and only a pair
+        below ``m`` can lower the answer)."""
+        p = self.pairs
+        R = len(q)
+        if not p.G:
+            return np.full(R, math.inf)
+        _, ri, k, d = p.near(X, below, exact=False)
+        out = np.full(R, math.inf)
+        uk = np.zeros(0, dtype=np.int64)
+        if len(ri):
+            key = ri * p.G + p.link_of_pairs(k)
+            uk, inv = np.unique(key, return_inverse=True)
+            val = np.full(len(uk), math.inf)
+            np.minimum.at(val, inv, d)
+            r_u, g_u = uk // p.G, uk % p.G
+            h = self.has[g_u]
+            if h.any():
+                val[h] = np.maximum(val[h], self.values(self.anchors(q), r_u[h], g_u[h]))
+            np.minimum.at(out, r_u, val)
+        top = out[np.isfinite(out)]
+        rest = ~np.isfinite(out)  # rows with nothing below `below`: their least distance
+        if rest.any():
+            out[rest] = p.near(X[rest])[0]
+        if len(top):
+            _, ri2, k2, d2 = p.near(X, float(top.max()), exact=False)
+            if len(ri2):
+                fresh = ~np.isin(ri2 * p.G + p.link_of_pairs(k2), uk)
+                np.minimum.at(out, ri2[fresh], d2[fresh])
+        return out
 
 
 class _AnchorTransforms:
