@@ -5,9 +5,10 @@ about a centimetre on a Panda: a hand a few millimetres over a table is clear fo
 and not for the spheres. Where a link pair (or a link and an obstacle) is closer than the
 clearance asked for on the spheres, the collision-aware IK asks this module instead.
 
-    hulls = difik.narrow.Hulls(robot.collision)          # built once per model (cached)
-    d = hulls.link_link("panda_hand", "panda_link3", T_a, T_b)
-    d = hulls.link_obstacle("panda_hand", obstacle, T_a)
+    hulls = difik.narrow.hulls(robot.collision)          # built once per model (kept on it)
+    d = hulls.link_link("panda_hand", "panda_link3", T_a, T_b)   # anchors' poses, 4x4
+    d = hulls.link_obstacle("panda_hand", difik.narrow.obstacle_shape(world["table"]), T_a)
+    difik.collision.min_distance(robot, q, world=world, hulls_below=0.0)  # what the IK reports
 
 Each ``<collision>`` element of a link becomes one coal geometry in its anchor's frame
 (:attr:`difik.collision.CollisionModel.anchor`): a mesh its **convex hull** (coal's qhull), a
@@ -15,8 +16,8 @@ box, cylinder, sphere or capsule itself; a link with several boxes and meshes (a
 four boxes) gets one hull of all their vertices. A link pair's distance is the least over the
 pairs of their elements (coal's GJK/EPA: signed, negative in penetration). The hull contains
 the mesh, so the distance is never above the meshes' own: still conservative, and within a
-millimetre of the meshes where they are nearly convex (the Panda's links), at 15-100 us a pair
-of elements.
+millimetre of the meshes where they are nearly convex (the Panda's links), at 5-10 us a pair
+of elements in coal (Python around it costs more).
 
 Obstacles of a :class:`difik.World` map to coal shapes the same way (a box, a ball, a capsule
 about its segment, a half-space); a point cloud has no shape here (``None``): its sphere
