@@ -124,8 +124,8 @@ def test_the_ik_judges_on_the_hulls_and_can_do_without(panda, monkeypatch):
 
 def test_hull_distance_gradients_match_finite_differences(panda):
     """The penalty loop's gradient of a hull distance (the nearest points as points of their
-    links, clearance._point_pull) against central differences of coal's distance."""
-    from difik.ik.clearance import _point_pull
+    links, clearance.point_pull) against central differences of coal's distance."""
+    from difik.ik.clearance import point_pull
 
     model = panda.collision
     hulls = narrow.hulls(model)
@@ -143,7 +143,8 @@ def test_hull_distance_gradients_match_finite_differences(panda):
         _, pb = hulls.link_obstacle(link, ball, panda.fk(q0, frame=a).numpy(), points=True)[1:]
         u = (pa - pb) / d
         J = panda.jacobian(q0, frame=a).numpy()
-        g = _point_pull(u, pa, panda.fk(q0, frame=a).numpy()[:3, 3], J)
+        g = point_pull(u[None], pa[None], panda.fk(q0, frame=a).numpy()[None, :3, 3],
+                       J[None])[0]
         h = 1e-6
         fd = np.array([(dist(q0 + h * e) - dist(q0 - h * e)) / (2 * h)
                        for e in torch.eye(7, dtype=torch.float64)])
@@ -162,6 +163,6 @@ def test_the_narrow_measure_with_the_broad_phase_equals_every_pair(panda):
     pairs = clearance._pair_set(panda, world, True)
     nar = clearance._narrow(panda, kin, pairs)
     q = panda.sample(200, torch.Generator().manual_seed(11)).numpy()
-    X = kin.positions(q)
+    top, X = kin.poses(q)
     for below in (-0.01, 0.0, 0.02, 0.1):
-        np.testing.assert_array_equal(nar.min(q, X, below), nar.min_full(q, X, below))
+        np.testing.assert_array_equal(nar.min(top, X, below), nar.min_full(top, X, below))

@@ -379,6 +379,13 @@ class SphereKinematics:
         """``q (R, dof)`` -> sphere centres ``(R, S, 3)`` in the base frame [m]."""
         return self.centres(self._positions(q))
 
+    def poses(self, q: np.ndarray):
+        """``q (R, dof)`` -> the anchors' ``top (R, 12 A)`` (``[R | p]`` row-major each) and
+        the sphere centres ``(R, S, 3)``: one SX call for both (the narrow phase poses the
+        hulls with ``top``)."""
+        top = self._positions(q)
+        return top, self.centres(top)
+
     def task(self, frames, kinds, weights, rot_weight: float) -> "_TaskRows":
         """The :class:`_TaskRows` of a target layout (cached): ``frames`` (None: the end
         effector), ``kinds`` "pose" / "position" per frame, ``weights`` per frame."""
@@ -757,13 +764,7 @@ class PairSet:
 
     def _pull(self, rows, spheres, u, X, P, JA):
         a = self.anchor[spheres]
-        v = X[rows, spheres] - P[rows, a]
-        f = np.empty((len(u), 6))
-        f[:, :3] = u
-        f[:, 3] = v[:, 1] * u[:, 2] - v[:, 2] * u[:, 1]  # v x u
-        f[:, 4] = v[:, 2] * u[:, 0] - v[:, 0] * u[:, 2]
-        f[:, 5] = v[:, 0] * u[:, 1] - v[:, 1] * u[:, 0]
-        return (f[:, None, :] @ JA[rows, a])[:, 0]  # (K, dof)
+        return point_pull(u, X[rows, spheres], P[rows, a], JA[rows, a])
 
 
 class Narrow:
@@ -787,47 +788,55 @@ class Narrow:
         self.has = np.ones(pairs.G, dtype=bool)
         for g in range(pairs.Gls, pairs.G):
             self.has[g] = obs[(g - pairs.Gls) % pairs.O] is not None
-        self.calls = 0
 
-    def anchors(self, q: np.ndarray) -> np.ndarray:
-        """``(R, A, 4, 4)`` the anchor frames' poses at ``q (R, dof)``."""
-        with torch.no_grad():
-            T = self.kin.robot.fk(torch.from_numpy(np.ascontiguousarray(q, dtype=np.float64)),
-                                  frame=self.frames)
-        return T.numpy()
-
-    def values(self, T: np.ndarray, rows: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    def values(self, top: np.ndarray, rows: np.ndarray, ids: np.ndarray, points: bool = False):
         """``(K,)`` the hull distances [m] of link-level ids ``ids`` at rows ``rows`` of the
-        anchor poses ``T (R, A, 4, 4)``."""
-        out = np.empty(len(rows))
+        anchor poses ``top (R, 12 A)`` (each anchor's ``[R | p]`` row-major, as
+        :class:`SphereKinematics` gives them). With ``points``, also the nearest points
+        ``p_a, p_b (K, 3)`` (base frame) and the anchors ``a, b (K,)`` of the two links
+        (``b = -1`` for an obstacle)."""
+        K = len(rows)
+        out = np.empty(K)
         p, h = self.pairs, self.hulls
-        tf = _AnchorTransforms(T)
+        tf = _AnchorTransforms(top.reshape(len(top), -1, 3, 4))
+        if points:
+            pa, pb = np.zeros((K, 3)), np.zeros((K, 3))
+            ia, ib = np.zeros(K, dtype=np.int64), np.full(K, -1, dtype=np.int64)
         for i, (r, g) in enumerate(zip(rows.tolist(), ids.tolist())):
             a, b, o = p.describe(g)
             Ta = tf(r, self.anchor_of[a])
             if b is not None:
-                out[i] = h.link_link(a, b, Ta, tf(r, self.anchor_of[b]))
+                res = h.link_link(a, b, Ta, tf(r, self.anchor_of[b]), points=points)
             else:
-                out[i] = h.link_obstacle(a, self.obstacles[o], Ta)
-        self.calls += len(rows)
-        return out
+                res = h.link_obstacle(a, self.obstacles[o], Ta, points=points)
+            if not points:
+                out[i] = res
+                continue
+            out[i], x, y = res
+            if x is not None:
+                pa[i], pb[i] = x, y
+            ia[i] = self.anchor_of[a]
+            if b is not None:
+                ib[i] = self.anchor_of[b]
+        return (out, pa, pb, ia, ib) if points else out
 
-    def link_values(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+    def link_values(self, top: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
         """``(R, G)`` per link-level id the sphere distance, raised to the hull distance where
-        the spheres are below ``below`` [m] (and the hulls can decide)."""
+        the spheres are below ``below`` [m] (and the hulls can decide); ``top`` and ``X`` from
+        :meth:`SphereKinematics.poses`."""
         V = self.pairs.link_values(X)
         ri, g = np.nonzero((V < below) & self.has[None, :])
         if len(ri):
-            V[ri, g] = np.maximum(V[ri, g], self.values(self.anchors(q), ri, g))
+            V[ri, g] = np.maximum(V[ri, g], self.values(top, ri, g))
         return V
 
-    def min_full(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+    def min_full(self, top: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
         """:meth:`min` from every sphere pair (no broad phase; the reference of the tests)."""
         if not self.pairs.G:
-            return np.full(len(q), math.inf)
-        return self.link_values(q, X, below).min(1)
+            return np.full(len(X), math.inf)
+        return self.link_values(top, X, below).min(1)
 
-    def min(self, q: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
+    def min(self, top: np.ndarray, X: np.ndarray, below: float) -> np.ndarray:
         """``(R,)`` the least distance [m], the hulls' where the spheres are below ``below``
         (+inf when nothing is checked): per link-level id the spheres' least distance, raised
         to the hulls' where it is below ``below``, and the least of those. Two passes of the
@@ -836,7 +845,7 @@ class Narrow:
         whose id was not raised (any id not listed is at least ``below``, and only a pair
         below ``m`` can lower the answer)."""
         p = self.pairs
-        R = len(q)
+        R = len(X)
         if not p.G:
             return np.full(R, math.inf)
         _, ri, k, d = p.near(X, below, exact=False)
@@ -850,7 +859,7 @@ class Narrow:
             r_u, g_u = uk // p.G, uk % p.G
             h = self.has[g_u]
             if h.any():
-                val[h] = np.maximum(val[h], self.values(self.anchors(q), r_u[h], g_u[h]))
+                val[h] = np.maximum(val[h], self.values(top, r_u[h], g_u[h]))
             np.minimum.at(out, r_u, val)
         top = out[np.isfinite(out)]
         rest = ~np.isfinite(out)  # rows with nothing below `below`: their least distance
@@ -895,13 +904,18 @@ def _narrow(robot, kin, pairs) -> "Narrow | None":
     return nar
 
 
-def _point_pull(u, p, origin, JA) -> np.ndarray:
-    """``(dof,)`` the rate of ``u . p`` for a point ``p`` rigid with an anchor at ``origin``
-    whose Jacobian is ``JA (6, dof)`` (rows ``[v; w]``): the wrench ``[u; (p - o) x u]``."""
-    v0, v1, v2 = (p - origin).tolist()
-    u0, u1, u2 = u.tolist()
-    f = np.array([u0, u1, u2, v1 * u2 - v2 * u1, v2 * u0 - v0 * u2, v0 * u1 - v1 * u0])
-    return f @ JA  # (np.cross costs ~50x the six products on 3-vectors)
+def point_pull(u, p, origin, JA) -> np.ndarray:
+    """``(K, dof)`` the rate of ``u . p`` for points ``p (K, 3)`` rigid with anchors at
+    ``origin (K, 3)`` whose Jacobians are ``JA (K, 6, dof)`` (rows ``[v; w]``): the wrench
+    ``[u; (p - o) x u]`` against the Jacobian (``u (K, 3)``; written out: ``np.cross`` costs
+    several times the six products)."""
+    v = p - origin
+    f = np.empty((len(u), 6))
+    f[:, :3] = u
+    f[:, 3] = v[:, 1] * u[:, 2] - v[:, 2] * u[:, 1]
+    f[:, 4] = v[:, 2] * u[:, 0] - v[:, 0] * u[:, 2]
+    f[:, 5] = v[:, 0] * u[:, 1] - v[:, 1] * u[:, 0]
+    return (f[:, None, :] @ JA)[:, 0]
 
 
 #: Spheres per cluster of the broad phase (a link's spheres are split into groups this size).
@@ -1102,9 +1116,9 @@ def _pinned_hulls(robot, problem, opt, q, tgt, on, kin, pairs, nar, margin, band
     if not ids.any():
         return out, exempt
     rows = np.flatnonzero(on)
-    X = kin.positions(q[rows])
+    top, X = kin.poses(q[rows])
     slack = _slack(opt, X, tgt[rows], frames)
-    V = nar.link_values(q[rows], X, margin + band + 2 * float(slack.max()))
+    V = nar.link_values(top, X, margin + band + 2 * float(slack.max()))
     V = np.where(ids[None, :], V, np.inf)
     out[rows] = (V + 2 * slack[:, None] < margin).any(1)
     exempt[rows] = ids[None, :] & (V - 2 * slack[:, None] >= margin)
@@ -1346,29 +1360,18 @@ class _Repair:
             return ri, k, d, dmin, None
         key = ri[cand] * pairs.G + g[cand]
         uk = np.unique(key)
-        tf = _AnchorTransforms(self.task.last_top.reshape(R, -1, 3, 4))
-        dh = np.empty(len(uk))
+        r_u = uk // pairs.G
+        dh, pa, pb, ia, ib = nar.values(self.task.last_top, r_u, uk % pairs.G, points=True)
+        apart = dh > 1e-9
         grad = np.zeros((len(uk), JA.shape[-1]))
-        apart = np.zeros(len(uk), dtype=bool)
-        for i, kk in enumerate(uk.tolist()):
-            r, gg = divmod(kk, pairs.G)
-            a, b, o = pairs.describe(gg)
-            ia = nar.anchor_of[a]
-            if b is not None:
-                ib = nar.anchor_of[b]
-                dd, pa, pb = nar.hulls.link_link(a, b, tf(r, ia), tf(r, ib), points=True)
-            else:
-                dd, pa, pb = nar.hulls.link_obstacle(a, nar.obstacles[o], tf(r, ia),
-                                                     points=True)
-            dh[i] = dd
-            if not dd > 1e-9:
-                continue
-            apart[i] = True
-            u = (pa - pb) / dd  # moving pa along u opens the gap
-            grad[i] = _point_pull(u, pa, P[r, ia], JA[r, ia])
-            if b is not None:
-                grad[i] -= _point_pull(u, pb, P[r, ib], JA[r, ib])
-        nar.calls += len(uk)
+        if apart.any():
+            r, a, b = r_u[apart], ia[apart], ib[apart]
+            u = (pa[apart] - pb[apart]) / dh[apart, None]  # moving p_a along u opens the gap
+            gr = point_pull(u, pa[apart], P[r, a], JA[r, a])
+            two = b >= 0  # a link pair: p_b moves with its own link
+            gr[two] -= point_pull(u[two], pb[apart][two], P[r[two], b[two]],
+                                  JA[r[two], b[two]])
+            grad[apart] = gr
         decided = np.zeros(len(ri), dtype=bool)
         pos = np.searchsorted(uk, key)
         decided[np.flatnonzero(cand)[apart[pos]]] = True
@@ -1615,12 +1618,12 @@ def _measure(pairs, nar, kin, margin):
     def measure(q):
         if not len(q):
             return np.zeros(0)
-        X = kin.positions(q)
+        top, X = kin.poses(q)
         d = pairs.min(X)
         low = ~(d >= margin)
         if nar is not None and low.any():
             d = d.copy()
-            d[low] = nar.min(q[low], X[low], margin)
+            d[low] = nar.min(top[low], X[low], margin)
         return d
 
     return measure
