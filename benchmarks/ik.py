@@ -472,6 +472,8 @@ def several_frames(n: int, seed: int) -> dict:
     frames = ["left_gripper", "right_gripper"]
     q = baxter.sample(n, torch.Generator().manual_seed(seed))
     T = baxter.fk(q, frame=frames)
+    # warm-up (the layout's SX loop and seed tables are built on first use): a few targets
+    ik.solve(baxter, {f: T[:4, i] for i, f in enumerate(frames)})
     t0 = time.perf_counter()
     res = ik.solve(baxter, {f: T[:, i] for i, f in enumerate(frames)},
                    generator=torch.Generator().manual_seed(seed + 1))
@@ -491,6 +493,7 @@ def several_frames(n: int, seed: int) -> dict:
     hand = difik.load("allegro_right")
     tips = hand.leaves
     P = hand.fk(hand.sample(n, torch.Generator().manual_seed(seed + 2)), frame=tips)[..., :3, 3]
+    ik.solve(hand, {f: P[:4, i] for i, f in enumerate(tips)})  # warm-up
     t0 = time.perf_counter()
     res = ik.solve(hand, {f: P[:, i] for i, f in enumerate(tips)},
                    generator=torch.Generator().manual_seed(seed + 3))

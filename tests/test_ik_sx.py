@@ -149,6 +149,63 @@ def test_single_call_tracking_matches_the_general_path(robots):
         assert bool(one.success) and float(one.rot_err) == 0.0
 
 
+def test_one_frame_dict_targets_on_a_tree_single_and_batched(robots):
+    # {frame: T} with one frame: a single call returns (1,) errors, and in a batch each row's
+    # success is its own (an unreachable row fails alone).
+    robot = robots("baxter")
+    q = robot.sample(5, gen(21))
+    T = robot.fk(q, frame="left_gripper")
+    T[0, 0, 3] += 5.0  # 5 m off: out of reach
+    one = ik.solve(robot, {"left_gripper": T[1]}, generator=gen(1))
+    assert one.pos_err.shape == (1,) and one.rot_err.shape == (1,) and bool(one.success)
+    batch = ik.solve(robot, {"left_gripper": T}, generator=gen(1))
+    assert batch.pos_err.shape == (5, 1)
+    assert batch.success.tolist() == [False, True, True, True, True]
+    pe, re, ok = ik.result.evaluate(robot, {"left_gripper": T}, "frames", batch.q, 1e-5, 1e-4,
+                                    frames=["left_gripper"], kinds=["pose"], best=[False])
+    assert torch.equal(ok, batch.success)
+    torch.testing.assert_close(batch.pos_err, pe, rtol=0, atol=1e-15)
+
+
+def test_frames_on_disjoint_coordinates_are_solved_group_by_group(robots):
+    # Baxter's grippers share no joint: two groups, each solved alone, answers merged; a hand's
+    # fingertips: one group per finger; a frame pair sharing joints: one group; the centre of
+    # mass ties everything together.
+    from difik.ik.numerical import frame_groups
+    robot = robots("baxter")
+    g = frame_groups(robot, ["left_gripper", "right_gripper"])
+    assert [x[0] for x in g] == [[0], [1]]
+    assert not set(g[0][1].tolist()) & set(g[1][1].tolist())
+    assert frame_groups(robot, ["left_gripper", "left_lower_forearm"]) is None
+    assert frame_groups(robot, ["left_gripper", "com"]) is None
+    hand = robots("allegro_right")
+    tips = [f for f in hand.leaves if f.endswith("_tip")]
+    assert len(frame_groups(hand, tips)) == len(tips) == 4
+    # the merged answer: every frame on its target, flags and errors recomputed by FK; a
+    # target whose right hand is out of reach still gets its left hand solved
+    frames = ["left_gripper", "right_gripper"]
+    q = robot.sample(6, gen(22))
+    T = robot.fk(q, frame=frames)
+    T[0, 1, 0, 3] += 5.0
+    for tg in ({f: T[:, i] for i, f in enumerate(frames)},):
+        res = ik.solve(robot, tg, generator=gen(2))
+        pe, re, ok = ik.result.evaluate(robot, tg, "frames", res.q, 1e-5, 1e-4, frames=frames,
+                                        kinds=["pose", "pose"], best=[False, False])
+        assert torch.equal(ok, res.success) and res.success.tolist() == [False] + [True] * 5
+        torch.testing.assert_close(res.pos_err, pe, rtol=0, atol=1e-15)
+        assert float(res.pos_err[0, 0]) <= 1e-5 and float(res.rot_err[0, 0]) <= 1e-4
+    for i in range(1, 6):  # single calls too
+        one = ik.solve(robot, {f: T[i, j] for j, f in enumerate(frames)}, generator=gen(3))
+        assert bool(one.success) and one.pos_err.shape == (2,)
+    # q_ref: each arm's answer is its own group's minimiser, the unused joints held at q_ref
+    q_ref = robot.clamp(q[1] + 0.05)
+    a = ik.solve(robot, {f: T[1, j] for j, f in enumerate(frames)}, q0=q_ref, q_ref=q_ref)
+    assert bool(a.success)
+    unused = robot.joint_names.index("head_pan")
+    assert float(a.q[unused]) == float(q_ref[unused])
+    assert float((a.q - q[1]).abs().max()) < 0.2  # near the configuration the targets came from
+
+
 def test_single_call_inputs_are_refused_as_in_batches(robots):
     robot = robots("panda")
     T = robot.fk(robot.sample(1, gen(7)))[0]

@@ -671,12 +671,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
     q0_np, q_ref_np = qs
     if q0_np is None and opt.num_seeds == 0:
         return None  # refused by the general path
-    ref = q_ref_np is not None
-    if frames is None and not best[0]:
-        kern = sx.kernel(robot, kinds[0] == "pose", opt, ref=ref)
-    else:
-        kern = sx.kernel(robot, True, opt, ref=ref, frames=frames or [robot.ee], kinds=kinds,
-                         weights=wts, best=best)
+    lo_, hi_, cont, any_cont = _limits_np(robot)
     tgt = np.zeros((1, 12 * len(ts)))
     for i, t in enumerate(ts):
         if t.shape == (4, 4):
@@ -687,18 +682,14 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
     if q0_np is None:
         seeds = np.empty((1, 0, n))
     else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
-        seeds = np.clip(q0_np, kern.lower, kern.upper)
-        if kern.any_cont:
-            seeds = np.where(kern.cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi,
-                             seeds)
+        seeds = np.clip(q0_np, lo_, hi_)
+        if any_cont:
+            seeds = np.where(cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi, seeds)
         seeds = seeds[None, None]
-    table = None
-    if opt.seed_table and not ref and q0_np is None:
-        table = seed_table(robot, fk_function(robot)) if frames is None else \
-            sx.frames_table(robot, frames, kinds)
-    q, it, extra = sx.solve(kern, tgt, seeds, None if q_ref_np is None else q_ref_np[None],
-                            opt, kern.sampler(generator), table=table)
-    pos, rot_e = kern.errors(q, tgt)
+    q, it, extra, pos, rot_e, kern = _lean(
+        robot, opt, frames, kinds, wts, best, tgt, seeds,
+        None if q_ref_np is None else q_ref_np[None], sampler(None, generator, lo_, hi_),
+        opt.seed_table and q_ref_np is None and q0_np is None)
     q = q[0]
     lo, hi = kern.lower_list, kern.upper_list
     ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
@@ -725,6 +716,101 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         extra["seeds_used"] = extra["seeds_used"].reshape(1)
     res.time_s = time.perf_counter() - t_start
     return res
+
+
+def frame_groups(robot, frames) -> list | None:
+    """The frames of a several-frame target in groups that share no coordinate (a bimanual
+    robot's two hands, a hand's fingertips): lists of indices into ``frames``, or None when
+    they form one group (or a centre-of-mass target ties every coordinate together). The
+    groups' problems are independent: their least-squares costs, ``q_ref`` distances and
+    best-effort rotations add up over disjoint coordinates, so each is solved alone
+    (a target whose one hand is solved keeps that hand while the other restarts)."""
+    cache = robot.__dict__.setdefault("_difik_frame_groups", {})
+    key = tuple(frames)
+    if key in cache:
+        return cache[key]
+    from .com import is_com
+
+    out = None
+    if len(frames) > 1 and not any(is_com(robot, f) for f in frames):
+        groups = []  # (frame indices, coordinates)
+        for i, f in enumerate(frames):
+            c = set(np.asarray(robot.chain(f).coord).tolist())
+            joined = [g for g in groups if g[1] & c]
+            for g in joined:
+                groups.remove(g)
+            groups.append(([i] + [j for g in joined for j in g[0]],
+                           c.union(*[g[1] for g in joined])))
+        if len(groups) > 1:
+            out = [sorted(g[0]) for g in sorted(groups, key=lambda g: min(g[0]))]
+            out = [(g, np.array(sorted(set().union(*[set(np.asarray(
+                robot.chain(frames[i]).coord).tolist()) for i in g])), dtype=np.int64))
+                for g in out]
+    cache[key] = out
+    return out
+
+
+def _limits_np(robot):
+    """``lower, upper, continuous, any continuous`` of a CPU robot as numpy (cached on it)."""
+    v = robot.__dict__.get("_difik_limits_np")
+    if v is None:
+        cont = robot.continuous.detach().cpu().numpy().astype(bool)
+        v = robot.__dict__["_difik_limits_np"] = (
+            robot.lower.detach().cpu().double().numpy(),
+            robot.upper.detach().cpu().double().numpy(), cont, bool(cont.any()))
+    return v
+
+
+def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, use_table):
+    """The SX loop on targets ``tgt (N, 12 F)`` (one frame: ``frames`` None): ``q (N, dof)``,
+    ``iterations (N,)``, ``extra``, ``pos_err``, ``rot_err`` (``(N,)`` for one frame, ``(N, F)``
+    for several) and a kernel of the robot.
+
+    Several frames in independent groups (:func:`frame_groups`) with a full pose among them are
+    solved group by group and their coordinates merged: a seed that solves one arm's pose keeps
+    it while the other arm restarts (Baxter's two grippers, 100 targets in a batch: 0.54
+    instead of 0.95 ms a target). Targets of positions only stay in one loop: a fingertip's
+    seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four tips:
+    0.46 ms a target in one loop, 0.55 in four)."""
+    groups = None if frames is None else frame_groups(robot, frames)
+    if groups is not None and not any(k == "pose" and not b for k, b in zip(kinds, best)):
+        groups = None  # positions only (fingertips): one loop is cheaper
+    if groups is None:
+        ref = q_ref is not None
+        if frames is None and not best[0]:
+            kern = sx.kernel(robot, kinds[0] == "pose", opt, ref=ref)
+        else:  # several frames, or best effort: the kernel's stacked task
+            kern = sx.kernel(robot, True, opt, ref=ref, frames=frames or [robot.ee],
+                             kinds=kinds, weights=weights, best=best)
+        table = None
+        if use_table:
+            table = seed_table(robot, fk_function(robot)) if frames is None else \
+                sx.frames_table(robot, frames, kinds)
+        q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+        pos, rot = kern.errors(q, tgt)
+        if frames is not None:  # (N, F), one frame too
+            pos, rot = pos.reshape(len(q), -1), rot.reshape(len(q), -1)
+        return q, it, extra, pos, rot, kern
+    N, F = tgt.shape[0], len(frames)
+    pos, rot = np.empty((N, F)), np.empty((N, F))
+    q = it = extra = None
+    for g, coords in groups:
+        cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in g])
+        sub = [frames[i] for i in g]
+        qg, itg, exg, pg, rg, kern = _lean(
+            robot, opt, sub, [kinds[i] for i in g], [weights[i] for i in g],
+            [best[i] for i in g], np.ascontiguousarray(tgt[:, cols]), seeds, q_ref, sample,
+            use_table)
+        pos[:, g], rot[:, g] = pg.reshape(N, -1), rg.reshape(N, -1)
+        if q is None:
+            q, it, extra = qg.copy(), itg.copy(), dict(exg)
+            continue
+        q[:, coords] = qg[:, coords]
+        it = np.maximum(it, itg)
+        for k in ("loop_iterations", "evaluations"):
+            extra[k] = extra[k] + exg[k]
+        extra["seeds_used"] = np.maximum(extra["seeds_used"], exg["seeds_used"])
+    return q, it, extra, pos, rot, kern
 
 
 def _gradient_inputs(problem, opt):
@@ -764,16 +850,10 @@ def _solve(robot, problem, opt, generator):
             q, it, extra = _solve_problem(problem, opt, generator)
         extra["path"] = "batched"
         return q, it, extra
-    sample = sampler(robot, generator)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
-    if problem.frames is None and not problem.best[0]:
-        kern = sx.kernel(robot, problem.kind == "pose", opt, ref=q_ref is not None)
-    else:  # several frames, or best effort: the kernel's stacked task
-        kern = sx.kernel(robot, True, opt, ref=q_ref is not None,
-                         frames=problem.frames or [robot.ee], kinds=problem.kinds,
-                         weights=problem.weights, best=problem.best)
-    tgt = np.zeros((n, 12 * kern.F))
+    F = 1 if problem.frames is None else len(problem.frames)
+    tgt = np.zeros((n, 12 * F))
     if problem.frames is None:
         tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
         if problem.R_target is not None:
@@ -787,15 +867,13 @@ def _solve(robot, problem, opt, generator):
                 tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(n, 9)
             else:
                 tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
-    table = None
-    if opt.seed_table and q_ref is None and not seeds.shape[1]:
-        table = seed_table(robot, fk_function(robot)) if \
-            problem.frames is None else sx.frames_table(robot, problem.frames, problem.kinds)
-    q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+    kinds = [problem.kind] if problem.frames is None else list(problem.kinds)
+    q, it, extra, pos, rot, kern = _lean(
+        robot, opt, problem.frames, kinds, problem.weights, problem.best, tgt, seeds, q_ref,
+        sampler(robot, generator), opt.seed_table and q_ref is None and not seeds.shape[1])
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
     extra["path"] = "lean"
     if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
-        pos, rot = kern.errors(q, tgt)
         ok = ((q >= kern.lower) & (q <= kern.upper)).all(-1) & np.isfinite(q).all(-1)
         judged = np.array([k == "pose" and not b for k, b in zip(problem.kinds, problem.best)])
         if problem.frames is None:
