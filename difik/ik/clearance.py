@@ -62,6 +62,7 @@ CUDA runs :func:`solve_rows` instead, the same loop on the torch sphere model th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -373,7 +374,7 @@ class SphereKinematics:
         """``top (R, 12 A)`` (each anchor's ``[R | p]`` row-major) -> centres ``(R, S, 3)``."""
         R = top.shape[0]
         T = top.reshape(R, self.A, 3, 4).transpose(0, 2, 1, 3).reshape(R, 3, 4 * self.A)
-        return (T @ self._lift).transpose(0, 2, 1)
+        return np.ascontiguousarray((T @ self._lift).transpose(0, 2, 1))
 
     def positions(self, q: np.ndarray) -> np.ndarray:
         """``q (R, dof)`` -> sphere centres ``(R, S, 3)`` in the base frame [m]."""
@@ -443,6 +444,7 @@ class _TaskRows:
         P = top.reshape(R, kin.A, 3, 4)[:, :, :, 3]
         JA = out[:, o:].reshape(R, kin.A, 6, n)
         self.last_top = top  # the anchors' [R | p] of the last call (the narrow phase's poses)
+        self.last_out = (out, m + m * n, m + m * n + 12 * kin.A)  # (and where top, JA start)
         return e, J, X, P, JA
 
     def within(self, e, pos_tol, rot_tol):
@@ -589,7 +591,19 @@ class PairSet:
         """The least distance ``(R,)`` of every row (+inf when nothing is checked) and the
         sphere pairs closer than ``thr``: ``(rows, pairs, distances)``, sorted by row. With
         ``exact=False`` only what may be closer than ``thr`` is computed, and the least
-        distance is exact only where it is below ``thr`` (else ``thr``)."""
+        distance is exact only where it is below ``thr`` (else ``thr``). In C where a compiler
+        exists (:mod:`difik.ik.cnear`: the same pairs and distances), else in numpy."""
+        c = self.__dict__.get("_c", False)
+        if c is False:
+            from . import cnear
+
+            c = self._c = cnear.make(self)
+        if c is not None:
+            return c.near(X, thr, exact)
+        return self.near_numpy(X, thr, exact)
+
+    def near_numpy(self, X: np.ndarray, thr: float = -math.inf, exact: bool = True):
+        """:meth:`near` in numpy."""
         R = X.shape[0]
         rows, ks, ds = [], [], []
         best = np.full(R, math.inf if exact else float(thr))
@@ -1054,7 +1068,8 @@ def _pinned_out(robot, problem, opt, q, tgt, on, kin, pairs, margin) -> np.ndarr
     return on & (pairs.pinned_min(X, pinned, fixed) + 2 * slack < margin)
 
 
-def _branches(robot, problem, opt, generator, tgt, q_plain, hold, measure, margin, sample):
+def _branches(robot, problem, opt, generator, tgt, q_plain, hold, measure, margin, sample,
+              sphere_min):
     """The plain solve of targets ``tgt (k, 12)`` (the SX layout; one frame, a pose or a
     position, not best effort) from :data:`BRANCHES` random starts each: the answers on their
     target that are clear (``measure(q) >= margin``), best first. Returns ``q (k, 1 +
@@ -1076,14 +1091,32 @@ def _branches(robot, problem, opt, generator, tgt, q_plain, hold, measure, margi
     if hold.any():
         q0[:, :, hold] = q_plain[:, None, hold]
     r64 = _kinematics(robot).robot
+    # each start is one local solve (a branch of its own): no random seeds join it, no
+    # restarts, and it stops after a seed's iterations
+    local = dataclasses.replace(opt, num_seeds=0, restarts=False,
+                                max_iterations=opt.seed_iterations)
     res = numerical.solve(r64, torch.from_numpy(np.repeat(T, M, 0)),
-                          q0=torch.from_numpy(q0.reshape(k * M, dof)), options=opt,
+                          q0=torch.from_numpy(q0.reshape(k * M, dof)), options=local,
                           generator=generator)
     q = res.q.numpy().reshape(k, M, dof)
     on = res.success.numpy().reshape(k, M)
     d = np.full((k, M), -np.inf)
-    if on.any():
-        d[on] = measure(q[on])
+    if on.any():  # the spheres first; the hulls for targets with no answer clear on them,
+        # their answers clearest first, BRANCH_ASK at a time, until one is clear
+        d[on] = sphere_min(q[on])
+        ranked = np.argsort(-d, 1, kind="stable")
+        for s in range(0, M, BRANCH_ASK):
+            need = np.flatnonzero(~(d >= margin).any(1))
+            if not len(need):
+                break
+            cols = ranked[need, s:s + BRANCH_ASK]
+            t = np.repeat(need, cols.shape[1])
+            c = cols.reshape(-1)
+            ask = on[t, c] & (d[t, c] > margin - HULL_ASK)
+            if not ask.any():
+                continue
+            t, c = t[ask], c[ask]
+            d[t, c] = measure(q[t, c])
     order = np.argsort(-d, 1, kind="stable")[:, :1 + BRANCH_ROWS]
     q = np.take_along_axis(q, order[..., None], 1)
     clear = np.take_along_axis(d, order[:, :1], 1)[:, 0] >= margin
@@ -1295,6 +1328,9 @@ HULL_STAGE = 1
 #: starts (other IK branches: an answer among them may be clear as it is), and the clearest of
 #: them join the loop's rows (:func:`_branches`; the CPU path with the narrow phase).
 BRANCH_STAGE, BRANCHES, BRANCH_ROWS = 1, 16, 3
+#: A target whose branch answers are all too close on the spheres has them judged on the hulls
+#: this many at a time, clearest first, until one is clear (the hulls cost ~0.1 ms a pair).
+BRANCH_ASK = 4
 
 
 class _Repair:
@@ -1327,7 +1363,17 @@ class _Repair:
         Hh = np.zeros((R, n, n))
         bh = np.zeros((R, n))
         ch = np.zeros(R)
-        if len(ri):
+        c = self.pairs.__dict__.get("_c")
+        if len(ri) and c is not None:  # in C (difik.ik.cnear), the hull pairs (k = -1) here
+            out, o_top, o_JA = self.task.last_out
+            c.hinges(ri, k, d, self.thr, X, out, o_top, o_JA, n, Hh, bh, ch)
+            if hull is not None:
+                places, g = hull
+                r_, vv = ri[places], self.thr - d[places]
+                np.add.at(Hh, r_, g[:, :, None] * g[:, None, :])
+                np.add.at(bh, r_, g * vv[:, None])
+                np.add.at(ch, r_, vv * vv)
+        elif len(ri):
             g = self.pairs.gradients(ri, k, X, P, JA)
             if hull is not None:  # (k = -1: a hull pair, its gradient from its nearest points)
                 g[hull[0]] = hull[1]
@@ -1579,7 +1625,7 @@ def _repair(robot, problem, opt, generator, q, bad, kin, pairs, margin, band, we
             break
         if s_ == BRANCH_STAGE and nar is not None:  # other IK branches of the plain solve
             br = _branches(robot, problem, opt, generator, tgt_all[open_], best_q[open_], hold,
-                           measure, margin, sample)
+                           measure, margin, sample, lambda q: pairs.min(kin.positions(q)))
             if br is not None:
                 q_b, clear_b = br
                 best_q[open_[clear_b]] = q_b[clear_b, 0]
