@@ -15,7 +15,8 @@ obstacles as coal shapes attached to the world, the self-collision pairs of
 - ``ik``: ``--ik-n`` Panda pose targets from configurations coal finds collision-free (half of
   them with the hand low over the table), solved by ``difik.ik.solve`` without and with
   ``world=, self_collision=True``: success, answers flagged success that coal finds in
-  collision (must be 0), inside the limits, time relative to the plain solve (goal <= 5x).
+  collision (must be 0), inside the limits, time relative to the plain solve (goal <= 5x; the
+  medians of five interleaved runs of each).
 - ``single``: the same targets one call at a time (median; goal <= 5x a plain single call).
 - ``casadi``: ``solve_casadi`` with the same world on 20 targets (goal >= 95%, 0 dishonest):
   IPOPT with hard clearance constraints on the sphere model.
@@ -187,6 +188,10 @@ def ik_targets(robot, world, n: int, seed: int):
     return q, robot.fk(q), coal_ref
 
 
+#: Timed repetitions of each batched solve (``ik`` section): the medians are compared.
+TIME_REPS = 5
+
+
 def section_ik(n: int, seed: int, single_n: int) -> dict:
     robot = difik.load("panda")
     world = table_world()
@@ -196,13 +201,18 @@ def section_ik(n: int, seed: int, single_n: int) -> dict:
     ik.solve(robot, T, world=world, self_collision=True,
              generator=torch.Generator().manual_seed(seed + 1))
     out = {}
-    t0 = time.perf_counter()
-    plain = ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
-    t_plain = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    safe = ik.solve(robot, T, world=world, self_collision=True,
-                    generator=torch.Generator().manual_seed(seed + 1))
-    t_safe = time.perf_counter() - t0
+    # timed TIME_REPS times, interleaved (the same answers each time: the same generator seed),
+    # the medians compared: one shot on this shared machine varies by 1.5x
+    tp, ts = [], []
+    for _ in range(TIME_REPS):
+        t0 = time.perf_counter()
+        plain = ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
+        tp.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        safe = ik.solve(robot, T, world=world, self_collision=True,
+                        generator=torch.Generator().manual_seed(seed + 1))
+        ts.append(time.perf_counter() - t0)
+    t_plain, t_safe = float(np.median(tp)), float(np.median(ts))
     for name, res, t in (("plain", plain, t_plain), ("collision-aware", safe, t_safe)):
         q = res.q.numpy()
         cw, cs = coal_ref.world_distance(q), coal_ref.self_distance(q)
@@ -326,7 +336,8 @@ def main(argv=None):
             print(f"  {name:18s} {100 * v['success']:7.1f}% {v['coal_in_collision']:19d} "
                   f"{v['dishonest']:10d} {str(v['inside_limits']):>14s} "
                   f"{v['ms_per_target']:10.3f}")
-        print(f"  time, collision-aware / plain: {r['time_ratio']:.2f}x (goal <= 5x)")
+        print(f"  time, collision-aware / plain: {r['time_ratio']:.2f}x (goal <= 5x; medians of "
+              f"{TIME_REPS} interleaved runs)")
         a = r["analysis"]
         print(f"  the collision-aware failures ({a['failures']}): {a['proven_out_of_reach']} "
               "proven out of reach on difik's model (the links rigid with the hand in an "

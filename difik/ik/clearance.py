@@ -62,7 +62,6 @@ CUDA runs :func:`solve_rows` instead, the same loop on the torch sphere model th
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import threading
 import time
@@ -561,6 +560,8 @@ class PairSet:
         # obstacle) as Gls + w O + o for the w-th link of wl; each sphere pair's id, and where
         # each id's sphere pairs start (they are contiguous: pairs in order, spheres by link)
         self.sp_link = parent[seg] if len(seg) else np.zeros(0, dtype=np.int64)
+        self.sp_cluster = seg if len(seg) else np.zeros(0, dtype=np.int64)  # its cluster pair
+        self.cp_link = parent  # (Gs,) each cluster pair's link pair
         self.self_starts = np.flatnonzero(np.r_[True, np.diff(self.sp_link) != 0]) \
             if self.Ps else np.zeros(0, dtype=np.int64)
         self.w_starts = np.flatnonzero(np.r_[True, np.diff(link[self.W]) != 0]) \
@@ -1091,12 +1092,8 @@ def _branches(robot, problem, opt, generator, tgt, q_plain, hold, measure, margi
     if hold.any():
         q0[:, :, hold] = q_plain[:, None, hold]
     r64 = _kinematics(robot).robot
-    # each start is one local solve (a branch of its own): no random seeds join it, no
-    # restarts, and it stops after a seed's iterations
-    local = dataclasses.replace(opt, num_seeds=0, restarts=False,
-                                max_iterations=opt.seed_iterations)
     res = numerical.solve(r64, torch.from_numpy(np.repeat(T, M, 0)),
-                          q0=torch.from_numpy(q0.reshape(k * M, dof)), options=local,
+                          q0=torch.from_numpy(q0.reshape(k * M, dof)), options=opt,
                           generator=generator)
     q = res.q.numpy().reshape(k, M, dof)
     on = res.success.numpy().reshape(k, M)

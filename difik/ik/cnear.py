@@ -4,8 +4,9 @@
 pairs closer than a threshold and the least distance. In numpy it is a three-level search of a
 few dozen array operations, each of which costs ~10-20 us on this 2-core machine whatever its
 size: ~1 ms for a call on two configurations, ~6 ms on 144, and ~40% of a collision-aware
-``solve``. Here the same search is one C loop per configuration (two levels: a ball per link,
-then the link's spheres), compiled once with the system's compiler into the cache of
+``solve``. Here the same search is one C loop per configuration (the world: a ball per link,
+then the link's spheres; for link pairs a ball per link, per cluster of its spheres, then the
+sphere pairs), compiled once with the system's compiler into the cache of
 :mod:`difik.ik.jit` (``near-<hash>.so``: ~0.6 s once per machine, on the first collision-aware
 call) and called through ctypes. The penalty loop's hinges (every close sphere pair's gradient
 in ``q`` through its anchor's Jacobian, summed into each row's normal equations) are a second C
@@ -87,8 +88,9 @@ int64_t difik_near(
     int64_t Wl, const int64_t *wl_rep, const double *wl_B, const double *wl_rrep,
     const int64_t *wl_start, const int64_t *W, const double *rW,
     int64_t G, const int64_t *ga_rep, const int64_t *gb_rep, const double *g_B,
-    const double *g_rrep, const int64_t *g_start, const int64_t *I, const int64_t *J,
-    const double *rsum, int64_t Ps,
+    const double *g_rrep, const int64_t *g_start, const int64_t *ca_rep, const int64_t *cb_rep,
+    const double *c_B, const double *c_rrep, const int64_t *c_start, const int64_t *I,
+    const int64_t *J, const double *rsum, int64_t Ps,
     double *best_out, int64_t cap, int64_t *rows, int64_t *ks, double *ds)
 {
     int64_t n = 0;
@@ -130,12 +132,19 @@ int64_t difik_near(
             for (int64_t g = 0; g < G; g++) {
                 double cut = exact ? (best > thr ? best : thr) : thr;
                 if (dist(x + 3 * ga_rep[g], x + 3 * gb_rep[g]) - g_B[g] >= cut) continue;
-                for (int64_t k = g_start[g]; k < g_start[g + 1]; k++) {
-                    double d = dist(x + 3 * I[k], x + 3 * J[k]) - rsum[k];
-                    if (d < best) best = d;
-                    if (d < thr) {
-                        if (n < cap) { rows[n] = r; ks[n] = k; ds[n] = d; }
-                        n++;
+                /* its cluster pairs: a ball per cluster, then their sphere pairs */
+                for (int64_t c = g_start[g]; c < g_start[g + 1]; c++) {
+                    double dc = dist(x + 3 * ca_rep[c], x + 3 * cb_rep[c]);
+                    if (exact && dc - c_rrep[c] < best) best = dc - c_rrep[c];
+                    cut = exact ? (best > thr ? best : thr) : thr;
+                    if (dc - c_B[c] >= cut) continue;
+                    for (int64_t k = c_start[c]; k < c_start[c + 1]; k++) {
+                        double d = dist(x + 3 * I[k], x + 3 * J[k]) - rsum[k];
+                        if (d < best) best = d;
+                        if (d < thr) {
+                            if (n < cap) { rows[n] = r; ks[n] = k; ds[n] = d; }
+                            n++;
+                        }
                     }
                 }
             }
@@ -298,7 +307,7 @@ def _build():
     fn.argtypes = [i64, i64, p, f64, i32,
                    i64, p, p, p, p,
                    i64, p, p, p, p, p, p,
-                   i64, p, p, p, p, p, p, p, p, i64,
+                   i64, p, p, p, p, p, p, p, p, p, p, p, p, p, i64,
                    p, i64, p, p, p]
     hinges.restype = None
     hinges.argtypes = [i64, p, p, p, f64,
@@ -362,12 +371,18 @@ class CNear:
         self.wl_rep = c(ps.rep_L[ps.wl].astype(np.int64))
         self.wl_B, self.wl_rrep = c(ps.B_L[ps.wl]), c(ps.r_rep_L[ps.wl])
         self.W, self.rW = c(ps.W.astype(np.int64)), c(ps.rW)
-        # the link pairs: their sphere pairs contiguous, in the pairs' order
+        # the link pairs: their cluster pairs contiguous, whose sphere pairs are contiguous
         self.G = ps.Gls
         g_start = np.zeros(self.G + 1, dtype=np.int64)
-        if ps.Ps:
-            np.add.at(g_start, ps.sp_link + 1, 1)
+        np.add.at(g_start, ps.cp_link + 1, 1)
         self.g_start = np.cumsum(g_start)
+        c_start = np.zeros(ps.Gs + 1, dtype=np.int64)
+        np.add.at(c_start, ps.sp_cluster + 1, 1)
+        self.c_start = np.cumsum(c_start)
+        self.ca_rep = c(ps.rep[ps.ga].astype(np.int64))
+        self.cb_rep = c(ps.rep[ps.gb].astype(np.int64))
+        self.c_B = c(ps.B[ps.ga] + ps.B[ps.gb])
+        self.c_rrep = c(ps.r_rep[ps.ga] + ps.r_rep[ps.gb])
         self.ga_rep = c(ps.rep_L[ps.la].astype(np.int64))
         self.gb_rep = c(ps.rep_L[ps.lb].astype(np.int64))
         self.g_B = c(ps.B_L[ps.la] + ps.B_L[ps.lb])
@@ -384,7 +399,9 @@ class CNear:
                         self.Wl, a(self.wl_rep), a(self.wl_B), a(self.wl_rrep),
                         a(self.wl_start), a(self.W), a(self.rW),
                         self.G, a(self.ga_rep), a(self.gb_rep), a(self.g_B), a(self.g_rrep),
-                        a(self.g_start), a(self.I), a(self.J), a(self.rsum), self.Ps)
+                        a(self.g_start), a(self.ca_rep), a(self.cb_rep), a(self.c_B),
+                        a(self.c_rrep), a(self.c_start), a(self.I), a(self.J), a(self.rsum),
+                        self.Ps)
         self._static_h = (a(self.anchor), a(self.I), a(self.J), self.Ps, a(self.W), self.O,
                           a(self.kind), a(self.param), a(self.pts), a(self.pts_off))
         self._local = threading.local()  # per thread: the output buffers
@@ -445,6 +462,6 @@ def make(ps) -> CNear | None:
         link_W = ps.sphere_link[ps.W]
         if np.any(np.diff(link_W) < 0) or not np.array_equal(np.unique(link_W), ps.wl):
             return None
-    if ps.Ps and np.any(np.diff(ps.sp_link) < 0):
+    if ps.Ps and (np.any(np.diff(ps.sp_cluster) < 0) or np.any(np.diff(ps.cp_link) < 0)):
         return None
     return CNear(ps, fn)
