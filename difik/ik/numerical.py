@@ -691,7 +691,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         None if q_ref_np is None else q_ref_np[None], sampler(None, generator, lo_, hi_),
         opt.seed_table and q_ref_np is None and q0_np is None)
     q = q[0]
-    lo, hi = kern.lower_list, kern.upper_list
+    lo, hi = lo_.tolist(), hi_.tolist()
     ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
     if frames is None:
         pos, rot_e = pos[0, ...], rot_e[0, ...]
@@ -761,18 +761,21 @@ def _limits_np(robot):
     return v
 
 
-def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, use_table):
+def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, use_table,
+          coords=None):
     """The SX loop on targets ``tgt (N, 12 F)`` (one frame: ``frames`` None): ``q (N, dof)``,
     ``iterations (N,)``, ``extra``, ``pos_err``, ``rot_err`` (``(N,)`` for one frame, ``(N, F)``
-    for several) and a kernel of the robot.
+    for several) and a kernel of the robot. ``coords``: the frames move only these coordinates;
+    the loop runs on them alone and ``q`` is ``(N, len(coords))``.
 
     Several frames in independent groups (:func:`frame_groups`) with a full pose among them are
-    solved group by group and their coordinates merged: a seed that solves one arm's pose keeps
-    it while the other arm restarts (Baxter's two grippers, 100 targets in a batch: 0.54
-    instead of 0.95 ms a target). Targets of positions only stay in one loop: a fingertip's
-    seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four tips:
-    0.46 ms a target in one loop, 0.55 in four)."""
-    groups = None if frames is None else frame_groups(robot, frames)
+    solved group by group, each on its own coordinates, and merged: a seed that solves one
+    arm's pose keeps it while the other arm restarts, and an iteration costs one arm's
+    arithmetic (Baxter's two grippers, 100 targets in a batch: 0.54 instead of 0.95 ms a target
+    with the whole robot's loop per group). Targets of positions only stay in one loop: a
+    fingertip's seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four
+    tips: 0.46 ms a target in one loop, 0.55 in four)."""
+    groups = None if frames is None or coords is not None else frame_groups(robot, frames)
     if groups is not None and not any(k == "pose" and not b for k, b in zip(kinds, best)):
         groups = None  # positions only (fingertips): one loop is cheaper
     if groups is None:
@@ -781,11 +784,16 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
             kern = sx.kernel(robot, kinds[0] == "pose", opt, ref=ref)
         else:  # several frames, or best effort: the kernel's stacked task
             kern = sx.kernel(robot, True, opt, ref=ref, frames=frames or [robot.ee],
-                             kinds=kinds, weights=weights, best=best)
+                             kinds=kinds, weights=weights, best=best, coords=coords)
         table = None
         if use_table:
             table = seed_table(robot, fk_function(robot)) if frames is None else \
                 sx.frames_table(robot, frames, kinds)
+        if coords is not None:  # the loop sees its coordinates only
+            seeds = np.ascontiguousarray(seeds[..., coords])
+            q_ref = None if q_ref is None else np.ascontiguousarray(q_ref[:, coords])
+            table = None if table is None else _Columns(table, coords)
+            sample = _columns_sampler(sample, coords)
         q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
         pos, rot = kern.errors(q, tgt)
         if frames is not None:  # (N, F), one frame too
@@ -793,24 +801,42 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         return q, it, extra, pos, rot, kern
     N, F = tgt.shape[0], len(frames)
     pos, rot = np.empty((N, F)), np.empty((N, F))
-    q = it = extra = None
-    for g, coords in groups:
+    lo, hi = _limits_np(robot)[:2]
+    # the coordinates no group moves: the first seed, else the neutral posture (the caller
+    # holds them where its rule says)
+    q = seeds[:, 0].copy() if seeds.shape[1] else np.tile(np.clip(0.0, lo, hi), (N, 1))
+    it = extra = None
+    for g, cg in groups:
         cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in g])
-        sub = [frames[i] for i in g]
         qg, itg, exg, pg, rg, kern = _lean(
-            robot, opt, sub, [kinds[i] for i in g], [weights[i] for i in g],
+            robot, opt, [frames[i] for i in g], [kinds[i] for i in g], [weights[i] for i in g],
             [best[i] for i in g], np.ascontiguousarray(tgt[:, cols]), seeds, q_ref, sample,
-            use_table)
-        pos[:, g], rot[:, g] = pg.reshape(N, -1), rg.reshape(N, -1)
-        if q is None:
-            q, it, extra = qg.copy(), itg.copy(), dict(exg)
+            use_table, coords=cg)
+        pos[:, g], rot[:, g] = pg, rg
+        q[:, cg] = qg
+        if it is None:
+            it, extra = itg.copy(), dict(exg)
             continue
-        q[:, coords] = qg[:, coords]
         it = np.maximum(it, itg)
         for k in ("loop_iterations", "evaluations"):
             extra[k] = extra[k] + exg[k]
         extra["seeds_used"] = np.maximum(extra["seeds_used"], exg["seeds_used"])
     return q, it, extra, pos, rot, kern
+
+
+class _Columns:
+    """A seed table's rows restricted to coordinates ``coords``."""
+
+    def __init__(self, table, coords):
+        self.table, self.coords = table, coords
+
+    def nearest_rows(self, tgt, k, w=1.0):
+        return np.ascontiguousarray(self.table.nearest_rows(tgt, k, w)[..., self.coords])
+
+
+def _columns_sampler(sample, coords):
+    """``sample`` (k -> (k, dof)) restricted to ``coords``."""
+    return lambda k: np.ascontiguousarray(sample(k)[:, coords])
 
 
 def _gradient_inputs(problem, opt):
@@ -874,7 +900,8 @@ def _solve(robot, problem, opt, generator):
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
     extra["path"] = "lean"
     if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
-        ok = ((q >= kern.lower) & (q <= kern.upper)).all(-1) & np.isfinite(q).all(-1)
+        lo, hi = _limits_np(robot)[:2]
+        ok = ((q >= lo) & (q <= hi)).all(-1) & np.isfinite(q).all(-1)
         judged = np.array([k == "pose" and not b for k, b in zip(problem.kinds, problem.best)])
         if problem.frames is None:
             ok &= pos <= opt.pos_tol

@@ -223,11 +223,12 @@ class Kernel:
     """
 
     def __init__(self, robot, pose: bool, opt, ref: bool, frames=None, kinds=None,
-                 weights=None, best=None):
+                 weights=None, best=None, coords=None):
         from ..casadi_kinematics import import_casadi
 
         ca = self.ca = import_casadi()
-        n = robot.dof
+        n = robot.dof if coords is None else len(coords)
+        self.coords = None if coords is None else np.asarray(coords, dtype=np.int64)
         if frames is None:  # the end effector
             frames, kinds, weights = [robot.ee], ["pose" if pose else "position"], [1.0]
         F = len(frames)
@@ -237,6 +238,8 @@ class Kernel:
         self.best = any(best)
         self.modes = ref or self.best
         fkjs = [frame_kinematics(robot, f) for f in frames]
+        if coords is not None:  # the frames' own coordinates: the others held at zero
+            fkjs = [_restricted(ca, fk, robot.dof, self.coords) for fk in fkjs]
         rows = [6 if k == "pose" else 3 for k in kinds]
         m = sum(rows)
         self.n, self.m, self.pose, self.ref = n, m, pose, ref
@@ -245,6 +248,8 @@ class Kernel:
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
         cont = robot.continuous.detach().cpu().numpy().astype(bool)
+        if coords is not None:
+            lo, hi, cont = lo[self.coords], hi[self.coords], cont[self.coords]
         self.lower, self.upper, self.cont = lo, hi, cont
         self.lower_list, self.upper_list = lo.tolist(), hi.tolist()
         self.any_cont = bool(cont.any())
@@ -783,6 +788,17 @@ class Rows:
         return self.X[self.cur]
 
 
+def _restricted(ca, fk, dof: int, coords):
+    """``fk (q (dof,) -> p, R, J)`` as a function of ``q[coords]`` alone, the other coordinates
+    zero (they move none of the frame), ``J`` its columns ``coords``."""
+    qs = ca.SX.sym("q", len(coords))
+    full = [ca.SX(0.0)] * dof
+    for i, c in enumerate(coords.tolist()):
+        full[c] = qs[i]
+    p, R, J = fk(ca.vertcat(*full))
+    return ca.Function("fkj", [qs], [p, R, J[:, coords.tolist()]])
+
+
 def frame_kinematics(robot, frame):
     """``casadi.Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates (a chain's
     own spec for its end effector, else the frame's chain of the tree, mimic joints folded)."""
@@ -817,18 +833,19 @@ def kernels(robot) -> list:
 
 
 def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=None,
-           best=None) -> Kernel:
+           best=None, coords=None) -> Kernel:
     """The robot's :class:`Kernel` for these options and target layout (cached on it): one
     frame (the end effector, ``pose`` or position) or several (``frames``, ``kinds``,
     ``weights``), on a chain or a tree."""
     layout = None if frames is None else (tuple(frames), tuple(kinds), tuple(weights))
     best = None if best is None or not any(best) else tuple(bool(b) for b in best)
     key = ("sx", pose, ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping, opt.max_step,
-           opt.ref_gain, opt.seed_iterations, layout, best)
+           opt.ref_gain, opt.seed_iterations, layout, best,
+           None if coords is None else tuple(np.asarray(coords).tolist()))
     cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
     k = cache.get(key)
     if k is None:
-        k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights, best)
+        k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights, best, coords)
         n_sx = sum(1 for c in cache if isinstance(c, tuple) and c and c[0] == "sx")
         if n_sx > 32:  # a bounded cache of layouts
             cache.pop(next(c for c in cache if isinstance(c, tuple) and c and c[0] == "sx"))
@@ -949,8 +966,8 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         k0 = min(FIRST_SEEDS, opt.num_seeds)
         late = max(opt.num_seeds - k0, 1)
         kt = min(k0 + LATE_TABLE, late + k0)
-        near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if isinstance(
-            table, FramesTable) else table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
+        near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if hasattr(
+            table, "nearest_rows") else table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
         q = near_q[:, :k0].reshape(N * k0, n)
         late_table = near_q[:, k0:]
         warm = False
