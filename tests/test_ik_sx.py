@@ -197,9 +197,11 @@ def test_frames_on_disjoint_coordinates_are_solved_group_by_group(robots):
     for i in range(1, 6):  # single calls too
         one = ik.solve(robot, {f: T[i, j] for j, f in enumerate(frames)}, generator=gen(3))
         assert bool(one.success) and one.pos_err.shape == (2,)
-    # each group's loop runs on its arm's 7 coordinates alone
-    arms = [k for k in sx.kernels(robot) if k.frames in (["left_gripper"], ["right_gripper"])]
-    assert arms and all(k.n == 7 and k.coords is not None for k in arms)
+    # each group's loop runs on its arm's 7 coordinates alone (other tests may have built
+    # whole-robot kernels of one gripper on this robot too)
+    for f in frames:
+        arm = [k for k in sx.kernels(robot) if k.frames == [f] and k.coords is not None]
+        assert arm and all(k.n == 7 for k in arm)
     # q_ref: each arm's answer is its own group's minimiser, the unused joints held at q_ref
     q_ref = robot.clamp(q[1] + 0.05)
     a = ik.solve(robot, {f: T[1, j] for j, f in enumerate(frames)}, q0=q_ref, q_ref=q_ref)
