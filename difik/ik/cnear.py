@@ -222,8 +222,8 @@ static void pull(double *g, double s, const double *u, const double *x, const do
    H += g g^T, b += g (thr - d), c += (thr - d)^2, g the pair distance's gradient in q. */
 void difik_hinges(
     int64_t K, const int64_t *ri, const int64_t *ks, const double *d, double thr,
-    int64_t S, const double *X, int64_t A, const double *out, int64_t stride, int64_t o_top,
-    int64_t o_JA, int64_t n,
+    int64_t S, const double *X, const double *out, int64_t stride, int64_t o_top, int64_t o_JA,
+    int64_t n,
     const int64_t *anchor, const int64_t *I, const int64_t *J, int64_t Ps,
     const int64_t *W, int64_t O, const int32_t *okind, const double *oparam, const double *pts,
     const int64_t *pts_off, double *H, double *b, double *c, double *g)
@@ -311,7 +311,7 @@ def _build():
                    p, i64, p, p, p]
     hinges.restype = None
     hinges.argtypes = [i64, p, p, p, f64,
-                       i64, p, i64, p, i64, i64, i64, i64,
+                       i64, p, p, i64, i64, i64, i64,
                        p, p, p, i64,
                        p, i64, p, p, p,
                        p, p, p, p, p]
@@ -333,7 +333,6 @@ class CNear:
 
     def __init__(self, ps, fns):
         self.fn, self._hinges = fns
-        self.S = None
         c = np.ascontiguousarray
         O = ps.O
         self.O = O
@@ -446,7 +445,7 @@ class CNear:
         d = np.ascontiguousarray(d, dtype=np.float64)
         g = self._buffers(0, n)[3]
         self._hinges(len(ri), ri.ctypes.data, k.ctypes.data, d.ctypes.data, float(thr),
-                     X.shape[1], X.ctypes.data, 0, out.ctypes.data, out.shape[1], o_top, o_JA,
+                     X.shape[1], X.ctypes.data, out.ctypes.data, out.shape[1], o_top, o_JA,
                      n, *self._static_h, H.ctypes.data, b.ctypes.data, c.ctypes.data,
                      g.ctypes.data)
 
