@@ -30,10 +30,11 @@ def panda():
     return difik.load("panda")
 
 
-@pytest.mark.parametrize("scene", ["every kind", "none"])
+@pytest.mark.parametrize("scene", ["every kind", "no world", "world only", "empty world"])
 def test_near_in_c_finds_the_pairs_and_distances_of_numpy(panda, scene):
-    world = world_of_every_kind() if scene == "every kind" else None
-    pairs = clearance._pair_set(panda, world, True)
+    world = {"every kind": world_of_every_kind(), "no world": None,
+             "world only": world_of_every_kind(), "empty world": difik.World()}[scene]
+    pairs = clearance._pair_set(panda, world, scene != "world only")
     kin = clearance._kinematics(panda)
     X = kin.positions(panda.sample(200, torch.Generator().manual_seed(1)).numpy())
     c = cnear.make(pairs)
