@@ -220,6 +220,10 @@ class Kernel:
         opt: the :class:`difik.ik.IKOptions` (tolerances, weight, damping, step cap, gain,
             seed iterations).
         ref: the ``q_ref`` mode (null-space steps towards ``q_ref`` once in the band).
+        frames, kinds, weights, best: several frames (or one of a tree), their target kinds,
+            row weights and best-effort rotations.
+        coords: the loop on these coordinates alone (the frames move no other; their chains
+            see the others at zero): rows, seeds and answers ``(len(coords),)`` wide.
     """
 
     def __init__(self, robot, pose: bool, opt, ref: bool, frames=None, kinds=None,
