@@ -149,6 +149,9 @@ def _run(name: str, args) -> int:
     print(f"\n{args.targets} random reachable {kind} targets")
 
     rows = []
+    # the first solve on a robot builds its seed table and SX loop (a one-time cost, ~0.3 s to
+    # a few s): warm up on the same targets so that the table shows the time of a solve
+    difik.ik.solve(robot, targets, generator=torch.Generator().manual_seed(3), kind=kind)
     res = difik.ik.solve(robot, targets, generator=torch.Generator().manual_seed(2), kind=kind)
     rows.append(row("numerical IK (random seeds)", res))
 
