@@ -63,8 +63,7 @@ def test_hinges_in_c_equal_the_numpy_gradients(panda):
     task = kin.task([None], ["pose"], [1.0], 1.0)
     loop = clearance._Repair(task, pairs, IKOptions(), 0.0, 0.05, 10.0, panda.lower.numpy(),
                              panda.upper.numpy())
-    pairs.near(kin.positions(q[:1]), 0.0, False)  # (builds the C layout)
-    assert pairs._c is not None
+    assert pairs.compiled() is not None
     a = loop.evaluate(q, tgt)
     c, pairs._c = pairs._c, None
     try:

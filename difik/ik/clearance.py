@@ -594,14 +594,20 @@ class PairSet:
         ``exact=False`` only what may be closer than ``thr`` is computed, and the least
         distance is exact only where it is below ``thr`` (else ``thr``). In C where a compiler
         exists (:mod:`difik.ik.cnear`: the same pairs and distances), else in numpy."""
+        c = self.compiled()
+        if c is not None:
+            return c.near(X, thr, exact)
+        return self.near_numpy(X, thr, exact)
+
+    def compiled(self):
+        """The :class:`difik.ik.cnear.CNear` of this set (built on first use), or None where
+        the numpy code runs."""
         c = self.__dict__.get("_c", False)
         if c is False:
             from . import cnear
 
             c = self._c = cnear.make(self)
-        if c is not None:
-            return c.near(X, thr, exact)
-        return self.near_numpy(X, thr, exact)
+        return c
 
     def near_numpy(self, X: np.ndarray, thr: float = -math.inf, exact: bool = True):
         """:meth:`near` in numpy."""
@@ -1360,7 +1366,7 @@ class _Repair:
         Hh = np.zeros((R, n, n))
         bh = np.zeros((R, n))
         ch = np.zeros(R)
-        c = self.pairs.__dict__.get("_c")
+        c = self.pairs.compiled()
         if len(ri) and c is not None:  # in C (difik.ik.cnear), the hull pairs (k = -1) here
             out, o_top, o_JA = self.task.last_out
             c.hinges(ri, k, d, self.thr, X, out, o_top, o_JA, n, Hh, bh, ch)

@@ -686,7 +686,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         if any_cont:
             seeds = np.where(cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi, seeds)
         seeds = seeds[None, None]
-    q, it, extra, pos, rot_e, kern = _lean(
+    q, it, extra, pos, rot_e = _lean(
         robot, opt, frames, kinds, wts, best, tgt, seeds,
         None if q_ref_np is None else q_ref_np[None], sampler(None, generator, lo_, hi_),
         opt.seed_table and q_ref_np is None and q0_np is None)
@@ -720,8 +720,8 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
 
 def frame_groups(robot, frames) -> list | None:
     """The frames of a several-frame target in groups that share no coordinate (a bimanual
-    robot's two hands, a hand's fingertips): lists of indices into ``frames``, or None when
-    they form one group (or a centre-of-mass target ties every coordinate together). The
+    robot's two hands, a hand's fingertips): ``(indices into frames, their coordinates)`` per
+    group, in the order of their first frame, or None when they form one group (or a centre-of-mass target ties every coordinate together). The
     groups' problems are independent: their least-squares costs, ``q_ref`` distances and
     best-effort rotations add up over disjoint coordinates, so each is solved alone
     (a target whose one hand is solved keeps that hand while the other restarts)."""
@@ -742,10 +742,8 @@ def frame_groups(robot, frames) -> list | None:
             groups.append(([i] + [j for g in joined for j in g[0]],
                            c.union(*[g[1] for g in joined])))
         if len(groups) > 1:
-            out = [sorted(g[0]) for g in sorted(groups, key=lambda g: min(g[0]))]
-            out = [(g, np.array(sorted(set().union(*[set(np.asarray(
-                robot.chain(frames[i]).coord).tolist()) for i in g])), dtype=np.int64))
-                for g in out]
+            out = [(sorted(i), np.array(sorted(c), dtype=np.int64))
+                   for i, c in sorted(groups, key=lambda g: min(g[0]))]
     cache[key] = out
     return out
 
@@ -765,14 +763,14 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
           coords=None):
     """The SX loop on targets ``tgt (N, 12 F)`` (one frame: ``frames`` None): ``q (N, dof)``,
     ``iterations (N,)``, ``extra``, ``pos_err``, ``rot_err`` (``(N,)`` for one frame, ``(N, F)``
-    for several) and a kernel of the robot. ``coords``: the frames move only these coordinates;
+    for several). ``coords``: the frames move only these coordinates;
     the loop runs on them alone and ``q`` is ``(N, len(coords))``.
 
     Several frames in independent groups (:func:`frame_groups`) with a full pose among them are
     solved group by group, each on its own coordinates, and merged: a seed that solves one
     arm's pose keeps it while the other arm restarts, and an iteration costs one arm's
-    arithmetic (Baxter's two grippers, 100 targets in a batch: 0.54 instead of 0.95 ms a target
-    with the whole robot's loop per group). Targets of positions only stay in one loop: a
+    arithmetic (Baxter's two grippers, 100 targets in a batch: 0.40-0.45 ms a target, against
+    0.93-0.95 in one loop over the whole robot). Targets of positions only stay in one loop: a
     fingertip's seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four
     tips: 0.46 ms a target in one loop, 0.55 in four)."""
     groups = None if frames is None or coords is not None else frame_groups(robot, frames)
@@ -798,7 +796,7 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         pos, rot = kern.errors(q, tgt)
         if frames is not None:  # (N, F), one frame too
             pos, rot = pos.reshape(len(q), -1), rot.reshape(len(q), -1)
-        return q, it, extra, pos, rot, kern
+        return q, it, extra, pos, rot
     N, F = tgt.shape[0], len(frames)
     pos, rot = np.empty((N, F)), np.empty((N, F))
     lo, hi = _limits_np(robot)[:2]
@@ -808,7 +806,7 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     it = extra = None
     for g, cg in groups:
         cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in g])
-        qg, itg, exg, pg, rg, kern = _lean(
+        qg, itg, exg, pg, rg = _lean(
             robot, opt, [frames[i] for i in g], [kinds[i] for i in g], [weights[i] for i in g],
             [best[i] for i in g], np.ascontiguousarray(tgt[:, cols]), seeds, q_ref, sample,
             use_table, coords=cg)
@@ -821,7 +819,7 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         for k in ("loop_iterations", "evaluations"):
             extra[k] = extra[k] + exg[k]
         extra["seeds_used"] = np.maximum(extra["seeds_used"], exg["seeds_used"])
-    return q, it, extra, pos, rot, kern
+    return q, it, extra, pos, rot
 
 
 class _Columns:
@@ -894,7 +892,7 @@ def _solve(robot, problem, opt, generator):
             else:
                 tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
     kinds = [problem.kind] if problem.frames is None else list(problem.kinds)
-    q, it, extra, pos, rot, kern = _lean(
+    q, it, extra, pos, rot = _lean(
         robot, opt, problem.frames, kinds, problem.weights, problem.best, tgt, seeds, q_ref,
         sampler(robot, generator), opt.seed_table and q_ref is None and not seeds.shape[1])
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
