@@ -93,6 +93,49 @@ def test_steps_respect_velocity_limits_then_converge(robots):
     assert errs[10] < errs[0]
 
 
+def test_a_target_one_step_reaches_is_solved(robots):
+    """A target that a step inside the velocity box reaches (the FK of such a step) is solved,
+    whatever the posture pulls towards: the tick's projected steps can stop short of it (a
+    joint pushed onto a face of the box by the posture iteration); the exact box step does not."""
+    robot = robots("panda")
+    dt = 0.01
+    g = torch.Generator().manual_seed(0)
+    vmax = robot.velocity_limits
+    mid = (robot.lower + robot.upper) / 2
+    for _ in range(60):
+        q0 = mid + 0.8 * (robot.sample(1, g)[0] - mid)
+        dq = (2 * torch.rand(7, generator=g, dtype=torch.float64) - 1) * 0.95 * vmax * dt
+        tr = ik.Tracker(robot, q0=q0, dt=dt, posture=robot.sample(1, g)[0], posture_gain=20.0)
+        res = tr.step(robot.fk(q0 + dq))
+        assert bool(res.success), (float(res.pos_err), float(res.rot_err))
+        assert bool(((res.q - q0).abs() <= vmax * dt).all())
+        assert bool(robot.within_limits(res.q))
+
+
+def test_bounded_least_squares_meets_its_optimality_conditions():
+    """``_bvls`` against the KKT conditions of ``min |A x - b|^2`` on a box (a convex problem:
+    they certify the minimum), with many bounds active and none."""
+    from difik.ik.tracker import _bvls
+
+    g = torch.Generator().manual_seed(1)
+    for trial in range(200):
+        m, n = [(6, 7), (12, 17), (9, 5), (3, 7)][trial % 4]
+        A = torch.randn(m + n, n, generator=g, dtype=torch.float64).numpy()
+        A[m:] = 0.1 * __import__("numpy").eye(n)  # the damping rows: full column rank
+        b = torch.randn(m + n, generator=g, dtype=torch.float64).numpy()
+        b[m:] = 0.0
+        scale = 10.0 ** float(torch.empty(1).uniform_(-2, 1, generator=g))
+        lo = -scale * torch.rand(n, generator=g, dtype=torch.float64).numpy()
+        hi = scale * torch.rand(n, generator=g, dtype=torch.float64).numpy()
+        x = _bvls(A, b, lo, hi)
+        assert ((x >= lo) & (x <= hi)).all()
+        grad = A.T @ (A @ x - b)
+        tol = 1e-9 * (1 + abs(grad).max())
+        inside = (x > lo) & (x < hi)
+        assert abs(grad[inside]).max(initial=0.0) <= tol
+        assert (grad[x <= lo] >= -tol).all() and (grad[x >= hi] <= tol).all()
+
+
 def test_velocity_limits_override(robots):
     robot = robots("panda")
     T = robot.fk(Q_PANDA).clone()

@@ -45,6 +45,14 @@ SX function evaluated by CasADi's virtual machine on preallocated numpy memory (
 answers, loaded from the disk cache or compiled in the background once the tracker has run a
 while); further single iterations run only when the answer is not yet within the tolerances and
 the last one made progress (``max_iterations`` in all).
+
+A tick that those iterations leave outside the tolerances gets the exact box step: Gauss-Newton
+on the task rows whose every step is the minimiser of the linearised cost inside the box
+(bounded-variable least squares, :func:`_bvls`), from the iterations' answer and then from
+``q_prev``. The projected, uniformly scaled steps above can stop short of a target that one
+tick's motion reaches (the posture iteration pushes a joint onto a face of the box, and the others
+cannot finish the task without it): on 300 such targets (the FK of a random step inside 95% of
+the box, a posture gain of 20/s) they missed 37, the box step none.
 """
 
 from __future__ import annotations
@@ -67,6 +75,9 @@ from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_ki
 #: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
 #: the task by ~``s^2`` m (second order).
 POSTURE_BAND = 1e-3
+#: Gauss-Newton iterations of the exact box step (:meth:`Tracker._box_step`), run on a tick
+#: the SX iterations leave outside the tolerances.
+BOX_ITERATIONS = 8
 
 
 @dataclass(frozen=True)
@@ -278,16 +289,26 @@ class _Program:
             out = [ca.vertcat(*q), mu, ev[4], *ev[6], *ev[7]]
             return ca.vertcat(*out)
 
+        def rows():
+            """The primary rows at ``X``'s q: ``[e (mP), J (mP x n, row-major), cost, pos_err (F),
+            rot_err (F)]`` (the exact box step's linearisation)."""
+            q = [X[c] for c in range(n)]
+            eP, JP, _, _, cost, _, perr, rerr = evaluate(q)
+            return ca.vertcat(*eP, *[x for r in JP for x in r], cost, *perr, *rerr)
+
         ins = [X, q_prev, tgt, post, push]
         self.width = n + 3 + 2 * F
+        self.m = sum(3 + 3 * (k == "pose" and not b) for k, b in zip(kinds, best))
         self.fn = {"tick": ca.Function("tracker_tick", ins, [block(1, True)]),
-                   "more": ca.Function("tracker_more", ins, [block(1, False)])}
+                   "more": ca.Function("tracker_more", ins, [block(1, False)]),
+                   "rows": ca.Function("tracker_rows", ins, [rows()])}
         self.X = np.zeros(n + 1)
         self.q_prev = np.zeros(n)
         self.tgt = np.zeros(12 * F)
         self.post = np.zeros(n)
         self.push = np.zeros(n)
-        self.out = {k: np.zeros(self.width) for k in self.fn}
+        self.out = {k: np.zeros(self.width) for k in ("tick", "more")}
+        self.out["rows"] = np.zeros(self.m * (n + 1) + 1 + 2 * F)
         self.ptol, self.rtol = opt.pos_tol, opt.rot_tol
         self.judged = [k == "pose" and not b for k, b in zip(kinds, best)]
         # compiled C where a compiler exists (difik.ik.jit), the VM until it is loaded
@@ -331,6 +352,41 @@ class _Program:
         if lib.state == "built" and not self._force_vm and lib.poll() is not None:
             self.use_backend("c")
         return self.out[which]
+
+
+def _bvls(A, b, lo, hi, max_iterations=None):
+    """``argmin |A x - b|`` over ``lo <= x <= hi`` (Stark and Parker's bounded-variable least
+    squares, an active-set method: free variables solved by least squares, a variable bound
+    when the solution leaves the box, freed when its gradient points inside; ``lo <= 0 <= hi``,
+    A of full column rank)."""
+    n = A.shape[1]
+    x = np.clip(np.zeros(n), lo, hi)
+    at_bound = (x <= lo) | (x >= hi)
+    for _ in range(max_iterations or 4 * n + 4):
+        free = ~at_bound
+        if free.any():
+            rhs = b - A[:, at_bound] @ x[at_bound]
+            xs = np.linalg.lstsq(A[:, free], rhs, rcond=None)[0]
+            lf, hf, xf = lo[free], hi[free], x[free]
+            if not ((xs >= lf) & (xs <= hf)).all():
+                # move towards xs until the first variable meets its bound; bind it
+                d = xs - xf
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(d > 0, (hf - xf) / d, np.where(d < 0, (lf - xf) / d, np.inf))
+                j = int(np.argmin(t))
+                x[free] = np.clip(xf + max(0.0, float(t[j])) * d, lf, hf)
+                jj = np.flatnonzero(free)[j]
+                x[jj] = hi[jj] if d[j] > 0 else lo[jj]  # exactly on its bound
+                at_bound[jj] = True
+                continue
+            x[free] = xs
+        g = A.T @ (A @ x - b)
+        out = at_bound & (((x <= lo) & (g < 0)) | ((x >= hi) & (g > 0)))
+        if not out.any():
+            break
+        j = np.flatnonzero(out)[int(np.argmax(np.abs(g[out])))]
+        at_bound[j] = False
+    return x
 
 
 def _logdet(ca, A):
@@ -624,6 +680,9 @@ class Tracker:
             ok = self._within(prog, out)
             if not out[n + 1] < cost * 0.999:  # no progress: the box holds it
                 break
+        if not ok:  # the exact box-constrained step, where the iterations left it unsolved
+            out, ok, box_its = self._box_step(prog, out)
+            its += box_its
         q = out[:n].copy()
         pe, re = out[n + 2:n + 2 + F], out[n + 2 + F:n + 2 + 2 * F]
         dmin = None
@@ -653,6 +712,54 @@ class Tracker:
                 res.min_distance = res.min_distance.to(**kw)
         res.time_s = time.perf_counter() - t0
         return res
+
+    def _box_step(self, prog, out):
+        """Gauss-Newton on the primary rows with each step the exact minimiser of the
+        linearised cost inside the velocity and position box (bounded-variable least squares,
+        :func:`_bvls`), from the iterations' answer: the projected, uniformly scaled steps of
+        the tick can stop short of a target that one tick's motion reaches (a joint pushed onto
+        a face of the box by the posture iteration, the others unable to finish without it).
+        Returns ``out`` (the better of the two answers by the primary cost), within the
+        tolerances, the iterations taken."""
+        n, F = len(self._q), prog.F
+        m = prog.m
+        lo = np.where(self._cont_np, self._q - self._vdt_np,
+                      np.maximum(self._lower, self._q - self._vdt_np))
+        hi = np.where(self._cont_np, self._q + self._vdt_np,
+                      np.minimum(self._upper, self._q + self._vdt_np))
+        best = out
+        its = 0
+        # from the iterations' answer, then from the previous configuration
+        for start in (out[:n], self._q):
+            q = np.clip(start, lo, hi)
+            r = self._rows(prog, q)
+            for _ in range(BOX_ITERATIONS):
+                e, J, c = r[:m], r[m:m + m * n].reshape(m, n), r[m + m * n]
+                lam = 1e-3 * c + 1e-12  # Levenberg's damping, vanishing at the solution
+                A = np.vstack([J, math.sqrt(lam) * np.eye(n)])
+                dq = _bvls(A, np.concatenate([e, np.zeros(n)]), lo - q, hi - q)
+                qn = np.clip(q + dq, lo, hi)
+                rn = self._rows(prog, qn)
+                its += 1
+                if not rn[m + m * n] < c:
+                    break
+                q, r = qn, rn
+                if self._within_rows(prog, r):
+                    break
+            if r[m + m * n] < best[n + 1]:
+                best = np.concatenate([q, [out[n], r[m + m * n]], r[m + m * n + 1:]])
+            if self._within(prog, best):
+                return best, True, its
+        return best, False, its
+
+    def _rows(self, prog, q):
+        prog.X[:len(q)] = q
+        return prog.run("rows").copy()
+
+    @staticmethod
+    def _within_rows(prog, r):
+        n, m = len(prog.q_prev), prog.m
+        return Tracker._within(prog, np.concatenate([np.zeros(n + 2), r[m + m * n + 1:]]))
 
     def _repulsion(self):
         """The joint motion [rad] that would take every checked pair back to ``margin +
