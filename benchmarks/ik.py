@@ -410,6 +410,8 @@ def best_effort(n: int, seed: int, casadi_n: int) -> dict:
     robot = difik.load("so101", dtype=torch.float64)
     _, T = random_targets(robot, n, seed)
     T = rotated(T, 0.05, seed + 1)
+    # warm-up: the first call builds the seed table and the best-effort loop (compiled C)
+    ik.solve(robot, T, rotation="best_effort", generator=torch.Generator().manual_seed(seed + 2))
     t0 = time.perf_counter()
     res = ik.solve(robot, T, rotation="best_effort", generator=torch.Generator().manual_seed(seed))
     dt = time.perf_counter() - t0

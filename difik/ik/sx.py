@@ -92,6 +92,14 @@ FIRST_WARM = 5
 #: next LATE_TABLE nearest and random seeds (``num_seeds`` in all) join a target still open.
 FIRST_SEEDS = 1
 LATE_TABLE = 2
+#: ... except best effort's answers, several compared (``IKOptions.candidates``): that many of
+#: the table's entries start together.
+COMPARE_FIRST_SEEDS = 4
+#: One target's rows (a single call) after the first block: fewer, longer trips through Python
+#: (a row costs ~2 us an iteration, a trip tens of us; best effort's answers converge linearly,
+#: over tens of iterations). SO-101 best effort, one call: 3.6x a Panda call's time instead of
+#: 6.5x with this and COMPARE_FIRST_SEEDS (interleaved, medians of 5 rounds of 50 calls).
+SINGLE_BLOCK = FIRST_WARM
 #: Rows the loop grows to (over all open targets) once a target takes longer than
 #: ``_GROW_AFTER`` iterations, and after ``_LONG_AFTER``. A row costs its share of
 #: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
@@ -967,7 +975,8 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         # the table's nearest seed runs the first block alone; then the other seeds join,
         # random (other branches), where the target is still open
         R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose and kern.F == 1 else None
-        k0 = min(FIRST_SEEDS, opt.num_seeds)
+        k0 = min(COMPARE_FIRST_SEEDS if kern.best and opt.candidates > 1 else FIRST_SEEDS,
+                 opt.num_seeds)
         late = max(opt.num_seeds - k0, 1)
         kt = min(k0 + LATE_TABLE, late + k0)
         near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if hasattr(
@@ -1001,6 +1010,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     # position's solutions) are compared (the numpy loop's ``candidates``)
     compare = kern.best and not S0 and opt.candidates > 1
     cands = np.zeros(N, dtype=np.int64)
+    tail = SINGLE_BLOCK if N == 1 else BLOCK
     evaluations = 0
     done_it = 0
 
@@ -1040,7 +1050,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         return new
 
     while True:
-        k = min(BLOCK if done_it else first, budget - done_it)
+        k = min(tail if done_it else first, budget - done_it)
         if not done_it and ("first", k) in kern._blocks:
             X = ws.run(("first", k))
         elif k in kern._blocks:
