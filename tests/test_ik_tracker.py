@@ -112,6 +112,31 @@ def test_a_target_one_step_reaches_is_solved(robots):
         assert bool(robot.within_limits(res.q))
 
 
+def test_a_target_held_out_of_reach_does_not_run_the_box_step_every_tick(robots, monkeypatch):
+    """Just out of reach (the error after the ticks ~3 cm): the box step is tried, fails, and
+    waits BOX_RETRY ticks before it is tried again; the answers are those of the SX ticks."""
+    from difik.ik import tracker as trm
+
+    robot = robots("panda")
+    q0 = torch.tensor([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], dtype=torch.float64)
+    T = robot.fk(q0).clone()
+    T[:3, 3] += 0.45 * torch.tensor([0.8, 0.3, 0.2], dtype=torch.float64)
+    calls = []
+    box = trm.Tracker._box_step
+
+    def counted(self, prog, out):
+        calls.append(1)
+        return box(self, prog, out)
+
+    monkeypatch.setattr(trm.Tracker, "_box_step", counted)
+    tr = ik.Tracker(robot, q0=q0, dt=0.01)
+    res = [tr.step(T) for _ in range(300)]
+    assert not bool(res[-1].success) and 0.01 < float(res[-1].pos_err) < trm.BOX_ERROR
+    last = [tr.step(T) for _ in range(90)]
+    assert trm.BOX_RETRY >= 4 and 0 < len(calls) <= (300 + 90) // (trm.BOX_RETRY + 1) + 2
+    assert abs(float(last[-1].pos_err) - float(res[-1].pos_err)) < 1e-6
+
+
 def test_bounded_least_squares_meets_its_optimality_conditions():
     """``_bvls`` against the KKT conditions of ``min |A x - b|^2`` on a box (a convex problem:
     they certify the minimum), with many bounds active and none."""
@@ -127,7 +152,7 @@ def test_bounded_least_squares_meets_its_optimality_conditions():
         scale = 10.0 ** float(torch.empty(1).uniform_(-2, 1, generator=g))
         lo = -scale * torch.rand(n, generator=g, dtype=torch.float64).numpy()
         hi = scale * torch.rand(n, generator=g, dtype=torch.float64).numpy()
-        x = _bvls(A, b, lo, hi)
+        x = _bvls(A.T @ A, A.T @ b, lo, hi)
         assert ((x >= lo) & (x <= hi)).all()
         grad = A.T @ (A @ x - b)
         tol = 1e-9 * (1 + abs(grad).max())

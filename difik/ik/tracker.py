@@ -46,10 +46,13 @@ answers, loaded from the disk cache or compiled in the background once the track
 while); further single iterations run only when the answer is not yet within the tolerances and
 the last one made progress (``max_iterations`` in all).
 
-A tick that those iterations leave outside the tolerances gets the exact box step: Gauss-Newton
-on the task rows whose every step is the minimiser of the linearised cost inside the box
-(bounded-variable least squares, :func:`_bvls`), from the iterations' answer and then from
-``q_prev``. The projected, uniformly scaled steps above can stop short of a target that one
+A tick that those iterations leave outside the tolerances but within :data:`BOX_ERROR` of the
+target gets the exact box step: Gauss-Newton on the task rows whose every step is the
+minimiser of the linearised cost inside the box (bounded-variable least squares,
+:func:`_bvls`), from the iterations' answer and then from ``q_prev``, each stopped at once where
+that first linear step cannot remove most of the error (the target is out of the tick's reach);
+after a box step that fails, the next :data:`BOX_RETRY` candidates skip it, so a target held
+out of reach costs the SX tick alone. The projected, uniformly scaled steps above can stop short of a target that one
 tick's motion reaches (the posture iteration pushes a joint onto a face of the box, and the others
 cannot finish the task without it): on 300 such targets (the FK of a random step inside 95% of
 the box, a posture gain of 20/s) they missed 37, the box step none.
@@ -78,6 +81,18 @@ POSTURE_BAND = 1e-3
 #: Gauss-Newton iterations of the exact box step (:meth:`Tracker._box_step`), run on a tick
 #: the SX iterations leave outside the tolerances.
 BOX_ITERATIONS = 8
+#: ... tried where the iterations leave the task error (its weighted rows' norm) within this
+#: [m]: a step inside the box that they miss stops them short by millimetres (6.5 mm at most on
+#: the 300 targets of the module docs); a target centimetres away is out of the tick's reach.
+BOX_ERROR = 0.05
+#: ... and which stops at once where its first linearised step, the exact minimiser inside the box,
+#: leaves more than this fraction of the squared error (a target out of the tick's reach: the
+#: tick's answer stands, and out-of-reach ticks cost little more than the SX tick).
+BOX_REACH = 0.25
+#: After a box step that does not reach the target (one held just out of reach), it waits this
+#: many of the ticks that would run it: a held or slowly moving target beyond reach costs the
+#: SX tick alone, but for one tick in BOX_RETRY + 1.
+BOX_RETRY = 8
 
 
 @dataclass(frozen=True)
@@ -354,19 +369,20 @@ class _Program:
         return self.out[which]
 
 
-def _bvls(A, b, lo, hi, max_iterations=None):
-    """``argmin |A x - b|`` over ``lo <= x <= hi`` (Stark and Parker's bounded-variable least
-    squares, an active-set method: free variables solved by least squares, a variable bound
-    when the solution leaves the box, freed when its gradient points inside; ``lo <= 0 <= hi``,
-    A of full column rank)."""
-    n = A.shape[1]
+def _bvls(H, g, lo, hi, max_iterations=None):
+    """``argmin x^T H x / 2 - g^T x`` over ``lo <= x <= hi`` (H symmetric positive definite,
+    ``lo <= 0 <= hi``): bounded-variable least squares in its normal-equations form (Stark and
+    Parker's active-set method: the free variables solved exactly, a variable bound when that
+    solution leaves the box, freed when the gradient points inside)."""
+    n = len(g)
     x = np.clip(np.zeros(n), lo, hi)
     at_bound = (x <= lo) | (x >= hi)
+    freed = -1
     for _ in range(max_iterations or 4 * n + 4):
         free = ~at_bound
         if free.any():
-            rhs = b - A[:, at_bound] @ x[at_bound]
-            xs = np.linalg.lstsq(A[:, free], rhs, rcond=None)[0]
+            rhs = g[free] - H[np.ix_(free, at_bound)] @ x[at_bound]
+            xs = np.linalg.solve(H[np.ix_(free, free)], rhs)
             lf, hf, xf = lo[free], hi[free], x[free]
             if not ((xs >= lf) & (xs <= hf)).all():
                 # move towards xs until the first variable meets its bound; bind it
@@ -374,18 +390,24 @@ def _bvls(A, b, lo, hi, max_iterations=None):
                 with np.errstate(divide="ignore", invalid="ignore"):
                     t = np.where(d > 0, (hf - xf) / d, np.where(d < 0, (lf - xf) / d, np.inf))
                 j = int(np.argmin(t))
-                x[free] = np.clip(xf + max(0.0, float(t[j])) * d, lf, hf)
                 jj = np.flatnonzero(free)[j]
+                if jj == freed and not t[j] > 0:
+                    # the variable just freed goes straight back: its gradient's sign was
+                    # rounding (an ill-conditioned H); x is the minimiser to that precision
+                    at_bound[jj] = True
+                    break
+                x[free] = np.clip(xf + max(0.0, float(t[j])) * d, lf, hf)
                 x[jj] = hi[jj] if d[j] > 0 else lo[jj]  # exactly on its bound
                 at_bound[jj] = True
                 continue
             x[free] = xs
-        g = A.T @ (A @ x - b)
-        out = at_bound & (((x <= lo) & (g < 0)) | ((x >= hi) & (g > 0)))
+        grad = H @ x - g
+        out = at_bound & (((x <= lo) & (grad < 0)) | ((x >= hi) & (grad > 0)))
         if not out.any():
             break
-        j = np.flatnonzero(out)[int(np.argmax(np.abs(g[out])))]
+        j = np.flatnonzero(out)[int(np.argmax(np.abs(grad[out])))]
         at_bound[j] = False
+        freed = j
     return x
 
 
@@ -519,6 +541,7 @@ class Tracker:
         elif margin != 0.0:
             raise InvalidArgumentError("margin= needs world= or self_collision=True")
         self._mu0 = float(opt.damping)
+        self._box_wait = 0  # ticks before the box step is tried again after it failed
 
     # ------------------------------------------------------------------ state
 
@@ -530,6 +553,7 @@ class Tracker:
     def reset(self, q0, posture=None):
         """Start again from ``q0`` (and a new ``posture``, default: keep it)."""
         self._q = self._clamp(self._vector(q0, "q0"))
+        self._box_wait = 0
         if posture is not None:
             self.posture = self._vector(posture, "posture")
 
@@ -680,9 +704,14 @@ class Tracker:
             ok = self._within(prog, out)
             if not out[n + 1] < cost * 0.999:  # no progress: the box holds it
                 break
-        if not ok:  # the exact box-constrained step, where the iterations left it unsolved
-            out, ok, box_its = self._box_step(prog, out)
-            its += box_its
+        if not ok and out[n + 1] <= BOX_ERROR ** 2:
+            # the exact box-constrained step, where the iterations stopped short near the target
+            if self._box_wait:
+                self._box_wait -= 1
+            else:
+                out, ok, box_its = self._box_step(prog, out)
+                its += box_its
+                self._box_wait = 0 if ok else BOX_RETRY
         q = out[:n].copy()
         pe, re = out[n + 2:n + 2 + F], out[n + 2 + F:n + 2 + 2 * F]
         dmin = None
@@ -733,11 +762,19 @@ class Tracker:
         for start in (out[:n], self._q):
             q = np.clip(start, lo, hi)
             r = self._rows(prog, q)
-            for _ in range(BOX_ITERATIONS):
+            for k in range(BOX_ITERATIONS):
                 e, J, c = r[:m], r[m:m + m * n].reshape(m, n), r[m + m * n]
                 lam = 1e-3 * c + 1e-12  # Levenberg's damping, vanishing at the solution
-                A = np.vstack([J, math.sqrt(lam) * np.eye(n)])
-                dq = _bvls(A, np.concatenate([e, np.zeros(n)]), lo - q, hi - q)
+                H = J.T @ J
+                H[np.diag_indices(n)] += lam
+                dq = _bvls(H, J.T @ e, lo - q, hi - q)
+                if k == 0:
+                    lin = J @ dq - e
+                    if lin @ lin > BOX_REACH * c:
+                        # the linear model cannot remove the error inside the box: from here
+                        # the target is beyond the tick's motion (the next start, or the ticks
+                        # ahead)
+                        break
                 qn = np.clip(q + dq, lo, hi)
                 rn = self._rows(prog, qn)
                 its += 1
