@@ -721,7 +721,8 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
 def frame_groups(robot, frames) -> list | None:
     """The frames of a several-frame target in groups that share no coordinate (a bimanual
     robot's two hands, a hand's fingertips): ``(indices into frames, their coordinates, their
-    columns of the (N, 12 F) target layout)`` per group, in the order of their first frame, or None when they form one group (or a centre-of-mass target ties every coordinate together). The
+    columns of the (N, 12 F) target layout)`` per group, in the order of their first frame, or
+    None when they form one group (or a centre-of-mass target ties every coordinate together). The
     groups' problems are independent: their least-squares costs, ``q_ref`` distances and
     best-effort rotations add up over disjoint coordinates, so each is solved alone
     (a target whose one hand is solved keeps that hand while the other restarts)."""
@@ -759,15 +760,6 @@ def _limits_np(robot):
         v = robot.__dict__["_difik_limits_np"] = (
             robot.lower.detach().cpu().double().numpy(),
             robot.upper.detach().cpu().double().numpy(), cont, bool(cont.any()))
-    return v
-
-
-def _neutral_np(robot):
-    """The neutral configuration (zeros projected into the limits) as numpy (cached)."""
-    v = robot.__dict__.get("_difik_neutral_np")
-    if v is None:
-        lo, hi = _limits_np(robot)[:2]
-        v = robot.__dict__["_difik_neutral_np"] = np.clip(0.0, lo, hi)
     return v
 
 
@@ -813,7 +805,8 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     pos, rot = np.empty((N, F)), np.empty((N, F))
     # the coordinates no group moves: the first seed, else the neutral posture (the caller
     # holds them where its rule says)
-    q = seeds[:, 0].copy() if seeds.shape[1] else np.repeat(_neutral_np(robot)[None], N, 0)
+    lo, hi = _limits_np(robot)[:2]
+    q = seeds[:, 0].copy() if seeds.shape[1] else np.tile(np.clip(0.0, lo, hi), (N, 1))
     it = extra = None
     for g, cg, cols in groups:
         qg, itg, exg, pg, rg = _lean(
@@ -837,17 +830,8 @@ class _Columns:
 
     def __init__(self, table, coords):
         self.table, self.coords = table, coords
-        # one frame whose chain moves exactly these coordinates: its own table, directly
-        t = getattr(table, "tables", None)
-        self.one = t[0] if t is not None and len(t) == 1 and t[0] is not None and np.array_equal(
-            table.coords[0], coords) else None
-        self.pose = self.one is not None and table.kinds[0] == "pose"
 
     def nearest_rows(self, tgt, k, w=1.0):
-        if self.one is not None:
-            R_t = tgt[:, 3:].reshape(len(tgt), 3, 3) if self.pose else None
-            near = self.one.nearest(np.ascontiguousarray(tgt[:, :3]), R_t, k, w)
-            return np.ascontiguousarray(near[..., self.coords])
         return np.ascontiguousarray(self.table.nearest_rows(tgt, k, w)[..., self.coords])
 
 

@@ -968,6 +968,9 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         Xa[:] = fresh_row
         Xa[:, L.q] = q
 
+    # best effort from random seeds: several answers (local minima of the rotation error on the
+    # position's solutions) are compared (the numpy loop's ``candidates``)
+    compare = kern.best and not S0 and opt.candidates > 1
     if S0:
         q = seeds0.reshape(N * S0, n)
         warm = True
@@ -975,8 +978,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         # the table's nearest seed runs the first block alone; then the other seeds join,
         # random (other branches), where the target is still open
         R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose and kern.F == 1 else None
-        k0 = min(COMPARE_FIRST_SEEDS if kern.best and opt.candidates > 1 else FIRST_SEEDS,
-                 opt.num_seeds)
+        k0 = min(COMPARE_FIRST_SEEDS if compare else FIRST_SEEDS, opt.num_seeds)
         late = max(opt.num_seeds - k0, 1)
         kt = min(k0 + LATE_TABLE, late + k0)
         near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if hasattr(
@@ -1006,9 +1008,6 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     full_rows = max(TAIL_ROWS, N * opt.num_seeds) if opt.restarts else 0
     budget = opt.max_iterations + 1  # the seeds' evaluation, then max_iterations steps
     fin_col = L.done if modes else L.near
-    # best effort from random seeds: several answers (local minima of the rotation error on the
-    # position's solutions) are compared (the numpy loop's ``candidates``)
-    compare = kern.best and not S0 and opt.candidates > 1
     cands = np.zeros(N, dtype=np.int64)
     tail = SINGLE_BLOCK if N == 1 else BLOCK
     evaluations = 0

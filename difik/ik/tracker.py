@@ -52,10 +52,11 @@ minimiser of the linearised cost inside the box (bounded-variable least squares,
 :func:`_bvls`), from the iterations' answer and then from ``q_prev``, each stopped at once where
 that first linear step cannot remove most of the error (the target is out of the tick's reach);
 after a box step that fails, the next :data:`BOX_RETRY` candidates skip it, so a target held
-out of reach costs the SX tick alone. The projected, uniformly scaled steps above can stop short of a target that one
-tick's motion reaches (the posture iteration pushes a joint onto a face of the box, and the others
-cannot finish the task without it): on 300 such targets (the FK of a random step inside 95% of
-the box, a posture gain of 20/s) they missed 37, the box step none.
+out of reach costs the SX tick alone. The projected, uniformly scaled steps above can stop
+short of a target that one tick's motion reaches (the posture iteration pushes a joint onto a
+face of the box, and the others cannot finish the task without it): on 300 such targets (the
+FK of a random step inside 95% of the box, a posture gain of 20/s) they missed 37, the box step
+none.
 """
 
 from __future__ import annotations
@@ -85,9 +86,9 @@ BOX_ITERATIONS = 8
 #: [m]: a step inside the box that they miss stops them short by millimetres (6.5 mm at most on
 #: the 300 targets of the module docs); a target centimetres away is out of the tick's reach.
 BOX_ERROR = 0.05
-#: ... and which stops at once where its first linearised step, the exact minimiser inside the box,
-#: leaves more than this fraction of the squared error (a target out of the tick's reach: the
-#: tick's answer stands, and out-of-reach ticks cost little more than the SX tick).
+#: ... and which stops at once where its first linearised step, the exact minimiser inside the
+#: box, leaves more than this fraction of the squared error (a target out of the tick's reach:
+#: the tick's answer stands, and out-of-reach ticks cost little more than the SX tick).
 BOX_REACH = 0.25
 #: After a box step that does not reach the target (one held just out of reach), it waits this
 #: many of the ticks that would run it: a held or slowly moving target beyond reach costs the
@@ -309,11 +310,11 @@ class _Program:
             rot_err (F)]`` (the exact box step's linearisation)."""
             q = [X[c] for c in range(n)]
             eP, JP, _, _, cost, _, perr, rerr = evaluate(q)
+            self.m = len(eP)
             return ca.vertcat(*eP, *[x for r in JP for x in r], cost, *perr, *rerr)
 
         ins = [X, q_prev, tgt, post, push]
         self.width = n + 3 + 2 * F
-        self.m = sum(3 + 3 * (k == "pose" and not b) for k, b in zip(kinds, best))
         self.fn = {"tick": ca.Function("tracker_tick", ins, [block(1, True)]),
                    "more": ca.Function("tracker_more", ins, [block(1, False)]),
                    "rows": ca.Function("tracker_rows", ins, [rows()])}
@@ -752,10 +753,7 @@ class Tracker:
         tolerances, the iterations taken."""
         n, F = len(self._q), prog.F
         m = prog.m
-        lo = np.where(self._cont_np, self._q - self._vdt_np,
-                      np.maximum(self._lower, self._q - self._vdt_np))
-        hi = np.where(self._cont_np, self._q + self._vdt_np,
-                      np.minimum(self._upper, self._q + self._vdt_np))
+        lo, hi = self._box()
         best = out
         its = 0
         # from the iterations' answer, then from the previous configuration
@@ -781,7 +779,7 @@ class Tracker:
                 if not rn[m + m * n] < c:
                     break
                 q, r = qn, rn
-                if self._within_rows(prog, r):
+                if self._errors_within(prog, r[m + m * n + 1:]):
                     break
             if r[m + m * n] < best[n + 1]:
                 best = np.concatenate([q, [out[n], r[m + m * n]], r[m + m * n + 1:]])
@@ -789,14 +787,17 @@ class Tracker:
                 return best, True, its
         return best, False, its
 
+    def _box(self):
+        """This tick's box: one tick of the velocity limits around the state, inside the
+        position limits (continuous joints: the velocity limits alone)."""
+        lo, hi = self._q - self._vdt_np, self._q + self._vdt_np
+        return (np.where(self._cont_np, lo, np.maximum(self._lower, lo)),
+                np.where(self._cont_np, hi, np.minimum(self._upper, hi)))
+
     def _rows(self, prog, q):
         prog.X[:len(q)] = q
         return prog.run("rows").copy()
 
-    @staticmethod
-    def _within_rows(prog, r):
-        n, m = len(prog.q_prev), prog.m
-        return Tracker._within(prog, np.concatenate([np.zeros(n + 2), r[m + m * n + 1:]]))
 
     def _repulsion(self):
         """The joint motion [rad] that would take every checked pair back to ``margin +
@@ -827,10 +828,7 @@ class Tracker:
         if dmin >= self._margin:
             return q, pe, re, ok, dmin
         n = len(q)
-        box_lo = np.maximum(self._lower, self._q - self._vdt_np)
-        box_hi = np.minimum(self._upper, self._q + self._vdt_np)
-        box_lo = np.where(self._cont_np, self._q - self._vdt_np, box_lo)
-        box_hi = np.where(self._cont_np, self._q + self._vdt_np, box_hi)
+        box_lo, box_hi = self._box()
         rows = torch.from_numpy(np.stack([q, self._q]))
         lo = torch.from_numpy(box_lo).expand(2, n)
         hi = torch.from_numpy(box_hi).expand(2, n)
@@ -869,11 +867,16 @@ class Tracker:
 
     @staticmethod
     def _within(prog, out):
-        n = len(prog.q_prev)
+        """The tick's output ``out`` within the tolerances."""
+        return Tracker._errors_within(prog, out[len(prog.q_prev) + 2:])
+
+    @staticmethod
+    def _errors_within(prog, err):
+        """``err = [pos_err (F), rot_err (F)]`` within the tolerances."""
         F = prog.F
         for i in range(F):
-            if not out[n + 2 + i] <= prog.ptol:
+            if not err[i] <= prog.ptol:
                 return False
-            if prog.judged[i] and not out[n + 2 + F + i] <= prog.rtol:
+            if prog.judged[i] and not err[F + i] <= prog.rtol:
                 return False
         return True
