@@ -764,7 +764,8 @@ def run_sections(args, robot, report):
                               "ms/call, one target per call (median of 50)"], rows))
     if "sizes" in sec:
         print("\n## Cost per target against the batch size (Panda, cold start, best of three)\n")
-        rows = batch_sizes(robot, [0, 1, 32, 64, 65, 100, 256, 1000, 1024, 1025, 2000, 5000],
+        rows = batch_sizes(robot, [0, 1, 2, 4, 8, 16, 32, 64, 65, 100, 256, 1000, 1024, 1025, 2000,
+                                   5000],
                            args.seed + 800)
         report["sizes"] = rows
         print(markdown_table(["batch", "ms/target", "loop", "success"],

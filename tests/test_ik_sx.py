@@ -137,6 +137,55 @@ def test_single_call_matches_the_general_path(robots):
         assert bool(ok) == bool(one.success)
 
 
+def test_plain_batches_take_the_fast_front_end_with_the_general_paths_answers(robots):
+    # Plain 1-D batches (poses, positions, dicts, q0 and q_ref of (dof,) or (N, dof)) skip the
+    # torch front end: the same answers, flags, errors and shapes as the general path
+    # (build_problem and solve_problem) from the same random stream.
+    from difik.ik import numerical
+
+    panda, bax, so = robots("panda"), robots("baxter"), robots("so101")
+    T = panda.fk(panda.sample(5, gen(30)))
+    frames = ["left_gripper", "right_gripper"]
+    Tb = bax.fk(bax.sample(3, gen(31)), frame=frames)
+    Ts = so.fk(so.sample(4, gen(32)))
+    q0 = panda.clamp(panda.sample(5, gen(33)) * 0.1)
+    cases = [(panda, T, {}), (panda, T[:, :3, 3], {}), (panda, T, {"q0": q0}),
+             (panda, T[:, :3, 3], {"q0": q0[0], "q_ref": q0[0]}),
+             (bax, {f: Tb[:, j] for j, f in enumerate(frames)}, {}),
+             (so, Ts, {"rotation": "best_effort"})]
+    for robot, target, kw in cases:
+        fast = ik.solve(robot, target, generator=gen(34), **kw)
+        assert fast.extra["path"] == "lean"
+        problem = numerical.build_problem(robot, target, kw.get("q0"), q_ref=kw.get("q_ref"),
+                                          rotation=kw.get("rotation", "full"))
+        ref = numerical.solve_problem(robot, problem, IKOptions(), gen(34), 0.0)
+        numerical._hold_unused(robot, ref, problem.seeds[:, 0] if problem.seeds.shape[1]
+                               else None, problem.q_ref, frames=problem.frames,
+                               batch=problem.batch)
+        torch.testing.assert_close(fast.q, ref.q, rtol=0, atol=0)
+        for a in ("success", "iterations", "pos_err", "rot_err"):
+            x, y = getattr(fast, a), getattr(ref, a)
+            assert x.shape == y.shape and x.dtype == y.dtype and torch.equal(x, y), a
+        assert torch.equal(fast.extra["seeds_used"], ref.extra["seeds_used"])
+    # what the general path refuses, it still refuses (its messages)
+    bad = T.clone()
+    bad[3, 0, 3] = float("nan")
+    with pytest.raises(InvalidTargetError, match=r"batch index \(3,\)"):
+        ik.solve(panda, bad)
+    bad = T.clone()
+    bad[2, :3, :3] *= 1.01
+    with pytest.raises(InvalidTargetError, match="orthonormal"):
+        ik.solve(panda, bad)
+    with pytest.raises(ShapeError, match="kind='position'"):
+        ik.solve(panda, T[0, :3, :3])
+    with pytest.raises(ShapeError):
+        ik.solve(panda, T, q0=q0[:3])
+    bad_q0 = q0.clone()
+    bad_q0[1, 2] = float("inf")
+    with pytest.raises(InvalidArgumentError, match="NaN or inf"):
+        ik.solve(panda, T, q0=bad_q0)
+
+
 def test_single_call_tracking_matches_the_general_path(robots):
     robot = robots("so101")
     q = robot.sample(3, gen(6))
@@ -209,6 +258,60 @@ def test_frames_on_disjoint_coordinates_are_solved_group_by_group(robots):
     unused = robot.joint_names.index("head_pan")
     assert float(a.q[unused]) == float(q_ref[unused])
     assert float((a.q - q[1]).abs().max()) < 0.2  # near the configuration the targets came from
+
+
+def test_a_single_call_runs_the_groups_side_by_side(robots):
+    # One target of independent groups: one kernel whose row is the groups' rows one after the
+    # other, and whose blocks are theirs, bit for bit.
+    robot = robots("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    opt = IKOptions()
+    from difik.ik.numerical import frame_groups
+    groups = frame_groups(robot, frames)
+    kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames,
+                            ["pose", "pose"], [1.0, 1.0])
+    assert [k.frames for k in kern.groups] == [["left_gripper"], ["right_gripper"]]
+    assert [k.n for k in kern.groups] == [7, 7] and kern.n == 14
+    q = robot.sample(5, gen(80))
+    T = robot.fk(robot.clamp(q + 0.2), frame=frames).numpy()
+    tgt = np.concatenate([np.concatenate([T[:, i, :3, 3], T[:, i, :3, :3].reshape(5, 9)], 1)
+                          for i in range(2)], 1)
+    ws = kern.rows(5)
+    kern.table.nearest_rows(tgt[:1], 3)  # (a table lookup of one target works)
+    ws.state[:] = kern.fresh_row
+    ws.state[:, kern.q_cols] = q.numpy()[:, kern.coords]
+    ws.tgt[:] = tgt
+    parts = []
+    for k, (o, t, c) in zip(kern.groups, kern.slices):
+        w = k.rows(5)
+        w.state[:] = ws.state[:, o:o + k.L.width]
+        w.tgt[:] = tgt[:, t:t + 12 * k.F]
+        parts.append(w)
+    for b in (("first", sx.FIRST), sx.SINGLE_BLOCK, 1):
+        X = ws.run(b).copy()
+        np.testing.assert_array_equal(X, np.concatenate([w.run(b) for w in parts], 1))
+    # a single call: both hands solved; a hand out of reach leaves the other one solved
+    for i in range(1, 5):
+        one = ik.solve(robot, {f: torch.from_numpy(T[i, j]) for j, f in enumerate(frames)},
+                       generator=gen(81))
+        assert bool(one.success) and one.extra["path"] == "lean"
+        assert float(one.pos_err.max()) <= 1e-5 and float(one.rot_err.max()) <= 1e-4
+    far = {f: torch.from_numpy(T[0, j]).clone() for j, f in enumerate(frames)}
+    far["right_gripper"][0, 3] += 5.0
+    res = ik.solve(robot, far, generator=gen(82))
+    assert not bool(res.success)
+    assert float(res.pos_err[0]) <= 1e-5 and float(res.rot_err[0]) <= 1e-4
+    assert float(res.pos_err[1]) > 3.0
+    pe, re, ok = ik.result.evaluate(robot, far, "frames", res.q[None], 1e-5, 1e-4, frames=frames,
+                                    kinds=["pose", "pose"], best=[False, False])
+    torch.testing.assert_close(res.pos_err, pe[0], rtol=0, atol=1e-15)
+    assert bool(robot.within_limits(res.q))
+    # warm: from q0 near the answer, the hands move, the head stays where q0 has it
+    q0 = robot.clamp(q[2] + 0.05)
+    warm = ik.solve(robot, {f: torch.from_numpy(T[2, j]) for j, f in enumerate(frames)}, q0=q0)
+    assert bool(warm.success)
+    head = robot.joint_names.index("head_pan")
+    assert float(warm.q[head]) == float(q0[head])
 
 
 def test_single_call_inputs_are_refused_as_in_batches(robots):
@@ -428,6 +531,27 @@ def test_compiled_and_vm_agree_on_a_floating_humanoid_with_several_frames():
 
     vm, c = both_backends(g1, calls)
     assert_same(vm, c)
+
+
+@needs_cc
+def test_compiled_and_vm_agree_on_a_single_call_of_two_groups():
+    # Baxter's two grippers, one target per call: the groups' kernel (and its groups' own
+    # kernels, which run the last group open) compiled and in the VM.
+    import difik
+
+    robot = difik.load("baxter")  # its own kernels alone are compiled
+    frames = ["left_gripper", "right_gripper"]
+    T = robot.fk(robot.sample(6, gen(53)), frame=frames)
+    T[5, 1, 0, 3] += 5.0  # out of reach: the loop runs to its budget, rows grown
+
+    def calls():
+        return [ik.solve(robot, {f: T[i, j] for j, f in enumerate(frames)},
+                         generator=gen(90 + i)) for i in range(6)]
+
+    vm, c = both_backends(robot, calls)
+    assert_same(vm, c)
+    assert [bool(r.success) for r in vm] == [True] * 5 + [False]
+    assert any(type(k).__name__ == "GroupsKernel" for k in sx.kernels(robot))
 
 
 @needs_cc

@@ -570,9 +570,9 @@ def resolve_options(options, default, overrides: dict, what: str):
     return opt
 
 
-def _plain_array(x, shapes):
-    """``x`` as a float64 numpy array when it is a CPU float tensor or array of one of
-    ``shapes`` that no gradient is asked of, else None."""
+def _plain_array(x, shapes=None):
+    """``x`` as a float64 numpy array when it is a CPU float tensor or array (of one of
+    ``shapes``, where given) that no gradient is asked of, else None."""
     if isinstance(x, torch.Tensor):
         if not x.is_cpu or x.dtype not in (torch.float64, torch.float32):
             return None
@@ -585,7 +585,7 @@ def _plain_array(x, shapes):
         a = x
     else:
         return None
-    if a.shape not in shapes:
+    if shapes is not None and a.shape not in shapes:
         return None
     return a if a.dtype == np.float64 else a.astype(np.float64)
 
@@ -615,16 +615,58 @@ def _plain_target(x, kind):
     return t
 
 
+def _plain_targets(x, kind):
+    """``(targets (N, 4, 4) | (N, 3), batched)``: an unbatched target (:func:`_plain_target`,
+    N = 1, batched False) or a 1-D batch of them that passes :func:`as_target`'s checks
+    (numpy, a few array operations); None where anything differs."""
+    t = _plain_array(x)
+    if t is None:
+        return None
+    if t.shape in ((4, 4), (3,)):
+        t = _plain_target(t, kind)
+        return None if t is None else (t[None], False)
+    pose = t.ndim == 3 and t.shape[1:] == (4, 4)
+    if not (pose or t.ndim == 2 and t.shape[1] == 3) or not len(t) or \
+            kind not in (None, "pose" if pose else "position") or \
+            kind is None and t.shape == (3, 3):  # ambiguous: as_target asks for kind=
+        return None
+    if not np.isfinite(t).all():
+        return None
+    if pose:
+        R = t[:, :3, :3]
+        dev = np.abs(np.matmul(R.transpose(0, 2, 1), R) - np.eye(3)).max()
+        bottom = np.abs(t[:, 3] - (0.0, 0.0, 0.0, 1.0)).max()
+        if dev > ORTHONORMAL_TOL or bottom > ORTHONORMAL_TOL or np.linalg.det(R).min() < 0:
+            return None
+    return t, True
+
+
+def _plain_q(x, n, N, batched):
+    """``q0``/``q_ref`` as float64 numpy ``(N, n)``: ``(n,)`` (every target's), ``(N, n)`` of
+    a batch (``(1, n)`` of a batch of one); None for anything else (the general path
+    broadcasts, or raises), NaN and inf included."""
+    a = _plain_array(x)
+    if a is None:
+        return None
+    if a.shape == (n,):
+        a = a[None]
+    elif not (batched and a.shape == (N, n)):
+        return None
+    if not np.isfinite(a).all():
+        return None
+    return np.broadcast_to(a, (N, n))
+
+
 def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights, t_start):
-    """One target per call on a float64 CPU robot, without gradients: a ``(4, 4)`` pose, a
-    ``(3,)`` position, a batch of one (``(1, 4, 4)``, ``(1, 3)``), or a dict of unbatched
-    targets; ``q0`` and ``q_ref`` of shape ``(dof,)``. :func:`build_problem`'s checks in plain
-    Python and the SX loop, without the batch machinery (a single call's overhead is most of
-    its cost). None where anything differs: the general path then solves it (or raises)."""
+    """Plain targets on a float64 CPU robot, without gradients: a ``(4, 4)`` pose, a ``(3,)``
+    position, a 1-D batch of them (``(N, 4, 4)``, ``(N, 3)``), or a dict of such (one batch
+    size); ``q0`` and ``q_ref`` of shape ``(dof,)`` or ``(N, dof)``. :func:`build_problem`'s
+    checks in plain Python or a few numpy operations, and the SX loop, without the torch
+    front end (a single call's overhead is most of its cost, and the torch checks cost ~0.5 ms
+    a frame). None where anything differs: the general path then solves it (or raises)."""
     if not isinstance(robot, Robot) or robot.dtype != torch.float64 or \
             robot.device.type != "cpu":
         return None
-    one = True
     if isinstance(target, dict):
         if not target or isinstance(kind, str) and kind is not None:
             return None
@@ -633,9 +675,11 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         if not all(isinstance(f, str) and f in known for f in frames):
             return None
         kinds_in = kind if isinstance(kind, dict) else {}
-        ts = [_plain_target(target[f], kinds_in.get(f)) for f in frames]
-        if any(t is None for t in ts):
+        ts = [_plain_targets(target[f], kinds_in.get(f)) for f in frames]
+        if any(t is None for t in ts) or len({(len(t), b) for t, b in ts}) != 1:
             return None
+        batched = ts[0][1]
+        ts = [t for t, _ in ts]
         try:
             rot = _per_frame(rotation, frames, "rotation", _check_rotation)
             wts = _per_frame(weights, frames, "weights", _check_weight)
@@ -645,75 +689,74 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         if robot.ee is None or weights is not None or isinstance(rotation, dict) or \
                 isinstance(kind, dict):
             return None
-        t = _plain_array(target, ((1, 4, 4), (1, 3)))
-        if t is not None:  # a batch of one keeps its batch axis
-            one, target = False, t[0]
-        t = _plain_target(target, kind)
+        t = _plain_targets(target, kind)
         if t is None or rotation not in ("full", "best_effort", None):
             return None
-        frames, ts, rot, wts = None, [t], [rotation or "full"], [1.0]
-    kinds = ["pose" if t.shape == (4, 4) else "position" for t in ts]
+        (t, batched), frames = t, None
+        ts, rot, wts = [t], [rotation or "full"], [1.0]
+    N = len(ts[0])
+    kinds = ["pose" if t.ndim == 3 else "position" for t in ts]
     best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
     n = robot.dof
     qs = []
     for x in (q0, q_ref):
-        if x is None:
-            qs.append(None)
-            continue
-        a = _plain_array(x, ((n,), (1, n)))
-        if a is None or not math.isfinite(sum(a.ravel().tolist())):  # NaN/inf: so is the sum
+        a = None if x is None else _plain_q(x, n, N, batched)
+        if x is not None and a is None:
             return None
-        if a.ndim == 2:
-            if one:  # a (1, dof) q0 for an unbatched target: the general path broadcasts it
-                return None
-            a = a[0]
         qs.append(a)
     q0_np, q_ref_np = qs
     if q0_np is None and opt.num_seeds == 0:
         return None  # refused by the general path
     lo_, hi_, cont, any_cont = _limits_np(robot)
-    tgt = np.zeros((1, 12 * len(ts)))
+    tgt = np.zeros((N, 12 * len(ts)))
     for i, t in enumerate(ts):
-        if t.shape == (4, 4):
-            tgt[0, 12 * i:12 * i + 3] = t[:3, 3]
-            tgt[0, 12 * i + 3:12 * i + 12] = t[:3, :3].ravel()
+        if t.ndim == 3:
+            tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
+            tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(N, 9)
         else:
-            tgt[0, 12 * i:12 * i + 3] = t
+            tgt[:, 12 * i:12 * i + 3] = t
     if q0_np is None:
-        seeds = np.empty((1, 0, n))
+        seeds = np.empty((N, 0, n))
     else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
         seeds = np.clip(q0_np, lo_, hi_)
         if any_cont:
             seeds = np.where(cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi, seeds)
-        seeds = seeds[None, None]
+        seeds = seeds[:, None]
     q, it, extra, pos, rot_e = _lean(
         robot, opt, frames, kinds, wts, best, tgt, seeds,
-        None if q_ref_np is None else q_ref_np[None], sampler(None, generator, lo_, hi_),
+        None if q_ref_np is None else np.ascontiguousarray(q_ref_np),
+        sampler(None, generator, lo_, hi_),
         opt.seed_table and q_ref_np is None and q0_np is None)
-    q = q[0]
-    lo, hi = lo_.tolist(), hi_.tolist()
-    ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails the comparison
-    if frames is None:
-        pos, rot_e = pos[0, ...], rot_e[0, ...]
-        ok = ok and float(pos) <= opt.pos_tol and (
-            kinds[0] != "pose" or best[0] or float(rot_e) <= opt.rot_tol)
-    else:
-        pos, rot_e = pos[0], rot_e[0]
-        ok = ok and all(float(p_) <= opt.pos_tol for p_ in pos) and all(
-            float(r_) <= opt.rot_tol for r_, k, b in zip(rot_e, kinds, best)
-            if k == "pose" and not b)
-    extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
+    judged = [k == "pose" and not b for k, b in zip(kinds, best)]
+    if not batched:  # one target: plain Python
+        q, pos, rot_e = q[0], pos[0, ...], rot_e[0, ...]
+        lo, hi = lo_.tolist(), hi_.tolist()
+        ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails them
+        if frames is None:
+            ok = ok and float(pos) <= opt.pos_tol and (not judged[0] or
+                                                       float(rot_e) <= opt.rot_tol)
+        else:
+            ok = ok and all(float(p_) <= opt.pos_tol for p_ in pos) and all(
+                float(r_) <= opt.rot_tol for r_, j in zip(rot_e, judged) if j)
+        ok, it = np.array(ok), it[0, ...].copy()
+        extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
+    else:  # judged as in _solve
+        ok = ((q >= lo_) & (q <= hi_)).all(-1)  # NaN fails them
+        if frames is None:
+            ok &= pos <= opt.pos_tol
+            if judged[0]:
+                ok &= rot_e <= opt.rot_tol
+        else:
+            ok &= (pos <= opt.pos_tol).all(-1)
+            ok &= ((rot_e <= opt.rot_tol) | ~np.array(judged)).all(-1)
+        extra["seeds_used"] = torch.from_numpy(np.asarray(extra["seeds_used"], np.int64))
     extra["path"] = "lean"
-    # 0-d tensors from numpy (torch.tensor of a Python number costs a few times as much)
-    res = IKResult(q=torch.from_numpy(q), success=torch.from_numpy(np.array(ok)),
-                   pos_err=torch.from_numpy(np.array(pos)),
-                   rot_err=torch.from_numpy(np.array(rot_e)),
-                   iterations=torch.from_numpy(it[0, ...].copy()), pos_tol=opt.pos_tol,
+    # tensors from numpy (torch.tensor of a Python number costs a few times as much)
+    res = IKResult(q=torch.from_numpy(q), success=torch.from_numpy(ok),
+                   pos_err=torch.from_numpy(np.asarray(pos)),
+                   rot_err=torch.from_numpy(np.asarray(rot_e)),
+                   iterations=torch.from_numpy(np.asarray(it, np.int64)), pos_tol=opt.pos_tol,
                    rot_tol=opt.rot_tol, time_s=0.0, extra=extra)
-    if not one:
-        res.q, res.success, res.pos_err, res.rot_err, res.iterations = (
-            v[None] for v in (res.q, res.success, res.pos_err, res.rot_err, res.iterations))
-        extra["seeds_used"] = extra["seeds_used"].reshape(1)
     res.time_s = time.perf_counter() - t_start
     return res
 
@@ -776,7 +819,10 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     arithmetic (Baxter's two grippers, 100 targets in a batch: 0.40-0.45 ms a target, against
     0.93-0.95 in one loop over the whole robot). Targets of positions only stay in one loop: a
     fingertip's seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four
-    tips: 0.46 ms a target in one loop, 0.55 in four)."""
+    tips: 0.46 ms a target in one loop, 0.55 in four). One plain target runs its groups side
+    by side in one loop (:func:`difik.ik.sx.solve_groups`: one trip through Python a block for
+    all of them, the last group open on its own kernel): Baxter's two grippers, one call 1.14-1.22
+    ms against 1.49-1.56 group after group, 2.5x a Panda call instead of 2.9-3.1x."""
     groups = None if frames is None or coords is not None else frame_groups(robot, frames)
     if groups is not None and not any(k == "pose" and not b for k, b in zip(kinds, best)):
         groups = None  # positions only (fingertips): one loop is cheaper
@@ -807,6 +853,21 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     # holds them where its rule says)
     lo, hi = _limits_np(robot)[:2]
     q = seeds[:, 0].copy() if seeds.shape[1] else np.tile(np.clip(0.0, lo, hi), (N, 1))
+    if N == 1 and q_ref is None and not any(best):
+        # one target: the groups side by side in one loop (sx.solve_groups); a batch runs a
+        # loop per group (measured on Baxter: the same at 2 targets, 0.53 against 0.71 ms a
+        # target at 8, 0.23 against 0.27 at 512: the rows of a group that is done cost
+        # their arithmetic in the joint loop)
+        kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames, kinds,
+                                weights)
+        coords, order = kern.coords, kern.order
+        tgt_g = tgt[:, kern.tgt_cols]
+        qg, it, extra = sx.solve_groups(kern, tgt_g, np.ascontiguousarray(seeds[..., coords]),
+                                        opt, _columns_sampler(sample, coords),
+                                        kern.table if use_table else None)
+        q[:, coords] = qg
+        pos[:, order], rot[:, order] = kern.errors(qg, tgt_g)
+        return q, it, extra, pos, rot
     it = extra = None
     for g, cg, cols in groups:
         qg, itg, exg, pg, rg = _lean(

@@ -204,6 +204,9 @@ class SeedTable:
     def nearest(self, p_t, R_t, k, w=1.0):
         """``(N, k, dof)``: the k nearest configurations of each target (in its cell)."""
         N = len(p_t)
+        if N == 1:  # one target (a single call): its few array operations alone
+            return self._nearest_one(p_t[0].tolist(), None if R_t is None else
+                                     R_t.reshape(9).tolist(), k, w)
         v = np.empty((N, 13))
         v[:, 0] = 1.0
         v[:, 1:4] = p_t
@@ -228,6 +231,29 @@ class SeedTable:
                 idx = np.argpartition(d, k - 1)[:k]
                 out[i] = Q[idx[np.argsort(d[idx])]]
         return out
+
+    def _nearest_one(self, p, r, k, w):
+        """:meth:`nearest` of one target ``p`` (3 floats), ``r`` (9 floats or None):
+        ``(1, k, dof)``, the same entries in the same order."""
+        o, h = self.origin.tolist(), self.h
+        key = (math.floor((p[0] - o[0]) / h), math.floor((p[1] - o[1]) / h),
+               math.floor((p[2] - o[2]) / h))
+        F, Q = self.cells.get(key, (None, None))
+        if F is None or len(F) < k:
+            F, Q = self.features, self.q
+        ww = -(w * w)
+        v = np.array([1.0, -2.0 * p[0], -2.0 * p[1], -2.0 * p[2]]
+                     + ([0.0] * 9 if r is None else [ww * x for x in r]))
+        d = F @ v
+        if k > 8:
+            idx = np.argpartition(d, k - 1)[:k]
+            return Q[idx[np.argsort(d[idx])]][None]
+        idx = []  # the k least in order, one argmin each (a few us; argpartition's ~25)
+        for _ in range(k):
+            i = int(d.argmin())
+            idx.append(i)
+            d[i] = np.inf
+        return Q[idx][None]
 
 
 def seed_table(robot, fkc):

@@ -23,7 +23,9 @@ two implementations of one step rule: same step, damping rule, safeguards and co
 (``tests/test_ik_sx.py`` pins them to the same answers). What differs: rows are looked at after
 each block, so a row that meets its tolerances is frozen until then instead of leaving at once;
 the seed table's nearest entry runs alone first; the rows grow less (:data:`TAIL_ROWS`), since
-here a row costs its arithmetic; and the modes (``q_ref``, best effort) exist here only.
+here a row costs its arithmetic; and the modes (``q_ref``, best effort) exist here only. One
+target of frames in independent groups (two hands) runs the groups side by side
+(:class:`GroupsKernel`, :func:`solve_groups`), each group's rows its own kernel's.
 
 - ``q_ref``: within the band (100x the tolerances), ``dq = J^+ (e - J d) + d`` with
   ``d = gain (q_ref - q)``, undamped, with one step of iterative refinement; steps must lower the
@@ -100,6 +102,9 @@ COMPARE_FIRST_SEEDS = 4
 #: over tens of iterations). SO-101 best effort, one call: 3.6x a Panda call's time instead of
 #: 6.5x with this and COMPARE_FIRST_SEEDS (interleaved, medians of 5 rounds of 50 calls).
 SINGLE_BLOCK = FIRST_WARM
+#: ... and of batches of up to this many targets (Panda, 2 targets: 0.43 against 0.65 ms a
+#: target with blocks of BLOCK, interleaved means; 4: 0.30 against 0.33).
+SINGLE_BLOCK_TARGETS = 4
 #: Rows the loop grows to (over all open targets) once a target takes longer than
 #: ``_GROW_AFTER`` iterations, and after ``_LONG_AFTER``. A row costs its share of
 #: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
@@ -609,21 +614,10 @@ class Kernel:
         if self.best:
             iteration = iteration_best  # noqa: F811
         ins = [X, tgt] + ([qref] if ref else [])
-        self._one = ca.Function("ik_iteration", ins, [iteration(X)])
-        x, self._blocks = X, {1: self._one}
-        for i in range(1, max(BLOCK, FIRST, FIRST_WARM) + 1):
-            x = self._one(x, *ins[1:])  # i iterations
-            if i in (BLOCK, FIRST, FIRST_WARM):
-                self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
+        one = ca.Function("ik_iteration", ins, [iteration(X)])
         # the first block of a solve: every row a fresh seed, so its first iteration is the
         # seeds' evaluation alone
-        self._evaluate = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])
-        x = self._evaluate(X, *ins[1:])
-        for i in range(2, max(FIRST, FIRST_WARM) + 1):
-            x = self._one(x, *ins[1:])
-            if i in (FIRST, FIRST_WARM):
-                self._blocks["first", i] = ca.Function(f"ik_first{i}", ins, [x])
-        self._maps = {}
+        evaluate = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])
         # the returned configuration's errors, for the result: (pos_err, rot_err) per frame
         q = ca.SX.sym("q", n)
         outs = []
@@ -639,7 +633,25 @@ class Kernel:
                 outs.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
             else:
                 outs.append(ca.SX(0.0))
-        self._errors = ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)])
+        self._build(ins, one, evaluate, ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)]))
+
+    def _build(self, ins, one, evaluate, errors):
+        """The blocks of iterations from ``one`` (an iteration) and ``evaluate`` (the seeds'
+        evaluation), the answer's ``errors``, and their compiled library."""
+        ca = self.ca
+        X = ins[0]
+        self._one, self._evaluate, self._errors = one, evaluate, errors
+        x, self._blocks = X, {1: one}
+        for i in range(1, max(BLOCK, FIRST, FIRST_WARM) + 1):
+            x = one(x, *ins[1:])  # i iterations
+            if i in (BLOCK, FIRST, FIRST_WARM):
+                self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
+        x = evaluate(X, *ins[1:])
+        for i in range(2, max(FIRST, FIRST_WARM) + 1):
+            x = one(x, *ins[1:])
+            if i in (FIRST, FIRST_WARM):
+                self._blocks["first", i] = ca.Function(f"ik_first{i}", ins, [x])
+        self._maps = {}
         self._local = threading.local()
         # compiled C where a compiler exists (difik.ik.jit): the iteration, the seeds'
         # evaluation and the errors; the blocks chain them (the same operations as the VM's
@@ -758,6 +770,113 @@ class Kernel:
         if self.F == 1:
             return out[:, 0], out[:, 1]
         return out[:, 0::2], out[:, 1::2]
+
+
+class GroupsKernel(Kernel):
+    """Independent problems side by side in one row: several frames in groups that share no
+    coordinate (:func:`difik.ik.numerical.frame_groups`: a bimanual robot's two hands), each
+    group a :class:`Kernel` on its own coordinates. A row is the groups' rows one after the
+    other, and its iteration theirs (the same SX, each group with its own damping, acceptance,
+    counters and stopping rule), so one call of a block advances every group: a single
+    target's loop (:func:`solve_groups`) goes through Python once per block for all the groups,
+    instead of once per block per group. Plain problems (no ``q_ref``, no best effort).
+
+    Args:
+        kerns: the groups' kernels (plain).
+        coords: their coordinates (into the robot's), the row's ``q`` in this order.
+    """
+
+    def __init__(self, kerns, coords):
+        ca = self.ca = kerns[0].ca
+        self.groups = list(kerns)
+        self.group_coords = [np.asarray(c, dtype=np.int64) for c in coords]
+        self.coords = np.concatenate(self.group_coords)
+        self.n = len(self.coords)
+        self.F = sum(k.F for k in kerns)
+        self.frames = [f for k in kerns for f in k.frames]
+        self.kinds = [x for k in kerns for x in k.kinds]
+        self.ref, self.best, self.modes, self.pose = False, False, False, True
+        self.lower = np.concatenate([k.lower for k in kerns])
+        self.upper = np.concatenate([k.upper for k in kerns])
+        # each group's slice of the row, of the targets and of q; its Layout's columns
+        self.slices, o, t, c = [], 0, 0, 0
+        for k in kerns:
+            self.slices.append((o, t, c))
+            o, t, c = o + k.L.width, t + 12 * k.F, c + k.n
+        width = o
+        self.L = type("GroupsLayout", (), {"width": width})()
+        self.fresh_row = np.concatenate([k.fresh_row for k in kerns])
+        # per group: its q columns, its near, stall, cost and it columns in the row
+        self.q_cols = np.concatenate([o + np.arange(k.L.q.start, k.L.q.stop)
+                                      for (o, _, _), k in zip(self.slices, kerns)])
+        self.near_cols = np.array([o + k.L.near for (o, _, _), k in zip(self.slices, kerns)])
+        self.stall_cols = np.array([o + k.L.stall for (o, _, _), k in zip(self.slices, kerns)])
+        self.cost_cols = np.array([o + k.L.cost for (o, _, _), k in zip(self.slices, kerns)])
+        self.it_cols = np.array([o + k.L.it for (o, _, _), k in zip(self.slices, kerns)])
+        X = ca.SX.sym("X", width)
+        tgt = ca.SX.sym("target", 12 * self.F)
+        q = ca.SX.sym("q", self.n)
+
+        def side_by_side(name, fs, args):
+            outs = []
+            for (o, t, c), k, f in zip(self.slices, kerns, fs):
+                a = [X[o:o + k.L.width] if v == "X" else tgt[t:t + 12 * k.F] if v == "t"
+                     else q[c:c + k.n] for v in args]
+                outs.append(f(*a))
+            ins = [X if v == "X" else tgt if v == "t" else q for v in args]
+            return ca.Function(name, ins, [ca.vertcat(*outs)])
+
+        self._build([X, tgt], side_by_side("ik_iteration", [k._one for k in kerns], "Xt"),
+                    side_by_side("ik_evaluate", [k._evaluate for k in kerns], "Xt"),
+                    side_by_side("ik_errors", [k._errors for k in kerns], "qt"))
+
+
+def groups_kernel(robot, opt, groups, frames, kinds, weights) -> GroupsKernel:
+    """The robot's :class:`GroupsKernel` for these ``groups`` (``(indices into frames,
+    coordinates)`` each) and target layout (cached on it)."""
+    # (the groups follow from the frames)
+    key = ("sx", "groups", opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping,
+           opt.max_step, opt.seed_iterations, tuple(frames), tuple(kinds), tuple(weights))
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    k = cache.get(key)
+    if k is None:
+        kerns = [kernel(robot, True, opt, ref=False, frames=[frames[i] for i in g],
+                        kinds=[kinds[i] for i in g], weights=[weights[i] for i in g],
+                        coords=c) for g, c in groups]
+        k = cache[key] = GroupsKernel(kerns, [c for _, c in groups])
+        order = [i for g, _ in groups for i in g]
+        k.order = np.array(order, dtype=np.int64)  # the kernel's frames in frames
+        k.tgt_cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in order])
+        k.table = _GroupsTable(robot, k, [frames[i] for i in order], [kinds[i] for i in order])
+    return k
+
+
+class _GroupsTable:
+    """Cold-start seeds of a :class:`GroupsKernel`: each group's from its frames'
+    :class:`FramesTable` (each frame's :class:`difik.ik.seeds.SeedTable`), on the kernel's
+    coordinates."""
+
+    def __init__(self, robot, kern, frames, kinds):
+        self.parts, f = [], 0
+        for k, (_, t, c), cg in zip(kern.groups, kern.slices, kern.group_coords):
+            ft = frames_table(robot, frames[f:f + k.F], kinds[f:f + k.F])
+            one = k.F == 1 and ft.tables[0] is not None
+            self.parts.append((ft, one, kinds[f] == "pose", t, t + 12 * k.F, c, c + k.n, cg))
+            f += k.F
+        self.n = kern.n
+
+    def nearest_rows(self, tgt, k, w=1.0):
+        """``(N, k, n)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
+        N = len(tgt)
+        out = np.empty((N, k, self.n))
+        for ft, one, pose, ta, tb, qa, qb, cg in self.parts:
+            if one:  # a frame's table alone
+                near = ft.tables[0].nearest(tgt[:, ta:ta + 3], tgt[:, ta + 3:tb].reshape(
+                    N, 3, 3) if pose else None, k, w)
+            else:
+                near = ft.nearest_rows(tgt[:, ta:tb], k, w)
+            out[:, :, qa:qb] = near[:, :, cg]
+        return out
 
 
 class Rows:
@@ -1009,7 +1128,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     budget = opt.max_iterations + 1  # the seeds' evaluation, then max_iterations steps
     fin_col = L.done if modes else L.near
     cands = np.zeros(N, dtype=np.int64)
-    tail = SINGLE_BLOCK if N == 1 else BLOCK
+    tail = SINGLE_BLOCK if N <= SINGLE_BLOCK_TARGETS else BLOCK
     evaluations = 0
     done_it = 0
 
@@ -1179,3 +1298,195 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     extra = {"loop_iterations": done_it - 1, "evaluations": evaluations,
              "seeds_used": seeds_used}
     return q_out, iters_out, extra
+
+
+def solve_groups(kern: GroupsKernel, tgt, seeds0, opt, sample, table=None):
+    """:func:`solve`'s loop for one target of independent groups (:class:`GroupsKernel`), its
+    seeding and restart rules applied group by group: a group is done once one row has it in
+    the tolerances (its answer is that row's), a row's stalled group restarts from a new random
+    seed while its other groups go on, rows are added for every group at once (those of the
+    groups done cost their arithmetic only).
+
+    Args:
+        kern: the :class:`GroupsKernel`.
+        tgt: ``(1, 12 F)`` the target, the groups' frames in the kernel's order.
+        seeds0: ``(1, S0, n)`` the caller's seeds (the kernel's coordinates), S0 may be 0.
+        opt: the :class:`difik.ik.IKOptions`.
+        sample: k -> (k, n) random configurations (the kernel's coordinates).
+        table: cold starts: ``nearest_rows(tgt, k, w) -> (1, k, n)``, or None.
+
+    Returns:
+        q (1, n), iterations (1,) (the most of the groups'), extra dict (loop_iterations,
+        evaluations, seeds_used (1,): the most of the groups').
+    """
+    if kern._c is None:
+        kern.jit_poll()
+    if kern._c is None:
+        t0 = time.perf_counter()
+        with np.errstate(all="ignore"):
+            out = _solve_groups(kern, tgt, seeds0, opt, sample, table)
+        kern.jit_poll(time.perf_counter() - t0)
+        return out
+    with np.errstate(all="ignore"):
+        return _solve_groups(kern, tgt, seeds0, opt, sample, table)
+
+
+class _GroupsView:
+    """The rows of some of a :class:`GroupsKernel`'s groups: the groups' kernel itself (all
+    open), or one group's own kernel (the last one open, its rows' arithmetic alone). Columns:
+    per group of the view, its ``near, stall, cost, it`` columns, and ``(a, b, qa, qb, qo)``:
+    its slice ``a:b`` of the row, ``qa:qb`` of the loop's q, ``qo`` its row's first q column."""
+
+    def __init__(self, kern: GroupsKernel, groups, tgt):
+        self.groups = list(groups)
+        if len(self.groups) == len(kern.groups):
+            self.kern, self.tgt = kern, tgt
+            self.near, self.stall = kern.near_cols, kern.stall_cols
+            self.cost, self.it = kern.cost_cols, kern.it_cols
+            self.spans = [(o, o + k.L.width, c, c + k.n, o + k.L.q.start)
+                          for (o, _, c), k in zip(kern.slices, kern.groups)]
+            self.q_cols, self.q_take = kern.q_cols, slice(None)
+        else:
+            (g,) = self.groups
+            k, (_, t, c) = kern.groups[g], kern.slices[g]
+            self.kern, self.tgt = k, np.ascontiguousarray(tgt[:, t:t + 12 * k.F])
+            L = k.L
+            self.near, self.stall = np.array([L.near]), np.array([L.stall])
+            self.cost, self.it = np.array([L.cost]), np.array([L.it])
+            self.spans = [(0, L.width, c, c + k.n, L.q.start)]
+            self.q_cols, self.q_take = np.arange(L.q.start, L.q.stop), slice(c, c + k.n)
+        self.fresh_row = self.kern.fresh_row
+
+    def fill(self, Xa, q):
+        """Fresh rows from seeds ``q`` (the loop's coordinates) into ``Xa`` (in place)."""
+        Xa[:] = self.fresh_row
+        Xa[:, self.q_cols] = q[:, self.q_take]
+
+    def rows(self, X, extra=None):
+        """A workspace holding the rows ``X`` (None: none) and ``extra`` fresh seeds."""
+        r = 0 if X is None else len(X)
+        ws = self.kern.rows(r + (0 if extra is None else len(extra)))
+        if X is not None:
+            ws.state[:r] = X
+        if extra is not None:
+            self.fill(ws.state[r:], extra)
+        ws.tgt[:] = self.tgt
+        return ws
+
+
+def _solve_groups(kern, tgt, seeds0, opt, sample, table):
+    S0, n = seeds0.shape[1:]
+    G = len(kern.groups)
+    late = 0
+    if S0:
+        q, warm = seeds0[0], True
+    elif table is not None:  # the table's nearest seed alone first, as in solve
+        k0 = min(FIRST_SEEDS, opt.num_seeds)
+        late = max(opt.num_seeds - k0, 1)
+        near_q = table.nearest_rows(tgt, min(k0 + LATE_TABLE, late + k0), opt.rot_weight)[0]
+        q, late_table, warm = near_q[:k0], near_q[k0:], False
+    else:
+        q, warm = sample(opt.num_seeds), False
+    first = FIRST if late else FIRST_WARM
+    view = _GroupsView(kern, range(G), tgt)
+    ws = view.rows(None, q)
+    seeds_used = [len(q)] * G
+    open_ = set(range(G))  # the groups not done yet
+    q_out = q[0].copy()
+    iters = [0] * G
+    best = [math.inf] * G
+    full_rows = max(TAIL_ROWS, opt.num_seeds) if opt.restarts else 0
+    budget = opt.max_iterations + 1
+    evaluations = done_it = 0
+
+    def answer(X, j, i):
+        """Group ``view.groups[j]``'s answer from row ``i``."""
+        a, b, qa, qb, qo = view.spans[j]
+        q_out[qa:qb], iters[view.groups[j]] = X[i, qo:qo + qb - qa], int(X[i, view.it[j]])
+
+    def keep_best(X, j, sel=None):
+        """Group ``view.groups[j]``'s least cost among the rows ``sel`` (all: None) into its
+        answer, where better than before."""
+        c = X[:, view.cost[j]]
+        c = np.where(np.isnan(c) if sel is None else np.isnan(c) | ~sel, np.inf, c)
+        i = int(np.argmin(c))
+        g = view.groups[j]
+        if c[i] < best[g]:
+            answer(X, j, i)
+            best[g] = c[i]
+
+    while True:
+        k = min(SINGLE_BLOCK if done_it else first, budget - done_it)
+        blocks = view.kern._blocks
+        if not done_it and ("first", k) in blocks:
+            X = ws.run(("first", k))
+        elif k in blocks:
+            X = ws.run(k)
+        else:
+            for _ in range(k):
+                X = ws.run(1)
+        evaluations += k * len(X)
+        done_it += k
+        loop = done_it - 1
+        fin = X[:, view.near] > 0  # (R, groups of the view)
+        if fin.any():
+            for j, g in enumerate(view.groups):
+                if g in open_ and fin[:, j].any():
+                    answer(X, j, int(np.argmax(fin[:, j])))
+                    open_.discard(g)
+            if not open_:
+                break
+            if len(open_) == 1 and len(view.groups) > 1:
+                # one group left: its own kernel, its rows alone
+                (g,) = open_
+                a, b = view.spans[view.groups.index(g)][:2]
+                view = _GroupsView(kern, [g], tgt)
+                ws = view.rows(X[:, a:b])
+                X = ws.state
+        if done_it >= budget:
+            break
+        if late:  # the table's seeds had their block: the random ones join
+            seeds_used = [s + late for s in seeds_used]
+            ws = view.rows(X, np.concatenate([late_table, sample(late - len(late_table))]))
+            late = 0
+            continue
+        if not opt.restarts:
+            continue
+        stall = X[:, view.stall] > 0
+        if stall.any():
+            for j, g in enumerate(view.groups):
+                sel = stall[:, j]
+                if g not in open_ or not sel.any():
+                    continue
+                keep_best(X, j, sel)
+                a, b, qa, qb, qo = view.spans[j]
+                k_ = int(sel.sum())
+                seeds_used[g] += k_
+                Xs = X[sel, a:b]
+                Xs[:] = view.fresh_row[a:b]
+                Xs[:, qo - a:qo - a + qb - qa] = sample(k_)[:, qa:qb]
+                X[sel, a:b] = Xs
+        if warm and loop >= opt.warm_iterations:
+            warm = False
+        if warm or loop < _GROW_AFTER:
+            continue
+        if loop >= _LONG_AFTER:
+            full_rows = max(full_rows, LONG_ROWS)
+        R = len(X)
+        if R >= full_rows:
+            continue
+        cap = min(opt.max_seeds, max(opt.num_seeds, TAIL_ROWS if loop < _LONG_AFTER
+                                     else LONG_ROWS))
+        add = min(max(cap - R, 0), max(R, opt.num_seeds))
+        if add:
+            seeds_used = [s + add for s in seeds_used]
+            ws = view.rows(X, sample(add))
+        else:
+            full_rows = R
+
+    for j, g in enumerate(view.groups):  # the groups still open: their best rows
+        if g in open_:
+            keep_best(X, j)
+    extra = {"loop_iterations": done_it - 1, "evaluations": evaluations,
+             "seeds_used": np.array([max(seeds_used)], dtype=np.int64)}
+    return q_out[None], np.array([max(iters)], dtype=np.int64), extra
