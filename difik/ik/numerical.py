@@ -707,6 +707,9 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
     q0_np, q_ref_np = qs
     if q0_np is None and opt.num_seeds == 0:
         return None  # refused by the general path
+    if CPU_LEAN_MAX_TARGETS is not None and N > CPU_LEAN_MAX_TARGETS and frames is None and \
+            not best[0] and q_ref_np is None:
+        return None  # the PyTorch loop's batch (_solve)
     lo_, hi_, cont, any_cont = _limits_np(robot)
     tgt = np.zeros((N, 12 * len(ts)))
     for i, t in enumerate(ts):
