@@ -451,20 +451,27 @@ def single_calls(robot, targets, **kw):
     return float(np.median(ms)), ok / len(targets)
 
 
-def batch_sizes(robot, sizes, seed: int) -> list:
-    """Per-target wall time of one plain cold-start solve of each batch size (the best of three
-    runs), and which loop ran: the cost per target must fall or hold as the batch grows."""
-    _, T = random_targets(robot, max(sizes), seed)
+def batch_sizes(robot, sizes, seed: int, per_size: int = 64) -> list:
+    """Per-target wall time of plain cold-start solves of each batch size, and which loop ran:
+    the cost per target must fall or hold as the batch grows. A size below ``per_size`` solves
+    ``per_size`` targets in batches of that size (different targets: a batch's cost is its
+    hardest target's, so one batch of a few says little); the best of three passes."""
+    _, T = random_targets(robot, max(max(sizes), per_size), seed)
     ik.solve(robot, T[:8])
     out = []
     for k in sizes:
+        calls = max(1, per_size // max(k, 1))
         best = math.inf
         for _ in range(3):
+            ok = 0
             t0 = time.perf_counter()
-            res = ik.solve(robot, T[0] if k == 0 else T[:k])
+            for i in range(calls):
+                res = ik.solve(robot, T[i] if k == 0 else T[i * k:(i + 1) * k])
+                ok += float(res.success.float().sum())
             best = min(best, time.perf_counter() - t0)
-        out.append({"batch": "(4, 4)" if k == 0 else k, "ms_per_target": 1e3 * best / max(k, 1),
-                    "path": res.extra["path"], "success": res.success_rate})
+        out.append({"batch": "(4, 4)" if k == 0 else k,
+                    "ms_per_target": 1e3 * best / (calls * max(k, 1)),
+                    "path": res.extra["path"], "success": ok / (calls * max(k, 1))})
     return out
 
 
@@ -763,7 +770,8 @@ def run_sections(args, robot, report):
                               "max pos err [m]", "max rot err [rad]", "ms/target (batch)",
                               "ms/call, one target per call (median of 50)"], rows))
     if "sizes" in sec:
-        print("\n## Cost per target against the batch size (Panda, cold start, best of three)\n")
+        print("\n## Cost per target against the batch size (Panda, cold start: 64 targets in batches "
+              "of each size below 64, best of three passes)\n")
         rows = batch_sizes(robot, [0, 1, 2, 4, 8, 16, 32, 64, 65, 100, 256, 1000, 1024, 1025, 2000,
                                    5000],
                            args.seed + 800)

@@ -630,6 +630,8 @@ def _plain_targets(x, kind):
             kind not in (None, "pose" if pose else "position") or \
             kind is None and t.shape == (3, 3):  # ambiguous: as_target asks for kind=
         return None
+    if len(t) == 1:  # a batch of one: the plain-Python checks
+        return None if _plain_target(t[0], kind) is None else (t, True)
     if not np.isfinite(t).all():
         return None
     if pose:
@@ -731,7 +733,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
         sampler(None, generator, lo_, hi_),
         opt.seed_table and q_ref_np is None and q0_np is None)
     judged = [k == "pose" and not b for k, b in zip(kinds, best)]
-    if not batched:  # one target: plain Python
+    if N == 1:  # one target: plain Python
         q, pos, rot_e = q[0], pos[0, ...], rot_e[0, ...]
         lo, hi = lo_.tolist(), hi_.tolist()
         ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails them
@@ -760,6 +762,10 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
                    rot_err=torch.from_numpy(np.asarray(rot_e)),
                    iterations=torch.from_numpy(np.asarray(it, np.int64)), pos_tol=opt.pos_tol,
                    rot_tol=opt.rot_tol, time_s=0.0, extra=extra)
+    if N == 1 and batched:  # a batch of one keeps its batch axis
+        res.q, res.success, res.pos_err, res.rot_err, res.iterations = (
+            v[None] for v in (res.q, res.success, res.pos_err, res.rot_err, res.iterations))
+        extra["seeds_used"] = extra["seeds_used"].reshape(1)
     res.time_s = time.perf_counter() - t_start
     return res
 
