@@ -105,6 +105,10 @@ SINGLE_BLOCK = FIRST_WARM
 #: ... and of batches of up to this many targets (Panda, 2 targets: 0.43 against 0.65 ms a
 #: target with blocks of BLOCK, interleaved means; 4: 0.30 against 0.33).
 SINGLE_BLOCK_TARGETS = 4
+#: ... and of a single call's compared best-effort answers, which converge linearly (SO-101,
+#: one call: 3.4-3.5x a Panda call instead of 4.0-4.7x with SINGLE_BLOCK, alternating
+#: processes; 97% of the benchmark's targets within 1e-4 rad of CasADi's optimum, as before).
+COMPARE_BLOCK = 10
 #: Rows the loop grows to (over all open targets) once a target takes longer than
 #: ``_GROW_AFTER`` iterations, and after ``_LONG_AFTER``. A row costs its share of
 #: the kernel's time here (in numpy the per-op overhead dominated, and rows were nearly free).
@@ -642,9 +646,10 @@ class Kernel:
         X = ins[0]
         self._one, self._evaluate, self._errors = one, evaluate, errors
         x, self._blocks = X, {1: one}
-        for i in range(1, max(BLOCK, FIRST, FIRST_WARM) + 1):
+        sizes = (BLOCK, FIRST, FIRST_WARM) + ((COMPARE_BLOCK,) if self.best else ())
+        for i in range(1, max(sizes) + 1):
             x = one(x, *ins[1:])  # i iterations
-            if i in (BLOCK, FIRST, FIRST_WARM):
+            if i in sizes:
                 self._blocks[i] = ca.Function(f"ik_block{i}", ins, [x])
         x = evaluate(X, *ins[1:])
         for i in range(2, max(FIRST, FIRST_WARM) + 1):
@@ -1128,23 +1133,30 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     budget = opt.max_iterations + 1  # the seeds' evaluation, then max_iterations steps
     fin_col = L.done if modes else L.near
     cands = np.zeros(N, dtype=np.int64)
-    tail = SINGLE_BLOCK if N <= SINGLE_BLOCK_TARGETS else BLOCK
+    tail = (COMPARE_BLOCK if compare else SINGLE_BLOCK) if N == 1 else \
+        SINGLE_BLOCK if N <= SINGLE_BLOCK_TARGETS else BLOCK
     evaluations = 0
     done_it = 0
+
+    rank_cols = [L.cost, L.near, L.h] if modes else [L.cost]
 
     def keep_best(X, sel):
         """Each target's best of the rows ``sel`` into the answers, where better than before
         (the numpy loop's rank: a row in the tolerances by ``h``, else by its cost)."""
+        if N == 1:  # one target: best_per_target's choice (the first least rank), in Python
+            idx = np.flatnonzero(sel)
+            j, best = -1, best_rank[0]
+            for r, v in enumerate(X[idx][:, rank_cols].tolist()):
+                c = (-1.0 / (1.0 + v[2]) if v[1] > 0 else 1.0 + v[0]) if modes else v[0]
+                if c < best:  # (NaN: never)
+                    j, best = r, c
+            if j >= 0:
+                i = idx[j]
+                q_out[0], iters_out[0], best_rank[0] = X[i, L.q], int(X[i, L.it]), best
+            return
         c = X[sel, L.cost]
         if modes:
             c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
-        if N == 1:  # one target: best_per_target's choice (the first least rank), unsorted
-            c = np.where(np.isnan(c), np.inf, c)
-            j = int(np.argmin(c))
-            if c[j] < best_rank[0]:
-                i = np.flatnonzero(sel)[j]
-                q_out[0], iters_out[0], best_rank[0] = X[i, L.q], int(X[i, L.it]), c[j]
-            return
         p, idx, c = seeds.best_per_target(pid[sel], c)
         idx = np.nonzero(sel)[0][idx]
         win = c < best_rank[p]
