@@ -66,7 +66,7 @@ from ..geometry import ORTHONORMAL_TOL, as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
 from . import implicit, sx
-from .seeds import fk_function, sampler, seed_table
+from .seeds import draw_bounds, fk_function, sampler, seed_table
 from .result import IKResult, evaluate
 
 
@@ -520,8 +520,13 @@ def _hold_unused(robot, result, target, q0=None, q_ref=None, frames=None, batch=
     single = frames is None and batch is None  # the single-call path: the raw arguments
     if single:
         frames = list(target) if isinstance(target, dict) else None
-    unused = unused_coordinates(robot, frames)
-    if not unused.any():  # (a chain: every coordinate moves the end effector)
+    held = robot.__dict__.setdefault("_unused_held", {})
+    key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
+    if key not in held:  # the mask and the neutral values, as tensors once (None: no unused)
+        unused = unused_coordinates(robot, frames)
+        held[key] = (torch.as_tensor(unused, device=result.q.device), robot.neutral().to(
+            dtype=result.q.dtype, device=result.q.device)) if unused.any() else None
+    if held[key] is None:  # (a chain: every coordinate moves the end effector)
         return
     if single:
         start = q0 if q0 is not None else q_ref
@@ -530,11 +535,6 @@ def _hold_unused(robot, result, target, q0=None, q_ref=None, frames=None, batch=
         start = target if target is not None else q_ref  # (N, dof) seeds[:, 0] or (N, dof)
         if start is not None:
             start = start.reshape(*batch, robot.dof)
-    held = robot.__dict__.setdefault("_unused_held", {})
-    key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
-    if key not in held:  # the mask and the neutral values, as tensors once
-        held[key] = (torch.as_tensor(unused, device=result.q.device),
-                     robot.neutral().to(dtype=result.q.dtype, device=result.q.device))
     mask, neutral = held[key]
     start = neutral if start is None else start.to(dtype=result.q.dtype, device=result.q.device)
     result.q = torch.where(mask, start, result.q)
@@ -712,7 +712,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
     if CPU_LEAN_MAX_TARGETS is not None and N > CPU_LEAN_MAX_TARGETS and frames is None and \
             not best[0] and q_ref_np is None:
         return None  # the PyTorch loop's batch (_solve)
-    lo_, hi_, cont, any_cont = _limits_np(robot)
+    lo_, hi_, cont, any_cont, bounds = _limits_np(robot)
     tgt = np.zeros((N, 12 * len(ts)))
     for i, t in enumerate(ts):
         if t.ndim == 3:
@@ -730,7 +730,7 @@ def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights
     q, it, extra, pos, rot_e = _lean(
         robot, opt, frames, kinds, wts, best, tgt, seeds,
         None if q_ref_np is None else np.ascontiguousarray(q_ref_np),
-        sampler(None, generator, lo_, hi_),
+        sampler(None, generator, bounds=bounds),
         opt.seed_table and q_ref_np is None and q0_np is None)
     judged = [k == "pose" and not b for k, b in zip(kinds, best)]
     if N == 1:  # one target: plain Python
@@ -805,13 +805,15 @@ def frame_groups(robot, frames) -> list | None:
 
 
 def _limits_np(robot):
-    """``lower, upper, continuous, any continuous`` of a CPU robot as numpy (cached on it)."""
+    """``lower, upper, continuous, any continuous, the seeds' draw bounds``
+    (:func:`difik.ik.seeds.draw_bounds`) of a CPU robot as numpy (cached on it)."""
     v = robot.__dict__.get("_difik_limits_np")
     if v is None:
         cont = robot.continuous.detach().cpu().numpy().astype(bool)
-        v = robot.__dict__["_difik_limits_np"] = (
-            robot.lower.detach().cpu().double().numpy(),
-            robot.upper.detach().cpu().double().numpy(), cont, bool(cont.any()))
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        v = robot.__dict__["_difik_limits_np"] = (lo, hi, cont, bool(cont.any()),
+                                                  draw_bounds(lo, hi))
     return v
 
 

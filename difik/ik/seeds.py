@@ -126,15 +126,23 @@ def fk_function(robot, frames=None):
     return fn
 
 
-def sampler(robot, generator, lower=None, upper=None):
+def draw_bounds(lower, upper):
+    """``(low, span)`` of :func:`sampler`'s draws: coordinates without finite limits (a floating
+    base's virtual joints) are never drawn (0)."""
+    bounded = np.isfinite(lower) & np.isfinite(upper)
+    return np.where(bounded, lower, 0.0), np.where(bounded, upper - lower, 0.0)
+
+
+def sampler(robot, generator, lower=None, upper=None, bounds=None):
     """k -> (k, dof) float64 numpy configurations uniform inside the limits (``robot.sample``'s
     distribution and generator stream, without its per-call tensor conversions); ``lower``,
-    ``upper``: the limits as float64 numpy arrays when the caller has them already."""
-    lo = robot.lower.detach().cpu().double().numpy() if lower is None else lower
-    hi = robot.upper.detach().cpu().double().numpy() if upper is None else upper
-    # Coordinates without finite limits (a floating base's virtual joints) are never drawn: 0.
-    bounded = np.isfinite(lo) & np.isfinite(hi)
-    lo, span = np.where(bounded, lo, 0.0), np.where(bounded, hi - lo, 0.0)
+    ``upper``: the limits as float64 numpy arrays when the caller has them already, or
+    ``bounds``: their :func:`draw_bounds`."""
+    if bounds is None:
+        lo = robot.lower.detach().cpu().double().numpy() if lower is None else lower
+        hi = robot.upper.detach().cpu().double().numpy() if upper is None else upper
+        bounds = draw_bounds(lo, hi)
+    lo, span = bounds
     dof = len(lo)
 
     def sample(k):
