@@ -33,7 +33,7 @@ target of frames in independent groups (two hands) runs the groups side by side
   stationary (relative 1e-6), or after six rejected steps.
 - Best effort (position first): ``dq1 = Jp^+ ep``, ``Np = I - Jp^+ Jp``, ``Jh = Jr Np``,
   ``dq = dq1 + Jh^+ (er - Jr dq1)`` (Siciliano-Slotine), the rotation's damping ``mu_r`` of its
-  own; ``h`` is the rotation cost, stationary at a relative 1e-9 or 1e-7 rad; a done row of a
+  own; ``h`` is the rotation cost, stationary at a relative 1e-9 or 1e-6 rad; a done row of a
   cold start records its answer and restarts until ``candidates`` answers are compared.
 
 Row state, one float64 row of ``X (R, width)`` per seed (see :class:`Layout`):
@@ -67,6 +67,12 @@ _LAM0 = 1e-10
 #: The secondary objective is stationary when one step lowers it by less than this fraction.
 _STATIONARY = 1e-6
 _STATIONARY_ROT = 1e-9
+#: ... or when one step changes its rotation error by less than this [rad]: 100x below the
+#: benchmark's 1e-4 rad judgement against CasADi's optimum. SO-101, 300 targets 0.05 rad off
+#: reachable ones, 3 generators: 93.3% within 1e-4 rad of CasADi's optimum at 1e-6 and 93.7%
+#: at 1e-7 (one target in 300), in 8.1 iterations instead of 15.0, 0.84 ms a target instead
+#: of 1.27.
+_STATIONARY_ROT_RAD = 1e-6
 _NEAR_REJECTS = 6
 #: The secondary phase (null-space steps towards q_ref, best-effort rotation) starts within this
 #: many times the tolerances, so that its curvature can move the primary error a little.
@@ -584,7 +590,8 @@ class Kernel:
                                 ca.if_else(bad_n, mu_r * 4, mu_r))
             gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
             hh = ca.if_else(h < np.inf, h, 0.0)
-            stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh + 2e-7 * ca.sqrt(hh) + 1e-30)
+            stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh
+                           + 2 * _STATIONARY_ROT_RAD * ca.sqrt(hh) + 1e-30)
             slow_n = ca.if_else(ok_n, 0.0, slow_n)
             mu_n, nu_n, slow_n, it_n = restarted(fresh, mu_n, nu_n, slow_n, it)
             mu_r_n = ca.if_else(fresh, damping, mu_r_n)
