@@ -930,6 +930,18 @@ class Rows:
         self.cur = 1 - self.cur
         return self.X[self.cur]
 
+    def block(self, k: int, first: bool = False):
+        """Advance the rows by ``k`` iterations (``first``: a solve's first block, the seeds'
+        evaluation first) in one call where the kernel has that block, else one at a time."""
+        blocks = self.kern._blocks
+        if first and ("first", k) in blocks:
+            return self.run(("first", k))
+        if k in blocks:
+            return self.run(k)
+        for _ in range(k):
+            X = self.run(1)
+        return X
+
 
 def _restricted(ca, fk, dof: int, coords):
     """``fk (q (dof,) -> p, R, J)`` as a function of ``q[coords]`` alone, the other coordinates
@@ -1188,13 +1200,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
 
     while True:
         k = min(tail if done_it else first, budget - done_it)
-        if not done_it and ("first", k) in kern._blocks:
-            X = ws.run(("first", k))
-        elif k in kern._blocks:
-            X = ws.run(k)
-        else:
-            for _ in range(k):
-                X = ws.run(1)
+        X = ws.block(k, first=not done_it)
         evaluations += k * len(X)
         done_it += k
         loop = done_it - 1
@@ -1436,14 +1442,7 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
 
     while True:
         k = min(SINGLE_BLOCK if done_it else first, budget - done_it)
-        blocks = view.kern._blocks
-        if not done_it and ("first", k) in blocks:
-            X = ws.run(("first", k))
-        elif k in blocks:
-            X = ws.run(k)
-        else:
-            for _ in range(k):
-                X = ws.run(1)
+        X = ws.block(k, first=not done_it)
         evaluations += k * len(X)
         done_it += k
         loop = done_it - 1
