@@ -49,6 +49,30 @@ def null_projection(robot, q, d, rows=slice(None)):
 # ------------------------------------------------------------------------------------------------
 
 
+def test_a_q_ref_start_that_a_limit_holds_off_the_target_restarts(robots):
+    # Tick 100 of a fast Panda replay (benchmarks/tracking.py, seed 0): from q0 = q_ref, joint 5
+    # runs onto its limit (-2.8973) 3e-4 short of the target, and the null-space steps towards
+    # q_ref kept lowering the merit by ever smaller steps for the whole budget (200 iterations,
+    # one seed: success False). A row in the band that misses the tolerances after its seed's
+    # iterations now stalls, and other seeds find an answer (0.12 rad away, or on another
+    # branch: restarts are random).
+    robot = robots("panda")
+    q0 = torch.tensor([1.3367079139650087, -0.3530432693714748, -1.9981849772160984,
+                       -1.2343258227618024, -2.8028265171204754, 0.7386192793310272,
+                       -1.5416920724961334], dtype=torch.float64)
+    T = torch.tensor([[-0.4639682130535851, -0.12933955111668177, -0.8763588179466206,
+                       0.2563721770872277],
+                      [-0.06703246111400328, -0.9813213157210477, 0.18031950662230362,
+                       -0.432936949161976],
+                      [-0.8833120323152304, 0.142407007652175, 0.446631948855756,
+                       0.875380128035206],
+                      [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    res = ik.solve(robot, T, q0=q0, q_ref=q0)
+    assert bool(res.success) and int(res.extra["seeds_used"]) > 1
+    pe, re, ok = ik.result.evaluate(robot, T, "pose", res.q, POS_TOL, ROT_TOL)
+    assert bool(ok) and bool(robot.within_limits(res.q))
+
+
 def test_tracking_is_continuous(robots):
     robot = robots("panda")
     q_traj = smooth_trajectory(robot, 40, seed=1)

@@ -30,7 +30,8 @@ target of frames in independent groups (two hands) runs the groups side by side
 - ``q_ref``: within the band (100x the tolerances), ``dq = J^+ (e - J d) + d`` with
   ``d = gain (q_ref - q)``, undamped, with one step of iterative refinement; steps must lower the
   merit ``|q - q_ref|^2 + 10 |e|``; a row is done when it meets the tolerances and the merit is
-  stationary (relative 1e-6), or after six rejected steps.
+  stationary (relative 1e-6), or after six rejected steps; a row in the band that has not met
+  the tolerances after ``seed_iterations`` (a limit holding it off them) is restarted.
 - Best effort (position first): ``dq1 = Jp^+ ep``, ``Np = I - Jp^+ Jp``, ``Jh = Jr Np``,
   ``dq = dq1 + Jh^+ (er - Jr dq1)`` (Siciliano-Slotine), the rotation's damping ``mu_r`` of its
   own; ``h`` is the rotation cost, stationary at a relative 1e-9 or 1e-6 rad; a done row of a
@@ -416,6 +417,14 @@ class Kernel:
             unstick = stuck * (1 - near_n) * (1 - fresh)
             return done, ca.fmin(polish + unstick, 1.0), ca.if_else(unstick, 0.0, slow_n)
 
+        def band_stuck(band_n, polish_n, near_n, slow_n, it_n):
+            """A ``q_ref`` row in the band that does not meet the tolerances after its seed's
+            iterations, or polishes the primary task alone without progress (a limit holds it
+            off them, while the merit still falls by ever smaller steps): stalled, so that
+            other seeds get their turn instead of it spending the budget."""
+            return band_n * (1 - near_n) * ca.fmin(
+                (it_n >= seed_its) + polish_n * (slow_n >= _PATIENCE), 1.0)
+
         def row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it, new, near_n, stall,
                 tail):
             """The next row state: the candidate where taken, the counters ``new = (mu_n,
@@ -503,6 +512,7 @@ class Kernel:
                 stall = (1 - band_n) * ca.fmin(
                     (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
                     + (1 - (cost_n < np.inf)), 1.0)
+                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n, it_n), 1.0)
                 tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
                 keep = [h, band, polish, gn, x[L.done]]
                 tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
@@ -616,6 +626,8 @@ class Kernel:
             if not ref:
                 stall = ca.fmin(stall + band_n * (1 - near_n) *
                                 (slow_n >= 2 * _NEAR_REJECTS), 1.0)
+            else:
+                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n, it_n), 1.0)
             tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
             keep = [h, band, polish, gn, x[L.done], mu_r]
             tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
