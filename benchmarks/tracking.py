@@ -223,6 +223,8 @@ def section_replays(use_pink, seeds=range(5), steps=300, dt=0.04):
         b = summary(robot, targets, Qt, q_traj[0], dt, tt)
         b["jump_ratio"] = b["max_jump"] / jump0
         rows[s] = {"solve": a, "tracker": b, "original_max_jump": jump0,
+                   # one tick at the fastest joint's velocity limit, against the original's step
+                   "limit_step_ratio": float(robot.velocity_limits.max()) * dt / jump0,
                    "original_velocity_ratio": float(((q_traj[1:] - q_traj[:-1]).abs() / dt
                                                      / robot.velocity_limits).max())}
         if use_pink:
@@ -340,21 +342,24 @@ def main(argv=None):
               "between consecutive answers / the original's; the Tracker and pink at dt = 0.04 s, where the originals keep their velocity limits)")
         print(f"  {'seed':>4s} {'solve ok':>9s} {'jump':>6s} {'Tracker ok':>11s} {'jump':>6s}"
               f" {'v/v_max':>8s}" + (f" {'pink ok':>8s} {'jump':>6s}" if use_pink else "")
-              + f" {'orig v/v_max':>13s}")
+              + f" {'orig v/v_max':>13s} {'v_max dt / orig jump':>21s}")
         for s, r in rows.items():
             line = (f"  {s:4d} {100 * r['solve']['ok']:8.1f}% {r['solve']['jump_ratio']:6.2f} "
                     f"{100 * r['tracker']['ok']:10.1f}% {r['tracker']['jump_ratio']:6.2f} "
                     f"{r['tracker']['velocity_ratio']:8.3f}")
             if use_pink:
                 line += f" {100 * r['pink']['ok']:7.1f}% {r['pink']['jump_ratio']:6.2f}"
-            print(line + f" {r['original_velocity_ratio']:13.3f}")
+            print(line + f" {r['original_velocity_ratio']:13.3f} {r['limit_step_ratio']:21.2f}")
         ok = all(r["solve"]["ok"] == 1 and r["solve"]["jump_ratio"] <= 1.5 for r in rows.values())
         okt = all(r["tracker"]["ok"] == 1 and r["tracker"]["jump_ratio"] <= 1.5
                   for r in rows.values())
         print(f"    [{'met' if ok else 'NOT met'}] solve(q0=, q_ref=): 100% success, jumps <= "
               "1.5x the original's")
         print(f"    [{'met' if okt else 'NOT met'}] Tracker: 100% success, jumps <= 1.5x the "
-              "original's\n")
+              "original's")
+        print("    (the last column: one tick at the fastest joint's velocity limit against the "
+              "original's largest step; where it is below 1.5, the goal leaves the velocity "
+              "limits almost no use)\n")
     if "so101" in args.sections:
         rows = report["so101"] = section_so101(use_pink)
         print("SO-101 circle, r = 4 cm, 2 laps, rotation best effort (ticks ok: position within "
