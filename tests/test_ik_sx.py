@@ -314,6 +314,26 @@ def test_a_single_call_runs_the_groups_side_by_side(robots):
     assert float(warm.q[head]) == float(q0[head])
 
 
+def test_a_single_targets_seed_lookup_is_the_batch_lookup(robots):
+    # SeedTable.nearest of one target (a few array operations) returns the entries, in the
+    # order, that the same target gets in a batch: in its cell, in the whole table (a target far
+    # outside the workspace), with and without a rotation, one entry and several.
+    from difik.ik.seeds import SeedTable
+
+    robot = robots("panda")
+    ik.solve(robot, robot.fk(robot.sample(1, gen(40)))[0])
+    table = robot.__dict__["_difik_ik_fk_cache"]["seed_table"]
+    T = robot.fk(robot.sample(40, gen(41))).numpy()
+    T[30:, :3, 3] += 5.0
+    for i in range(40):
+        for k in (1, 3, 6, 12):
+            for R in (T[i:i + 1, :3, :3], None):
+                one = table.nearest(T[i:i + 1, :3, 3], R, k, 0.7)
+                two = SeedTable.nearest(table, np.repeat(T[i:i + 1, :3, 3], 2, 0),
+                                        None if R is None else np.repeat(R, 2, 0), k, 0.7)
+                np.testing.assert_array_equal(one, two[:1])
+
+
 def test_single_call_inputs_are_refused_as_in_batches(robots):
     robot = robots("panda")
     T = robot.fk(robot.sample(1, gen(7)))[0]

@@ -1715,7 +1715,7 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
                             rotation=rotation, weights=weights, world=world,
                             self_collision=self_collision, margin=margin, t_start=t_start)
     problem = None
-    plain = numerical._solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation,
+    plain = numerical._solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation,
                                  weights, t_start)
     if plain is None:
         problem = numerical.build_problem(robot, target, q0, q_ref=q_ref, kind=kind,

@@ -470,7 +470,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     if margin != 0.0:
         raise InvalidArgumentError("margin= needs world= or self_collision=True (the clearance "
                                    "it keeps is from obstacles or between links)")
-    result = _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights,
+    result = _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weights,
                         t_start)
     if result is not None:
         _hold_unused(robot, result, target, q0, q_ref)
@@ -659,7 +659,7 @@ def _plain_q(x, n, N, batched):
     return np.broadcast_to(a, (N, n))
 
 
-def _solve_one(robot, target, q0, q_ref, opt, generator, kind, rotation, weights, t_start):
+def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weights, t_start):
     """Plain targets on a float64 CPU robot, without gradients: a ``(4, 4)`` pose, a ``(3,)``
     position, a 1-D batch of them (``(N, 4, 4)``, ``(N, 3)``), or a dict of such (one batch
     size); ``q0`` and ``q_ref`` of shape ``(dof,)`` or ``(N, dof)``. :func:`build_problem`'s

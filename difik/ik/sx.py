@@ -51,6 +51,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import types
 
 import numpy as np
 
@@ -828,7 +829,7 @@ class GroupsKernel(Kernel):
             self.slices.append((o, t, c))
             o, t, c = o + k.L.width, t + 12 * k.F, c + k.n
         width = o
-        self.L = type("GroupsLayout", (), {"width": width})()
+        self.L = types.SimpleNamespace(width=width)  # (the groups' Layouts hold the columns)
         self.fresh_row = np.concatenate([k.fresh_row for k in kerns])
         # per group: its q columns, its near, stall, cost and it columns in the row
         self.q_cols = np.concatenate([o + np.arange(k.L.q.start, k.L.q.stop)
