@@ -306,6 +306,17 @@ def test_a_single_call_runs_the_groups_side_by_side(robots):
                                     kinds=["pose", "pose"], best=[False, False])
     torch.testing.assert_close(res.pos_err, pe[0], rtol=0, atol=1e-15)
     assert bool(robot.within_limits(res.q))
+    # groups out of the dict's order (the left arm's two frames one group): errors per frame in
+    # the dict's order
+    three = ["left_gripper", "right_gripper", "left_lower_forearm"]
+    T3 = robot.fk(q[3], frame=three)
+    tg = {"left_gripper": T3[0], "right_gripper": T3[1], "left_lower_forearm": T3[2, :3, 3]}
+    r3 = ik.solve(robot, tg, generator=gen(83))
+    pe, re, ok = ik.result.evaluate(robot, tg, "frames", r3.q[None], 1e-5, 1e-4, frames=three,
+                                    kinds=["pose", "pose", "position"], best=[False] * 3)
+    assert bool(r3.success) and bool(ok[0])
+    torch.testing.assert_close(r3.pos_err, pe[0], rtol=0, atol=1e-15)
+    torch.testing.assert_close(r3.rot_err, re[0], rtol=0, atol=1e-15)
     # warm: from q0 near the answer, the hands move, the head stays where q0 has it
     q0 = robot.clamp(q[2] + 0.05)
     warm = ik.solve(robot, {f: torch.from_numpy(T[2, j]) for j, f in enumerate(frames)}, q0=q0)

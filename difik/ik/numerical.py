@@ -872,12 +872,16 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames, kinds,
                                 weights)
         coords, order = kern.coords, kern.order
-        tgt_g = tgt[:, kern.tgt_cols]
-        qg, it, extra = sx.solve_groups(kern, tgt_g, np.ascontiguousarray(seeds[..., coords]),
-                                        opt, _columns_sampler(sample, coords),
-                                        kern.table if use_table else None)
+        tgt_g = tgt if order is None else tgt[:, kern.tgt_cols]
+        qg, it, extra = sx.solve_groups(
+            kern, tgt_g, np.ascontiguousarray(seeds[..., coords]) if seeds.shape[1] else
+            np.empty((1, 0, len(coords))), opt, _columns_sampler(sample, coords),
+            kern.table if use_table else None)
         q[:, coords] = qg
-        pos[:, order], rot[:, order] = kern.errors(qg, tgt_g)
+        if order is None:  # the frames in the kernel's order
+            pos, rot = kern.errors(qg, tgt_g)
+        else:
+            pos[:, order], rot[:, order] = kern.errors(qg, tgt_g)
         return q, it, extra, pos, rot
     it = extra = None
     for g, cg, cols in groups:

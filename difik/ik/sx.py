@@ -870,7 +870,8 @@ def groups_kernel(robot, opt, groups, frames, kinds, weights) -> GroupsKernel:
                         coords=c) for g, c in groups]
         k = cache[key] = GroupsKernel(kerns, [c for _, c in groups])
         order = [i for g, _ in groups for i in g]
-        k.order = np.array(order, dtype=np.int64)  # the kernel's frames in frames
+        # the kernel's frames in frames (None: the same order)
+        k.order = None if order == sorted(order) else np.array(order, dtype=np.int64)
         k.tgt_cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in order])
         k.table = _GroupsTable(robot, k, [frames[i] for i in order], [kinds[i] for i in order])
     return k
