@@ -564,6 +564,28 @@ def test_compiled_and_vm_agree_on_a_floating_humanoid_with_several_frames():
     assert_same(vm, c)
 
 
+def test_a_tracking_call_of_two_groups_takes_each_groups_own_steps(robots):
+    # q_ref: one target of two hands runs both arms' q_ref rows side by side; without restarts
+    # (warm starts that converge) every arm's answer is bit for bit the one its own loop gives
+    # (a batch runs a loop per group: the same target twice).
+    robot = robots("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    q = robot.sample(1, gen(84))[0]
+    qs = torch.stack([robot.clamp(q + 0.02 * k) for k in range(8)])
+    T = robot.fk(qs, frame=frames)
+    q_prev = qs[0]
+    for k in range(1, 8):
+        one = ik.solve(robot, {f: T[k, j] for j, f in enumerate(frames)}, q0=q_prev,
+                       q_ref=q_prev)
+        two = ik.solve(robot, {f: T[k, j].expand(2, 4, 4) for j, f in enumerate(frames)},
+                       q0=q_prev.expand(2, -1), q_ref=q_prev.expand(2, -1))
+        assert bool(one.success) and int(one.extra["seeds_used"]) == 1
+        torch.testing.assert_close(one.q, two.q[0], rtol=0, atol=0)
+        assert int(one.iterations) == int(two.iterations[0])
+        q_prev = one.q
+    assert any(type(k).__name__ == "GroupsKernel" and k.ref for k in sx.kernels(robot))
+
+
 @needs_cc
 def test_compiled_and_vm_agree_on_a_single_call_of_two_groups():
     # Baxter's two grippers, one target per call: the groups' kernel (and its groups' own
@@ -575,13 +597,17 @@ def test_compiled_and_vm_agree_on_a_single_call_of_two_groups():
     T = robot.fk(robot.sample(6, gen(53)), frame=frames)
     T[5, 1, 0, 3] += 5.0  # out of reach: the loop runs to its budget, rows grown
 
+    q0 = robot.clamp(robot.sample(1, gen(54))[0])
+
     def calls():
         return [ik.solve(robot, {f: T[i, j] for j, f in enumerate(frames)},
-                         generator=gen(90 + i)) for i in range(6)]
+                         generator=gen(90 + i)) for i in range(6)] + [
+            ik.solve(robot, {f: T[i, j] for j, f in enumerate(frames)}, q0=q0, q_ref=q0,
+                     generator=gen(96 + i)) for i in range(2)]
 
     vm, c = both_backends(robot, calls)
     assert_same(vm, c)
-    assert [bool(r.success) for r in vm] == [True] * 5 + [False]
+    assert [bool(r.success) for r in vm] == [True] * 5 + [False] + [True] * 2
     assert any(type(k).__name__ == "GroupsKernel" for k in sx.kernels(robot))
 
 

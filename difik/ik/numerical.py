@@ -830,10 +830,11 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     arithmetic (Baxter's two grippers, 100 targets in a batch: 0.40-0.45 ms a target, against
     0.93-0.95 in one loop over the whole robot). Targets of positions only stay in one loop: a
     fingertip's seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four
-    tips: 0.46 ms a target in one loop, 0.55 in four). One plain target runs its groups side
-    by side in one loop (:func:`difik.ik.sx.solve_groups`: one trip through Python a block for
-    all of them, the last group open on its own kernel): Baxter's two grippers, one call 1.14-1.22
-    ms against 1.49-1.56 group after group, 2.5x a Panda call instead of 2.9-3.1x."""
+    tips: 0.46 ms a target in one loop, 0.55 in four). One target (plain or with ``q_ref``) runs
+    its groups side by side in one loop (:func:`difik.ik.sx.solve_groups`: one trip through
+    Python a block for all of them, the last group open on its own kernel): Baxter's two
+    grippers, one call 1.14-1.22 ms against 1.49-1.56 group after group, 2.5x a Panda call
+    instead of 2.9-3.1x; a tracking call (``q0 = q_ref``) 2.1x a Panda one instead of 2.4x."""
     groups = None if frames is None or coords is not None else frame_groups(robot, frames)
     if groups is not None and not any(k == "pose" and not b for k, b in zip(kinds, best)):
         groups = None  # positions only (fingertips): one loop is cheaper
@@ -864,19 +865,20 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     # holds them where its rule says)
     lo, hi = _limits_np(robot)[:2]
     q = seeds[:, 0].copy() if seeds.shape[1] else np.tile(np.clip(0.0, lo, hi), (N, 1))
-    if N == 1 and q_ref is None and not any(best):
+    if N == 1 and not any(best):
         # one target: the groups side by side in one loop (sx.solve_groups); a batch runs a
         # loop per group (measured on Baxter: the same at 2 targets, 0.53 against 0.71 ms a
         # target at 8, 0.23 against 0.27 at 512: the rows of a group that is done cost
         # their arithmetic in the joint loop)
         kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames, kinds,
-                                weights)
+                                weights, ref=q_ref is not None)
         coords, order = kern.coords, kern.order
         tgt_g = tgt if order is None else tgt[:, kern.tgt_cols]
         qg, it, extra = sx.solve_groups(
             kern, tgt_g, np.ascontiguousarray(seeds[..., coords]) if seeds.shape[1] else
-            np.empty((1, 0, len(coords))), opt, _columns_sampler(sample, coords),
-            kern.table if use_table else None)
+            np.empty((1, 0, len(coords))),
+            None if q_ref is None else np.ascontiguousarray(q_ref[:, coords]), opt,
+            _columns_sampler(sample, coords), kern.table if use_table else None)
         q[:, coords] = qg
         if order is None:  # the frames in the kernel's order
             pos, rot = kern.errors(qg, tgt_g)

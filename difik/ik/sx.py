@@ -804,10 +804,10 @@ class GroupsKernel(Kernel):
     other, and its iteration theirs (the same SX, each group with its own damping, acceptance,
     counters and stopping rule), so one call of a block advances every group: a single
     target's loop (:func:`solve_groups`) goes through Python once per block for all the groups,
-    instead of once per block per group. Plain problems (no ``q_ref``, no best effort).
+    instead of once per block per group. Plain problems and ``q_ref`` (no best effort).
 
     Args:
-        kerns: the groups' kernels (plain).
+        kerns: the groups' kernels (plain, or all with ``q_ref``).
         coords: their coordinates (into the robot's), the row's ``q`` in this order.
     """
 
@@ -820,7 +820,8 @@ class GroupsKernel(Kernel):
         self.F = sum(k.F for k in kerns)
         self.frames = [f for k in kerns for f in k.frames]
         self.kinds = [x for k in kerns for x in k.kinds]
-        self.ref, self.best, self.modes, self.pose = False, False, False, True
+        self.ref = kerns[0].ref  # q_ref (every group's kernel the same mode)
+        self.best, self.modes, self.pose = False, self.ref, True
         self.lower = np.concatenate([k.lower for k in kerns])
         self.upper = np.concatenate([k.upper for k in kerns])
         # each group's slice of the row, of the targets and of q; its Layout's columns
@@ -838,34 +839,44 @@ class GroupsKernel(Kernel):
         self.stall_cols = np.array([o + k.L.stall for (o, _, _), k in zip(self.slices, kerns)])
         self.cost_cols = np.array([o + k.L.cost for (o, _, _), k in zip(self.slices, kerns)])
         self.it_cols = np.array([o + k.L.it for (o, _, _), k in zip(self.slices, kerns)])
+        # with q_ref: the modes' columns (a row of a group is finished when its ``done`` is set)
+        self.fin_cols = self.near_cols if not self.ref else np.array(
+            [o + k.L.done for (o, _, _), k in zip(self.slices, kerns)])
+        if self.ref:
+            self.band_cols = np.array([o + k.L.band for (o, _, _), k in zip(self.slices, kerns)])
+            self.h_cols = np.array([o + k.L.h for (o, _, _), k in zip(self.slices, kerns)])
         X = ca.SX.sym("X", width)
         tgt = ca.SX.sym("target", 12 * self.F)
-        q = ca.SX.sym("q", self.n)
+        q = ca.SX.sym("q", self.n)  # (the answer's errors, and q_ref)
+        qr = ca.SX.sym("q_ref", self.n)
 
         def side_by_side(name, fs, args):
             outs = []
             for (o, t, c), k, f in zip(self.slices, kerns, fs):
                 a = [X[o:o + k.L.width] if v == "X" else tgt[t:t + 12 * k.F] if v == "t"
-                     else q[c:c + k.n] for v in args]
+                     else qr[c:c + k.n] if v == "r" else q[c:c + k.n] for v in args]
                 outs.append(f(*a))
-            ins = [X if v == "X" else tgt if v == "t" else q for v in args]
+            ins = [{"X": X, "t": tgt, "r": qr, "q": q}[v] for v in args]
             return ca.Function(name, ins, [ca.vertcat(*outs)])
 
-        self._build([X, tgt], side_by_side("ik_iteration", [k._one for k in kerns], "Xt"),
-                    side_by_side("ik_evaluate", [k._evaluate for k in kerns], "Xt"),
-                    side_by_side("ik_errors", [k._errors for k in kerns], "qt"))
+        it = "Xtr" if self.ref else "Xt"
+        self._build([X, tgt] + ([qr] if self.ref else []),
+                    side_by_side("ik_iteration", [k._one for k in kerns], it),
+                    side_by_side("ik_evaluate", [k._evaluate for k in kerns], it),
+                    side_by_side("ik_errors", [k._errors for k in kerns], ["q", "t"]))
 
 
-def groups_kernel(robot, opt, groups, frames, kinds, weights) -> GroupsKernel:
+def groups_kernel(robot, opt, groups, frames, kinds, weights, ref=False) -> GroupsKernel:
     """The robot's :class:`GroupsKernel` for these ``groups`` (``(indices into frames,
-    coordinates)`` each) and target layout (cached on it)."""
+    coordinates)`` each), target layout and mode (``ref``: with ``q_ref``), cached on it."""
     # (the groups follow from the frames)
-    key = ("sx", "groups", opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping,
-           opt.max_step, opt.seed_iterations, tuple(frames), tuple(kinds), tuple(weights))
+    key = ("sx", "groups", ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping,
+           opt.max_step, opt.ref_gain, opt.seed_iterations, tuple(frames), tuple(kinds),
+           tuple(weights))
     cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
     k = cache.get(key)
     if k is None:
-        kerns = [kernel(robot, True, opt, ref=False, frames=[frames[i] for i in g],
+        kerns = [kernel(robot, True, opt, ref=ref, frames=[frames[i] for i in g],
                         kinds=[kinds[i] for i in g], weights=[weights[i] for i in g],
                         coords=c) for g, c in groups]
         k = cache[key] = GroupsKernel(kerns, [c for _, c in groups])
@@ -1339,7 +1350,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     return q_out, iters_out, extra
 
 
-def solve_groups(kern: GroupsKernel, tgt, seeds0, opt, sample, table=None):
+def solve_groups(kern: GroupsKernel, tgt, seeds0, q_ref, opt, sample, table=None):
     """:func:`solve`'s loop for one target of independent groups (:class:`GroupsKernel`), its
     seeding and restart rules applied group by group: a group is done once one row has it in
     the tolerances (its answer is that row's), a row's stalled group restarts from a new random
@@ -1350,6 +1361,7 @@ def solve_groups(kern: GroupsKernel, tgt, seeds0, opt, sample, table=None):
         kern: the :class:`GroupsKernel`.
         tgt: ``(1, 12 F)`` the target, the groups' frames in the kernel's order.
         seeds0: ``(1, S0, n)`` the caller's seeds (the kernel's coordinates), S0 may be 0.
+        q_ref: ``(1, n)`` (the kernel's coordinates) for a ``q_ref`` kernel, else None.
         opt: the :class:`difik.ik.IKOptions`.
         sample: k -> (k, n) random configurations (the kernel's coordinates).
         table: cold starts: ``nearest_rows(tgt, k, w) -> (1, k, n)``, or None.
@@ -1363,11 +1375,11 @@ def solve_groups(kern: GroupsKernel, tgt, seeds0, opt, sample, table=None):
     if kern._c is None:
         t0 = time.perf_counter()
         with np.errstate(all="ignore"):
-            out = _solve_groups(kern, tgt, seeds0, opt, sample, table)
+            out = _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table)
         kern.jit_poll(time.perf_counter() - t0)
         return out
     with np.errstate(all="ignore"):
-        return _solve_groups(kern, tgt, seeds0, opt, sample, table)
+        return _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table)
 
 
 class _GroupsView:
@@ -1376,12 +1388,14 @@ class _GroupsView:
     per group of the view, its ``near, stall, cost, it`` columns, and ``(a, b, qa, qb, qo)``:
     its slice ``a:b`` of the row, ``qa:qb`` of the loop's q, ``qo`` its row's first q column."""
 
-    def __init__(self, kern: GroupsKernel, groups, tgt):
+    def __init__(self, kern: GroupsKernel, groups, tgt, q_ref=None):
         self.groups = list(groups)
         if len(self.groups) == len(kern.groups):
-            self.kern, self.tgt = kern, tgt
+            self.kern, self.tgt, self.q_ref = kern, tgt, q_ref
             self.near, self.stall = kern.near_cols, kern.stall_cols
-            self.cost, self.it = kern.cost_cols, kern.it_cols
+            self.cost, self.it, self.fin = kern.cost_cols, kern.it_cols, kern.fin_cols
+            if kern.ref:
+                self.band, self.h = kern.band_cols, kern.h_cols
             self.spans = [(o, o + k.L.width, c, c + k.n, o + k.L.q.start)
                           for (o, _, c), k in zip(kern.slices, kern.groups)]
             self.q_cols, self.q_take = kern.q_cols, slice(None)
@@ -1389,9 +1403,13 @@ class _GroupsView:
             (g,) = self.groups
             k, (_, t, c) = kern.groups[g], kern.slices[g]
             self.kern, self.tgt = k, np.ascontiguousarray(tgt[:, t:t + 12 * k.F])
+            self.q_ref = None if q_ref is None else np.ascontiguousarray(q_ref[:, c:c + k.n])
             L = k.L
             self.near, self.stall = np.array([L.near]), np.array([L.stall])
             self.cost, self.it = np.array([L.cost]), np.array([L.it])
+            self.fin = np.array([L.done if k.ref else L.near])
+            if k.ref:
+                self.band, self.h = np.array([L.band]), np.array([L.h])
             self.spans = [(0, L.width, c, c + k.n, L.q.start)]
             self.q_cols, self.q_take = np.arange(L.q.start, L.q.stop), slice(c, c + k.n)
         self.fresh_row = self.kern.fresh_row
@@ -1410,10 +1428,12 @@ class _GroupsView:
         if extra is not None:
             self.fill(ws.state[r:], extra)
         ws.tgt[:] = self.tgt
+        if self.q_ref is not None:
+            ws.q_ref[:] = self.q_ref
         return ws
 
 
-def _solve_groups(kern, tgt, seeds0, opt, sample, table):
+def _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table):
     S0, n = seeds0.shape[1:]
     G = len(kern.groups)
     late = 0
@@ -1427,7 +1447,8 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
     else:
         q, warm = sample(opt.num_seeds), False
     first = FIRST if late else FIRST_WARM
-    view = _GroupsView(kern, range(G), tgt)
+    modes = kern.ref
+    view = _GroupsView(kern, range(G), tgt, q_ref)
     ws = view.rows(None, q)
     seeds_used = [len(q)] * G
     open_ = set(range(G))  # the groups not done yet
@@ -1444,9 +1465,12 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
         q_out[qa:qb], iters[view.groups[j]] = X[i, qo:qo + qb - qa], int(X[i, view.it[j]])
 
     def keep_best(X, j, sel=None):
-        """Group ``view.groups[j]``'s least cost among the rows ``sel`` (all: None) into its
-        answer, where better than before."""
+        """Group ``view.groups[j]``'s best rank among the rows ``sel`` (all: None) into its
+        answer, where better than before (:func:`solve`'s rank: a row in the tolerances by
+        ``h``, else by its cost)."""
         c = X[:, view.cost[j]]
+        if modes:
+            c = np.where(X[:, view.near[j]] > 0, -1.0 / (1.0 + X[:, view.h[j]]), 1.0 + c)
         c = np.where(np.isnan(c) if sel is None else np.isnan(c) | ~sel, np.inf, c)
         i = int(np.argmin(c))
         g = view.groups[j]
@@ -1460,7 +1484,7 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
         evaluations += k * len(X)
         done_it += k
         loop = done_it - 1
-        fin = X[:, view.near] > 0  # (R, groups of the view)
+        fin = X[:, view.fin] > 0  # (R, groups of the view)
         if fin.any():
             for j, g in enumerate(view.groups):
                 if g in open_ and fin[:, j].any():
@@ -1472,7 +1496,7 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
                 # one group left: its own kernel, its rows alone
                 (g,) = open_
                 a, b = view.spans[view.groups.index(g)][:2]
-                view = _GroupsView(kern, [g], tgt)
+                view = _GroupsView(kern, [g], tgt, q_ref)
                 ws = view.rows(X[:, a:b])
                 X = ws.state
         if done_it >= budget:
@@ -1502,18 +1526,24 @@ def _solve_groups(kern, tgt, seeds0, opt, sample, table):
             warm = False
         if warm or loop < _GROW_AFTER:
             continue
-        if loop >= _LONG_AFTER:
-            full_rows = max(full_rows, LONG_ROWS)
         R = len(X)
-        if R >= full_rows:
-            continue
-        cap = min(opt.max_seeds, max(opt.num_seeds, TAIL_ROWS if loop < _LONG_AFTER
-                                     else LONG_ROWS))
+        if modes:  # more seeds only while an open group has no row in its band
+            if all((X[:, view.band[j]] > 0).any() for j, g in enumerate(view.groups)
+                   if g in open_):
+                continue
+            rows_cap = TAIL_ROWS
+        else:
+            if loop >= _LONG_AFTER:
+                full_rows = max(full_rows, LONG_ROWS)
+            if R >= full_rows:
+                continue
+            rows_cap = TAIL_ROWS if loop < _LONG_AFTER else LONG_ROWS
+        cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap))
         add = min(max(cap - R, 0), max(R, opt.num_seeds))
         if add:
             seeds_used = [s + add for s in seeds_used]
             ws = view.rows(X, sample(add))
-        else:
+        elif not modes:
             full_rows = R
 
     for j, g in enumerate(view.groups):  # the groups still open: their best rows
