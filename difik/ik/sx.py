@@ -1113,16 +1113,23 @@ def solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table=None):
     Returns:
         q (N, n), iterations (N,), extra dict (loop_iterations, evaluations, seeds_used (N,)).
     """
+    return _on_kernel(kern, _solve, tgt, seeds0, q_ref, opt, sample, table)
+
+
+def _on_kernel(kern: Kernel, loop, *args):
+    """``loop(kern, *args)`` on the kernel's compiled functions where they are loaded (since the
+    last call, too), else in the VM, whose time counts towards the compile; numpy's floating
+    point warnings off (rows may overflow before they are restarted)."""
     if kern._c is None:
         kern.jit_poll()  # compiled since the last call?
     if kern._c is None:  # the VM: its time counts towards the compile
         t0 = time.perf_counter()
         with np.errstate(all="ignore"):
-            out = _solve(kern, tgt, seeds0, q_ref, opt, sample, table)
+            out = loop(kern, *args)
         kern.jit_poll(time.perf_counter() - t0)
         return out
     with np.errstate(all="ignore"):
-        return _solve(kern, tgt, seeds0, q_ref, opt, sample, table)
+        return loop(kern, *args)
 
 
 def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
@@ -1370,16 +1377,7 @@ def solve_groups(kern: GroupsKernel, tgt, seeds0, q_ref, opt, sample, table=None
         q (1, n), iterations (1,) (the most of the groups'), extra dict (loop_iterations,
         evaluations, seeds_used (1,): the most of the groups').
     """
-    if kern._c is None:
-        kern.jit_poll()
-    if kern._c is None:
-        t0 = time.perf_counter()
-        with np.errstate(all="ignore"):
-            out = _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table)
-        kern.jit_poll(time.perf_counter() - t0)
-        return out
-    with np.errstate(all="ignore"):
-        return _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table)
+    return _on_kernel(kern, _solve_groups, tgt, seeds0, q_ref, opt, sample, table)
 
 
 class _GroupsView:
