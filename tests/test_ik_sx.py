@@ -268,7 +268,7 @@ def test_a_single_call_runs_the_groups_side_by_side(robots):
     opt = IKOptions()
     from difik.ik.numerical import frame_groups
     groups = frame_groups(robot, frames)
-    kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames,
+    kern = sx.groups_kernel(robot, opt, groups, frames,
                             ["pose", "pose"], [1.0, 1.0])
     assert [k.frames for k in kern.groups] == [["left_gripper"], ["right_gripper"]]
     assert [k.n for k in kern.groups] == [7, 7] and kern.n == 14

@@ -870,8 +870,8 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         # loop per group (measured on Baxter: the same at 2 targets, 0.53 against 0.71 ms a
         # target at 8, 0.23 against 0.27 at 512: the rows of a group that is done cost
         # their arithmetic in the joint loop)
-        kern = sx.groups_kernel(robot, opt, [(g, c) for g, c, _ in groups], frames, kinds,
-                                weights, ref=q_ref is not None)
+        kern = sx.groups_kernel(robot, opt, groups, frames, kinds, weights,
+                                ref=q_ref is not None)
         coords, order = kern.coords, kern.order
         tgt_g = tgt if order is None else tgt[:, kern.tgt_cols]
         qg, it, extra = sx.solve_groups(

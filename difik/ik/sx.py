@@ -867,8 +867,9 @@ class GroupsKernel(Kernel):
 
 
 def groups_kernel(robot, opt, groups, frames, kinds, weights, ref=False) -> GroupsKernel:
-    """The robot's :class:`GroupsKernel` for these ``groups`` (``(indices into frames,
-    coordinates)`` each), target layout and mode (``ref``: with ``q_ref``), cached on it."""
+    """The robot's :class:`GroupsKernel` for these ``groups`` (:func:`difik.ik.numerical.
+    frame_groups`' ``(indices into frames, coordinates, columns)``), target layout and mode
+    (``ref``: with ``q_ref``), cached on it."""
     # (the groups follow from the frames)
     key = ("sx", "groups", ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping,
            opt.max_step, opt.ref_gain, opt.seed_iterations, tuple(frames), tuple(kinds),
@@ -878,9 +879,9 @@ def groups_kernel(robot, opt, groups, frames, kinds, weights, ref=False) -> Grou
     if k is None:
         kerns = [kernel(robot, True, opt, ref=ref, frames=[frames[i] for i in g],
                         kinds=[kinds[i] for i in g], weights=[weights[i] for i in g],
-                        coords=c) for g, c in groups]
-        k = cache[key] = GroupsKernel(kerns, [c for _, c in groups])
-        order = [i for g, _ in groups for i in g]
+                        coords=c) for g, c, _ in groups]
+        k = cache[key] = GroupsKernel(kerns, [c for _, c, _ in groups])
+        order = [i for g, _, _ in groups for i in g]
         # the kernel's frames in frames (None: the same order)
         k.order = None if order == sorted(order) else np.array(order, dtype=np.int64)
         k.tgt_cols = np.concatenate([np.arange(12 * i, 12 * i + 12) for i in order])
@@ -897,22 +898,15 @@ class _GroupsTable:
         self.parts, f = [], 0
         for k, (_, t, c), cg in zip(kern.groups, kern.slices, kern.group_coords):
             ft = frames_table(robot, frames[f:f + k.F], kinds[f:f + k.F])
-            one = k.F == 1 and ft.tables[0] is not None
-            self.parts.append((ft, one, kinds[f] == "pose", t, t + 12 * k.F, c, c + k.n, cg))
+            self.parts.append((ft, t, t + 12 * k.F, c, c + k.n, cg))
             f += k.F
         self.n = kern.n
 
     def nearest_rows(self, tgt, k, w=1.0):
         """``(N, k, n)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
-        N = len(tgt)
-        out = np.empty((N, k, self.n))
-        for ft, one, pose, ta, tb, qa, qb, cg in self.parts:
-            if one:  # a frame's table alone
-                near = ft.tables[0].nearest(tgt[:, ta:ta + 3], tgt[:, ta + 3:tb].reshape(
-                    N, 3, 3) if pose else None, k, w)
-            else:
-                near = ft.nearest_rows(tgt[:, ta:tb], k, w)
-            out[:, :, qa:qb] = near[:, :, cg]
+        out = np.empty((len(tgt), k, self.n))
+        for ft, ta, tb, qa, qb, cg in self.parts:
+            out[:, :, qa:qb] = ft.nearest_rows(tgt[:, ta:tb], k, w)[:, :, cg]
         return out
 
 
@@ -1132,6 +1126,28 @@ def _on_kernel(kern: Kernel, loop, *args):
         return loop(kern, *args)
 
 
+def _table_seeds(opt, compare: bool):
+    """A cold start's seed counts: ``(first, late, table)``: the table's nearest ``first``
+    entries run the first block alone, then ``late`` more seeds join a target still open, the
+    next of the table's entries (``table`` in all) first and random ones after them."""
+    k0 = min(COMPARE_FIRST_SEEDS if compare else FIRST_SEEDS, opt.num_seeds)
+    late = max(opt.num_seeds - k0, 1)
+    return k0, late, min(k0 + LATE_TABLE, late + k0)
+
+
+def _rank(cost, near, h, modes: bool):
+    """The rows' rank for the answer (lower is better; the numpy loop's): with a mode, a row in
+    the tolerances by ``h``, before any row outside them by its cost; else the cost."""
+    return np.where(near > 0, -1.0 / (1.0 + h), 1.0 + cost) if modes else cost
+
+
+def _more_seeds(have, n_open: int, rows_cap: int, opt):
+    """Seeds to add to each open target that has ``have`` rows, when ``n_open`` targets share
+    ``rows_cap`` rows: up to the cap, at most doubling its rows (at least ``num_seeds``)."""
+    cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap // n_open))
+    return np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
+
+
 def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     L, ref, modes = kern.L, kern.ref, kern.modes
     N, S0, n = seeds0.shape
@@ -1153,9 +1169,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         # the table's nearest seed runs the first block alone; then the other seeds join,
         # random (other branches), where the target is still open
         R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose and kern.F == 1 else None
-        k0 = min(COMPARE_FIRST_SEEDS if compare else FIRST_SEEDS, opt.num_seeds)
-        late = max(opt.num_seeds - k0, 1)
-        kt = min(k0 + LATE_TABLE, late + k0)
+        k0, late, kt = _table_seeds(opt, compare)
         near_q = table.nearest_rows(tgt, kt, opt.rot_weight) if hasattr(
             table, "nearest_rows") else table.nearest(tgt[:, :3], R_t, kt, opt.rot_weight)
         q = near_q[:, :k0].reshape(N * k0, n)
@@ -1197,7 +1211,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         if N == 1:  # one target: best_per_target's choice (the first least rank), in Python
             idx = np.flatnonzero(sel)
             j, best = -1, best_rank[0]
-            for r, v in enumerate(X[idx][:, rank_cols].tolist()):
+            for r, v in enumerate(X[idx][:, rank_cols].tolist()):  # _rank, in Python
                 c = (-1.0 / (1.0 + v[2]) if v[1] > 0 else 1.0 + v[0]) if modes else v[0]
                 if c < best:  # (NaN: never)
                     j, best = r, c
@@ -1205,9 +1219,8 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
                 i = idx[j]
                 q_out[0], iters_out[0], best_rank[0] = X[i, L.q], int(X[i, L.it]), best
             return
-        c = X[sel, L.cost]
-        if modes:
-            c = np.where(X[sel, L.near] > 0, -1.0 / (1.0 + X[sel, L.h]), 1.0 + c)
+        c = _rank(X[sel, L.cost], X[sel, L.near] if modes else None,
+                  X[sel, L.h] if modes else None, modes)
         p, idx, c = seeds.best_per_target(pid[sel], c)
         idx = np.nonzero(sel)[0][idx]
         win = c < best_rank[p]
@@ -1339,8 +1352,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         if not len(open_):
             continue
         have = np.bincount(pid, minlength=N)[open_]
-        cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap // len(open_)))
-        add = np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
+        add = _more_seeds(have, len(open_), rows_cap, opt)
         k_ = int(add.sum())
         if k_:
             np.add.at(seeds_used, open_, add)
@@ -1438,9 +1450,8 @@ def _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table):
     if S0:
         q, warm = seeds0[0], True
     elif table is not None:  # the table's nearest seed alone first, as in solve
-        k0 = min(FIRST_SEEDS, opt.num_seeds)
-        late = max(opt.num_seeds - k0, 1)
-        near_q = table.nearest_rows(tgt, min(k0 + LATE_TABLE, late + k0), opt.rot_weight)[0]
+        k0, late, kt = _table_seeds(opt, False)
+        near_q = table.nearest_rows(tgt, kt, opt.rot_weight)[0]
         q, late_table, warm = near_q[:k0], near_q[k0:], False
     else:
         q, warm = sample(opt.num_seeds), False
@@ -1466,9 +1477,8 @@ def _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table):
         """Group ``view.groups[j]``'s best rank among the rows ``sel`` (all: None) into its
         answer, where better than before (:func:`solve`'s rank: a row in the tolerances by
         ``h``, else by its cost)."""
-        c = X[:, view.cost[j]]
-        if modes:
-            c = np.where(X[:, view.near[j]] > 0, -1.0 / (1.0 + X[:, view.h[j]]), 1.0 + c)
+        c = _rank(X[:, view.cost[j]], X[:, view.near[j]] if modes else None,
+                  X[:, view.h[j]] if modes else None, modes)
         c = np.where(np.isnan(c) if sel is None else np.isnan(c) | ~sel, np.inf, c)
         i = int(np.argmin(c))
         g = view.groups[j]
@@ -1536,8 +1546,7 @@ def _solve_groups(kern, tgt, seeds0, q_ref, opt, sample, table):
             if R >= full_rows:
                 continue
             rows_cap = TAIL_ROWS if loop < _LONG_AFTER else LONG_ROWS
-        cap = min(opt.max_seeds, max(opt.num_seeds, rows_cap))
-        add = min(max(cap - R, 0), max(R, opt.num_seeds))
+        add = int(_more_seeds(R, 1, rows_cap, opt))
         if add:
             seeds_used = [s + add for s in seeds_used]
             ws = view.rows(X, sample(add))
