@@ -232,6 +232,17 @@ def test_unused_coordinates_keep_their_start():
     q0 = talos.sample(1, generator=torch.Generator().manual_seed(9))[0]
     res = difik.ik.solve(talos, {f: P[0, i] for i, f in enumerate(frames)}, q0=q0)
     assert torch.equal(res.q[legs], q0[legs])
+    # with q_ref alone they keep q_ref, inside the limits (a leg past its limit is clamped),
+    # on the single-call path and on the general one (a target that asks for a gradient)
+    q_ref = q0.clone()
+    q_ref[legs[0]] = talos.upper[legs[0]] + 0.5
+    want = talos.clamp(q_ref)[legs]
+    assert float(want[0]) == float(talos.upper[legs[0]])
+    for grad in (False, True):
+        tgt = {f: P[0, i].clone().requires_grad_(grad) for i, f in enumerate(frames)}
+        res = difik.ik.solve(talos, tgt, q_ref=q_ref, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(res.q.detach()[legs], want), grad
+        assert bool(talos.within_limits(res.q.detach()))
 
 
 def test_floating_ik_bad_inputs(g1):

@@ -345,6 +345,31 @@ def test_a_single_targets_seed_lookup_is_the_batch_lookup(robots):
                 np.testing.assert_array_equal(one, two[:1])
 
 
+def test_a_single_targets_groups_seed_lookup_is_the_batch_lookup(robots):
+    # The groups' table of one target (each gripper's rows straight from its frame's table)
+    # returns the seeds that the same target gets in a batch (through each group's
+    # FramesTable): poses and a position, in and out of the workspace, one seed and several.
+    from difik.ik import sx
+    from difik.ik.numerical import frame_groups
+
+    robot = robots("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    T = robot.fk(robot.sample(20, gen(42)), frame=frames).numpy()
+    T[15:, 1, :3, 3] += 5.0
+    opt = ik.IKOptions()
+    for kinds in (["pose", "pose"], ["position", "pose"]):
+        kern = sx.groups_kernel(robot, opt, frame_groups(robot, frames), frames, kinds,
+                                [1.0, 1.0])
+        assert kern.table.one is not None
+        for i in range(20):
+            tgt = np.concatenate([np.concatenate([T[i, j, :3, 3], T[i, j, :3, :3].ravel()])
+                                  for j in range(2)])[None]
+            for k in (1, 3, 12):
+                one = kern.table.nearest_rows(tgt, k, 0.7)
+                two = kern.table.nearest_rows(np.repeat(tgt, 2, 0), k, 0.7)
+                np.testing.assert_array_equal(one, two[:1])
+
+
 def test_single_call_inputs_are_refused_as_in_batches(robots):
     robot = robots("panda")
     T = robot.fk(robot.sample(1, gen(7)))[0]

@@ -1725,8 +1725,7 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
                                else None, problem.q_ref, frames=problem.frames,
                                batch=problem.batch)
         batch = tuple(problem.batch)
-    else:
-        numerical._hold_unused(robot, plain, target, q0, q_ref)
+    else:  # (its unused coordinates held already)
         batch = tuple(plain.success.shape)
     dof = robot.dof
     kin = _kinematics(robot)

@@ -261,7 +261,7 @@ class SeedTable:
             i = int(d.argmin())
             idx.append(i)
             d[i] = np.inf
-        return Q[idx][None]
+        return Q.take(idx, 0)[None]
 
 
 def seed_table(robot, fkc):

@@ -901,10 +901,24 @@ class _GroupsTable:
             self.parts.append((ft, t, t + 12 * k.F, c, c + k.n, cg))
             f += k.F
         self.n = kern.n
+        # one target of groups of one frame each (two grippers): each group's rows straight
+        # from its frame's table (a group's coordinates are its frame's chain, which
+        # FramesTable takes from that table), without the layers' arrays
+        self.one = None
+        if all(len(ft.tables) == 1 and ft.tables[0] is not None and
+               np.array_equal(ft.coords[0], cg) for ft, *_, cg in self.parts):
+            self.one = [(ft.tables[0], ta, ft.kinds[0] == "pose", qa, qb, cg)
+                        for ft, ta, _, qa, qb, cg in self.parts]
 
     def nearest_rows(self, tgt, k, w=1.0):
         """``(N, k, n)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
         out = np.empty((len(tgt), k, self.n))
+        if len(tgt) == 1 and self.one is not None:
+            t = tgt[0].tolist()
+            for table, ta, pose, qa, qb, cg in self.one:
+                out[0, :, qa:qb] = table._nearest_one(
+                    t[ta:ta + 3], t[ta + 3:ta + 12] if pose else None, k, w)[0][:, cg]
+            return out
         for ft, ta, tb, qa, qb, cg in self.parts:
             out[:, :, qa:qb] = ft.nearest_rows(tgt[:, ta:tb], k, w)[:, :, cg]
         return out
