@@ -149,9 +149,15 @@ def test_plain_batches_take_the_fast_front_end_with_the_general_paths_answers(ro
     Tb = bax.fk(bax.sample(3, gen(31)), frame=frames)
     Ts = so.fk(so.sample(4, gen(32)))
     q0 = panda.clamp(panda.sample(5, gen(33)) * 0.1)
+    # q_ref alone: Baxter's head (no frame moves it) keeps q_ref, clamped into its limits
+    head = bax.joint_names.index("head_pan")
+    qr = bax.sample(1, gen(35))[0]
+    qr[head] = bax.upper[head] + 0.3
     cases = [(panda, T, {}), (panda, T[:, :3, 3], {}), (panda, T, {"q0": q0}),
              (panda, T[:, :3, 3], {"q0": q0[0], "q_ref": q0[0]}),
              (bax, {f: Tb[:, j] for j, f in enumerate(frames)}, {}),
+             (bax, {f: Tb[:, j] for j, f in enumerate(frames)}, {"q_ref": qr}),
+             (bax, {f: Tb[0, j] for j, f in enumerate(frames)}, {"q_ref": qr}),
              (so, Ts, {"rotation": "best_effort"})]
     for robot, target, kw in cases:
         fast = ik.solve(robot, target, generator=gen(34), **kw)
@@ -163,6 +169,8 @@ def test_plain_batches_take_the_fast_front_end_with_the_general_paths_answers(ro
                                else None, problem.q_ref, frames=problem.frames,
                                batch=problem.batch)
         torch.testing.assert_close(fast.q, ref.q, rtol=0, atol=0)
+        if "q_ref" in kw and robot is bax:
+            assert torch.all(fast.q[..., head] == bax.upper[head])
         for a in ("success", "iterations", "pos_err", "rot_err"):
             x, y = getattr(fast, a), getattr(ref, a)
             assert x.shape == y.shape and x.dtype == y.dtype and torch.equal(x, y), a
