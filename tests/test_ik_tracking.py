@@ -49,13 +49,13 @@ def null_projection(robot, q, d, rows=slice(None)):
 # ------------------------------------------------------------------------------------------------
 
 
-def test_a_q_ref_start_that_a_limit_holds_off_the_target_restarts(robots):
+def test_a_q_ref_start_that_a_limit_holds_off_the_target_is_polished(robots):
     # Tick 100 of a fast Panda replay (benchmarks/tracking.py, seed 0): from q0 = q_ref, joint 5
     # runs onto its limit (-2.8973) 3e-4 short of the target, and the null-space steps towards
     # q_ref kept lowering the merit by ever smaller steps for the whole budget (200 iterations,
     # one seed: success False). A row in the band that misses the tolerances after its seed's
-    # iterations now stalls, and other seeds find an answer (0.12 rad away, or on another
-    # branch: restarts are random).
+    # iterations now polishes the primary task alone: the same seed meets them, 0.12 rad from
+    # q0 (a restart from a random seed could land on another branch).
     robot = robots("panda")
     q0 = torch.tensor([1.3367079139650087, -0.3530432693714748, -1.9981849772160984,
                        -1.2343258227618024, -2.8028265171204754, 0.7386192793310272,
@@ -68,9 +68,27 @@ def test_a_q_ref_start_that_a_limit_holds_off_the_target_restarts(robots):
                        0.875380128035206],
                       [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
     res = ik.solve(robot, T, q0=q0, q_ref=q0)
-    assert bool(res.success) and int(res.extra["seeds_used"]) > 1
+    assert bool(res.success) and int(res.extra["seeds_used"]) == 1
+    assert int(res.iterations) < 100  # (the polish from iteration 40, not the budget)
     pe, re, ok = ik.result.evaluate(robot, T, "pose", res.q, POS_TOL, ROT_TOL)
     assert bool(ok) and bool(robot.within_limits(res.q))
+    assert float((res.q - q0).abs().max()) < 0.2
+
+
+def test_a_q_ref_near_a_singularity_is_met_by_polishing(robots):
+    # Baxter's left gripper with q_ref at the neutral posture (the elbow straight: singular):
+    # from random seeds the null-space steps towards q_ref moved the primary error by as much
+    # as they gained, and rows hovered at 1-7e-5 m (15 of 40 generators failed, 4 of 40 before
+    # rows in the band stalled after seed_iterations). They now polish the primary task.
+    robot = robots("baxter")
+    q = robot.sample(4, gen(3))
+    T = robot.fk(q, frame="left_gripper")[3]
+    for s in range(12):
+        res = ik.solve(robot, {"left_gripper": T}, q_ref=robot.neutral(), generator=gen(s))
+        assert bool(res.success), s
+        p = robot.fk(res.q, frame="left_gripper")
+        assert float((p[:3, 3] - T[:3, 3]).norm()) <= POS_TOL, s
+        assert bool(robot.within_limits(res.q)), s
 
 
 def test_tracking_is_continuous(robots):

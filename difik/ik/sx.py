@@ -418,13 +418,18 @@ class Kernel:
             unstick = stuck * (1 - near_n) * (1 - fresh)
             return done, ca.fmin(polish + unstick, 1.0), ca.if_else(unstick, 0.0, slow_n)
 
-        def band_stuck(band_n, polish_n, near_n, slow_n, it_n):
-            """A ``q_ref`` row in the band that does not meet the tolerances after its seed's
-            iterations, or polishes the primary task alone without progress (a limit holds it
-            off them, while the merit still falls by ever smaller steps): stalled, so that
-            other seeds get their turn instead of it spending the budget."""
-            return band_n * (1 - near_n) * ca.fmin(
-                (it_n >= seed_its) + polish_n * (slow_n >= _PATIENCE), 1.0)
+        def band_late(band_n, polish_n, near_n, it_n):
+            """A ``q_ref`` row in the band that has not met the tolerances after its seed's
+            iterations polishes the primary task alone from there (its null-space steps
+            towards ``q_ref`` keep it off them: a reference posture near a singularity, where
+            the secondary steps move the primary error by as much as they gain)."""
+            return ca.fmin(polish_n + band_n * (1 - near_n) * (it_n >= seed_its), 1.0)
+
+        def band_stuck(band_n, polish_n, near_n, slow_n):
+            """A ``q_ref`` row in the band that polishes the primary task alone without
+            progress (a limit holds it off the tolerances): stalled, so that other seeds get
+            their turn instead of it spending the budget."""
+            return band_n * (1 - near_n) * polish_n * (slow_n >= _PATIENCE)
 
         def row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it, new, near_n, stall,
                 tail):
@@ -510,10 +515,11 @@ class Kernel:
                 band_n = ca.if_else(take, band_c, band)
                 done, polish_n, slow_n = finish_mode(near_n, fresh, slow_n, band, polish,
                                                      stat)
+                polish_n = band_late(band_n, polish_n, near_n, it_n)
                 stall = (1 - band_n) * ca.fmin(
                     (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
                     + (1 - (cost_n < np.inf)), 1.0)
-                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n, it_n), 1.0)
+                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
                 tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
                 keep = [h, band, polish, gn, x[L.done]]
                 tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
@@ -628,7 +634,8 @@ class Kernel:
                 stall = ca.fmin(stall + band_n * (1 - near_n) *
                                 (slow_n >= 2 * _NEAR_REJECTS), 1.0)
             else:
-                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n, it_n), 1.0)
+                polish_n = band_late(band_n, polish_n, near_n, it_n)
+                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
             tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
             keep = [h, band, polish, gn, x[L.done], mu_r]
             tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
