@@ -377,3 +377,52 @@ def test_casadi_several_frames(baxter):
     assert res.pos_err.shape == (3, 4) and bool(res.success.all())
     with pytest.raises(InvalidArgumentError, match="single-frame"):
         ik.solve_casadi(baxter, {"left_gripper": T[:, 0]}, q_ref=torch.zeros(baxter.dof))
+
+
+def test_q_ref_alone_is_the_first_seed(robots):
+    # Without q0, q_ref (clamped into the limits) is the first seed: the answer is the one its
+    # own descent reaches, as with q0 = q_ref (bit for bit), not that of whichever random seed
+    # finished first; one frame and a dict of two groups, a batch and a single call.
+    panda, bax = robots("panda"), robots("baxter")
+    frames = ["left_gripper", "right_gripper"]
+    qr = panda.sample(1, gen(62))[0]
+    qr[3] = panda.upper[3] + 0.2  # outside: clamped as a seed
+    Tb = bax.fk(bax.sample(3, gen(63)), frame=frames)
+    cases = [(panda, panda.fk(panda.sample(6, gen(64))), qr),
+             (panda, panda.fk(panda.sample(1, gen(65)))[0], qr),
+             (bax, {f: Tb[:, j] for j, f in enumerate(frames)}, bax.neutral()),
+             (bax, {f: Tb[0, j] for j, f in enumerate(frames)}, bax.neutral())]
+    for robot, T, q_ref in cases:
+        a = ik.solve(robot, T, q_ref=q_ref, generator=gen(66))
+        b = ik.solve(robot, T, q0=q_ref, q_ref=q_ref, generator=gen(66))
+        assert bool(a.success.all())
+        assert torch.equal(a.q, b.q) and torch.equal(a.iterations, b.iterations)
+        assert torch.equal(a.extra["seeds_used"], b.extra["seeds_used"])
+
+
+def test_q_ref_answers_are_near_the_optimal_baselines(robots):
+    # UR5 (+-2 pi joints), 16 targets, a random q_ref: the answers' distance to q_ref against
+    # solve_casadi's q_ref mode (several starts, each joint's 2 pi copy nearest q_ref). Measured:
+    # 1.17x its median; 3.35x before q_ref was the first seed and the turns were taken (random
+    # seeds' answers, 36 joints a turn away from their copy nearest q_ref).
+    from difik.ik.casadi import joint_distance
+
+    robot = robots("ur5")
+    T = robot.fk(robot.sample(16, gen(60)))
+    q_ref = robot.sample(1, gen(61))[0]
+    res = ik.solve(robot, T, q_ref=q_ref, generator=gen(0))
+    assert bool(res.success.all())
+    opt = ik.solve_casadi(robot, T, q_ref=q_ref)
+    assert bool(opt.success.all())
+    d, d_opt = joint_distance(robot, res.q, q_ref), joint_distance(robot, opt.q, q_ref)
+    assert float(d.median()) <= 1.5 * float(d_opt.median())
+    # no joint a whole turn from its copy nearest q_ref (inside the limits)
+    for s in (2 * math.pi, -2 * math.pi):
+        x = res.q + s
+        inside = (x >= robot.lower) & (x <= robot.upper)
+        nearer = (x - q_ref).abs() < (res.q - q_ref).abs() - 1e-12
+        assert not bool((inside & nearer).any())
+    # the answers are exact (the turns change no pose)
+    pe, re, ok = ik.result.evaluate(robot, T, "pose", res.q, POS_TOL, ROT_TOL)
+    assert bool(ok.all())
+    torch.testing.assert_close(res.pos_err, pe, rtol=0, atol=1e-12)

@@ -368,12 +368,14 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
         t_all = t
     best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
     n = math.prod(batch)
-    if q0 is None:
-        seeds = torch.empty(n, 0, dof, dtype=robot.dtype, device=robot.device)
-    else:
-        seeds = robot.clamp(_as_seeds(robot, q0, "q0", batch, n))
     qr = None if q_ref is None else _as_seeds(robot, q_ref, "q_ref", batch, n,
                                               per_row_extra_axis=False)
+    if q0 is not None:
+        seeds = robot.clamp(_as_seeds(robot, q0, "q0", batch, n))
+    elif qr is not None:  # q_ref without q0: its own descent first (clamped into the limits)
+        seeds = robot.clamp(qr.detach())[:, None]
+    else:
+        seeds = torch.empty(n, 0, dof, dtype=robot.dtype, device=robot.device)
     return IKProblem(robot=robot, kind=kind_all, target=t_all, batch=batch, p_target=p_target,
                      R_target=R_target, seeds=seeds, frames=frames, kinds=kinds, best=best,
                      weights=wts, q_ref=qr)
@@ -403,7 +405,10 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
             (``num_seeds``, restarts) join only a target still open after them.
         q_ref: optional reference posture ``(dof,)`` or ``(*batch, dof)``: among the solutions,
             the answer is a local minimiser of ``1/2 |q - q_ref|^2`` (a null-space step once the
-            tolerances are met, gain ``ref_gain``; it costs no accuracy). Tracking a trajectory:
+            tolerances are met, gain ``ref_gain``; it costs no accuracy). Without ``q0``,
+            ``q_ref`` clamped into the limits is the first seed (as ``q0``). Joints whose
+            range spans more than a turn (UR5: +-2 pi) take the 2 pi copy nearest ``q_ref``
+            inside their limits. Tracking a trajectory:
             ``solve(robot, T_k, q0=q_prev, q_ref=q_prev)`` per step.
         options: :class:`IKOptions` (defaults: 1e-5 m, 1e-4 rad, 4 seeds, ...).
         generator: a CPU ``torch.Generator`` for the random seeds (reproducible results).
@@ -714,6 +719,8 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
             return None
         qs.append(a)
     q0_np, q_ref_np = qs
+    if q0_np is None and q_ref_np is not None:  # build_problem's rule: q_ref seeds first
+        q0_np = q_ref_np
     if q0_np is None and opt.num_seeds == 0:
         return None  # refused by the general path
     if CPU_LEAN_MAX_TARGETS is not None and N > CPU_LEAN_MAX_TARGETS and frames is None and \
@@ -829,6 +836,41 @@ def _limits_np(robot):
     return v
 
 
+def _turns(robot):
+    """``(mask, lower, upper)`` (numpy, over the coordinates) of the revolute joints whose range
+    spans more than a turn (UR5, xArm: +-2 pi) and that no mimic joint follows: FK is 2
+    pi-periodic in each of them. None where there are none (cached on the robot)."""
+    v = robot.__dict__.get("_difik_turns", False)
+    if v is False:
+        lo, hi = _limits_np(robot)[:2]
+        followed = {m.master for m in robot.mimic}
+        mask = np.array([t == "revolute" and b - a > 2 * math.pi and name not in followed
+                         for t, a, b, name in zip(robot.joint_types, lo.tolist(), hi.tolist(),
+                                                  robot.joint_names)])
+        v = robot.__dict__["_difik_turns"] = (mask, lo, hi) if mask.any() else None
+    return v
+
+
+def _nearest_turns(robot, q, q_ref, coords=None):
+    """``q (N, n)`` in place: each joint of :func:`_turns` (of ``coords``, the loop's
+    coordinates; None: all) moved by the multiple of 2 pi that brings it nearest ``q_ref``
+    inside its limits (as ``solve_casadi``'s ``q_ref`` mode does). Exact: no pose changes (the
+    errors are taken after it)."""
+    t = _turns(robot)
+    if t is None:
+        return
+    mask, lo, hi = t
+    if coords is not None:
+        mask, lo, hi = mask[coords], lo[coords], hi[coords]
+        if not mask.any():
+            return
+    two_pi = 2.0 * math.pi
+    x, r = q[:, mask], q_ref[:, mask]
+    k = np.clip(np.round((r - x) / two_pi), np.ceil((lo[mask] - x) / two_pi - 1e-12),
+                np.floor((hi[mask] - x) / two_pi + 1e-12))
+    q[:, mask] = x + two_pi * k
+
+
 def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, use_table,
           coords=None):
     """The SX loop on targets ``tgt (N, 12 F)`` (one frame: ``frames`` None): ``q (N, dof)``,
@@ -867,6 +909,8 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
             table = None if table is None else _Columns(table, coords)
             sample = _columns_sampler(sample, coords)
         q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+        if q_ref is not None:
+            _nearest_turns(robot, q, q_ref, coords)
         pos, rot = kern.errors(q, tgt)
         if frames is not None:  # (N, F), one frame too
             pos, rot = pos.reshape(len(q), -1), rot.reshape(len(q), -1)
@@ -891,6 +935,8 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
             np.empty((1, 0, len(coords))),
             None if q_ref is None else np.ascontiguousarray(q_ref[:, coords]), opt,
             _columns_sampler(sample, coords), kern.table if use_table else None)
+        if q_ref is not None:
+            _nearest_turns(robot, qg, q_ref[:, coords], coords)
         q[:, coords] = qg
         if order is None:  # the frames in the kernel's order
             pos, rot = kern.errors(qg, tgt_g)
