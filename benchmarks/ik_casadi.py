@@ -8,7 +8,8 @@ seed). Prints
 
 1. success at 1e-6 m / 1e-5 rad (recomputed by FK of the returned q), the worst limit violation,
    and the time per target, for CasADi (pose error), CasADi (closest to q_ref) and the numerical
-   IK (``difik.ik.solve``, when available), with the time ratio against the numerical IK;
+   IK (``difik.ik.solve``, when available: plain, from ``q0 = q_ref``, and its own ``q_ref``
+   mode), with the time ratio against the numerical IK;
 2. an optimality table: the joint-space distance ``|q - q_ref|`` (continuous joints wrapped) of
    each solver's answer against CasADi's q_ref-optimal answer, on the targets both solved:
    mean distance, mean and median ratio (1.00 = as close as the baseline), the share within 1e-6
@@ -81,13 +82,17 @@ def run_casadi(robot, targets, q_ref=None, q0=None, options: CasadiOptions | Non
     return _summary(robot, res, q_ref)
 
 
-def run_numerical(robot, targets, q_ref=None, q0=None, seed: int = 0) -> dict:
-    """The numerical IK (``difik.ik.solve``) on the same targets, same tolerances, same dict."""
+def run_numerical(robot, targets, q_ref=None, q0=None, seed: int = 0,
+                  closest: bool = False) -> dict:
+    """The numerical IK (``difik.ik.solve``) on the same targets, same tolerances, same dict
+    (``q_ref`` grades the answers; ``closest``: it is passed to the solve too, its q_ref mode)."""
     from difik.ik import solve
 
-    solve(robot, targets[:1], pos_tol=POS_TOL, rot_tol=ROT_TOL)  # warm-up
+    kw = {"q_ref": q_ref} if closest else {}
+    solve(robot, targets[:1], pos_tol=POS_TOL, rot_tol=ROT_TOL,
+          **({"q_ref": q_ref[:1]} if closest else {}))  # warm-up
     res = solve(robot, targets, q0=q0, pos_tol=POS_TOL, rot_tol=ROT_TOL,
-                generator=torch.Generator().manual_seed(seed))
+                generator=torch.Generator().manual_seed(seed), **kw)
     return _summary(robot, res, q_ref)
 
 
@@ -152,11 +157,13 @@ def compare_on_targets(robot, targets, q_ref, seed: int, extra_answers: dict | N
     try:
         num = run_numerical(robot, targets, q_ref=q_ref, seed=seed)
         num_seeded = run_numerical(robot, targets, q_ref=q_ref, q0=q_ref, seed=seed)
+        num_closest = run_numerical(robot, targets, q_ref=q_ref, seed=seed, closest=True)
     except ImportError as exc:
         print(f"  (numerical IK unavailable: {exc})")
     else:
         runs["numerical (difik.ik.solve)"] = num
         runs["numerical (q0 = q_ref)"] = num_seeded
+        runs["numerical (closest to q_ref)"] = num_closest
         reference_time = num["time_per_target_s"]
 
     table = dict(runs)
