@@ -164,7 +164,8 @@ def test_plain_batches_take_the_fast_front_end_with_the_general_paths_answers(ro
         assert fast.extra["path"] == "lean"
         problem = numerical.build_problem(robot, target, kw.get("q0"), q_ref=kw.get("q_ref"),
                                           rotation=kw.get("rotation", "full"))
-        ref = numerical.solve_problem(robot, problem, IKOptions(), gen(34), 0.0)
+        opt = IKOptions(warm_iterations=40) if "q0" not in kw and "q_ref" in kw else IKOptions()
+        ref = numerical.solve_problem(robot, problem, opt, gen(34), 0.0)
         numerical._hold_unused(robot, ref, problem.seeds[:, 0] if problem.seeds.shape[1]
                                else None, problem.q_ref, frames=problem.frames,
                                batch=problem.batch)

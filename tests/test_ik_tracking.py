@@ -380,9 +380,10 @@ def test_casadi_several_frames(baxter):
 
 
 def test_q_ref_alone_is_the_first_seed(robots):
-    # Without q0, q_ref (clamped into the limits) is the first seed: the answer is the one its
-    # own descent reaches, as with q0 = q_ref (bit for bit), not that of whichever random seed
-    # finished first; one frame and a dict of two groups, a batch and a single call.
+    # Without q0, q_ref (clamped into the limits) is the first seed, alone for seed_iterations:
+    # the answer is the one its own descent reaches, as with q0 = q_ref (bit for bit), not that
+    # of whichever random seed finished first; one frame and a dict of two groups, a batch and
+    # a single call.
     panda, bax = robots("panda"), robots("baxter")
     frames = ["left_gripper", "right_gripper"]
     qr = panda.sample(1, gen(62))[0]
@@ -394,7 +395,7 @@ def test_q_ref_alone_is_the_first_seed(robots):
              (bax, {f: Tb[0, j] for j, f in enumerate(frames)}, bax.neutral())]
     for robot, T, q_ref in cases:
         a = ik.solve(robot, T, q_ref=q_ref, generator=gen(66))
-        b = ik.solve(robot, T, q0=q_ref, q_ref=q_ref, generator=gen(66))
+        b = ik.solve(robot, T, q0=q_ref, q_ref=q_ref, generator=gen(66), warm_iterations=40)
         assert bool(a.success.all())
         assert torch.equal(a.q, b.q) and torch.equal(a.iterations, b.iterations)
         assert torch.equal(a.extra["seeds_used"], b.extra["seeds_used"])

@@ -100,7 +100,9 @@ class IKOptions:
             target still open (Panda, one target per call: 66% solved by the first seed within 6
             steps, against 2% of random seeds within 5); restarts are random.
         warm_iterations: with ``q0``: iterations its seeds run alone before ``num_seeds`` random
-            seeds join a target still open (a warm start converges in a few).
+            seeds join a target still open (a warm start converges in a few). ``q_ref``
+            without ``q0`` (its first seed, farther than a tracking start) runs at least
+            ``seed_iterations`` alone.
         candidates: ``rotation="best_effort"`` without ``q0``: answers from different seeds
             (each a local minimum of the rotation error over the position's solutions; the
             seeds are the seed table's nearest entries first, then random) compared before the
@@ -466,6 +468,10 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     if generator is not None and not isinstance(generator, torch.Generator):
         raise InputTypeError(f"generator must be a torch.Generator, got "
                              f"{type(generator).__name__}")
+    if q0 is None and q_ref is not None and opt.warm_iterations < opt.seed_iterations:
+        # q_ref is the first seed (build_problem): from farther than a tracking start, it runs
+        # a seed's iterations alone before random seeds join (and the first to finish wins)
+        opt = dataclasses.replace(opt, warm_iterations=opt.seed_iterations)
     if world is not None or self_collision:
         from . import clearance
 
