@@ -404,7 +404,7 @@ def test_q_ref_alone_is_the_first_seed(robots):
 def test_q_ref_answers_are_near_the_optimal_baselines(robots):
     # UR5 (+-2 pi joints), 16 targets, a random q_ref: the answers' distance to q_ref against
     # solve_casadi's q_ref mode (several starts, each joint's 2 pi copy nearest q_ref). Measured:
-    # 1.17x its median; 3.35x before q_ref was the first seed and the turns were taken (random
+    # 1.18x its median; 3.35x before q_ref was the first seed and the turns were taken (random
     # seeds' answers, 36 joints a turn away from their copy nearest q_ref).
     from difik.ik.casadi import joint_distance
 
