@@ -167,8 +167,7 @@ def test_plain_batches_take_the_fast_front_end_with_the_general_paths_answers(ro
         opt = IKOptions(warm_iterations=40) if "q0" not in kw and "q_ref" in kw else IKOptions()
         ref = numerical.solve_problem(robot, problem, opt, gen(34), 0.0)
         numerical._hold_unused(robot, ref, problem.seeds[:, 0] if problem.seeds.shape[1]
-                               else None, problem.q_ref, frames=problem.frames,
-                               batch=problem.batch)
+                               else None, frames=problem.frames, batch=problem.batch)
         torch.testing.assert_close(fast.q, ref.q, rtol=0, atol=0)
         if "q_ref" in kw and robot is bax:
             assert torch.all(fast.q[..., head] == bax.upper[head])

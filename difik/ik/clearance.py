@@ -1722,8 +1722,7 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
                                           rotation=rotation, weights=weights)
         plain = numerical.solve_problem(robot, problem, opt, generator, t_start)
         numerical._hold_unused(robot, plain, problem.seeds[:, 0] if problem.seeds.shape[1]
-                               else None, problem.q_ref, frames=problem.frames,
-                               batch=problem.batch)
+                               else None, frames=problem.frames, batch=problem.batch)
         batch = tuple(problem.batch)
     else:  # (its unused coordinates held already)
         batch = tuple(plain.success.shape)

@@ -489,8 +489,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
                             weights=weights)
     result = solve_problem(robot, problem, opt, generator, t_start)
     _hold_unused(robot, result, problem.seeds[:, 0] if problem.seeds.shape[1] else None,
-                 None if problem.q_ref is None else problem.q_ref, frames=problem.frames,
-                 batch=problem.batch)
+                 frames=problem.frames, batch=problem.batch)
     terms, q_ref_t = _gradient_inputs(problem, opt)
     if torch.is_grad_enabled() and (any(t[2].requires_grad for t in terms) or (
             q_ref_t is not None and q_ref_t.requires_grad)):  # implicit gradient (implicit.py)
@@ -535,12 +534,13 @@ def _unused_np(robot, frames):
     return held[key]
 
 
-def _hold_unused(robot, result, start, q_ref, frames, batch):
-    """Coordinates that no target depends on keep their start: ``start`` (``q0``'s clamped
-    first seed, ``(N, dof)``), else ``q_ref`` clamped, else the neutral configuration (0 clamped into
-    the limits), instead of whatever value a random seed left them at (a two-hand solve must
-    not move the feet). Exact: those coordinates move none of the targets, so the errors and
-    ``success`` stand. (:func:`_solve_plain` holds them the same way, in numpy.)"""
+def _hold_unused(robot, result, start, frames, batch):
+    """Coordinates that no target depends on keep their start: ``start`` (the problem's first
+    seeds, ``(N, dof)``: ``q0``, else ``q_ref``, clamped into the limits), else the neutral
+    configuration (0 clamped into the limits), instead of whatever value a random seed left
+    them at (a two-hand solve must not move the feet). Exact: those coordinates move none of
+    the targets, so the errors and ``success`` stand. (:func:`_solve_plain` holds them the
+    same way, in numpy.)"""
     held = robot.__dict__.setdefault("_unused_held", {})
     key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
     if key not in held:  # the mask and the neutral values, as tensors once (None: no unused)
@@ -549,12 +549,9 @@ def _hold_unused(robot, result, start, q_ref, frames, batch):
             dtype=result.q.dtype, device=result.q.device)) if unused.any() else None
     if held[key] is None:  # (a chain: every coordinate moves the end effector)
         return
-    if start is None and q_ref is not None:  # (inside the limits, as q0's seeds are)
-        start = robot.clamp(q_ref)
-    if start is not None:
-        start = start.reshape(*batch, robot.dof)
     mask, neutral = held[key]
-    start = neutral if start is None else start.to(dtype=result.q.dtype, device=result.q.device)
+    start = neutral if start is None else start.reshape(*batch, robot.dof).to(
+        dtype=result.q.dtype, device=result.q.device)
     result.q = torch.where(mask, start, result.q)
 
 
@@ -740,23 +737,22 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
             tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(N, 9)
         else:
             tgt[:, 12 * i:12 * i + 3] = t
-    def clamp(x):  # robot.clamp: bounded joints clamped, continuous ones wrapped
-        c = np.clip(x, lo_, hi_)
-        return np.where(cont, np.remainder(x + math.pi, 2 * math.pi) - math.pi, c) \
-            if any_cont else c
-
-    seeds = np.empty((N, 0, n)) if q0_np is None else clamp(q0_np)[:, None]
+    if q0_np is None:
+        seeds = np.empty((N, 0, n))
+    else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
+        seeds = np.clip(q0_np, lo_, hi_)
+        if any_cont:
+            seeds = np.where(cont, np.remainder(q0_np + math.pi, 2 * math.pi) - math.pi, seeds)
+        seeds = seeds[:, None]
     q, it, extra, pos, rot_e = _lean(
         robot, opt, frames, kinds, wts, best, tgt, seeds,
         None if q_ref_np is None else np.ascontiguousarray(q_ref_np),
         sampler(None, generator, bounds=bounds),
         opt.seed_table and q_ref_np is None and q0_np is None)
     held = _unused_np(robot, frames)
-    if held is not None:  # _hold_unused's rule: q0, else q_ref, else the neutral posture
+    if held is not None:  # _hold_unused's rule: the first seeds (q0, else q_ref), else neutral
         mask, neutral = held
-        start = seeds[:, 0] if q0_np is not None else clamp(q_ref_np) if q_ref_np is not None \
-            else neutral
-        q[:, mask] = start[..., mask]
+        q[:, mask] = (seeds[:, 0] if q0_np is not None else neutral)[..., mask]
     judged = [k == "pose" and not b for k, b in zip(kinds, best)]
     if N == 1:  # one target: plain Python
         q, pos, rot_e = q[0], pos[0, ...], rot_e[0, ...]
