@@ -571,6 +571,17 @@ def _wrap(a):
     return np.remainder(a + np.pi, 2 * np.pi) - np.pi
 
 
+def nearest_turn(q, q_ref, lo, hi):
+    """``q`` moved, element by element, by the multiple of 2 pi that brings it closest to
+    ``q_ref`` while staying inside ``[lo, hi]`` (the distance is separable and convex in the
+    multiple, so the clamped rounding is the optimum). For revolute angles, in which FK is 2
+    pi-periodic: it changes no pose."""
+    two_pi = 2.0 * np.pi
+    k = np.round((q_ref - q) / two_pi)
+    k = np.clip(k, np.ceil((lo - q) / two_pi - 1e-12), np.floor((hi - q) / two_pi + 1e-12))
+    return q + two_pi * k
+
+
 def joint_distance(robot, q, q_ref) -> torch.Tensor:
     """``|q - q_ref|`` [rad, m] over the joints, ``(*batch,)``; continuous joints count the wrapped
     angle difference (in [-pi, pi)). ``q`` and ``q_ref`` broadcast: ``(*batch, dof)``."""
@@ -962,19 +973,14 @@ def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, 
         d = q - q_ref
         return float(np.linalg.norm(np.where(cont, _wrap(d), d)))
 
-    two_pi = 2.0 * np.pi
     lo, hi = prob.lbx, prob.ubx  # -inf/inf on continuous joints
     revolute = prob.revolute
 
     def near_ref(q):
-        """The copy of q nearest to q_ref: FK is 2 pi-periodic in every revolute angle, so each
-        revolute joint moves by the multiple of 2 pi that brings it closest to q_ref while staying
-        inside its limits (the distance is separable and convex in the multiple, so the clamped
-        rounding is the optimum). Exact: it changes no pose."""
-        k = np.round((q_ref - q) / two_pi)
+        """The copy of q nearest to q_ref: each revolute joint at its 2 pi copy closest to
+        q_ref inside its limits (:func:`nearest_turn`). Exact: it changes no pose."""
         with np.errstate(invalid="ignore"):
-            k = np.clip(k, np.ceil((lo - q) / two_pi - 1e-12), np.floor((hi - q) / two_pi + 1e-12))
-        return np.where(revolute, q + two_pi * k, q)
+            return np.where(revolute, nearest_turn(q, q_ref, lo, hi), q)
 
     best_fail = None  # (cost, q, status, iters)
     best = None  # (dist, q, status, iters)

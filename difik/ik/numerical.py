@@ -66,6 +66,7 @@ from ..geometry import ORTHONORMAL_TOL, as_target, log_so3
 from ..robot import Robot
 from ..threads import torch_threads
 from . import implicit, sx
+from .casadi import nearest_turn
 from .seeds import draw_bounds, fk_function, sampler, seed_table
 from .result import IKResult, evaluate
 
@@ -543,10 +544,11 @@ def _hold_unused(robot, result, start, frames, batch):
     same way, in numpy.)"""
     held = robot.__dict__.setdefault("_unused_held", {})
     key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
-    if key not in held:  # the mask and the neutral values, as tensors once (None: no unused)
-        unused = unused_coordinates(robot, frames)
-        held[key] = (torch.as_tensor(unused, device=result.q.device), robot.neutral().to(
-            dtype=result.q.dtype, device=result.q.device)) if unused.any() else None
+    if key not in held:  # _unused_np's mask and neutral posture, as tensors once
+        h = _unused_np(robot, frames)
+        held[key] = None if h is None else (
+            torch.as_tensor(h[0], device=result.q.device),
+            torch.as_tensor(h[1], dtype=result.q.dtype, device=result.q.device))
     if held[key] is None:  # (a chain: every coordinate moves the end effector)
         return
     mask, neutral = held[key]
@@ -856,7 +858,8 @@ def _turns(robot):
 def _nearest_turns(robot, q, q_ref, coords=None):
     """``q (N, n)`` in place: each joint of :func:`_turns` (of ``coords``, the loop's
     coordinates; None: all) moved by the multiple of 2 pi that brings it nearest ``q_ref``
-    inside its limits (as ``solve_casadi``'s ``q_ref`` mode does). Exact: no pose changes (the
+    inside its limits (:func:`difik.ik.casadi.nearest_turn`, as ``solve_casadi``'s ``q_ref``
+    mode does). Exact: no pose changes (the
     errors are taken after it)."""
     t = _turns(robot)
     if t is None:
@@ -866,11 +869,7 @@ def _nearest_turns(robot, q, q_ref, coords=None):
         mask, lo, hi = mask[coords], lo[coords], hi[coords]
         if not mask.any():
             return
-    two_pi = 2.0 * math.pi
-    x, r = q[:, mask], q_ref[:, mask]
-    k = np.clip(np.round((r - x) / two_pi), np.ceil((lo[mask] - x) / two_pi - 1e-12),
-                np.floor((hi[mask] - x) / two_pi + 1e-12))
-    q[:, mask] = x + two_pi * k
+    q[:, mask] = nearest_turn(q[:, mask], q_ref[:, mask], lo[mask], hi[mask])
 
 
 def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, use_table,
