@@ -210,39 +210,20 @@ class SeedTable:
         return np.floor((p - self.origin) / self.h).astype(np.int64)
 
     def nearest(self, p_t, R_t, k, w=1.0):
-        """``(N, k, dof)``: the k nearest configurations of each target (in its cell)."""
+        """``(N, k, dof)``: the k nearest configurations of each target (in its cell),
+        :meth:`_nearest_one` each."""
         N = len(p_t)
+        rs = [None] * N if R_t is None else R_t.reshape(N, 9).tolist()
         if N == 1:  # one target (a single call): its few array operations alone
-            return self._nearest_one(p_t[0].tolist(), None if R_t is None else
-                                     R_t.reshape(9).tolist(), k, w)
-        v = np.empty((N, 13))
-        v[:, 0] = 1.0
-        v[:, 1:4] = p_t
-        v[:, 1:4] *= -2.0
-        if R_t is None:
-            v[:, 4:] = 0.0
-        else:
-            v[:, 4:] = R_t.reshape(N, 9)
-            v[:, 4:] *= -(w * w)
+            return self._nearest_one(p_t[0].tolist(), rs[0], k, w)[None]
         out = np.empty((N, k, self.q.shape[1]))
-        o, h = self.origin.tolist(), self.h
-        for i, p in enumerate(p_t.tolist()):
-            key = (math.floor((p[0] - o[0]) / h), math.floor((p[1] - o[1]) / h),
-                   math.floor((p[2] - o[2]) / h))
-            F, Q = self.cells.get(key, (None, None))
-            if F is None or len(F) < k:
-                F, Q = self.features, self.q
-            d = F @ v[i]
-            if k == 1:
-                out[i, 0] = Q[d.argmin()]
-            else:
-                idx = np.argpartition(d, k - 1)[:k]
-                out[i] = Q[idx[np.argsort(d[idx])]]
+        for i, (p, r) in enumerate(zip(p_t.tolist(), rs)):
+            out[i] = self._nearest_one(p, r, k, w)
         return out
 
     def _nearest_one(self, p, r, k, w):
-        """:meth:`nearest` of one target ``p`` (3 floats), ``r`` (9 floats or None):
-        ``(1, k, dof)``, the same entries in the same order."""
+        """The ``(k, dof)`` nearest entries, nearest first, of one target ``p`` (3 floats),
+        ``r`` (9 floats or None)."""
         o, h = self.origin.tolist(), self.h
         key = (math.floor((p[0] - o[0]) / h), math.floor((p[1] - o[1]) / h),
                math.floor((p[2] - o[2]) / h))
@@ -255,13 +236,13 @@ class SeedTable:
         d = F @ v
         if k > 8:
             idx = np.argpartition(d, k - 1)[:k]
-            return Q[idx[np.argsort(d[idx])]][None]
+            return Q[idx[np.argsort(d[idx])]]
         idx = []  # the k least in order, one argmin each (a few us; argpartition's ~25)
         for _ in range(k):
             i = int(d.argmin())
             idx.append(i)
             d[i] = np.inf
-        return Q.take(idx, 0)[None]
+        return Q.take(idx, 0)
 
 
 def seed_table(robot, fkc):

@@ -924,7 +924,7 @@ class _GroupsTable:
             t = tgt[0].tolist()
             for table, ta, pose, qa, qb, cg in self.one:
                 out[0, :, qa:qb] = table._nearest_one(
-                    t[ta:ta + 3], t[ta + 3:ta + 12] if pose else None, k, w)[0][:, cg]
+                    t[ta:ta + 3], t[ta + 3:ta + 12] if pose else None, k, w)[:, cg]
             return out
         for ft, ta, tb, qa, qb, cg in self.parts:
             out[:, :, qa:qb] = ft.nearest_rows(tgt[:, ta:tb], k, w)[:, :, cg]
