@@ -13,7 +13,9 @@ joint to the world, exactly as Pinocchio's ``JointModelFreeFlyer``:
   subtraction for the joints (continuous joints the short way round in ``difference``).
 - The quaternion in ``q`` is normalised wherever it is read (FK, Jacobians, the CoM): ``q`` and
   ``2 q`` mean the same pose, and derivatives through the quaternion are tangent to the sphere. A
-  zero (or non-finite) quaternion gives NaN poses, like NaN in ``q``.
+  zero, NaN or infinite quaternion has no rotation to normalise to: every public call that takes
+  ``q`` raises :class:`difik.InvalidArgumentError` naming ``q[..., 3:7]`` (NaN in the joints
+  still propagates, as on a fixed base).
 
 Poses are in the world frame: ``fk(q, frame=robot.base)`` is the base's pose itself.
 """
@@ -25,7 +27,7 @@ import math
 import numpy as np
 import torch
 
-from .errors import ShapeError
+from .errors import InvalidArgumentError, ShapeError
 from .geometry import skew as _skew
 from .robot import Robot
 
@@ -215,8 +217,6 @@ class FloatingRobot(Robot):
 
     @property
     def collision(self):
-        from .errors import InvalidArgumentError
-
         raise InvalidArgumentError(
             "collision models of floating-base robots are not supported yet: load the robot "
             "with a fixed base for collision checks")
@@ -292,6 +292,22 @@ class FloatingRobot(Robot):
         R0t = R0.transpose(-1, -2)
         v, w = log_se3(R0t @ R1, (R0t @ (p1 - p0)[..., None])[..., 0])
         return torch.cat([v, w, self.fixed.difference(j0, j1)], -1)
+
+    def as_q(self, q, name: str = "q") -> torch.Tensor:
+        """``q`` checked as :meth:`Robot.as_q`, and its base quaternion ``q[..., 3:7]`` finite
+        and non-zero (a non-unit one is fine: it is normalised where it is read)."""
+        t = super().as_q(q, name)
+        n2 = t[..., 3:7].detach().square().sum(-1)
+        bad = ~(torch.isfinite(n2) & (n2 > 0))
+        if bool(bad.any()):
+            idx = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
+            row = t.detach()[idx][3:7].tolist()
+            raise InvalidArgumentError(
+                f"{name}[..., 3:7] is the base quaternion [qx, qy, qz, qw]; it must be finite and "
+                f"non-zero (any norm: it is normalised), got {row} at {name}[{', '.join(map(str, idx))}"
+                f"{', ' if idx else ''}3:7] ({int(bad.sum())} of {bad.numel()} configurations); "
+                f"the identity is [0, 0, 0, 1]")
+        return t
 
     def _as_v(self, v) -> torch.Tensor:
         t = v if isinstance(v, torch.Tensor) else torch.as_tensor(np.asarray(v, dtype=np.float64))

@@ -73,10 +73,32 @@ def test_the_quaternion_is_normalised_wherever_it_is_read(g1):
                           g1.jacobian(q2, frame="left_rubber_hand"), atol=1e-14)
     bad = q.clone()
     bad[0, 3:7] = 0
-    assert torch.isnan(g1.fk(bad, frame="pelvis")[0, :3]).all()
     assert not bool(g1.within_limits(bad)[0]) and bool(g1.within_limits(q).all())
     c = g1.clamp(q2)
     assert torch.allclose(c[:, 3:7].norm(dim=-1), torch.ones(4, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("value", [0.0, math.nan, math.inf, -math.inf])
+def test_bad_base_quaternions_are_refused_by_name(g1, value):
+    """A zero, NaN or infinite base quaternion has no rotation: every call that reads q says
+    which coordinates are wrong instead of returning NaN poses."""
+    q = random_q(g1, 3)
+    q[1, 3:7] = 0.0
+    q[1, 3 + 2] = value  # (0, 0, value, 0): zero for value 0, non-finite otherwise
+    calls = [lambda: g1.fk(q, frame="pelvis"), lambda: g1.frame_poses(q),
+             lambda: g1.jacobian(q, frame="left_rubber_hand"), lambda: g1.com(q),
+             lambda: g1.com_jacobian(q), lambda: g1.integrate(q, torch.zeros(3, g1.nv,
+                                                                              dtype=q.dtype))]
+    for call in calls:
+        with pytest.raises(difik.InvalidArgumentError, match=r"q\[\.\.\., 3:7\].*q\[1, 3:7\]"):
+            call()
+    with pytest.raises(difik.InvalidArgumentError, match=r"3:7"):
+        g1.fk(q[1], frame="pelvis")  # unbatched
+    # NaN in a joint still propagates, as on a fixed base; a non-unit quaternion is normalised
+    ok = random_q(g1, 1)[0]
+    ok[3:7] *= 1e-3
+    ok[-1] = math.nan
+    assert torch.isfinite(g1.fk(ok, frame="pelvis")).all()
 
 
 def test_jacobian_matches_finite_differences_along_integrate(g1):
