@@ -16,7 +16,9 @@ prism circumscribed about each cylinder lies inside their union; URDF spheres ar
 and tight (at most ``max_spheres`` per link, each sticking out of the solid by about ``delta``,
 the smallest tolerance that number allows; 10-25 mm on the Panda at 16 spheres). Mesh paths
 resolve like the viewer's (:func:`difik.urdf.resolve_mesh_path`: ``package://`` against
-example-robot-data, ``package_dirs``, the URDF's folder).
+example-robot-data, ``package_dirs``, the URDF's folder). A robot loaded from an MJCF gets
+MuJoCo's compiled collision geoms instead, its bodies as links, and its ``<contact>`` filters
+(``<exclude>``, contype/conaffinity) in place of an SRDF (:mod:`difik.mjcf_collision`).
 
 **Posing.** A link that is one of ``robot.frames`` is posed by :meth:`difik.Robot.fk`. A link
 difik does not pose (a Panda finger on the 7-dof chain, a link above the base, the other arm of a
@@ -68,20 +70,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import mjcf_collision
 from .errors import (CollisionFileNotFoundError, InputTypeError, InvalidArgumentError,
-                     UnknownLinkError, URDFParseError)
+                     MissingCollisionGeometryError, UnknownLinkError, URDFParseError)
+from .shapes import Shape, ellipsoid_triangles
 from .spheres import (MAX_SPHERES, TOLERANCE, box_triangles, cylinder_triangles, fit_spheres,
                       transform_triangles)
 from .urdf import (_mimic_of, origin_matrix, parse_urdf, resolve_mesh_path, resolve_source,
                    root_link, rpy_to_matrix)
 from .world import World, dot3, norm
 
-__all__ = ["CollisionModel", "Distances", "SelfPairs", "Shape", "collision_shapes",
-           "distances", "find_srdf", "fit_link", "min_distance", "pairs", "parse_srdf",
-           "self_pairs", "World"]
+__all__ = ["CollisionModel", "Distances", "SelfPairs", "Shape", "check_request",
+           "collision_shapes", "distances", "find_srdf", "fit_link", "min_distance", "pairs",
+           "parse_srdf", "reach_bounds", "self_pairs", "World"]
 
-#: Random configurations of the "never / always in contact" filter, and its seed.
+#: Random configurations of the "always in contact" filter, and its seed.
 PAIR_SAMPLES = 5000
+#: Self pairs proven to stay farther apart than this at every configuration within the limits
+#: are not checked [m] (:func:`reach_bounds`); clearance margins must stay below it.
+PAIR_REACH = 0.25
 PAIR_SEED = 0
 #: Elements (configurations x sphere pairs) of one chunk of the self-distance pass.
 SELF_CHUNK = 1 << 17
@@ -92,23 +99,6 @@ CYLINDER_SIDES = 32
 # --------------------------------------------------------------------------------------------
 # The URDF's collision elements
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class Shape:
-    """One ``<collision>`` element of a link, in the link's frame.
-
-    ``kind`` is "mesh" (``params = (path, sx, sy, sz)``: the resolved file and its scale),
-    "box" (``(sx, sy, sz)`` full side lengths), "cylinder" (``(radius, length)``, along z),
-    "sphere" (``(radius,)``) or "capsule" (``(radius, length)``, along z); ``origin`` is
-    ``T_link_shape`` (4x4)."""
-
-    kind: str
-    params: tuple
-    origin: np.ndarray = field(repr=False)
-
-    def key(self) -> tuple:
-        return (self.kind, self.params, tuple(np.round(self.origin, 12).ravel()))
 
 
 def collision_shapes(urdf: str, urdf_dir=None, package_dirs=()) -> dict[str, list[Shape]]:
@@ -218,14 +208,19 @@ def _binary_stl(path: str) -> np.ndarray | None:
 
 
 def shape_triangles(shape: Shape) -> np.ndarray:
-    """The triangles of a mesh, box or cylinder (as its circumscribed prism) in the link frame
-    (spheres and capsules have none: they are covered exactly by spheres)."""
+    """The triangles of a mesh, box, cylinder (as its circumscribed prism), ellipsoid (as a
+    polyhedron that contains it, :func:`difik.shapes.ellipsoid_triangles`) or trimesh (its own) in
+    the link frame (spheres and capsules have none: they are covered exactly by spheres)."""
     if shape.kind == "mesh":
         P = mesh_triangles(*shape.params)
     elif shape.kind == "box":
         P = box_triangles(shape.params)
     elif shape.kind == "cylinder":
         P = cylinder_triangles(*shape.params, sides=CYLINDER_SIDES)
+    elif shape.kind == "ellipsoid":
+        P = ellipsoid_triangles(shape.params)
+    elif shape.kind == "trimesh":
+        P = shape.data
     else:
         return np.zeros((0, 3, 3))
     return transform_triangles(P, shape.origin)
@@ -316,7 +311,10 @@ class Placement:
 
 def placements(robot) -> dict[str, Placement]:
     """Every URDF link's :class:`Placement` (links not among ``robot.frames`` held at their
-    joints' zero, clamped into the limits)."""
+    joints' zero, clamped into the limits; an MJCF robot's bodies:
+    :func:`difik.mjcf_collision.placements`)."""
+    if getattr(robot, "source_format", "urdf") == "mjcf":
+        return mjcf_collision.placements(robot)
     model = parse_urdf(robot.urdf)
     parent_joint = {j.child: j for j in model.joints}
     children: dict[str, list] = {}
@@ -353,6 +351,8 @@ def placements(robot) -> dict[str, Placement]:
 def rigid_groups(robot) -> dict[str, int]:
     """Links that no coordinate moves relative to each other share a group id: joined by fixed
     joints, or by joints that are not coordinates of ``robot`` (nor mimic joints of them)."""
+    if getattr(robot, "source_format", "urdf") == "mjcf":
+        return mjcf_collision.rigid_groups(robot)
     model = parse_urdf(robot.urdf)
     moving = set(robot.tree.joint_names)
     group = {link.name: link.name for link in model.links}
@@ -371,6 +371,8 @@ def rigid_groups(robot) -> dict[str, int]:
 
 
 def _adjacent_groups(robot, groups) -> set[tuple[int, int]]:
+    if getattr(robot, "source_format", "urdf") == "mjcf":
+        return mjcf_collision.adjacent_groups(robot, groups)
     model = parse_urdf(robot.urdf)
     out = set()
     for j in model.joints:
@@ -435,7 +437,10 @@ class CollisionModel:
         if urdf_dir is None and path is not None:
             urdf_dir = path.parent
         self.urdf_path = path
-        self.shapes = collision_shapes(robot.urdf, urdf_dir, tuple(package_dirs))
+        if getattr(robot, "source_format", "urdf") == "mjcf":  # MuJoCo's compiled geoms
+            self.shapes = mjcf_collision.collision_shapes(robot)
+        else:
+            self.shapes = collision_shapes(robot.urdf, urdf_dir, tuple(package_dirs))
         place = placements(robot)
         order = [f for f in robot.frames if f in self.shapes]
         order += [name for name in self.shapes if name not in order and name in place]
@@ -472,6 +477,9 @@ class CollisionModel:
         self._lift = torch.as_tensor(lift, **kw)
         self._plans: dict = {}
         self._pairs: dict = {}
+        #: links a coordinate moves that have a ``<visual>`` but no ``<collision>`` element: the
+        #: URDF declares them collision-free, so no pair checks them (sensors, displays, cables)
+        self.uncovered: list[str] = _visual_only(robot, place)
 
     def __repr__(self) -> str:
         return (f"CollisionModel({self.robot.name!r}, {len(self.links)} links, "
@@ -682,6 +690,58 @@ def _segment_min(d: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
     return g.amin(-1)  # (amin: min(dim) with indices is slow on the CPU)
 
 
+def _visual_only(robot, place) -> list[str]:
+    if getattr(robot, "source_format", "urdf") != "urdf" or not robot.urdf:
+        return []
+    try:
+        root = ET.fromstring(re.sub(r"^\s*<\?xml[^>]*\?>", "", robot.urdf, count=1))
+    except ET.ParseError:
+        return []
+    return [link.get("name") for link in root.iter("link")
+            if link.find("visual") is not None and link.find("collision") is None
+            and link.get("name") in place and place[link.get("name")].moving]
+
+
+def check_request(robot, world, self_collision, margin: float = 0.0,
+                  include_fixed_links: bool = False, model: "CollisionModel | None" = None
+                  ) -> None:
+    """Raise when a collision query cannot be answered truthfully: ``world`` obstacles but no
+    link with collision geometry that could meet them, ``self_collision`` on a robot with no
+    collision geometry at all, or a ``margin`` beyond :data:`PAIR_REACH` (the clearance the
+    pairs left out are proven to keep). Every entry point (``distances``, ``min_distance``,
+    ``solve``, the Tracker, ``solve_casadi``) calls it before it checks anything.
+
+    Raises:
+        MissingCollisionGeometryError: nothing to check; the message names the links.
+        InvalidArgumentError: a margin >= :data:`PAIR_REACH` with self-collision pairs.
+    """
+    if world is None and not self_collision:
+        return
+    model = robot.collision if model is None else model
+    if world is not None and len(world):
+        if not any(model.moving[n] or include_fixed_links for n in model.links):
+            moving = [f for f in robot.frames
+                      if int(robot.tree.frame_joint[robot.tree.frame_names.index(f)]) >= 0]
+            raise MissingCollisionGeometryError(
+                f"robot {robot.name!r} has no collision geometry on the links its joints move "
+                f"({', '.join(moving[:12])}{', ...' if len(moving) > 12 else ''}), so world= "
+                f"would check nothing; add <collision> elements (mesh, box, cylinder, sphere, "
+                f"capsule) to those links, or leave world= out", moving)
+    if self_collision is not False and self_collision is not None:
+        if not model.links:
+            raise MissingCollisionGeometryError(
+                f"robot {robot.name!r} has no collision geometry (none of its links "
+                f"{', '.join(robot.frames[:12])}{', ...' if len(robot.frames) > 12 else ''} "
+                f"has a <collision> element), so self_collision would check nothing; add "
+                f"<collision> elements to its links, or pass self_collision=False",
+                list(robot.frames))
+        if self_collision is True and margin >= PAIR_REACH:
+            raise InvalidArgumentError(
+                f"margin={margin!r} m with self_collision=True: self pairs proven to stay more "
+                f"than difik.collision.PAIR_REACH = {PAIR_REACH} m apart are not checked, so "
+                f"margins must stay below it")
+
+
 # --------------------------------------------------------------------------------------------
 # SRDF and the self-collision pairs
 # --------------------------------------------------------------------------------------------
@@ -755,6 +815,86 @@ def find_srdf(robot) -> Path | None:
     return None
 
 
+#: Arcs the joint nearest the frame where two chains part is cut into by :func:`reach_bounds`
+#: (the joints below it are swept whole).
+REACH_ARCS = 16
+
+
+def _swept_balls(tree, j: int, c: np.ndarray, r: np.ndarray, arcs: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Balls that contain the balls ``(c, r)`` of joint ``j``'s moving frame swept over the
+    joint's whole range, in the frame of its parent (``P_j · Z_j(theta)``, theta in range):
+    ``arcs`` balls per ball for a revolute joint, one per piece of its range."""
+    a = int(tree.joint_coord[j])
+    ends = tree.joint_scale[j] * np.array([tree.lower[a], tree.upper[a]]) + tree.joint_offset[j]
+    lo, hi = float(ends.min()), float(ends.max())
+    if tree.joint_types[j] == "prismatic":  # the centre slides along z
+        c = c.copy()
+        c[:, 2] += 0.5 * (lo + hi)
+        r = r + 0.5 * (hi - lo)
+    else:  # the centre runs on an arc of the circle about the z axis
+        span = min(hi - lo, 2 * math.pi)
+        arcs = max(1, int(arcs))
+        piece = span / arcs
+        rho = np.hypot(c[:, 0], c[:, 1])
+        if piece < math.pi:  # an arc of angle a lies within rho sin(a / 2) of its chord's middle
+            mids = lo + piece * (np.arange(arcs) + 0.5)
+            ang = np.arctan2(c[:, 1], c[:, 0])[None] + mids[:, None]  # (arcs, n)
+            k = rho * math.cos(0.5 * piece)
+            c = np.stack([k * np.cos(ang), k * np.sin(ang),
+                          np.broadcast_to(c[:, 2], ang.shape)], -1).reshape(-1, 3)
+            r = np.tile(r + rho * math.sin(0.5 * piece), arcs)
+        else:  # about the circle's centre
+            c = c.copy()
+            c[:, :2] = 0.0
+            r = r + rho
+    P = tree.joint_P[j]
+    return c @ P[:3, :3].T + P[:3, 3], r
+
+
+def _side_balls(tree, model, link, k: int, path: list) -> np.ndarray:
+    """``(n, 4)`` balls ``[centre (3), radius]`` in the frame of joint ``path[k - 1]`` (the base
+    when ``k == 0``) that contain every sphere of ``link`` at every configuration within the
+    limits: each sphere swept over the range of every joint of ``path[k:]``, from the last up
+    (:func:`_swept_balls`; rotations and translations keep balls balls), the last of them
+    (``path[k]``) in :data:`REACH_ARCS` pieces."""
+    f = tree.frame_names.index(model.anchor[link])
+    T = tree.frame_offset[f] @ model.placement[link].T_anchor_link
+    c = model.centers[link].detach().cpu().double().numpy() @ T[:3, :3].T + T[:3, 3]
+    r = model.radii[link].detach().cpu().double().numpy()
+    for j in reversed(path[k:]):
+        c, r = _swept_balls(tree, j, c, r, REACH_ARCS if j == path[k] else 1)
+    return np.concatenate([c, r[:, None]], 1)
+
+
+def reach_bounds(robot, pairs, model: CollisionModel | None = None) -> np.ndarray:
+    """``(len(pairs),)`` a lower bound [m] of each link pair's sphere distance over every
+    configuration within the joint limits (``-inf`` where the bound proves nothing).
+
+    Both links are placed in the frame where their chains part (the last movable joint they
+    share, or the base), each sphere inside a ball that holds it over the ranges of the joints
+    below that frame (:func:`_side_balls`). The bound is the smallest
+    gap between the two sides' balls. Since the spheres contain the collision geometry, a pair
+    whose bound is above ``r`` is never within ``r`` of touching: a proof, not a sample."""
+    model = robot.collision if model is None else model
+    tree = robot.tree
+    out = np.full(len(pairs), -np.inf)
+    paths = {}
+    for n, (a, b) in enumerate(pairs):
+        for link in (a, b):
+            if link not in paths:
+                paths[link] = tree.joint_path(tree.frame_names.index(model.anchor[link]))
+        pa, pb = paths[a], paths[b]
+        k = 0
+        while k < min(len(pa), len(pb)) and pa[k] == pb[k]:
+            k += 1
+        A, B = _side_balls(tree, model, a, k, pa), _side_balls(tree, model, b, k, pb)
+        gap = np.linalg.norm(A[:, None, :3] - B[None, :, :3], axis=-1) - A[:, None, 3] - \
+            B[None, :, 3]
+        out[n] = float(gap.min()) if gap.size else np.inf
+    return out
+
+
 @dataclass(frozen=True)
 class SelfPairs:
     """The self-collision pairs and what each filter removed (pairs as ``(link_a, link_b)`` in
@@ -763,27 +903,35 @@ class SelfPairs:
     Attributes:
         pairs: the pairs checked.
         candidates: every pair of links with geometry.
-        adjacent, disabled, never, always: the pairs each filter removed, in that order
-            (rigid or adjacent, the SRDF's, never / always in contact over ``samples``).
+        adjacent, disabled, out_of_reach, always: the pairs each filter removed, in that order:
+            rigid or adjacent; the SRDF's; proven to stay more than ``reach`` apart at every
+            configuration within the limits (:func:`reach_bounds`); in contact in every one of
+            ``samples`` random configurations (the SRDF's "Adjacent"/"Default" kind: a pair that
+            always touches would fail every answer).
         srdf: the SRDF used (a path, "<text>", or None).
-        samples: the random configurations of the last filter.
+        samples: the random configurations of the always-in-contact filter.
+        reach: the clearance [m] ``out_of_reach`` pairs are proven to keep.
+        never: pairs of ``pairs`` that no random configuration brought into contact. They stay
+            checked (a sample cannot prove two links never meet); the solvers look at them last.
     """
 
     pairs: list
     candidates: list
     adjacent: list
     disabled: list
-    never: list
+    out_of_reach: list
     always: list
     srdf: str | None
     samples: int
+    reach: float = 0.0
+    never: list = field(default_factory=list)
 
     @property
     def counts(self) -> dict[str, int]:
         """How many pairs remain after each filter."""
         n = len(self.candidates)
         out = {"all": n}
-        for k in ("adjacent", "disabled", "never", "always"):
+        for k in ("adjacent", "disabled", "out_of_reach", "always"):
             n -= len(getattr(self, k))
             out[f"after_{k}"] = n
         return out
@@ -796,10 +944,14 @@ def self_pairs(robot, srdf=None, samples: int = PAIR_SAMPLES, seed: int = PAIR_S
                model: CollisionModel | None = None) -> SelfPairs:
     """The self-collision pairs of ``robot`` and how they were filtered (module docstring).
 
+    Pairs leave the checked set only for a reason that holds at every configuration: adjacency,
+    the SRDF, a proof that they stay more than :data:`PAIR_REACH` apart, or contact in every
+    sampled configuration.
+
     Args:
         srdf: None finds the robot's SRDF (:func:`find_srdf`); False uses none; else a path or
             SRDF text.
-        samples: random configurations of the never / always-in-contact filter (0 skips it).
+        samples: random configurations of the always-in-contact filter (0 skips it).
         seed: their seed.
         model: the collision model (default ``robot.collision``).
     """
@@ -810,7 +962,9 @@ def self_pairs(robot, srdf=None, samples: int = PAIR_SAMPLES, seed: int = PAIR_S
     hit = model._pairs.get(memo)
     if hit is not None:
         return hit
-    if srdf is None:
+    if srdf is None and getattr(robot, "source_format", "urdf") == "mjcf":
+        srdf_used, disabled_raw = "<mjcf>", mjcf_collision.disabled_pairs(robot)
+    elif srdf is None:
         found = find_srdf(robot)
         srdf_used, disabled_raw = (str(found), parse_srdf(found)) if found else (None, [])
     elif srdf is False:
@@ -840,6 +994,9 @@ def self_pairs(robot, srdf=None, samples: int = PAIR_SAMPLES, seed: int = PAIR_S
     off = {frozenset(p) for p in disabled_raw}
     disabled = [p for p in rest if frozenset(p) in off]
     rest = [p for p in rest if frozenset(p) not in off]
+    far = reach_bounds(robot, rest, model) > PAIR_REACH
+    out_of_reach = [p for p, f in zip(rest, far) if f]
+    rest = [p for p, f in zip(rest, far) if not f]
     never, always = [], []
     if samples > 0 and rest:
         gen = torch.Generator().manual_seed(seed)
@@ -849,11 +1006,11 @@ def self_pairs(robot, srdf=None, samples: int = PAIR_SAMPLES, seed: int = PAIR_S
             for s in range(0, samples, 500):
                 d = model._self_values(model.sphere_positions(q[s:s + 500]), tuple(rest))
                 touch += (d <= 0).sum(0).cpu()
-        never = [p for p, t in zip(rest, touch.tolist()) if t == 0]
         always = [p for p, t in zip(rest, touch.tolist()) if t == samples]
-        drop = set(never) | set(always)
-        rest = [p for p in rest if p not in drop]
-    out = SelfPairs(rest, candidates, adjacent, disabled, never, always, srdf_used, samples)
+        never = [p for p, t in zip(rest, touch.tolist()) if t == 0]
+        rest = [p for p in rest if p not in set(always)]
+    out = SelfPairs(rest, candidates, adjacent, disabled, out_of_reach, always, srdf_used,
+                    samples, PAIR_REACH, never)
     _PAIR_CACHE[key] = model._pairs[memo] = out
     return out
 
@@ -953,6 +1110,8 @@ def distances(robot, q, world: World | None = None, self_collision=True,
     q = robot.as_q(q)
     if world is not None and not isinstance(world, World):
         raise InputTypeError(f"world must be a difik.World or None, got {type(world).__name__}")
+    check_request(robot, world, self_collision, include_fixed_links=include_fixed_links,
+                  model=model)
     if self_collision is True:
         self_p = tuple(self_pairs(robot, model=model).pairs)
     elif self_collision is False or self_collision is None:
@@ -1013,6 +1172,7 @@ def min_distance(robot, q, world: World | None = None, self_collision=True,
                                    "not require grad (or leave hulls_below=None)")
     if world is not None and not isinstance(world, World):
         raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
+    check_request(robot, world, self_collision)
     kin = clearance._kinematics(robot)
     pairs = clearance._pair_set(robot, world, bool(self_collision))
     nar = clearance._narrow(robot, kin, pairs)

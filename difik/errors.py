@@ -117,6 +117,15 @@ class CollisionFileNotFoundError(DifikError, FileNotFoundError):
         return self.args[0]
 
 
+class MissingCollisionGeometryError(DifikError, ValueError):
+    """A collision query (``world=``, ``self_collision=True``) on a robot whose links have no
+    collision geometry to check; ``links`` are the links that would have to carry it."""
+
+    def __init__(self, message: str, links: Sequence[str] = ()):
+        self.links = tuple(links)
+        super().__init__(message)
+
+
 class InputTypeError(DifikError, TypeError):
     """An input that is not numeric (or not convertible to a tensor)."""
 

@@ -11,13 +11,13 @@ clearance asked for on the spheres, the collision-aware IK asks this module inst
     difik.collision.min_distance(robot, q, world=world, hulls_below=0.0)  # what the IK reports
 
 Each ``<collision>`` element of a link becomes one coal geometry in its anchor's frame
-(:attr:`difik.collision.CollisionModel.anchor`): a mesh its **convex hull** (coal's qhull), a
-box, cylinder, sphere or capsule itself; a link with several boxes and meshes (a Panda finger's
-four boxes) gets one hull of all their vertices. A link pair's distance is the least over the
-pairs of their elements (coal's GJK/EPA: signed, negative in penetration). The hull contains
-the mesh, so the distance is never above the meshes' own: still conservative, and within a
-millimetre of the meshes where they are nearly convex (the Panda's links), at 5-10 us a pair
-of elements in coal (Python around it costs more).
+(:attr:`difik.collision.CollisionModel.anchor`): a mesh (a URDF's file, an MJCF's "trimesh") its
+**convex hull** (coal's qhull), a box, cylinder, sphere, capsule or ellipsoid itself; a link with
+several boxes and meshes (a Panda finger's four boxes) gets one hull of all their vertices. A
+link pair's distance is the least over the pairs of their elements (coal's GJK/EPA: signed,
+negative in penetration). The hull contains the mesh, so the distance is never above the
+meshes' own: still conservative, and within a millimetre of the meshes where they are nearly
+convex (the Panda's links), at 5-10 us a pair of elements in coal (Python around it costs more).
 
 Obstacles of a :class:`difik.World` map to coal shapes the same way (a box, a ball, a capsule
 about its segment, a half-space); a point cloud has no shape here (``None``): its sphere
@@ -59,11 +59,33 @@ def _hull(path: str, scale) -> object:
     return hit[1]
 
 
+def _points_hull(points: np.ndarray):
+    """The convex hull of ``points (n, 3)`` as a coal ``ConvexBase`` (coal's qhull)."""
+    vec = coal.StdVec_Vec3s()
+    for p in np.asarray(points, dtype=np.float64):
+        vec.append(p)
+    return coal.Convex.convexHull(vec, False, "Qt")
+
+
+def _trimesh_hull(shape):
+    """The convex hull of a "trimesh" shape's vertices (cached by its digest)."""
+    key = ("trimesh", shape.params)
+    with _LOCK:
+        hit = _MESHES.get(key)
+        if hit is None:
+            hit = _MESHES[key] = _points_hull(np.unique(shape.data.reshape(-1, 3), axis=0))
+    return hit
+
+
 def _element(shape):
     """A :class:`difik.collision.Shape` as a coal geometry in its own frame."""
     p = shape.params
     if shape.kind == "mesh":
         return _hull(p[0], p[1:4])
+    if shape.kind == "trimesh":
+        return _trimesh_hull(shape)
+    if shape.kind == "ellipsoid":
+        return coal.Ellipsoid(*map(float, p))
     if shape.kind == "box":
         return coal.Box(*map(float, p))
     if shape.kind == "cylinder":
@@ -82,8 +104,9 @@ def _merged(shapes, T_al) -> list:
     """``[(geometry, T_anchor_element)]`` of a link's elements: several boxes and meshes
     become one convex hull of all their vertices (one GJK call instead of one per element
     pair; it contains each of them, so it stays conservative), the rest stay as they are."""
-    poly = [s for s in shapes if s.kind in ("box", "mesh")]
-    out = [(_element(s), T_al @ s.origin) for s in shapes if s.kind not in ("box", "mesh")]
+    poly = [s for s in shapes if s.kind in ("box", "mesh", "trimesh")]
+    out = [(_element(s), T_al @ s.origin) for s in shapes
+           if s.kind not in ("box", "mesh", "trimesh")]
     if len(poly) == 1:
         out.append((_element(poly[0]), T_al @ poly[0].origin))
     elif poly:
@@ -96,12 +119,7 @@ def _merged(shapes, T_al) -> list:
                 h = _element(s)
                 local = np.array([h.point(i) for i in range(h.num_points)])
             pts.append(local @ T[:3, :3].T + T[:3, 3])
-        pts = np.concatenate(pts)
-        vec = coal.StdVec_Vec3s()
-        for p in pts:
-            vec.append(p)
-        hull = coal.Convex.convexHull(vec, False, "Qt")
-        out.append((hull, np.eye(4)))
+        out.append((_points_hull(np.concatenate(pts)), np.eye(4)))
     return out
 
 

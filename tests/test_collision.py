@@ -173,7 +173,9 @@ def test_robot_without_geometry_has_nothing_to_check(robots):
     robot = robots("planar_2r")
     q = robot.sample(4)
     assert robot.collision.links == []
-    d = C.distances(robot, q, world=difik.World().add_sphere("b", (0, 0, 0), 0.1))
+    with pytest.raises(errors.MissingCollisionGeometryError, match="link1"):
+        C.distances(robot, q, world=difik.World().add_sphere("b", (0, 0, 0), 0.1))
+    d = C.distances(robot, q, self_collision=False)  # nothing asked: nothing checked
     assert d.values.shape == (4, 0) and torch.isinf(d.min).all()
 
 
@@ -532,12 +534,43 @@ def test_srdf_argument_changes_the_pairs(panda):
         C.distances(panda, panda.sample(2), self_collision=[("panda_link3", "nope")])
 
 
-def test_sampling_filter_drops_pairs_never_in_contact(tmp_path):
+def test_pairs_never_seen_in_contact_stay_checked(tmp_path):
+    """Regression (the sampled "never in contact" filter): 500 random configurations never
+    bring the base and the tool together, but nothing proves they cannot meet, so the pair is
+    checked; the sample only reports it."""
     robot = difik.load(write_primitives(tmp_path))
     sp = C.self_pairs(robot, samples=500)
-    assert sp.counts == {"all": 3, "after_adjacent": 1, "after_disabled": 1, "after_never": 0,
-                         "after_always": 0}
-    assert sp.never == [("base", "tool")]
+    assert sp.counts == {"all": 3, "after_adjacent": 1, "after_disabled": 1,
+                         "after_out_of_reach": 1, "after_always": 1}
+    assert sp.never == [("base", "tool")] and sp.pairs == [("base", "tool")]
+    assert sp.out_of_reach == [] and sp.reach == C.PAIR_REACH
+    # and they do come within reach: the arm swung down puts the tool beside the base
+    q = torch.tensor([2.0, 0.0], dtype=torch.float64)
+    assert float(C.distances(robot, q).min) < 0.2
+
+
+def test_reach_bounds_are_lower_bounds_and_prove_far_pairs(tmp_path):
+    """reach_bounds never exceeds a sampled distance (it is a bound over every configuration),
+    and a pair it proves out of reach is left out; pairs that can meet are never proven."""
+    robot = difik.load(write_primitives(tmp_path))
+    far = PRIMITIVES_URDF.replace('<origin xyz="0 0 0.45"/>', '<origin xyz="0 0 1.5"/>')
+    path = tmp_path / "far.urdf"
+    path.write_text(far)
+    far_robot = difik.load(path)
+    sp = C.self_pairs(far_robot, samples=200)
+    assert sp.out_of_reach == [("base", "tool")] and sp.pairs == []
+    b = C.reach_bounds(far_robot, [("base", "tool")])
+    assert b[0] > C.PAIR_REACH
+    for r, pairs in ((robot, [("base", "tool")]), (far_robot, [("base", "tool")]),
+                     (difik.load("panda"), None), (difik.load("baxter_left"), None)):
+        if pairs is None:
+            sp = C.self_pairs(r)
+            pairs = sp.pairs + sp.out_of_reach
+        bound = C.reach_bounds(r, pairs)
+        q = r.sample(3000, torch.Generator().manual_seed(11))
+        d = C.distances(r, q, self_collision=pairs).values.amin(0).numpy()
+        assert (d >= bound - 1e-12).all()
+        assert np.isfinite(bound).all()
 
 
 # --------------------------------------------------------------------------------------------

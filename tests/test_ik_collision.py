@@ -324,3 +324,96 @@ def test_solve_casadi_bad_collision_arguments(panda, world):
         ik.solve_casadi(panda, {"panda_hand": T}, world=world)
     with pytest.raises(InvalidArgumentError, match="best_effort"):
         ik.solve_casadi(panda, T, world=world, rotation="best_effort")
+
+
+# --------------------------------------------------------------------------------------------
+# Honest verdicts: every pair that can touch, and no geometry is no answer
+# --------------------------------------------------------------------------------------------
+
+#: Baxter with its left gripper's right finger tip 18 mm inside the right gripper's base (coal
+#: on the meshes), every other pair clear on the spheres. 5000 random configurations never bring
+#: that pair into contact, so the old "never in contact" filter left it unchecked and this q
+#: passed as clear.
+BAXTER_CROSSED = [-0.469, -0.198, 0.98, -2.748, 2.391, -0.5, 1.846, 1.205, 0.02, -0.536, 0.049,
+                  -1.971, 2.069, -1.916, -0.661, 2.117, 0.008]
+CROSSED_PAIR = frozenset(("right_gripper_base_link", "l_gripper_r_finger_tip"))
+
+
+def _coal_pair(robot, q, a, b):
+    """coal's exact distance between the collision meshes of links ``a`` and ``b``."""
+    import pinocchio as pin
+
+    from difik.reference import Reference
+    from difik.urdf import example_robot_data_dir, quiet
+
+    ref = Reference(robot)
+    with quiet():
+        geom = pin.buildGeomFromUrdfString(ref.model, robot.urdf, pin.COLLISION, package_dirs=[
+            str(example_robot_data_dir().parent.parent)])
+    names = [ref.model.frames[g.parentFrame].name for g in geom.geometryObjects]
+    for i, n in enumerate(names):
+        for j, m in enumerate(names):
+            if n == a and m == b:
+                geom.addCollisionPair(pin.CollisionPair(i, j))
+    gd = pin.GeometryData(geom)
+    out = []
+    for qi in np.atleast_2d(np.asarray(q)):
+        pin.computeDistances(ref.model, ref.model.createData(), geom, gd, ref.q_pin(qi))
+        out.append(min(r.min_distance for r in gd.distanceResults))
+    return np.array(out)
+
+
+def test_baxter_crossed_grippers_are_checked_and_never_pass_as_clear():
+    """Regression (issue: 2 of 30 crossed-arm answers flagged success 4-6 mm inside the other
+    gripper): the pair stays checked, the crossed q is flagged, and answers to its own targets
+    that are flagged success are clear on the meshes."""
+    baxter = difik.load("baxter")
+    sp = difik.collision.self_pairs(baxter)
+    assert CROSSED_PAIR in {frozenset(p) for p in sp.never}  # the sample never saw it touch
+    assert CROSSED_PAIR in {frozenset(p) for p in sp.pairs}  # ... and it is checked
+    q = torch.tensor(BAXTER_CROSSED, dtype=torch.float64)
+    a, b = sorted(CROSSED_PAIR)
+    assert _coal_pair(baxter, q.numpy(), a, b)[0] < -0.015
+    res = difik.collision.distances(baxter, q, self_collision=True)
+    assert float(res.min) < 0 and frozenset(res.closest_pair) == CROSSED_PAIR
+    assert float(difik.collision.min_distance(baxter, q, self_collision=True,
+                                              hulls_below=0.0)) < 0
+    T = {f: baxter.fk(q, frame=f) for f in ("left_gripper", "right_gripper")}
+    sol = ik.solve(baxter, T, q0=q, self_collision=True, generator=gen(4))
+    d = difik.collision.min_distance(baxter, sol.q, self_collision=True, hulls_below=0.0)
+    assert bool(sol.success) == bool(d >= 0 and sol.pos_err.max() <= POS_TOL)
+    if bool(sol.success):
+        assert _coal_pair(baxter, sol.q.numpy(), a, b)[0] > 0
+
+
+def test_no_collision_geometry_is_an_error_not_a_success():
+    """A URDF without <collision> elements, asked to avoid a box its arm sits inside: every
+    entry point says there is nothing to check, naming the links, instead of success=True with
+    min_distance=inf."""
+    from difik.errors import MissingCollisionGeometryError
+
+    robot = difik.load("planar_2r")
+    assert robot.collision.links == []
+    box = difik.World().add_box("box", center=(0.0, 0.0, 0.0), size=(4.0, 4.0, 4.0))
+    q = robot.sample(3, gen(5))
+    T = robot.fk(q)
+    calls = [lambda: ik.solve(robot, T, world=box),
+             lambda: ik.solve(robot, T[0], world=box),
+             lambda: ik.solve(robot, T, self_collision=True),
+             lambda: difik.collision.min_distance(robot, q, world=box),
+             lambda: difik.collision.min_distance(robot, q, world=box, hulls_below=0.0),
+             lambda: difik.collision.distances(robot, q, self_collision=True),
+             lambda: ik.Tracker(robot, q[0], dt=0.01, world=box),
+             lambda: ik.solve_casadi(robot, T[:1], world=box)]
+    for call in calls:
+        with pytest.raises(MissingCollisionGeometryError, match="link1") as info:
+            call()
+        assert "link1" in info.value.links and isinstance(info.value, ValueError)
+    # without a collision request nothing changes
+    assert bool(ik.solve(robot, T, generator=gen(6)).success.all())
+
+
+def test_margin_beyond_the_proven_reach_is_refused(panda):
+    T = panda.fk(panda.sample(2, gen(7)))
+    with pytest.raises(InvalidArgumentError, match="PAIR_REACH"):
+        ik.solve(panda, T, self_collision=True, margin=difik.collision.PAIR_REACH)

@@ -717,6 +717,9 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         if not clear:
             raise InvalidArgumentError("margin= needs world= or self_collision=True (the "
                                        "clearance it keeps is from obstacles or between links)")
+        from ..collision import check_request
+
+        check_request(robot, world, self_collision, margin)
         if robot.floating or isinstance(target, dict) or q_ref is not None or \
                 rotation != "full":
             raise InvalidArgumentError(

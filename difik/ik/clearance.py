@@ -1703,6 +1703,9 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
             raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
     if not isinstance(self_collision, bool):
         raise InputTypeError(f"self_collision must be a bool, got {self_collision!r}")
+    from ..collision import check_request
+
+    check_request(robot, world, self_collision, margin)
     grads = [t for t in (target.values() if isinstance(target, dict) else [target])
              if isinstance(t, torch.Tensor) and t.requires_grad] + [
         t for t in (q_ref,) if isinstance(t, torch.Tensor) and t.requires_grad]

@@ -535,7 +535,10 @@ class Tracker:
         if world is not None or self_collision:
             from . import clearance
 
+            from ..collision import check_request
+
             self._margin = clearance._check_margin(margin)
+            check_request(robot, world, self_collision, self._margin)
             self._robot64 = robot.to(torch.float64, "cpu") if (
                 robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
             self._dist_fn = clearance.distance_function(self._robot64, world, self_collision)
