@@ -1,37 +1,72 @@
-"""Collision benchmark: difik's sphere model and collision-aware IK beside coal's exact meshes.
+"""Collision benchmark: difik's sphere model and collision-aware IK beside coal's exact meshes,
+on many scenes drawn at random, judged on the worst one.
 
-    python benchmarks/collision.py [--sections distances ik single casadi] [--n 400]
-                                   [--ik-n 300] [--jit eager|off|lazy] [--json out.json]
+    python benchmarks/collision.py [--sections distances scenes casadi] [--scenes KIND ...]
+                                   [--ik-n 100] [--single-n 40] [--n 400] [--casadi-n 20]
+                                   [--seed 0] [--threads 1] [--jit eager|off|lazy]
+                                   [--json out.json]
+    nice python benchmarks/collision.py --sections scenes --ik-n 60     # ~1-1.5 min here
 
-The reference is Pinocchio's geometry model of the same URDF on coal (hpp-fcl), which the ``pin``
-wheel ships: the URDF's collision meshes, exact distances (``pin.computeDistances``), the
-obstacles as coal shapes attached to the world, the self-collision pairs of
-``addAllCollisionPairs`` minus the SRDF's (``removeCollisionPairs``).
+The reference (:mod:`coal_reference`, class ``Coal``) is Pinocchio's geometry model of the same
+URDF on coal (hpp-fcl), which the ``pin`` wheel ships, for any robot difik loads by name: the
+URDF's collision meshes, exact distances (``pin.computeDistances``), every kind of obstacle of a
+``difik.World`` as coal shapes on the world (boxes, spheres, capsules, half-spaces; a point
+cloud as a ball on every point), paired with every link a coordinate moves; the self pairs of
+``addAllCollisionPairs`` minus the SRDF's (:func:`difik.collision.find_srdf`) minus the pairs of
+two links no coordinate moves.
 
-- ``distances``: ``--n`` random Panda configurations with a table (box), a post (box) and a ball
-  (sphere). difik's robot-world minimum distance must be <= coal's on every one (conservative)
-  and within 2 cm of it at the median (tight); of the configurations coal finds in
-  self-collision (its SRDF-filtered pairs), difik must flag >= 99%.
-- ``ik``: ``--ik-n`` Panda pose targets from configurations coal finds collision-free (half of
-  them with the hand low over the table), solved by ``difik.ik.solve`` without and with
-  ``world=, self_collision=True``: success, answers flagged success that coal finds in
-  collision (must be 0), inside the limits, time relative to the plain solve (goal <= 5x; the
-  medians of five interleaved runs of each).
-- ``single``: the same targets one call at a time (median; goal <= 5x a plain single call).
-- ``casadi``: ``solve_casadi`` with the same world on 20 targets (goal >= 95%, 0 dishonest):
-  IPOPT with hard clearance constraints on the sphere model.
+- ``distances``: ``--n`` random Panda configurations with the fixed table, post and ball
+  (``table_world``). difik's robot-world minimum distance must be <= coal's on every one
+  (conservative) and within 2 cm of it at the median (tight); of the configurations coal finds
+  in self-collision (its SRDF-filtered pairs), difik must flag >= 99%.
+- ``scenes``: one scene of each kind of ``--scenes`` (default all; :mod:`scenes`), drawn from
+  ``numpy.random.default_rng([seed + 10, kind])``. Each kind is a function of the generator
+  returning a robot, a ``difik.World`` and its parameters:
+
+  - ``table``: a Panda; a table top (centre, size drawn around (0.55, 0, 0.1), 0.6 x 1.0 x
+    0.04 m), a post of drawn width and height standing on it, a ball of radius 6-10 cm above.
+  - ``enclosure``: a Panda; an open bin (a floor and four walls, inner 30-45 x 30-50 cm,
+    12-25 cm deep, its floor 5-25 cm up) or a shelf (two sides, a back, 3-4 boards 22-32 cm
+    apart), 1-3 cm boards, at a drawn place and yaw in front of it; close targets have the hand
+    inside the bin or the shelf's lowest compartment.
+  - ``wall_cloud``: a UR5 over a floor (a half-space 0-5 cm under its base) beside a wall
+    (30-45 cm from its base axis, either side, yaw +-0.35 rad), and a cloud of 450 points
+    (radius 0.8-2 cm) on the surfaces of 1-3 clutter boxes (8-25 cm) away from the wall.
+  - ``second_robot``: a Panda facing a second arm (a UR5 or a Panda, 0.75-1.1 m away, drawn
+    bearing and yaw) standing still in a random configuration: capsules of a drawn radius
+    (5-8 cm) between its consecutive link origins (``Robot.fk`` of its chain), a ball on its
+    hand, a box for its base.
+  - ``baxter_arms``: Baxter, no obstacles, self-collision only; targets for both grippers
+    (``{"left_gripper": T_l, "right_gripper": T_r}``), close targets with the two arms within
+    8-12 cm of each other on coal's meshes (crossed, or the grippers together).
+
+  Targets (``--ik-n`` per scene): FK of random configurations that coal finds clear of the
+  world and of itself, half of them close (the hand's origin within 10 cm of an obstacle's
+  surface, or as above). Each scene's row: plain ``difik.ik.solve`` and collision-aware
+  ``difik.ik.solve(..., world=w, self_collision=True)`` success; successes coal finds in
+  collision ("dishonest"; the collision-aware goal is 0) and all answers coal finds in
+  collision; the batched time per target of each and their ratio (the medians of
+  ``TIME_REPS`` interleaved runs on the same targets and seeds); the first ``--single-n``
+  targets one call at a time (``solve(robot, T[i], ...)``, after an untimed pass over the same
+  targets), plain and collision-aware interleaved: the median and the MEAN time ratio, success
+  and dishonest answers. Then the goals, each judged on the WORST scene: 0 dishonest answers
+  anywhere (batched and single); >= 99% collision-aware success (batched and single); batched
+  ratio <= 5x (stretch <= 2x); single-call mean ratio <= 5x; PASS or FAIL each.
+- ``casadi``: ``solve_casadi`` with the fixed table world on ``--casadi-n`` Panda targets (goal
+  >= 95%, 0 dishonest): IPOPT with hard clearance constraints on the sphere model.
 
 Every collision-aware success is judged on the returned ``q`` by difik's model: the spheres,
 and where they are closer than the margin, coal on the convex hulls of the collision elements
-(the narrow phase, :mod:`difik.narrow`); coal then checks it on the meshes themselves
-("dishonest": a success coal finds in collision). The targets come from configurations coal
-finds clear on the meshes; the spheres enclose the meshes by ~1 cm, the hulls by a fraction of
-a millimetre, so a handful of targets may not be met on difik's model at all: the ``ik``
-section says how many failures difik proves out of reach on it, and the success among the
-targets whose source configuration is clear on it.
+(the narrow phase, :mod:`difik.narrow`); coal then checks it on the meshes themselves. The
+targets come from configurations coal finds clear on the meshes; the spheres enclose the
+meshes by ~1 cm, the hulls by a fraction of a millimetre, so a few targets may not be met on
+difik's model at all: ``clear-src`` says how many sources are clear on it and the success among
+those (a diagnosis; the goal counts every target).
 
-cuRobo publishes (GPU, Franka, batch of 100): collision-free IK in 2.73 ms at 100% against
-2.60 ms without collisions; quoted beside difik's CPU figures.
+Timings run on ``--threads`` torch threads (default 1) with ``DIFIK_SX_JIT=eager``; on a
+shared machine prefix ``nice`` and compare ratios, not milliseconds. cuRobo publishes (GPU,
+Franka, batch of 100): collision-free IK in 2.73 ms at 100% against 2.60 ms without collisions;
+quoted beside difik's CPU figures.
 """
 
 from __future__ import annotations
@@ -39,13 +74,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import numpy as np
 import torch
 
-import difik
-from difik import ik
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import difik  # noqa: E402
+from difik import ik  # noqa: E402
+
+from coal_reference import Coal  # noqa: E402,F401  (the reference; tests import it from here)
+from scenes import SCENES, draw_targets, fk_targets, target_row  # noqa: E402
 
 CUROBO = {"collision-free IK, batch 100 (GPU)": "2.73 ms, 100%",
           "IK without collisions, batch 100 (GPU)": "2.60 ms"}
@@ -59,70 +100,6 @@ def table_world():
     w.add_box("post", center=(0.45, -0.3, 0.35), size=(0.06, 0.06, 0.5))
     w.add_sphere("ball", center=(0.35, 0.35, 0.55), radius=0.08)
     return w
-
-
-class Coal:
-    """Pinocchio + coal on the robot's URDF: exact distances to the boxes and spheres of a
-    ``difik.World`` and between the SRDF-filtered self pairs."""
-
-    def __init__(self, robot, world):
-        import coal
-        import pinocchio as pin
-
-        from difik.reference import Reference
-        from difik.urdf import example_robot_data_dir, quiet
-
-        self.pin, self.ref = pin, Reference(robot)
-        model = self.ref.model
-        share = str(example_robot_data_dir().parent.parent)
-        with quiet():
-            self.geom = pin.buildGeomFromUrdfString(model, robot.urdf, pin.COLLISION,
-                                                    package_dirs=[share])
-        self.robot_geoms = list(range(len(self.geom.geometryObjects)))
-        # self pairs: all, minus the SRDF's
-        self.self_geom = self.geom.copy()
-        self.self_geom.addAllCollisionPairs()
-        srdf = example_robot_data_dir() / "panda_description" / "srdf" / "panda.srdf"
-        with quiet():
-            pin.removeCollisionPairs(model, self.self_geom, str(srdf))
-        self.self_data = pin.GeometryData(self.self_geom)
-        # the world: its obstacles on the universe joint, paired with every robot geometry
-        # whose link a coordinate moves (the base is not checked against the world, as in difik)
-        self.world_geom = self.geom.copy()
-        ids = []
-        from difik.world import Box, Sphere
-
-        for o in world:
-            if isinstance(o, Box):
-                shape, R = coal.Box(*map(float, o.size)), np.asarray(o.rotation, float)
-            elif isinstance(o, Sphere):
-                shape, R = coal.Sphere(float(o.radius)), np.eye(3)
-            else:
-                raise NotImplementedError(f"the coal reference takes boxes and spheres, not "
-                                          f"{type(o).__name__}")
-            go = pin.GeometryObject(o.name, 0, pin.SE3(R, np.asarray(o.center, float)), shape)
-            ids.append(self.world_geom.addGeometryObject(go))
-        fixed = {"panda_link0"}
-        for g in self.robot_geoms:
-            frame = model.frames[self.world_geom.geometryObjects[g].parentFrame].name
-            if self.world_geom.geometryObjects[g].parentJoint == 0 or frame in fixed:
-                continue
-            for o in ids:
-                self.world_geom.addCollisionPair(pin.CollisionPair(g, o))
-        self.world_data = pin.GeometryData(self.world_geom)
-        self.data = model.createData()
-
-    def _min(self, geom, gdata, q):
-        pin = self.pin
-        pin.computeDistances(self.ref.model, self.data, geom, gdata, self.ref.q_pin(q))
-        return min(r.min_distance for r in gdata.distanceResults)
-
-    def world_distance(self, q) -> np.ndarray:
-        return np.array([self._min(self.world_geom, self.world_data, qi) for qi in
-                         np.asarray(q)])
-
-    def self_distance(self, q) -> np.ndarray:
-        return np.array([self._min(self.self_geom, self.self_data, qi) for qi in np.asarray(q)])
 
 
 def section_distances(n: int, seed: int) -> dict:
@@ -188,76 +165,183 @@ def ik_targets(robot, world, n: int, seed: int):
     return q, robot.fk(q), coal_ref
 
 
-#: Timed repetitions of each batched solve (``ik`` section): the medians are compared.
+#: Timed repetitions of each batched solve (``scenes`` section): the medians are compared.
 TIME_REPS = 5
 
 
-def section_ik(n: int, seed: int, single_n: int) -> dict:
-    robot = difik.load("panda")
-    world = table_world()
-    q_true, T, coal_ref = ik_targets(robot, world, n, seed)
+_ROBOTS: dict = {}
+
+
+def _robot(name):
+    """One robot object per name for the whole run (difik caches its compiled solvers on it)."""
+    if name not in _ROBOTS:
+        _ROBOTS[name] = difik.load(name)
+    return _ROBOTS[name]
+
+
+def _coal_hit(ref, q) -> np.ndarray:
+    q = np.asarray(q)
+    return (ref.world_distance(q) <= 0) | (ref.self_distance(q) <= 0)
+
+
+def section_scene(kind: str, seed: int, n: int, single_n: int) -> dict:
+    """One scene of ``kind`` drawn from ``seed``: its targets solved without and with the
+    world and self-collision, in batches and one call at a time, judged by coal."""
+    t_start = time.perf_counter()
+    rng = np.random.default_rng([seed, list(SCENES).index(kind)])
+    name, world, desc = SCENES[kind](rng)
+    robot = _robot(name)
+    ref = Coal(robot, world)
+    g = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
+    q_src, near = draw_targets(robot, world, desc, ref, n, g)
+    T = fk_targets(robot, q_src, desc)
+    w = world if len(world) else None
+    aware = dict(world=w, self_collision=True)
+    t_targets = time.perf_counter() - t_start
+    s = seed + 1
+
+    def gen():
+        return torch.Generator().manual_seed(s)
+
     # warm-up on the same batch (both solvers build their row-count-specific maps once)
-    ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
-    ik.solve(robot, T, world=world, self_collision=True,
-             generator=torch.Generator().manual_seed(seed + 1))
-    out = {}
-    # timed TIME_REPS times, interleaved (the same answers each time: the same generator seed),
-    # the medians compared: one shot on this shared machine varies by 1.5x
+    ik.solve(robot, T, generator=gen())
+    ik.solve(robot, T, generator=gen(), **aware)
     tp, ts = [], []
-    for _ in range(TIME_REPS):
+    for _ in range(TIME_REPS):  # interleaved; the same answers each time (the same seed)
         t0 = time.perf_counter()
-        plain = ik.solve(robot, T, generator=torch.Generator().manual_seed(seed + 1))
+        plain = ik.solve(robot, T, generator=gen())
         tp.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        safe = ik.solve(robot, T, world=world, self_collision=True,
-                        generator=torch.Generator().manual_seed(seed + 1))
+        safe = ik.solve(robot, T, generator=gen(), **aware)
         ts.append(time.perf_counter() - t0)
     t_plain, t_safe = float(np.median(tp)), float(np.median(ts))
-    for name, res, t in (("plain", plain, t_plain), ("collision-aware", safe, t_safe)):
-        q = res.q.numpy()
-        cw, cs = coal_ref.world_distance(q), coal_ref.self_distance(q)
-        coal_hit = (cw <= 0) | (cs <= 0)
+    out = {"robot": name, "scene": kind, "n": n, "near": int(near.sum()),
+           "obstacles": len(world), "desc": {k: v for k, v in desc.items() if k != "arms"},
+           "coal_self_pairs": len(ref.self_pairs)}
+    for key, res, t in (("plain", plain, t_plain), ("aware", safe, t_safe)):
+        hit = _coal_hit(ref, res.q.numpy())
         ok = res.success.numpy()
-        out[name] = {"n": n, "success": float(ok.mean()), "coal_in_collision": int(coal_hit.sum()),
-                     "dishonest": int((ok & coal_hit).sum()),
-                     "low_over_table_in_collision": int(coal_hit[:n // 2].sum()),
-                     "inside_limits": bool(robot.within_limits(res.q).all()),
-                     "ms_per_target": 1e3 * t / n}
-    out["time_ratio"] = t_safe / t_plain
-    # why the collision-aware failures fail: the targets come from configurations clear on
-    # coal's meshes, but the spheres enclose the meshes by ~1 cm
-    d_src = difik.collision.min_distance(robot, q_true, world=world, self_collision=True,
+        out[key] = {"success": float(ok.mean()), "coal_in_collision": int(hit.sum()),
+                    "dishonest": int((ok & hit).sum()),
+                    "near_in_collision": int(hit[near].sum()),
+                    "inside_limits": bool(robot.within_limits(res.q).all()),
+                    "ms_per_target": 1e3 * t / n}
+    out["batch_ratio"] = t_safe / t_plain
+    # the targets whose source is clear on difik's own model (spheres, hulls where they touch)
+    d_src = difik.collision.min_distance(robot, q_src, world=w, self_collision=True,
                                          hulls_below=0.0)
     src_clear = (d_src >= 0).numpy()
     ok = safe.success.numpy()
-    proven = int(safe.extra.get("infeasible", 0))
-    out["analysis"] = {"source_clear_on_model": int(src_clear.sum()),
-                       "failures": int((~ok).sum()),
-                       "proven_out_of_reach": proven,
-                       "failures_with_clear_source": int((~ok & src_clear).sum()),
-                       "success_not_proven_out_of_reach": float(ok.sum() / max(n - proven, 1)),
-                       "success_clear_source": float(ok[src_clear].mean()),
-                       "repaired": int(safe.extra.get("repaired", 0)),
-                       "plain_too_close": int(safe.extra.get("in_collision_before", 0))}
-    # one call at a time
+    out["aware"].update({"source_clear_on_model": int(src_clear.sum()),
+                         "success_clear_source": float(ok[src_clear].mean())
+                         if src_clear.any() else float("nan"),
+                         "proven_out_of_reach": int(safe.extra.get("infeasible", 0))})
+    # one call at a time, plain and aware interleaved per target, after an untimed pass over
+    # the same targets (a call down a path not taken before compiles its kernels first with
+    # DIFIK_SX_JIT=eager: 0.5-1 s once per process, not what the ratio is about)
     k = min(single_n, n)
-    ms_p, ms_s, ok_s, hit_s = [], [], 0, 0
     for i in range(k):
+        ik.solve(robot, target_row(T, i))
+        ik.solve(robot, target_row(T, i), **aware)
+    ms_p, ms_s, q_s, ok_s = [], [], [], []
+    for i in range(k):
+        Ti = target_row(T, i)
         t0 = time.perf_counter()
-        ik.solve(robot, T[i])
+        ik.solve(robot, Ti)
         ms_p.append(1e3 * (time.perf_counter() - t0))
         t0 = time.perf_counter()
-        r = ik.solve(robot, T[i], world=world, self_collision=True)
+        r = ik.solve(robot, Ti, **aware)
         ms_s.append(1e3 * (time.perf_counter() - t0))
-        qi = r.q.numpy()[None]
-        hit = bool(coal_ref.world_distance(qi)[0] <= 0 or coal_ref.self_distance(qi)[0] <= 0)
-        ok_s += bool(r.success)
-        hit_s += bool(r.success) and hit
+        q_s.append(r.q.numpy())
+        ok_s.append(bool(r.success))
+    ok_s = np.array(ok_s)
+    hit_s = _coal_hit(ref, np.stack(q_s)) if k else np.zeros(0, bool)
+    ms_p, ms_s = np.array(ms_p), np.array(ms_s)
     out["single"] = {"n": k, "plain_ms_median": float(np.median(ms_p)),
-                     "safe_ms_median": float(np.median(ms_s)),
-                     "ratio": float(np.median(ms_s) / np.median(ms_p)),
-                     "success": ok_s / k, "dishonest": hit_s}
+                     "aware_ms_median": float(np.median(ms_s)),
+                     "plain_ms_mean": float(ms_p.mean()), "aware_ms_mean": float(ms_s.mean()),
+                     "aware_ms_max": float(ms_s.max()),
+                     "median_ratio": float(np.median(ms_s) / np.median(ms_p)),
+                     "mean_ratio": float(ms_s.mean() / ms_p.mean()),
+                     "success": float(ok_s.mean()), "dishonest": int((ok_s & hit_s).sum())}
+    out["wall_s"] = time.perf_counter() - t_start
+    out["targets_s"] = t_targets
     return out
+
+
+#: The goals, each judged on the worst scene: (name, per-scene value, worst of them, test).
+GOALS = (
+    ("0 dishonest (collision-aware answers flagged success that coal finds in collision)",
+     lambda r: r["aware"]["dishonest"] + r["single"]["dishonest"], max, lambda v: v == 0),
+    (">= 99% collision-aware success (targets from configurations clear on coal)",
+     lambda r: min(r["aware"]["success"], r["single"]["success"]), min, lambda v: v >= 0.99),
+    ("batched time, collision-aware / plain <= 5x", lambda r: r["batch_ratio"], max,
+     lambda v: v <= 5.0),
+    ("batched time, collision-aware / plain <= 2x (stretch)", lambda r: r["batch_ratio"], max,
+     lambda v: v <= 2.0),
+    ("single-call mean time, collision-aware / plain <= 5x",
+     lambda r: r["single"]["mean_ratio"], max, lambda v: v <= 5.0),
+)
+
+
+def _fmt_goal(i, v):
+    return f"{100 * v:.1f}%" if i == 1 else (f"{v:d}" if i == 0 else f"{v:.2f}x")
+
+
+def print_scenes(rows: list) -> dict:
+    print("Collision-aware IK by scene (targets: FK of configurations coal finds clear of the "
+          "world and of itself, half of them close; 1e-5 m / 1e-4 rad; ratios: "
+          "collision-aware / plain on the same targets):")
+    cols = (  # (width, header, second header line, the cell of a row)
+        (7, "robot", "", lambda r: r["robot"]),
+        (12, "scene", "", lambda r: r["scene"]),
+        (4, "n", "", lambda r: f"{r['n']}"),
+        (4, "near", "", lambda r: f"{r['near']}"),
+        (6, "plain", "succ", lambda r: f"{100 * r['plain']['success']:.1f}%"),
+        (6, "aware", "succ", lambda r: f"{100 * r['aware']['success']:.1f}%"),
+        (11, "clear-src", "n: succ", lambda r: f"{r['aware']['source_clear_on_model']}: "
+                                               f"{100 * r['aware']['success_clear_source']:.1f}%"),
+        (9, "dishonest", "pl/aw", lambda r: f"{r['plain']['dishonest']}/"
+                                            f"{r['aware']['dishonest']}"),
+        (7, "(hit)", "pl/aw", lambda r: f"{r['plain']['coal_in_collision']}/"
+                                        f"{r['aware']['coal_in_collision']}"),
+        (11, "batch ms/t", "pl/aw", lambda r: f"{r['plain']['ms_per_target']:.2f}/"
+                                              f"{r['aware']['ms_per_target']:.2f}"),
+        (7, "batch", "ratio", lambda r: f"{r['batch_ratio']:.2f}x"),
+        (6, "single", "n", lambda r: f"{r['single']['n']}"),
+        (12, "1-call ms", "med pl/aw", lambda r: f"{r['single']['plain_ms_median']:.2f}/"
+                                                 f"{r['single']['aware_ms_median']:.2f}"),
+        (7, "median", "ratio", lambda r: f"{r['single']['median_ratio']:.2f}x"),
+        (7, "mean", "ratio", lambda r: f"{r['single']['mean_ratio']:.2f}x"),
+        (6, "1-call", "succ", lambda r: f"{100 * r['single']['success']:.1f}%"),
+        (4, "dis", "", lambda r: f"{r['single']['dishonest']}"),
+        (5, "wall", "s", lambda r: f"{r['wall_s']:.0f}"),
+    )
+    left = 2  # robot, scene: left-aligned
+    for k in (1, 2):
+        print("  " + " ".join(f"{c[k]:{'<' if i < left else '>'}{c[0]}}"
+                              for i, c in enumerate(cols)))
+    for r in rows:
+        print("  " + " ".join(f"{c[3](r):{'<' if i < left else '>'}{c[0]}}"
+                              for i, c in enumerate(cols)))
+    print("  (clear-src: the targets whose source configuration is clear on difik's own model "
+          "too (spheres, hulls where they touch), and the collision-aware success among them; "
+          "dishonest: successes coal finds in collision, plain/aware; "
+          "(hit): answers coal finds in collision, plain/aware; batch ratio: medians of "
+          f"{TIME_REPS} interleaved runs)")
+    goals = {}
+    print("Goals, each judged on the worst scene:")
+    for i, (text, value, worst, test) in enumerate(GOALS):
+        vals = [value(r) for r in rows]
+        v = worst(vals)
+        tied = [r["scene"] for r, x in zip(rows, vals) if x == v]
+        at = "every scene" if len(tied) == len(rows) > 1 else ", ".join(tied)
+        ok = bool(test(v))
+        goals[text] = {"pass": ok, "worst": v, "worst_scene": at,
+                       "per_scene": {r["scene"]: x for r, x in zip(rows, vals)}}
+        print(f"  {'PASS' if ok else 'FAIL'}  {text}: worst {_fmt_goal(i, v)} ({at})")
+    print()
+    return goals
 
 
 def section_casadi(n: int, seed: int) -> dict:
@@ -289,13 +373,19 @@ def section_casadi(n: int, seed: int) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sections", nargs="+", default=["distances", "ik", "single", "casadi"],
-                    choices=["distances", "ik", "single", "casadi"])
+    ap.add_argument("--sections", nargs="+", default=["distances", "scenes", "casadi"],
+                    choices=["distances", "scenes", "casadi"])
+    ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES),
+                    help="scene kinds of the scenes section (default: all)")
     ap.add_argument("--n", type=int, default=400, help="configurations of the distance check")
-    ap.add_argument("--ik-n", type=int, default=300, help="IK targets")
-    ap.add_argument("--single-n", type=int, default=100, help="targets solved one per call")
+    ap.add_argument("--ik-n", type=int, default=100, help="IK targets per scene (batched)")
+    ap.add_argument("--single-n", type=int, default=40,
+                    help="of them, the targets solved one per call, per scene")
     ap.add_argument("--casadi-n", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (default 1: reproducible timings on a shared "
+                         "machine)")
     ap.add_argument("--json")
     ap.add_argument("--jit", choices=["eager", "off", "lazy"], default="eager",
                     help="DIFIK_SX_JIT for the solves (as benchmarks/ik.py): eager compiles the "
@@ -303,11 +393,12 @@ def main(argv=None):
                          "before they run, where a C compiler exists")
     args = ap.parse_args(argv)
     os.environ["DIFIK_SX_JIT"] = args.jit
-    torch.set_num_threads(1)
-    report = {}
-    print(f"difik collision benchmark: torch {torch.__version__}, one thread, "
-          f"DIFIK_SX_JIT={args.jit}; the reference is coal on the URDF's collision meshes "
-          f"(exact); load {os.getloadavg()[0]:.2f} at the start\n")
+    torch.set_num_threads(args.threads)
+    report = {"threads": torch.get_num_threads(), "jit": args.jit, "seed": args.seed}
+    t_run = time.perf_counter()
+    print(f"difik collision benchmark: torch {torch.__version__}, {torch.get_num_threads()} "
+          f"thread(s), DIFIK_SX_JIT={args.jit}, seed {args.seed}; the reference is coal on the "
+          f"URDF's collision meshes (exact); load {os.getloadavg()[0]:.2f} at the start\n")
     if "distances" in args.sections:
         d = report["distances"] = section_distances(args.n, args.seed)
         print(f"Distances, {d['n']} random Panda configurations, table + post + ball:")
@@ -324,38 +415,16 @@ def main(argv=None):
               f"{100 * d['false_alarms']:.1f}% of the others")
         print(f"  time per configuration: difik {d['ms_per_config_difik']:.3f} ms (batched), "
               f"coal {d['ms_per_config_coal']:.2f} ms\n")
-    if "ik" in args.sections or "single" in args.sections:
-        r = report["ik"] = section_ik(args.ik_n, args.seed + 10, args.single_n
-                                      if "single" in args.sections else 1)
-        print(f"Collision-free IK, Panda, {args.ik_n} targets from collision-free configurations "
-              "(half with the hand low over the table), 1e-5 m / 1e-4 rad:")
-        print(f"  {'':18s} {'success':>8s} {'coal: in collision':>19s} {'dishonest':>10s} "
-              f"{'inside limits':>14s} {'ms/target':>10s}")
-        for name in ("plain", "collision-aware"):
-            v = r[name]
-            print(f"  {name:18s} {100 * v['success']:7.1f}% {v['coal_in_collision']:19d} "
-                  f"{v['dishonest']:10d} {str(v['inside_limits']):>14s} "
-                  f"{v['ms_per_target']:10.3f}")
-        print(f"  time, collision-aware / plain: {r['time_ratio']:.2f}x (goal <= 5x; medians of "
-              f"{TIME_REPS} interleaved runs)")
-        a = r["analysis"]
-        print(f"  the collision-aware failures ({a['failures']}): {a['proven_out_of_reach']} "
-              "proven out of reach on difik's model (the links rigid with the hand in an "
-              "obstacle at the target pose, on the hulls), "
-              f"{a['failures_with_clear_source']} with a source configuration clear on "
-              f"difik's model ({a['source_clear_on_model']} of {args.ik_n} sources are: spheres, "
-              "and the hulls where the spheres touch)")
-        print(f"  success among targets not proven out of reach: "
-              f"{100 * a['success_not_proven_out_of_reach']:.1f}%; among targets whose source "
-              f"is clear on difik's model: {100 * a['success_clear_source']:.1f}%; "
-              f"{a['plain_too_close']} plain answers too close on the spheres, "
-              f"{a['repaired']} repaired")
-        if "single" in args.sections:
-            s = r["single"]
-            print(f"  one call at a time ({s['n']} targets): plain {s['plain_ms_median']:.3f} ms, "
-                  f"collision-aware {s['safe_ms_median']:.3f} ms median ({s['ratio']:.2f}x, goal "
-                  f"<= 5x), success {100 * s['success']:.1f}%, dishonest {s['dishonest']}")
-        print()
+    if "scenes" in args.sections:
+        rows = []
+        for kind in args.scenes:
+            rows.append(section_scene(kind, args.seed + 10, args.ik_n, args.single_n))
+            r = rows[-1]
+            print(f"  ({r['scene']}: {r['robot']}, {r['obstacles']} obstacles, {r['near']} close "
+                  f"targets, targets drawn in {r['targets_s']:.0f} s, scene {r['wall_s']:.0f} s)",
+                  flush=True)
+        report["scenes"] = rows
+        report["goals"] = print_scenes(rows)
     if "casadi" in args.sections:
         try:
             c = report["casadi"] = section_casadi(args.casadi_n, args.seed + 20)
@@ -370,10 +439,20 @@ def main(argv=None):
         except (TypeError, NotImplementedError, difik.errors.DifikError) as exc:
             print(f"solve_casadi with collisions: not available ({exc})\n")
     print("cuRobo (published, GPU): " + "; ".join(f"{k}: {v}" for k, v in CUROBO.items()))
+    report["wall_s"] = time.perf_counter() - t_run
+    print(f"(wall time {report['wall_s']:.0f} s; load {os.getloadavg()[0]:.2f} at the end)")
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=1)
+            json.dump(report, fh, indent=1, default=_json_default)
     return report
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON: {type(o).__name__}")
 
 
 if __name__ == "__main__":
