@@ -358,13 +358,13 @@ class SphereKinematics:
         self.sphere_anchor = model.sphere_anchor.cpu().numpy()
         q = self._q = ca.SX.sym("q", n)
         fk = [sx.frame_kinematics(robot64, a)(q) for a in model.anchor_frames]
-        # per anchor [R | p] row-major (12 numbers): the centres are one matrix product with
-        # the model's lift, in numpy (cheaper than 143 centres in the SX machine)
+        # per anchor [R | p] row-major (12 numbers): the centres are posed from them in numpy
+        # (cheaper than 143 centres in the SX machine)
         self._top = ca.vertcat(*[ca.vec(ca.horzcat(o[1], o[0]).T) for o in fk]) if fk else \
             ca.SX(0, 1)
         self._P = ca.vertcat(*[o[0] for o in fk]) if fk else ca.SX(0, 1)
         self._JA = ca.vertcat(*[ca.vec(o[2].T) for o in fk]) if fk else ca.SX(0, 1)
-        self._lift = model._lift.cpu().double().numpy()  # (4 A, S)
+        self._local1 = np.c_[model._local_np, np.ones(len(model._local_np))]  # (S, 4)
         self._positions = _Mapped(ca.Function("difik_anchors", [q], [self._top]),
                                   "clearance_anchors")
         self._tasks: dict = {}
@@ -372,8 +372,8 @@ class SphereKinematics:
     def centres(self, top: np.ndarray) -> np.ndarray:
         """``top (R, 12 A)`` (each anchor's ``[R | p]`` row-major) -> centres ``(R, S, 3)``."""
         R = top.shape[0]
-        T = top.reshape(R, self.A, 3, 4).transpose(0, 2, 1, 3).reshape(R, 3, 4 * self.A)
-        return np.ascontiguousarray((T @ self._lift).transpose(0, 2, 1))
+        T = top.reshape(R, self.A, 3, 4)[:, self.sphere_anchor]  # (R, S, 3, 4): its anchor's
+        return np.ascontiguousarray(np.einsum("rsij,sj->rsi", T, self._local1))
 
     def positions(self, q: np.ndarray) -> np.ndarray:
         """``q (R, dof)`` -> sphere centres ``(R, S, 3)`` in the base frame [m]."""
@@ -554,6 +554,7 @@ class PairSet:
         self.la = np.array([model.link_index(a) for a, _ in self_pairs], dtype=np.int64)
         self.lb = np.array([model.link_index(b) for _, b in self_pairs], dtype=np.int64)
         self.Gls = len(self_pairs)
+        self.self_names = tuple(self_pairs)
         parent = np.array(parent, dtype=np.int64)
         self.child_pad = _pad_groups(parent, self.Gls, -1)
         # link-level ids (the narrow phase's unit): the self link pairs, then (moving link,
@@ -1734,6 +1735,8 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
     pairs = _pair_set(robot, world, self_collision)
     q = plain.q.detach().reshape(-1, dof).cpu().double().numpy()
     N = q.shape[0]
+    frames = list(target.keys()) if isinstance(target, dict) else None
+    q = _clear_hold(robot, frames, q, pairs, margin)
     nar = _narrow(robot, kin, pairs)
     measure = _measure(pairs, nar, kin, margin)
     dmin = pairs.min(kin.positions(q)) if N else np.zeros(0)
@@ -1776,6 +1779,78 @@ def solve(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, 
                     rot_err=rot_err, iterations=plain.iterations, pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra,
                     min_distance=dmin_t)
+
+
+#: Values per coordinate the clear hold tries (:func:`_clear_hold`), and the largest group.
+HOLD_GRID, HOLD_MAX_COORDS = 65, 2
+
+
+def _internal_groups(robot, frames, pairs: "PairSet") -> list:
+    """The self pairs whose two links move relative to each other only through coordinates
+    that move no target (a gripper's fingers against each other): ``[(coords, pair names)]``,
+    grouped by those coordinates (at most :data:`HOLD_MAX_COORDS` of them)."""
+    from . import numerical
+
+    unused = numerical.unused_coordinates(robot, frames)
+    if not unused.any() or not pairs.Gls:
+        return []
+    model, t = robot.collision, robot.tree
+    path = {}
+    groups: dict = {}
+    for a, b in pairs.self_names:
+        for n in (a, b):
+            if n not in path:
+                path[n] = set(t.joint_path(t.frame_names.index(model.anchor[n])))
+        coords = frozenset(int(t.joint_coord[j]) for j in path[a] ^ path[b])
+        if coords and len(coords) <= HOLD_MAX_COORDS and all(unused[c] for c in coords):
+            groups.setdefault(coords, []).append((a, b))
+    return [(np.array(sorted(c)), tuple(p)) for c, p in groups.items()]
+
+
+def _clear_hold(robot, frames, q: np.ndarray, pairs: "PairSet", margin: float) -> np.ndarray:
+    """``q`` with the coordinates that move no target changed where they alone put two links
+    closer than ``margin`` (the fingers of a closed gripper, on the spheres): set to the values
+    nearest the held ones that clear those pairs on the spheres by ``margin + 1 mm``, found
+    once per robot, targets' frames, pairs and margin on a grid of the group's range. Such
+    pairs depend on nothing else, so the targets' errors are unchanged and the repair loop
+    does not have to open every answer's gripper itself."""
+    from .. import collision
+
+    if not len(q):
+        return q
+    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {}).setdefault("clear_hold", {})
+    key = (tuple(frames) if frames is not None else None, id(pairs), float(margin))
+    plan = cache.get(key)
+    if plan is None:
+        plan = []
+        lo, hi = robot.lower.cpu().double().numpy(), robot.upper.cpu().double().numpy()
+        for coords, names in _internal_groups(robot, frames, pairs):
+            axes = np.meshgrid(*[np.linspace(lo[c], hi[c], HOLD_GRID) for c in coords],
+                               indexing="ij")
+            grid = np.stack([a.ravel() for a in axes], -1)
+            Q = np.repeat(q[:1], len(grid), 0)
+            Q[:, coords] = grid
+            d = collision.distances(robot, torch.as_tensor(Q, dtype=robot.dtype),
+                                    self_collision=list(names)).min
+            plan.append((coords, names, grid[d.cpu().double().numpy() >= margin + 1e-3]))
+        cache[key] = plan
+        while len(cache) > 16:
+            cache.pop(next(iter(cache)))
+    if not plan:
+        return q
+    out = None
+    for coords, names, clear in plan:
+        if not len(clear):
+            continue
+        d = collision.distances(robot, torch.as_tensor(q, dtype=robot.dtype),
+                                self_collision=list(names)).min.cpu().double().numpy()
+        rows = np.flatnonzero(~(d >= margin))
+        if not len(rows):
+            continue
+        out = q.copy() if out is None else out
+        gap = ((q[rows][:, None, coords] - clear[None]) ** 2).sum(-1)
+        out[np.ix_(rows, coords)] = clear[gap.argmin(1)]
+    return q if out is None else out
 
 
 def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, weights, world,
