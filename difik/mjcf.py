@@ -47,9 +47,10 @@ What becomes what:
   URDFs; ``robot.ee`` the default frame). ``base=`` a body: the tree below it, fixed (the free
   body's name: the floating robot). ``base="world"`` on a model with free bodies leaves them out
   (props of a scene). ``floating=False`` fixes a free body at the origin.
-- Not for MJCF robots (yet): ``robot.collision`` and the viewer read URDF geometry, and
-  :mod:`difik.reference` builds Pinocchio from URDF text; :func:`check_against_mujoco` (and
-  ``difik check robot.xml``) is their reference.
+- ``robot.collision`` reads MuJoCo's compiled collision geoms (:mod:`difik.mjcf_collision`).
+  Not for MJCF robots (yet): the viewer reads URDF geometry, and :mod:`difik.reference` builds
+  Pinocchio from URDF text; :func:`check_against_mujoco` (and ``difik check robot.xml``) is
+  their reference.
 
 Typical use::
 
