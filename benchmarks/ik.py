@@ -28,7 +28,7 @@ Sections (``--sections``, default all; e.g. ``--sections single tracking`` for a
 - ``sizes``: the cost per target of one cold-start Panda solve against the batch size, from a
   single ``(4, 4)`` target to 5000, and which loop ran (no cliff where the loops hand over).
 - ``compiled``: one target per call on the SX loop's two backends in one process, CasADi's
-  virtual machine against the compiled C of :mod:`difik.ik.jit` (Panda pose, Baxter's two
+  virtual machine against the compiled C of :mod:`difik.jit` (Panda pose, Baxter's two
   grippers, SO-101 best effort, the G1's feet and hands from its neutral, the Tracker's tick on
   the Panda circle), alternating; medians, compile times, and whether the answers are identical.
 
@@ -545,12 +545,13 @@ def compiled_problems(n: int, seed: int) -> dict:
 
 def compiled(n: int, seed: int, reps: int) -> dict:
     """One target per call on the SX loop's two backends in one process: CasADi's virtual
-    machine and the compiled C of :mod:`difik.ik.jit` (the same kernels, targets and random
+    machine and the compiled C of :mod:`difik.jit` (the same kernels, targets and random
     streams), alternating ``reps`` times; medians over every call. The answers must be
     identical (q, iterations)."""
     import numpy as np
 
-    from difik.ik import jit, sx
+    from difik import jit
+    from difik.ik import sx
 
     out = {}
     for name, (robot, targets, kw) in compiled_problems(n, seed).items():

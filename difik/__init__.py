@@ -19,7 +19,8 @@ from .errors import (
     UnsupportedJointError,
     URDFParseError,
 )
-from .robot import Robot, load
+from .load import load
+from .robot import Robot
 from .urdf import known_names as known_robots
 from .world import World
 

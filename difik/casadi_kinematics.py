@@ -207,6 +207,25 @@ def symbolic_kinematics(robot_or_spec, name: str = "chain", frame: str | None = 
     )
 
 
+def frame_function(robot, frame: str):
+    """``casadi.Function q -> (p, R, J)`` of ``frame`` (a link of ``robot``) over the robot's
+    coordinates: a chain's own spec for its end effector, else the frame's chain of the tree,
+    mimic joints folded."""
+    from .errors import InvalidArgumentError
+
+    ca = import_casadi()
+    sk = None
+    if frame == robot.ee:
+        try:
+            robot.spec  # a chain whose joints are the coordinates
+            sk = symbolic_kinematics(robot)
+        except InvalidArgumentError:
+            sk = None
+    if sk is None:
+        sk = symbolic_kinematics(robot, frame=frame)
+    return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+
+
 def evaluate_numeric(fun, q) -> np.ndarray:
     """Evaluate a ``q (dof,) -> (r, c)`` CasADi Function on ``q (*batch, dof)``: ``(*batch, r, c)``,
     float64 numpy (one ``map`` call over the batch)."""

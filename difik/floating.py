@@ -29,7 +29,8 @@ import torch
 
 from .errors import InvalidArgumentError, ShapeError
 from .geometry import skew as _skew
-from .robot import Robot
+from .robot import Robot, as_device
+from .urdf import ChainSpec, TreeSpec
 
 BASE_COORDS = ("base_x", "base_y", "base_z", "base_qx", "base_qy", "base_qz", "base_qw")
 
@@ -424,3 +425,16 @@ def _homogeneous(R: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     bottom = torch.zeros(*R.shape[:-2], 1, 4, dtype=R.dtype, device=R.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], -2)
+
+
+def make_robot(tree: TreeSpec, urdf: str, name: str, dtype=torch.float64, device="cpu",
+               chain_spec: ChainSpec | None = None, urdf_path: str | None = None,
+               floating: bool = False, source_format: str = "urdf") -> "Robot":
+    """The :class:`Robot` over ``tree`` (fixed base), or over ``tree`` on a free-flyer root
+    (``floating=True``: :class:`difik.floating.FloatingRobot`). ``urdf`` is the source text
+    (URDF, or MJCF when ``source_format="mjcf"``), ``urdf_path`` its file."""
+    kw = dict(tree=tree, urdf=urdf, name=name, dtype=dtype, device=as_device(device),
+              chain_spec=chain_spec, urdf_path=urdf_path, source_format=source_format)
+    if floating:
+        return FloatingRobot(**kw)
+    return Robot(**kw)

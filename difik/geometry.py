@@ -7,6 +7,7 @@ accurate near 0 and near pi, unlike ``acos`` of the trace (whose float error nea
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .errors import InputTypeError, InvalidTargetError, ShapeError
@@ -159,3 +160,14 @@ def as_target(target, dtype: torch.dtype, device, name: str = "target", kind: st
         if bottom.numel() and float(bottom.abs().max()) > ORTHONORMAL_TOL:
             raise InvalidTargetError(f"{name} bottom row must be [0, 0, 0, 1]")
     return t, kind
+
+
+def nearest_turn(q, q_ref, lo, hi):
+    """``q`` moved, element by element, by the multiple of 2 pi that brings it closest to
+    ``q_ref`` while staying inside ``[lo, hi]`` (the distance is separable and convex in the
+    multiple, so the clamped rounding is the optimum). For revolute angles, in which FK is 2
+    pi-periodic: it changes no pose."""
+    two_pi = 2.0 * np.pi
+    k = np.round((q_ref - q) / two_pi)
+    k = np.clip(k, np.ceil((lo - q) / two_pi - 1e-12), np.floor((hi - q) / two_pi + 1e-12))
+    return q + two_pi * k

@@ -726,7 +726,7 @@ def load(source, ee: str | None = None, base: str | None = None, dtype=None, dev
     """
     import torch
 
-    from .robot import make_robot
+    from .floating import make_robot
 
     src = compile_source(source)
     mt = build_tree(src.model, ee=ee, base=base, floating=floating,

@@ -55,7 +55,7 @@ import numpy as np
 
 from .errors import InvalidArgumentError, MJCFError
 from .mjcf import _model_and_tree, _pose, model_names, mujoco_module
-from .shapes import Shape
+from .shapes import Placement, Shape
 
 __all__ = ["adjacent_groups", "collision_geoms", "collision_shapes", "disabled_pairs",
            "is_mjcf_robot", "placements", "rigid_groups"]
@@ -273,9 +273,8 @@ def collision_shapes(robot) -> dict[str, list[Shape]]:
 
 
 def placements(robot) -> dict:
-    """Every included body's :class:`difik.collision.Placement` (anchor frame, ``T_anchor_body``
+    """Every included body's :class:`difik.shapes.Placement` (anchor frame, ``T_anchor_body``
     4x4, whether a coordinate moves it); see the module docstring."""
-    from .collision import Placement
 
     bd = _bodies(robot)
     return {bd.names.body[b]: Placement(bd.anchor[b], bd.T[b], bd.moving[b])

@@ -266,7 +266,7 @@ def load(chain, ee: str | None = None, base: str | None = None,
     tree; ``ee``/``base`` as in :func:`difik.load`."""
     from pytorch_kinematics.chain import SerialChain
 
-    from .robot import make_robot
+    from .floating import make_robot
     from .urdf import build_chain_spec, build_tree_spec
 
     model, top = chain_model(chain)

@@ -84,3 +84,13 @@ def ellipsoid_triangles(semi_axes, subdivisions: int = 2) -> np.ndarray:
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     d = np.abs((n * P[:, 0]).sum(-1)).min()  # the closest face plane to the centre
     return P * (1.0 / d) * (1.0 + 1e-12) * abc
+
+
+@dataclass(frozen=True, eq=False)
+class Placement:
+    """Where a link sits: rigidly on ``anchor`` (one of ``robot.frames``) at ``T_anchor_link``;
+    ``moving`` if a coordinate moves the anchor."""
+
+    anchor: str
+    T_anchor_link: np.ndarray = field(repr=False)
+    moving: bool

@@ -1,11 +1,12 @@
-"""The broad phase and the hinges in C (difik.ik.cnear) against their numpy versions."""
+"""The broad phase and the hinges in C (difik.collision.cnear) against their numpy versions."""
 
 import numpy as np
 import pytest
 import torch
 
 import difik
-from difik.ik import clearance, cnear
+from difik.collision import cnear, cpu
+from difik.ik import clearance
 from difik.ik.numerical import IKOptions
 
 pytestmark = pytest.mark.skipif(not cnear.available(), reason="no C compiler")
@@ -34,8 +35,8 @@ def panda():
 def test_near_in_c_finds_the_pairs_and_distances_of_numpy(panda, scene):
     world = {"every kind": world_of_every_kind(), "no world": None,
              "world only": world_of_every_kind(), "empty world": difik.World()}[scene]
-    pairs = clearance._pair_set(panda, world, scene != "world only")
-    kin = clearance._kinematics(panda)
+    pairs = cpu._pair_set(panda, world, scene != "world only")
+    kin = cpu._kinematics(panda)
     X = kin.positions(panda.sample(200, torch.Generator().manual_seed(1)).numpy())
     c = cnear.make(pairs)
     assert c is not None
@@ -54,13 +55,13 @@ def test_near_in_c_finds_the_pairs_and_distances_of_numpy(panda, scene):
 
 def test_hinges_in_c_equal_the_numpy_gradients(panda):
     world = world_of_every_kind()
-    pairs = clearance._pair_set(panda, world, True)
-    kin = clearance._kinematics(panda)
+    pairs = cpu._pair_set(panda, world, True)
+    kin = cpu._kinematics(panda)
     q = panda.sample(60, torch.Generator().manual_seed(2)).numpy()
     T = panda.fk(torch.from_numpy(q)).numpy()
     tgt = np.zeros((60, 12))
     tgt[:, :3], tgt[:, 3:] = T[:, :3, 3], T[:, :3, :3].reshape(60, 9)
-    task = kin.task([None], ["pose"], [1.0], 1.0)
+    task = clearance.task_rows(kin, [None], ["pose"], [1.0], 1.0)
     loop = clearance._Repair(task, pairs, IKOptions(), 0.0, 0.05, 10.0, panda.lower.numpy(),
                              panda.upper.numpy())
     assert pairs.compiled() is not None
@@ -78,9 +79,9 @@ def test_hinges_in_c_equal_the_numpy_gradients(panda):
 def test_the_numpy_search_without_c(panda, monkeypatch):
     monkeypatch.setenv("DIFIK_CNEAR", "0")
     monkeypatch.setattr(cnear, "_lib", None)
-    pairs = clearance.PairSet(clearance._kinematics(panda).robot.collision, None,
+    pairs = cpu.PairSet(cpu._kinematics(panda).robot.collision, None,
                               tuple(difik.collision.self_pairs(panda).pairs))
     assert cnear.make(pairs) is None
-    X = clearance._kinematics(panda).positions(panda.sample(5).numpy())
+    X = cpu._kinematics(panda).positions(panda.sample(5).numpy())
     np.testing.assert_array_equal(pairs.near(X)[0], pairs.near_numpy(X)[0])
     monkeypatch.setattr(cnear, "_lib", None)  # (the next test builds it again)

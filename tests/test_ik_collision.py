@@ -161,10 +161,11 @@ def _every_kind_world():
 def test_cpu_sphere_model_is_the_torch_model(panda):
     """Sphere centres (SX), least distances (numpy, broad phase) and the near pairs against
     difik.collision in float64; pair gradients against finite differences."""
+    from difik.collision import cpu
     from difik.ik import clearance as C
 
     w = _every_kind_world()
-    kin, ps = C._kinematics(panda), C._pair_set(panda, w, True)
+    kin, ps = cpu._kinematics(panda), cpu._pair_set(panda, w, True)
     q = panda.sample(400, gen(11))
     X = kin.positions(q.numpy())
     assert np.allclose(X, panda.collision.sphere_positions(q).numpy(), rtol=0, atol=1e-14)
@@ -179,7 +180,7 @@ def test_cpu_sphere_model_is_the_torch_model(panda):
         assert np.allclose(dd, V[ri, k], rtol=0, atol=0)
         assert np.allclose(dm, np.minimum(V.min(1), thr), rtol=0, atol=0)
     # gradients of the near pairs (self and world) by central differences
-    task = kin.task([None], ["pose"], [1.0], 0.3)
+    task = C.task_rows(kin, [None], ["pose"], [1.0], 0.3)
     tgt = np.zeros((20, 12))
     _, _, Xr, P, JA = task(q[:20].numpy(), tgt)
     ri, k = np.nonzero(ps.values(Xr) < 0.05)
@@ -235,6 +236,7 @@ def test_the_proofs_never_rule_out_a_target_with_a_clear_configuration(panda, wo
     """Soundness of the two proofs (pinned spheres, the last joint's sweep): targets of
     configurations clear on the sphere model, the hand low over the table, are never ruled
     out, whatever the plain answer."""
+    from difik.collision import cpu
     from difik.ik import clearance as C
     from difik.ik import numerical
 
@@ -250,7 +252,7 @@ def test_the_proofs_never_rule_out_a_target_with_a_clear_configuration(panda, wo
     plain = ik.solve(panda, T, generator=gen(15))
     problem = numerical.build_problem(panda, T)
     opt = numerical._DEFAULT_OPTIONS
-    kin, ps = C._kinematics(panda), C._pair_set(panda, world, True)
+    kin, ps = cpu._kinematics(panda), cpu._pair_set(panda, world, True)
     qa = plain.q.numpy()
     idx = np.arange(len(qa))
     tgt = C._target_rows(problem, idx)[0]

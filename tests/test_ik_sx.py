@@ -504,9 +504,9 @@ def test_the_two_loops_take_the_same_steps(robots):
     torch.testing.assert_close(res.iterations, it_torch, rtol=0, atol=0)
 
 
-# -- the compiled backend (difik.ik.jit): the same answers as the VM, and the VM as the fallback
+# -- the compiled backend (difik.jit): the same answers as the VM, and the VM as the fallback
 
-from difik.ik import jit
+from difik import jit
 
 needs_cc = pytest.mark.skipif(jit.compiler() is None or jit.mode() == "off",
                               reason="no C compiler (or DIFIK_SX_JIT=0): the VM alone")

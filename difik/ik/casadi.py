@@ -103,7 +103,7 @@ import torch
 
 from ..casadi_kinematics import import_casadi, symbolic_kinematics
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
-from ..geometry import as_target
+from ..geometry import as_target, nearest_turn
 from . import implicit
 from .result import IKResult, evaluate
 
@@ -481,7 +481,7 @@ class CasadiClearanceIK:
 
     def __init__(self, robot, kind: str, options: CasadiOptions, world, self_pairs):
         from ..casadi_kinematics import symbolic_kinematics as sym_fk
-        from .clearance import _kinematics
+        from ..collision.cpu import _kinematics
 
         base = self.base = build_casadi_ik(robot, kind, options)
         ca = self._ca = base._ca
@@ -569,17 +569,6 @@ def build_casadi_clearance_ik(robot, world=None, self_collision: bool = True, ki
 
 def _wrap(a):
     return np.remainder(a + np.pi, 2 * np.pi) - np.pi
-
-
-def nearest_turn(q, q_ref, lo, hi):
-    """``q`` moved, element by element, by the multiple of 2 pi that brings it closest to
-    ``q_ref`` while staying inside ``[lo, hi]`` (the distance is separable and convex in the
-    multiple, so the clamped rounding is the optimum). For revolute angles, in which FK is 2
-    pi-periodic: it changes no pose."""
-    two_pi = 2.0 * np.pi
-    k = np.round((q_ref - q) / two_pi)
-    k = np.clip(k, np.ceil((lo - q) / two_pi - 1e-12), np.floor((hi - q) / two_pi + 1e-12))
-    return q + two_pi * k
 
 
 def joint_distance(robot, q, q_ref) -> torch.Tensor:
@@ -703,7 +692,7 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
                              f"{type(robot).__name__}")
     clear = world is not None or self_collision is not False
     if clear or margin != 0.0:
-        from .clearance import _check_margin
+        from ..collision.cpu import _check_margin
 
         margin = _check_margin(margin)
         if world is not None:
@@ -813,7 +802,7 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
              "solves": torch.as_tensor(n_solves).reshape(batch)}
     min_distance = None
     if clear:  # measured on the sphere model at the returned q
-        from .clearance import measure_function
+        from ..collision.cpu import measure_function
 
         qm = q.detach().reshape(n, dof).cpu().double().numpy()
         dm = measure_function(robot, world, self_collision, margin)(qm)
@@ -842,7 +831,7 @@ def _clear_answers(robot, prob, opt, targets, kind, q_out, status, iterations, n
     """The answers of :func:`solve_casadi` kept ``margin`` clear (its docstring): ``q_out`` and
     the per-target records are updated in place for the targets that needed the constrained
     NLP; returns the sphere-model clearance of every answer and which were constrained."""
-    from .clearance import _kinematics, _pair_set, measure_function
+    from ..collision.cpu import _kinematics, _pair_set, measure_function
 
     kin, pairs = _kinematics(robot), _pair_set(robot, world, self_collision)
     measure = measure_function(robot, world, self_collision, margin)
@@ -981,7 +970,7 @@ def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, 
 
     def near_ref(q):
         """The copy of q nearest to q_ref: each revolute joint at its 2 pi copy closest to
-        q_ref inside its limits (:func:`nearest_turn`). Exact: it changes no pose."""
+        q_ref inside its limits (:func:`difik.geometry.nearest_turn`). Exact: it changes no pose."""
         with np.errstate(invalid="ignore"):
             return np.where(revolute, nearest_turn(q, q_ref, lo, hi), q)
 

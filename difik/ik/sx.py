@@ -11,7 +11,7 @@ symbolic chain per target frame, stacked for several frames, trees and mimic joi
 unrolled over a block of iterations and mapped over the rows. CasADi evaluates it in its SX
 virtual machine (the PyPI wheel alone), through its buffer interface on numpy memory: ~2000
 instructions, 3-10 us (the machine's phase) per row and iteration on Panda, one call per block.
-Where a C compiler exists, :mod:`difik.ik.jit` compiles the single iteration, the seeds'
+Where a C compiler exists, :mod:`difik.jit` compiles the single iteration, the seeds'
 evaluation and the errors (CasADi's code generation, a disk cache, in the background once a
 kernel has been used for a while) and the blocks chain the compiled iteration: the same
 operations in the same order, 3-7x faster a row (:attr:`Kernel.backend` says which runs).
@@ -56,7 +56,8 @@ import types
 import numpy as np
 
 from ..errors import InvalidArgumentError
-from . import jit, seeds
+from .. import jit
+from . import seeds
 
 #: The step rule's constants (the PyTorch loop of :mod:`difik.ik.numerical` has the same ones).
 #: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
@@ -685,7 +686,7 @@ class Kernel:
                 self._blocks["first", i] = ca.Function(f"ik_first{i}", ins, [x])
         self._maps = {}
         self._local = threading.local()
-        # compiled C where a compiler exists (difik.ik.jit): the iteration, the seeds'
+        # compiled C where a compiler exists (difik.jit): the iteration, the seeds'
         # evaluation and the errors; the blocks chain them (the same operations as the VM's
         # unrolled blocks, in the same order)
         self.jit = jit.Library("ik", {"ik_iteration": self._one, "ik_evaluate": self._evaluate,
@@ -705,7 +706,7 @@ class Kernel:
 
     def jit_poll(self, vm_s: float = 0.0):
         """Between solves: switch to the compiled functions once they are loaded; count
-        ``vm_s`` seconds spent in the VM towards the compile (:meth:`difik.ik.jit.Library.spent`)."""
+        ``vm_s`` seconds spent in the VM towards the compile (:meth:`difik.jit.Library.spent`)."""
         lib = self.jit
         if self._c is None and not self._force_vm:
             if vm_s:
@@ -715,7 +716,7 @@ class Kernel:
 
     @property
     def backend(self) -> str:
-        """``"c"`` (compiled, :mod:`difik.ik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
+        """``"c"`` (compiled, :mod:`difik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
         return "vm" if self._c is None else "c"
 
     def use_backend(self, backend: str) -> bool:
@@ -995,25 +996,14 @@ def _restricted(ca, fk, dof: int, coords):
 
 
 def frame_kinematics(robot, frame):
-    """``casadi.Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates (a chain's
-    own spec for its end effector, else the frame's chain of the tree, mimic joints folded)."""
-    from ..casadi_kinematics import import_casadi, symbolic_kinematics
-
-    ca = import_casadi()
+    """``casadi.Function q -> (p, R, J)`` of ``frame`` over the robot's coordinates: the centre
+    of mass (:mod:`difik.ik.com`), or a link (:func:`difik.casadi_kinematics.frame_function`)."""
+    from ..casadi_kinematics import frame_function
     from . import com
 
     if com.is_com(robot, frame):
         return com.symbolic(robot, frame)
-    sk = None
-    if frame == robot.ee:
-        try:
-            robot.spec  # a chain whose joints are the coordinates
-            sk = symbolic_kinematics(robot)
-        except InvalidArgumentError:
-            sk = None
-    if sk is None:
-        sk = symbolic_kinematics(robot, frame=frame)
-    return ca.Function("fkj", [sk.q], [sk.p, sk.R, sk.J])
+    return frame_function(robot, frame)
 
 
 def kernels(robot) -> list:

@@ -41,7 +41,7 @@ kept when it lowers ``|e|^2`` (the posture iteration: when ``|e|`` stays within
 
 The whole tick (the evaluation at ``q_prev`` and two iterations, the answer's errors) is one CasADi
 SX function evaluated by CasADi's virtual machine on preallocated numpy memory (the machinery of
-:mod:`difik.ik.sx`), or its compiled C where a C compiler exists (:mod:`difik.ik.jit`: the same
+:mod:`difik.ik.sx`), or its compiled C where a C compiler exists (:mod:`difik.jit`: the same
 answers, loaded from the disk cache or compiled in the background once the tracker has run a
 while); further single iterations run only when the answer is not yet within the tolerances and
 the last one made progress (``max_iterations`` in all).
@@ -71,7 +71,7 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
 from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
-from . import jit
+from .. import jit
 from .result import IKResult
 from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_kinematics
 
@@ -327,7 +327,7 @@ class _Program:
         self.out["rows"] = np.zeros(self.m * (n + 1) + 1 + 2 * F)
         self.ptol, self.rtol = opt.pos_tol, opt.rot_tol
         self.judged = [k == "pose" and not b for k, b in zip(kinds, best)]
-        # compiled C where a compiler exists (difik.ik.jit), the VM until it is loaded
+        # compiled C where a compiler exists (difik.jit), the VM until it is loaded
         self.jit = jit.Library("tracker", {"tracker_" + k: f for k, f in self.fn.items()})
         self._c, self._force_vm = None, False
         self._bind(self.fn)
@@ -346,7 +346,7 @@ class _Program:
 
     @property
     def backend(self) -> str:
-        """``"c"`` (compiled, :mod:`difik.ik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
+        """``"c"`` (compiled, :mod:`difik.jit`) or ``"vm"`` (CasADi's virtual machine)."""
         return "vm" if self._c is None else "c"
 
     def use_backend(self, backend: str) -> bool:
@@ -533,15 +533,14 @@ class Tracker:
         self._programs = {}
         self._dist_fn = None
         if world is not None or self_collision:
-            from . import clearance
+            from ..collision import check_request, cpu
+            from ..collision.distances import distance_function
 
-            from ..collision import check_request
-
-            self._margin = clearance._check_margin(margin)
+            self._margin = cpu._check_margin(margin)
             check_request(robot, world, self_collision, self._margin)
             self._robot64 = robot.to(torch.float64, "cpu") if (
                 robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
-            self._dist_fn = clearance.distance_function(self._robot64, world, self_collision)
+            self._dist_fn = distance_function(self._robot64, world, self_collision)
         elif margin != 0.0:
             raise InvalidArgumentError("margin= needs world= or self_collision=True")
         self._mu0 = float(opt.damping)

@@ -117,7 +117,7 @@ def checkpoint_robot(path, ckpt: dict):
     ``base``), else from its name; the first whose fingerprint is the checkpoint's. Raises
     CheckpointError when none is."""
     from ..errors import DifikError  # noqa: PLC0415
-    from ..robot import load  # noqa: PLC0415
+    from ..load import load  # noqa: PLC0415
 
     info = ckpt["robot"]
     name, want = info.get("name"), info["fingerprint"]

@@ -58,7 +58,7 @@ def pretrained(name: str, kind: str = "ik", robot=None, device=None):
     """
     path = pretrained_path(name, kind)
     if robot is None:
-        from ..robot import load  # noqa: PLC0415
+        from ..load import load  # noqa: PLC0415
 
         robot = load(name)
     from .checkpoint import load_model  # noqa: PLC0415

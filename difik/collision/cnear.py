@@ -7,7 +7,7 @@ size: ~1 ms for a call on two configurations, ~6 ms on 144, and ~40% of a collis
 ``solve``. Here the same search is one C loop per configuration (the world: a ball per link,
 then the link's spheres; for link pairs a ball per link, per cluster of its spheres, then the
 sphere pairs), compiled once with the system's compiler into the cache of
-:mod:`difik.ik.jit` (``near-<hash>.so``: ~0.6 s once per machine, on the first collision-aware
+:mod:`difik.jit` (``near-<hash>.so``: ~0.6 s once per machine, on the first collision-aware
 call) and called through ctypes. The penalty loop's hinges (every close sphere pair's gradient
 in ``q`` through its anchor's Jacobian, summed into each row's normal equations) are a second C
 function of the same library (:meth:`CNear.hinges`).
@@ -30,7 +30,7 @@ import threading
 
 import numpy as np
 
-from . import jit
+from .. import jit
 
 SOURCE = r"""
 #include <math.h>

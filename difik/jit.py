@@ -49,6 +49,8 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
+
 ENV = "DIFIK_SX_JIT"
 #: The optimisation level: ``-O2`` for libraries of up to :data:`O2_MAX` instructions, ``-O1``
 #: above. Measured here (gcc 12, a row's iteration against the VM's; compile time on a busy
@@ -175,7 +177,7 @@ class Library:
         generator: 0.01 s for a Panda kernel, 0.25 s for Baxter's two grippers); the source is
         dropped once the library is loaded or has failed."""
         if self._src is None:
-            from ..casadi_kinematics import import_casadi
+            from .casadi_kinematics import import_casadi
 
             ca = import_casadi()
             cc = compiler()
@@ -259,7 +261,7 @@ class Library:
             self.start()
 
     def _load(self):
-        from ..casadi_kinematics import import_casadi
+        from .casadi_kinematics import import_casadi
 
         ca = import_casadi()
         h = self._source()[1]
@@ -369,3 +371,74 @@ def _stop():
             shutil.rmtree(d, ignore_errors=True)
         except Exception:  # noqa: BLE001, S110 - best effort at exit
             pass
+
+
+# --------------------------------------------------------------------------------------------
+# One function mapped over the rows of numpy arrays
+# --------------------------------------------------------------------------------------------
+
+
+def _bucket(R: int) -> int:
+    """The row count a mapped function is built for (a few sizes serve every count)."""
+    if R <= 8:
+        return R
+    if R <= 64:
+        return -(-R // 8) * 8
+    if R <= 512:
+        return -(-R // 32) * 32
+    return -(-R // 128) * 128
+
+
+class Mapped:
+    """A CasADi Function of one row (column-vector inputs, one column-vector output) evaluated
+    over the rows of numpy arrays through its buffer interface, as :class:`difik.ik.sx.Rows`
+    does: the map over a bucket of row counts (:func:`_bucket`) and its buffers are made once
+    (per thread) and reused, so a call costs the arithmetic and a copy in and out. Compiled to
+    C where a compiler exists, as the SX loop's functions are (this module: the disk
+    cache, the background compile past :data:`COMPILE_AFTER_S` in the VM,
+    ``DIFIK_SX_JIT``); the VM until then, and for good without a compiler."""
+
+    def __init__(self, f, name: str):
+        self.f = f
+        self.widths = [int(f.size1_in(i)) for i in range(f.n_in())]
+        self.out_width = int(f.size1_out(0))
+        self._local = threading.local()
+        self._fname = f.name()
+        self.lib = Library(name, {self._fname: f})
+        self._c = None  # the compiled Function in use (None: the VM)
+        m = mode()
+        if m != "off" and (self.lib.start(wait=True) if m == "eager" else self.lib.cached()):
+            self._c = self.lib.functions[self._fname]
+
+    def __call__(self, *args) -> np.ndarray:
+        R = args[0].shape[0]
+        if R == 0:
+            return np.zeros((0, self.out_width))
+        if self._c is None and self.lib.state == "built" and self.lib.poll() is not None:
+            self._c = self.lib.functions[self._fname]  # compiled meanwhile: switch over
+        c = self._c
+        B = _bucket(R)
+        cache = self._local.__dict__.setdefault("ws", {})
+        ws = cache.get((B, c is not None))
+        if ws is None:
+            f = self.f if c is None else c
+            fm = f.map(B) if B > 1 else f
+            ins = [np.zeros((B, w)) for w in self.widths]
+            out = np.zeros((B, self.out_width))
+            buf, trigger = fm.buffer()
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            buf.set_res(0, memoryview(out))
+            ws = cache[B, c is not None] = (ins, out, buf, trigger)  # (keeps the binding)
+            if len(cache) > 48:
+                cache.pop(next(iter(cache)))
+        ins, out, _, trigger = ws
+        for a, x in zip(ins, args):
+            a[:R] = x
+        if c is None:
+            t0 = time.perf_counter()
+            trigger()
+            self.lib.spent(time.perf_counter() - t0)
+        else:
+            trigger()
+        return out[:R].copy()
