@@ -740,7 +740,7 @@ def load(source, ee: str | None = None, base: str | None = None, dtype=None, dev
                        source_format="mjcf")
     # the compiled model and the mapping, for check_against_mujoco (robot.to() drops them; they
     # are rebuilt from urdf_path / urdf then)
-    object.__setattr__(robot, "_mjcf", (src.model, mt))
+    robot.data.memo["mjcf"] = (src.model, mt)
     return robot
 
 
@@ -750,7 +750,7 @@ def load(source, ee: str | None = None, base: str | None = None, dtype=None, dev
 
 
 def _model_and_tree(robot, model=None):
-    cached = robot.__dict__.get("_mjcf")
+    cached = robot.data.memo.get("mjcf")
     if model is None and cached is not None:
         return cached
     if model is None:
@@ -894,7 +894,7 @@ def check_against_mujoco(robot, n: int = 100, seed: int = 0, model=None) -> dict
 
     r64 = robot.to(dtype=torch.float64, device="cpu")
     ref = MuJoCoReference(r64, model=model if model is not None else
-                          (robot.__dict__.get("_mjcf") or (None,))[0])
+                          (robot.data.memo.get("mjcf") or (None,))[0])
     g = torch.Generator().manual_seed(seed)
     q = r64.sample(n, generator=g) if not ref.floating else _floating_sample(r64, n, g)
     frames = list(r64.frames)

@@ -83,7 +83,7 @@ def _compiled(robot):
         raise InvalidArgumentError(f"robot {robot.name!r} was not loaded from an MJCF "
                                    f"(source_format={getattr(robot, 'source_format', None)!r})")
     key = (robot.fingerprint, robot.urdf_path, hashlib.sha256(robot.urdf.encode()).hexdigest())
-    cached = robot.__dict__.get("_mjcf")
+    cached = robot.data.memo.get("mjcf")
     if cached is not None:
         if len(_COMPILED) > 64:
             _COMPILED.clear()
@@ -118,7 +118,7 @@ class _Bodies:
 
 
 def _bodies(robot) -> _Bodies:
-    hit = robot.__dict__.get("_mjcf_bodies")
+    hit = robot.data.memo.get("mjcf_bodies")
     if hit is not None:
         return hit
     mujoco = mujoco_module()
@@ -179,7 +179,7 @@ def _bodies(robot) -> _Bodies:
         if not (int(model.geom_contype[g]) | int(model.geom_conaffinity[g])) and g not in explicit:
             continue  # visual only
         out.geoms.setdefault(b, []).append(g)
-    robot.__dict__["_mjcf_bodies"] = out
+    robot.data.memo["mjcf_bodies"] = out
     return out
 
 
@@ -253,7 +253,7 @@ def collision_geoms(robot) -> dict[str, list[int]]:
 
 
 def _shape_cached(robot, bd, g):
-    cache = robot.__dict__.setdefault("_mjcf_shapes", {})
+    cache = robot.data.memo.setdefault("mjcf_shapes", {})
     if g not in cache:
         cache[g] = _geom_shape(bd.model, bd.names, g)
     return cache[g]

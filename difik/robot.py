@@ -39,6 +39,35 @@ from .errors import (AmbiguousEndEffectorError, InputTypeError, InvalidArgumentE
 from .kinematics import SOA_MIN_BATCH, Kernel, TreeKernel, empty_output
 from .urdf import ChainSpec, MimicJoint, TreeSpec, parse_urdf
 
+class RobotData:
+    """What difik computes once per robot and keeps, beside the model as Pinocchio keeps ``Data``
+    beside ``Model``: ``robot.data``. Built on first use; a robot from :meth:`Robot.to` starts a
+    fresh one (its tensors have another dtype or device).
+
+    Attributes:
+        collision: the :class:`difik.collision.CollisionModel` (``robot.collision``), or None.
+        ik: the solvers' caches by key: compiled SX kernels and seed tables
+            (:mod:`difik.ik.sx`, :mod:`difik.ik.seeds`), the sphere kinematics and pair sets of
+            the CPU distances (:mod:`difik.collision.cpu`), the clear holds
+            (:mod:`difik.ik.clearance`).
+        memo: values derived from the model once: limits and masks as numpy
+            (:mod:`difik.ik.numerical`), mass tables (:meth:`Robot.com`), a floating robot's
+            lifted fixed-base robot (:mod:`difik.ik.floating`), MuJoCo's compiled model and
+            bodies (:mod:`difik.mjcf`, :mod:`difik.mjcf_collision`).
+    """
+
+    __slots__ = ("collision", "ik", "memo")
+
+    def __init__(self):
+        self.collision = None
+        self.ik: dict = {}
+        self.memo: dict = {}
+
+    def __repr__(self) -> str:
+        return (f"RobotData(collision={'fitted' if self.collision is not None else None}, "
+                f"{len(self.ik)} ik caches, {len(self.memo)} memos)")
+
+
 #: Builds ``robot.collision`` (a :class:`difik.collision.CollisionModel`); set by
 #: :mod:`difik.collision` when it is imported (``import difik`` does), so that the robot model
 #: does not import the collision layer above it.
@@ -214,11 +243,19 @@ class Robot:
         """The links' collision spheres (:class:`difik.collision.CollisionModel`), fitted to the
         URDF's ``<collision>`` elements on first use and kept (a robot from ``to()`` reuses the
         fit)."""
-        model = self.__dict__.get("_collision")
-        if model is None:
-            model = COLLISION_MODEL(self)
-            object.__setattr__(self, "_collision", model)
-        return model
+        data = self.data
+        if data.collision is None:
+            data.collision = COLLISION_MODEL(self)
+        return data.collision
+
+    @property
+    def data(self) -> RobotData:
+        """The robot's :class:`RobotData` (its caches), created on first use."""
+        data = self.__dict__.get("_data")
+        if data is None:
+            data = RobotData()
+            object.__setattr__(self, "_data", data)
+        return data
 
     @property
     def velocity_limits(self) -> torch.Tensor:
@@ -634,7 +671,7 @@ class Robot:
         indices), ``m`` (their masses), ``c`` ((K, 3) their centres of mass in frame
         coordinates), ``c_fixed`` ((3,) the mass-weighted sum ``sum m p`` of what no coordinate
         moves, base frame), ``total`` [kg], ``bad`` (links with a negative or non-finite mass)."""
-        tab = self.__dict__.get("_mass_np")
+        tab = self.data.memo.get("mass_np")
         if tab is not None:
             return tab
         t = self.tree
@@ -681,7 +718,7 @@ class Robot:
         tab = dict(frames=tuple(int(i) for i in idx), m=m[idx],
                    c=mc[idx] / m[idx, None] if len(idx) else np.zeros((0, 3)),
                    c_fixed=c_fixed, total=float(m.sum()), bad=bad)
-        object.__setattr__(self, "_mass_np", tab)
+        self.data.memo["mass_np"] = tab
         return tab
 
     def _com_tensors(self) -> dict:
@@ -696,7 +733,7 @@ class Robot:
         ``Msub`` (n,) the subtree's weight, ``rev`` (n,) revolute, ``S`` (n, dof) the coordinate
         map (mimic multipliers); ``joints`` False where a joint owns no frame (then the
         Jacobian sums the frames' point Jacobians)."""
-        hit = self.__dict__.get("_com_t")
+        hit = self.data.memo.get("com_t")
         if hit is not None:
             return hit
         tab = self._mass_table()
@@ -745,7 +782,7 @@ class Robot:
                        rev=torch.as_tensor([ty != "prismatic" for ty in t.joint_types],
                                            device=self.device),
                        S=torch.as_tensor(S, **kw))
-        object.__setattr__(self, "_com_t", out)
+        self.data.memo["com_t"] = out
         return out
 
     def _com(self, q, want_jac: bool):

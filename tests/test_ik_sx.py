@@ -341,7 +341,7 @@ def test_a_single_targets_seed_lookup_is_the_batch_lookup(robots):
 
     robot = robots("panda")
     ik.solve(robot, robot.fk(robot.sample(1, gen(40)))[0])
-    table = robot.__dict__["_difik_ik_fk_cache"]["seed_table"]
+    table = robot.data.ik["seed_table"]
     T = robot.fk(robot.sample(40, gen(41))).numpy()
     T[30:, :3, 3] += 5.0
     for i in range(40):

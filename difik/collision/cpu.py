@@ -606,7 +606,7 @@ def _pad_groups(seg: np.ndarray, G: int, pad: int) -> np.ndarray:
 
 def _kinematics(robot) -> SphereKinematics:
     """The robot's :class:`SphereKinematics` (cached on it; built from a float64 CPU copy)."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     kin = cache.get("clearance_spheres")
     if kin is None:
         r64 = robot if (robot.dtype == torch.float64 and robot.device.type == "cpu") else \
@@ -618,7 +618,7 @@ def _kinematics(robot) -> SphereKinematics:
 def _pair_set(robot, world, self_collision: bool) -> PairSet:
     """The :class:`PairSet` of a world and the robot's pairs (cached on the robot while the
     world is unchanged)."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     sets = cache.setdefault("clearance_pairs", {})
     key = (id(world), None if world is None else world._version, bool(self_collision))
     hit = sets.get(key)

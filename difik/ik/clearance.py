@@ -327,7 +327,7 @@ def _rigid_with(robot, frame) -> set:
     """The collision links rigid with ``frame`` (no coordinate moves them relative to it: the
     links past the last joint of a chain), found numerically over a few configurations (cached
     on the robot)."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     key = ("clearance_rigid", frame)
     hit = cache.get(key)
     if hit is None:
@@ -481,7 +481,7 @@ def _swing(robot, frame):
     links between the chain's last two joints), found numerically (cached): ``(coordinate,
     scale, offset, revolute, P_last, links)`` (the joint takes ``scale q + offset``, ``P_last``
     the chain's constant transform after it), or None."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     key = ("clearance_swing", frame)
     if key in cache:
         return cache[key]
@@ -1102,7 +1102,7 @@ def _clear_hold(robot, frames, q: np.ndarray, pairs: "PairSet", margin: float) -
 
     if not len(q):
         return q
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {}).setdefault("clear_hold", {})
+    cache = robot.data.ik.setdefault("clear_hold", {})
     key = (tuple(frames) if frames is not None else None, id(pairs), float(margin))
     plan = cache.get(key)
     if plan is None:

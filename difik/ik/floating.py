@@ -90,7 +90,7 @@ def lifted_tree(tree):
 
 def lifted(robot):
     """The fixed-base robot the solvers see for the floating ``robot`` (cached on it)."""
-    L = robot.__dict__.get("_lifted")
+    L = robot.data.memo.get("lifted")
     if L is None:
         from ..robot import Robot
 
@@ -98,7 +98,7 @@ def lifted(robot):
         L = Robot(tree=lifted_tree(robot.tree), urdf=robot.urdf, name=robot.name + " (lifted)",
                   dtype=robot.dtype, device=robot.device, urdf_path=robot.urdf_path,
                   source_format=robot.source_format)
-        object.__setattr__(robot, "_lifted", L)
+        robot.data.memo["lifted"] = L
     return L
 
 

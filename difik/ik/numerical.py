@@ -447,7 +447,7 @@ def solve_options(options, overrides: dict, generator, q0, q_ref) -> IKOptions:
 def unused_coordinates(robot, frames) -> np.ndarray:
     """``(dof,)`` bool: the coordinates that move none of ``frames`` (None: the end effector)."""
     key = tuple(frames) if frames is not None else (robot.ee,)
-    cache = robot.__dict__.setdefault("_unused_coords", {})
+    cache = robot.data.memo.setdefault("unused_coords", {})
     hit = cache.get(key)
     if hit is None:
         from .com import is_com
@@ -466,7 +466,7 @@ def _unused_np(robot, frames):
     """``(mask, neutral)`` as numpy of the coordinates that move none of ``frames`` (None: the
     end effector) and the neutral configuration, or None when every coordinate moves one
     (cached on the robot)."""
-    held = robot.__dict__.setdefault("_unused_held_np", {})
+    held = robot.data.memo.setdefault("unused_held_np", {})
     key = tuple(frames) if frames is not None else None
     if key not in held:
         unused = unused_coordinates(robot, frames)
@@ -482,7 +482,7 @@ def _hold_unused(robot, result, start, frames, batch):
     them at (a two-hand solve must not move the feet). Exact: those coordinates move none of
     the targets, so the errors and ``success`` stand. (:func:`_solve_plain` holds them the
     same way, in numpy.)"""
-    held = robot.__dict__.setdefault("_unused_held", {})
+    held = robot.data.memo.setdefault("unused_held", {})
     key = (tuple(frames) if frames is not None else None, result.q.dtype, result.q.device)
     if key not in held:  # _unused_np's mask and neutral posture, as tensors once
         h = _unused_np(robot, frames)
@@ -741,7 +741,7 @@ def frame_groups(robot, frames) -> list | None:
     groups' problems are independent: their least-squares costs, ``q_ref`` distances and
     best-effort rotations add up over disjoint coordinates, so each is solved alone
     (a target whose one hand is solved keeps that hand while the other restarts)."""
-    cache = robot.__dict__.setdefault("_difik_frame_groups", {})
+    cache = robot.data.memo.setdefault("frame_groups", {})
     key = tuple(frames)
     if key in cache:
         return cache[key]
@@ -770,12 +770,12 @@ def frame_groups(robot, frames) -> list | None:
 def _limits_np(robot):
     """``lower, upper, continuous, any continuous, the seeds' draw bounds``
     (:func:`difik.ik.seeds.draw_bounds`) of a CPU robot as numpy (cached on it)."""
-    v = robot.__dict__.get("_difik_limits_np")
+    v = robot.data.memo.get("limits_np")
     if v is None:
         cont = robot.continuous.detach().cpu().numpy().astype(bool)
         lo = robot.lower.detach().cpu().double().numpy()
         hi = robot.upper.detach().cpu().double().numpy()
-        v = robot.__dict__["_difik_limits_np"] = (lo, hi, cont, bool(cont.any()),
+        v = robot.data.memo["limits_np"] = (lo, hi, cont, bool(cont.any()),
                                                   draw_bounds(lo, hi))
     return v
 
@@ -784,14 +784,14 @@ def _turns(robot):
     """``(mask, lower, upper)`` (numpy, over the coordinates) of the revolute joints whose range
     spans more than a turn (UR5, xArm: +-2 pi) and that no mimic joint follows: FK is 2
     pi-periodic in each of them. None where there are none (cached on the robot)."""
-    v = robot.__dict__.get("_difik_turns", False)
+    v = robot.data.memo.get("turns", False)
     if v is False:
         lo, hi = _limits_np(robot)[:2]
         followed = {m.master for m in robot.mimic}
         mask = np.array([t == "revolute" and b - a > 2 * math.pi and name not in followed
                          for t, a, b, name in zip(robot.joint_types, lo.tolist(), hi.tolist(),
                                                   robot.joint_names)])
-        v = robot.__dict__["_difik_turns"] = (mask, lo, hi) if mask.any() else None
+        v = robot.data.memo["turns"] = (mask, lo, hi) if mask.any() else None
     return v
 
 

@@ -110,7 +110,7 @@ def fk_function(robot, frames=None):
     kernel in numpy for a serial chain whose joints are the coordinates, else the robot's torch
     kernel (trees, several frames, mimic joints)."""
     key = ("_difik_ik_fk", None if frames is None else tuple(frames))
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     fn = cache.get(key)
     if fn is not None:
         return fn
@@ -247,7 +247,7 @@ class SeedTable:
 
 def seed_table(robot, fkc):
     """The robot's :class:`SeedTable` (cached on it)."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     t = cache.get("seed_table")
     if t is None:
         t = cache["seed_table"] = SeedTable(robot, fkc)

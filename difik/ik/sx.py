@@ -882,7 +882,7 @@ def groups_kernel(robot, opt, groups, frames, kinds, weights, ref=False) -> Grou
     key = ("sx", "groups", ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping,
            opt.max_step, opt.ref_gain, opt.seed_iterations, tuple(frames), tuple(kinds),
            tuple(weights))
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     k = cache.get(key)
     if k is None:
         kerns = [kernel(robot, True, opt, ref=ref, frames=[frames[i] for i in g],
@@ -1013,7 +1013,7 @@ def kernels(robot) -> list:
 
     if getattr(robot, "floating", False):
         robot = floating.lifted(robot)
-    cache = robot.__dict__.get("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     return [k for key, k in cache.items() if isinstance(key, tuple) and key and key[0] == "sx"]
 
 
@@ -1027,7 +1027,7 @@ def kernel(robot, pose: bool, opt, ref: bool, frames=None, kinds=None, weights=N
     key = ("sx", pose, ref, opt.pos_tol, opt.rot_tol, opt.rot_weight, opt.damping, opt.max_step,
            opt.ref_gain, opt.seed_iterations, layout, best,
            None if coords is None else tuple(np.asarray(coords).tolist()))
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     k = cache.get(key)
     if k is None:
         k = cache[key] = Kernel(robot, pose, opt, ref, frames, kinds, weights, best, coords)
@@ -1058,7 +1058,7 @@ class FramesTable:
     frame's chain moves start mid-range."""
 
     def __init__(self, robot, frames, kinds):
-        cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+        cache = robot.data.ik
         self.tables, self.coords, self.kinds = [], [], list(kinds)
         from . import com
 
@@ -1094,7 +1094,7 @@ class FramesTable:
 
 def frames_table(robot, frames, kinds) -> FramesTable:
     """The :class:`FramesTable` of these frames (cached on the robot; each frame's table once)."""
-    cache = robot.__dict__.setdefault("_difik_ik_fk_cache", {})
+    cache = robot.data.ik
     key = ("frames_table", tuple(frames), tuple(kinds))
     t = cache.get(key)
     if t is None:
