@@ -133,7 +133,8 @@ def test_tracker_moves_the_elbow_out_of_an_obstacle_in_the_null_space(panda):
     for k in range(80):
         res = tr.step(T)
         assert bool(((res.q - q_prev).abs() <= vmax + 1e-12).all())
-        d = float(difik.collision.min_distance(panda, res.q, world=w, self_collision=False))
+        d = float(difik.collision.min_distance(panda, res.q, world=w, self_collision=False,
+                                               hulls_below=0.0))  # solve's verdict
         assert float(res.min_distance) == pytest.approx(d, abs=1e-12)
         assert not bool(res.success) or d >= 0
         q_prev = res.q
@@ -419,3 +420,41 @@ def test_margin_beyond_the_proven_reach_is_refused(panda):
     T = panda.fk(panda.sample(2, gen(7)))
     with pytest.raises(InvalidArgumentError, match="PAIR_REACH"):
         ik.solve(panda, T, self_collision=True, margin=difik.collision.PAIR_REACH)
+
+
+def test_one_verdict_on_every_path(panda, world, cases):
+    """solve on the CPU, the torch path (CUDA's, run here on a CPU robot) and the Tracker judge
+    clearance the same way: the spheres, and the convex hulls where the spheres are within the
+    margin. An answer clear on the hulls but not on the spheres is clear on every path."""
+    from difik.ik import clearance, numerical
+
+    T, _ = cases
+    res = ik.solve(panda, T, world=world, self_collision=True, generator=gen(3))
+    opt = numerical.solve_options(None, {}, None, None, None)
+    res_torch = clearance._solve_torch(panda, T, None, None, opt, gen(3), kind=None,
+                                       rotation="full", weights=None, world=world,
+                                       self_collision=True, margin=0.0, t_start=0.0)
+    for r in (res, res_torch):
+        d = difik.collision.min_distance(panda, r.q, world=world, self_collision=True,
+                                         hulls_below=0.0)
+        torch.testing.assert_close(r.min_distance, d, rtol=0, atol=1e-12)
+        assert bool((r.success <= (d >= 0)).all()) and float(r.success.double().mean()) >= 0.75
+    # a configuration clear on the hulls but not on the spheres, and its own pose as the target
+    q = panda.sample(400, gen(9))
+    spheres = difik.collision.min_distance(panda, q, world=world, self_collision=True)
+    hulls = difik.collision.min_distance(panda, q, world=world, self_collision=True,
+                                         hulls_below=0.0)
+    hulls_only = torch.nonzero((spheres < 0) & (hulls > 0.005)).flatten()
+    assert len(hulls_only), "some configurations should be clear on the hulls only"
+    qh = q[int(hulls_only[0])]
+    Th = panda.fk(qh)
+    tr = ik.Tracker(panda, qh, dt=0.01, world=world, self_collision=True)
+    out = tr.step(Th)  # already on the target: the tick stays, judged as solve judges
+    for r in (out, ik.solve(panda, Th, q0=qh, world=world, self_collision=True),
+              clearance._solve_torch(panda, Th, qh, None, opt, gen(3), kind=None,
+                                     rotation="full", weights=None, world=world,
+                                     self_collision=True, margin=0.0, t_start=0.0)):
+        d = difik.collision.min_distance(panda, r.q, world=world, self_collision=True,
+                                         hulls_below=0.0)
+        assert abs(float(r.min_distance) - float(d)) <= 1e-12 and float(d) > 0
+        assert bool(r.success)

@@ -69,7 +69,7 @@ import numpy as np
 import torch
 
 from ..collision.cpu import (PairSet, SphereKinematics, _check_margin, _kinematics, _measure,
-                            _narrow, _pair_set, point_pull)
+                            _narrow, _pair_set, measure_function, point_pull)
 from ..collision.distances import distance_function
 from ..geometry import log_so3
 from ..jit import Mapped
@@ -1151,11 +1151,10 @@ def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, we
     plain = numerical.solve_problem(robot, problem, opt, generator, t_start)
     N, dof, batch = problem.n, robot.dof, problem.batch
     dist_fn = distance_function(robot, world, self_collision)
+    # the verdict is solve's on the CPU (spheres, then the hulls below the margin): one measure
+    measure = measure_function(robot.to(torch.float64, "cpu"), world, self_collision, margin)
     q = plain.q.reshape(N, dof).detach().clone()
-    with torch.no_grad():
-        d = dist_fn(q)
-    dmin = d.amin(-1) if d.shape[-1] else torch.full((N,), math.inf, dtype=q.dtype,
-                                                      device=q.device)
+    dmin = torch.from_numpy(measure(q.cpu().double().numpy())).to(q.device)
     bad = (~(dmin >= margin)).nonzero().squeeze(-1)
     repaired = 0
     if bad.numel():
@@ -1191,9 +1190,7 @@ def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, we
         pos_err, rot_err, success = evaluate(
             robot, problem.target, problem.kind, q_out, opt.pos_tol, opt.rot_tol,
             frames=problem.frames, kinds=problem.kinds, best=problem.best)
-        with torch.no_grad():
-            d = dist_fn(q[bad])
-        dmin[bad] = d.amin(-1) if d.shape[-1] else math.inf
+        dmin[bad] = torch.from_numpy(measure(q[bad].cpu().double().numpy())).to(q.device)
     else:  # the plain answers stand: their flags were recomputed by the plain solve
         pos_err, rot_err, success = plain.pos_err, plain.rot_err, plain.success
     dmin = dmin.reshape(batch)
@@ -1202,4 +1199,4 @@ def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, we
     return IKResult(q=q_out, success=success & (dmin >= margin), pos_err=pos_err,
                     rot_err=rot_err, iterations=plain.iterations, pos_tol=opt.pos_tol,
                     rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra,
-                    min_distance=dmin)
+                    min_distance=dmin.to(robot.dtype))

@@ -541,6 +541,9 @@ class Tracker:
             self._robot64 = robot.to(torch.float64, "cpu") if (
                 robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
             self._dist_fn = distance_function(self._robot64, world, self_collision)
+            # success judged as solve judges it: the spheres, the hulls below the margin
+            self._measure = cpu.measure_function(self._robot64, world, self_collision,
+                                                 self._margin)
         elif margin != 0.0:
             raise InvalidArgumentError("margin= needs world= or self_collision=True")
         self._mu0 = float(opt.damping)
@@ -829,6 +832,9 @@ class Tracker:
         dmin = float(d.amin()) if d.numel() else math.inf
         if dmin >= self._margin:
             return q, pe, re, ok, dmin
+        dmin = float(self._measure(q[None])[0])  # the hulls where the spheres touch
+        if dmin >= self._margin:
+            return q, pe, re, ok, dmin
         n = len(q)
         box_lo, box_hi = self._box()
         rows = torch.from_numpy(np.stack([q, self._q]))
@@ -865,6 +871,8 @@ class Tracker:
             pe[i], re[i] = float(p_err), float(r_err) if k == "pose" else 0.0
             ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
         dmin = float(d.amin()) if d.numel() else math.inf
+        if not dmin >= self._margin:
+            dmin = float(self._measure(qn.numpy()[None])[0])
         return qn.numpy().copy(), pe, re, ok and dmin >= self._margin, dmin
 
     @staticmethod
