@@ -11,7 +11,7 @@ import torch
 from difik import ik, reference
 from difik.errors import InvalidArgumentError, InvalidTargetError, ShapeError
 from difik.geometry import log_so3
-from difik.ik import sx
+from difik.ik import sx, sx_solve
 from difik.ik.numerical import IKOptions
 
 pytest.importorskip("casadi")
@@ -701,7 +701,7 @@ def test_the_compile_starts_in_the_background_once_it_pays(robots, tmp_path, mon
     q = []
     for i in range(2):
         tgt[0, :3] = p[i]
-        out = sx.solve(kern, tgt, np.zeros((1, 0, 3)), None, IKOptions(),
+        out = sx_solve.solve(kern, tgt, np.zeros((1, 0, 3)), None, IKOptions(),
                        kern.sampler(gen(54)))
         q.append((kern.backend, out[0]))  # the backend the next call starts with
         if i == 0:

@@ -207,8 +207,7 @@ def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
     seed table's entries nearest each target (on float64 CPU robots) that are farthest from any
     collision, then random configurations (the collision-free seeding of cuRobo and others:
     a clear start near the target converges to a clear answer)."""
-    from . import sx
-    from .seeds import fk_function, seed_table
+    from .seeds import fk_function, frames_table, seed_table
 
     k, dof = int(bad.numel()), robot.dof
     S = 1 + REPAIR_SEEDS
@@ -232,7 +231,7 @@ def _clear_seeds(robot, problem, bad, q, dist_fn, generator):
                     tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(k, 9)
                 else:
                     tgt[:, 12 * i:12 * i + 3] = t
-            near = sx.frames_table(robot, problem.frames, problem.kinds).nearest_rows(
+            near = frames_table(robot, problem.frames, problem.kinds).nearest_rows(
                 tgt, _TORCH_CANDIDATES)
     except Exception:  # no table for this robot (a float32/CUDA robot is fine: random seeds)
         return rows
@@ -819,8 +818,7 @@ def _table_seeds(robot, problem, bad, tgt_bad, kin, pairs, margin, count):
     """``(k, count, dof)`` seed-table entries near each target of ``bad`` (float64 numpy):
     of the :data:`TABLE_CANDIDATES` nearest, the ones clear by 1 cm above ``margin`` first
     (nearest first), then the others (nearest first); None when the robot has no table."""
-    from . import sx
-    from .seeds import fk_function, seed_table
+    from .seeds import fk_function, frames_table, seed_table
 
     k = len(bad)
     try:
@@ -829,7 +827,7 @@ def _table_seeds(robot, problem, bad, tgt_bad, kin, pairs, margin, count):
             R_t = None if problem.R_target is None else tgt_bad[:, 3:12].reshape(k, 3, 3)
             near = table.nearest(np.ascontiguousarray(tgt_bad[:, :3]), R_t, TABLE_CANDIDATES)
         else:
-            near = sx.frames_table(robot, problem.frames, problem.kinds).nearest_rows(
+            near = frames_table(robot, problem.frames, problem.kinds).nearest_rows(
                 tgt_bad, TABLE_CANDIDATES)
     except Exception:  # no table for this robot: random seeds only
         return None

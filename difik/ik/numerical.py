@@ -65,8 +65,8 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import ORTHONORMAL_TOL, as_target, log_so3, nearest_turn
 from ..robot import Robot
 from ..threads import torch_threads
-from . import implicit, sx
-from .seeds import draw_bounds, fk_function, sampler, seed_table
+from . import implicit, sx, sx_solve
+from .seeds import draw_bounds, fk_function, frames_table, sampler, seed_table
 from .result import IKResult, evaluate
 
 
@@ -826,7 +826,7 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
     0.93-0.95 in one loop over the whole robot). Targets of positions only stay in one loop: a
     fingertip's seeds rarely fail, and a loop per finger costs its own overhead (Allegro's four
     tips: 0.46 ms a target in one loop, 0.55 in four). One target (plain or with ``q_ref``) runs
-    its groups side by side in one loop (:func:`difik.ik.sx.solve_groups`: one trip through
+    its groups side by side in one loop (:func:`difik.ik.sx_solve.solve_groups`: one trip through
     Python a block for all of them, the last group open on its own kernel): Baxter's two
     grippers, one call 1.14-1.22 ms against 1.49-1.56 group after group, 2.5x a Panda call
     instead of 2.9-3.1x; a tracking call (``q0 = q_ref``) 2.1x a Panda one instead of 2.4x."""
@@ -843,13 +843,13 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
         table = None
         if use_table:
             table = seed_table(robot, fk_function(robot)) if frames is None else \
-                sx.frames_table(robot, frames, kinds)
+                frames_table(robot, frames, kinds)
         if coords is not None:  # the loop sees its coordinates only
             seeds = np.ascontiguousarray(seeds[..., coords])
             q_ref = None if q_ref is None else np.ascontiguousarray(q_ref[:, coords])
             table = None if table is None else _Columns(table, coords)
             sample = _columns_sampler(sample, coords)
-        q, it, extra = sx.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
+        q, it, extra = sx_solve.solve(kern, tgt, seeds, q_ref, opt, sample, table=table)
         if q_ref is not None:
             _nearest_turns(robot, q, q_ref, coords)
         pos, rot = kern.errors(q, tgt)
@@ -871,7 +871,7 @@ def _lean(robot, opt, frames, kinds, weights, best, tgt, seeds, q_ref, sample, u
                                 ref=q_ref is not None)
         coords, order = kern.coords, kern.order
         tgt_g = tgt if order is None else tgt[:, kern.tgt_cols]
-        qg, it, extra = sx.solve_groups(
+        qg, it, extra = sx_solve.solve_groups(
             kern, tgt_g, np.ascontiguousarray(seeds[..., coords]) if seeds.shape[1] else
             np.empty((1, 0, len(coords))),
             None if q_ref is None else np.ascontiguousarray(q_ref[:, coords]), opt,

@@ -252,3 +252,108 @@ def seed_table(robot, fkc):
     if t is None:
         t = cache["seed_table"] = SeedTable(robot, fkc)
     return t
+
+
+# ------------------------------------------------------------------------------------------------
+# Several frames: each frame's table, combined
+# ------------------------------------------------------------------------------------------------
+
+
+class _FrameFK:
+    """``fk(q (N, dof)) -> (N, 4, 4)`` of one frame through the robot's torch kernel."""
+
+    def __init__(self, robot, frame):
+        import torch
+
+        self.robot, self.frame, self.torch = robot.to(torch.float64, "cpu"), frame, torch
+
+    def fk(self, q):
+        with self.torch.no_grad():
+            return self.robot.fk(self.torch.from_numpy(q), frame=self.frame).numpy()
+
+
+class FramesTable:
+    """Cold-start seeds for several frames: each frame's own :class:`SeedTable` (the
+    configurations whose pose of that frame is nearest its target), combined coordinate by
+    coordinate: a frame's chain takes its coordinates from its nearest entries (the first frame
+    in the dict wins a coordinate that several chains share, a torso), the coordinates that no
+    frame's chain moves start mid-range."""
+
+    def __init__(self, robot, frames, kinds):
+        cache = robot.data.ik
+        self.tables, self.coords, self.kinds = [], [], list(kinds)
+        from . import com
+
+        for f in frames:
+            if com.is_com(robot, f):  # no table: the frames' chains seed the coordinates
+                self.tables.append(None)
+                self.coords.append(np.zeros(0, dtype=np.int64))
+                continue
+            t = cache.get(("seed_table", f))
+            if t is None:
+                t = cache[("seed_table", f)] = SeedTable(robot, _FrameFK(robot, f))
+            self.tables.append(t)
+            self.coords.append(np.unique(np.asarray(robot.chain(f).coord, dtype=np.int64)))
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        self.mid = 0.5 * (lo + hi)
+
+    def nearest_rows(self, tgt, k, w=1.0):
+        """``(N, k, dof)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
+        N = len(tgt)
+        out = np.empty((N, k, len(self.mid)))
+        out[:] = self.mid
+        for i in reversed(range(len(self.tables))):
+            if self.tables[i] is None:
+                continue
+            t = tgt[:, 12 * i:12 * i + 12]
+            R_t = t[:, 3:].reshape(N, 3, 3) if self.kinds[i] == "pose" else None
+            near = self.tables[i].nearest(np.ascontiguousarray(t[:, :3]), R_t, k, w)
+            c = self.coords[i]
+            out[:, :, c] = near[:, :, c]
+        return out
+
+
+def frames_table(robot, frames, kinds) -> FramesTable:
+    """The :class:`FramesTable` of these frames (cached on the robot; each frame's table once)."""
+    cache = robot.data.ik
+    key = ("frames_table", tuple(frames), tuple(kinds))
+    t = cache.get(key)
+    if t is None:
+        t = cache[key] = FramesTable(robot, frames, kinds)
+    return t
+
+
+class GroupsTable:
+    """Cold-start seeds of a :class:`difik.ik.sx.GroupsKernel`: each group's from its frames'
+    :class:`FramesTable` (each frame's :class:`SeedTable`), on the kernel's
+    coordinates."""
+
+    def __init__(self, robot, kern, frames, kinds):
+        self.parts, f = [], 0
+        for k, (_, t, c), cg in zip(kern.groups, kern.slices, kern.group_coords):
+            ft = frames_table(robot, frames[f:f + k.F], kinds[f:f + k.F])
+            self.parts.append((ft, t, t + 12 * k.F, c, c + k.n, cg))
+            f += k.F
+        self.n = kern.n
+        # one target of groups of one frame each (two grippers): each group's rows straight
+        # from its frame's table (a group's coordinates are its frame's chain, which
+        # FramesTable takes from that table), without the layers' arrays
+        self.one = None
+        if all(len(ft.tables) == 1 and ft.tables[0] is not None and
+               np.array_equal(ft.coords[0], cg) for ft, *_, cg in self.parts):
+            self.one = [(ft.tables[0], ta, ft.kinds[0] == "pose", qa, qb, cg)
+                        for ft, ta, _, qa, qb, cg in self.parts]
+
+    def nearest_rows(self, tgt, k, w=1.0):
+        """``(N, k, n)`` seeds for targets ``tgt (N, 12 F)`` (the kernel's layout)."""
+        out = np.empty((len(tgt), k, self.n))
+        if len(tgt) == 1 and self.one is not None:
+            t = tgt[0].tolist()
+            for table, ta, pose, qa, qb, cg in self.one:
+                out[0, :, qa:qb] = table._nearest_one(
+                    t[ta:ta + 3], t[ta + 3:ta + 12] if pose else None, k, w)[:, cg]
+            return out
+        for ft, ta, tb, qa, qb, cg in self.parts:
+            out[:, :, qa:qb] = ft.nearest_rows(tgt[:, ta:tb], k, w)[:, :, cg]
+        return out

@@ -73,7 +73,8 @@ from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
 from .. import jit
 from .result import IKResult
-from .sx import _FLOOR, _MU_MAX, _MU_MIN, _cholesky, _dls, _dot, _log3, frame_kinematics
+from .sx import _FLOOR, _MU_MAX, _MU_MIN, frame_kinematics
+from .sx_math import _cholesky, _dls, _dot, _log3
 
 #: The posture iteration's step is kept while the task error stays within this [m, or rad times
 #: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
