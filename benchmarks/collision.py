@@ -129,7 +129,8 @@ def section_distances(n: int, seed: int) -> dict:
     cons = np.where(cw > 0, dw <= cw + 1e-9, dw <= 0)
     return {"n": n, "conservative": float(cons.mean()),
             "world_contacts_coal": int((cw <= 0).sum()),
-            "median_gap_m": float(np.median(cw - dw)), "p90_gap_m": float(np.percentile(cw - dw, 90)),
+            "median_gap_m": float(np.median(cw - dw)),
+            "p90_gap_m": float(np.percentile(cw - dw, 90)),
             "coal_self_collisions": int(hit.sum()),
             "flagged": float((ds[hit] <= 0).mean()) if hit.any() else float("nan"),
             "false_alarms": float((ds[~hit] <= 0).mean()),

@@ -303,11 +303,12 @@ class FloatingRobot(Robot):
         if bool(bad.any()):
             idx = tuple(int(i) for i in bad.nonzero()[0]) if bad.dim() else ()
             row = t.detach()[idx][3:7].tolist()
+            at = ", ".join(map(str, idx)) + (", " if idx else "")
             raise InvalidArgumentError(
                 f"{name}[..., 3:7] is the base quaternion [qx, qy, qz, qw]; it must be finite and "
-                f"non-zero (any norm: it is normalised), got {row} at {name}[{', '.join(map(str, idx))}"
-                f"{', ' if idx else ''}3:7] ({int(bad.sum())} of {bad.numel()} configurations); "
-                f"the identity is [0, 0, 0, 1]")
+                f"non-zero (any norm: it is normalised), got {row} at {name}[{at}3:7] "
+                f"({int(bad.sum())} of {bad.numel()} configurations); the identity is "
+                f"[0, 0, 0, 1]")
         return t
 
     def _as_v(self, v) -> torch.Tensor:

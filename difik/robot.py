@@ -1,5 +1,5 @@
-"""The ``Robot`` (built by :func:`difik.load`): a serial chain or a whole kinematic tree, with batched,
-differentiable FK and Jacobians of any frame and of points on it.
+"""The ``Robot`` (built by :func:`difik.load`): a serial chain or a whole kinematic tree, with
+batched, differentiable FK and Jacobians of any frame and of points on it.
 
 Conventions (the only place they are spelled out; every docstring refers here):
 

@@ -426,12 +426,12 @@ def test_one_verdict_on_every_path(panda, world, cases):
     """solve on the CPU, the torch path (CUDA's, run here on a CPU robot) and the Tracker judge
     clearance the same way: the spheres, and the convex hulls where the spheres are within the
     margin. An answer clear on the hulls but not on the spheres is clear on every path."""
-    from difik.ik import clearance, numerical
+    from difik.ik import clearance_torch, numerical
 
     T, _ = cases
     res = ik.solve(panda, T, world=world, self_collision=True, generator=gen(3))
     opt = numerical.solve_options(None, {}, None, None, None)
-    res_torch = clearance._solve_torch(panda, T, None, None, opt, gen(3), kind=None,
+    res_torch = clearance_torch._solve_torch(panda, T, None, None, opt, gen(3), kind=None,
                                        rotation="full", weights=None, world=world,
                                        self_collision=True, margin=0.0, t_start=0.0)
     for r in (res, res_torch):
@@ -451,7 +451,7 @@ def test_one_verdict_on_every_path(panda, world, cases):
     tr = ik.Tracker(panda, qh, dt=0.01, world=world, self_collision=True)
     out = tr.step(Th)  # already on the target: the tick stays, judged as solve judges
     for r in (out, ik.solve(panda, Th, q0=qh, world=world, self_collision=True),
-              clearance._solve_torch(panda, Th, qh, None, opt, gen(3), kind=None,
+              clearance_torch._solve_torch(panda, Th, qh, None, opt, gen(3), kind=None,
                                      rotation="full", weights=None, world=world,
                                      self_collision=True, margin=0.0, t_start=0.0)):
         d = difik.collision.min_distance(panda, r.q, world=world, self_collision=True,

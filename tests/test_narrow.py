@@ -125,7 +125,7 @@ def test_the_ik_judges_on_the_hulls_and_can_do_without(panda, monkeypatch):
 def test_hull_distance_gradients_match_finite_differences(panda):
     """The penalty loop's gradient of a hull distance (the nearest points as points of their
     links, clearance.point_pull) against central differences of coal's distance."""
-    from difik.ik.clearance import point_pull
+    from difik.collision.cpu import point_pull
 
     model = panda.collision
     hulls = narrow.hulls(model)

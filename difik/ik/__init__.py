@@ -3,6 +3,6 @@ loops, and the CasADi/IPOPT baseline."""
 
 from .result import IKResult, evaluate
 from .casadi import CasadiOptions, build_casadi_ik, solve_casadi
-from .numerical import IKOptions
+from .problem import IKOptions
 from .solve import solve
 from .tracker import Tracker, TrackerOptions

@@ -10,7 +10,7 @@ import time
 import torch
 
 from . import clearance, floating, numerical
-from .numerical import IKOptions
+from .problem import IKOptions
 from .result import IKResult
 
 

@@ -505,7 +505,7 @@ class Tracker:
                 "the Tracker does not support floating-base robots yet (its velocity box and "
                 "posture pull are written for joint coordinates): use difik.ik.solve(robot, T, "
                 "q0=q_prev) per step, or fix the base (difik.load(..., floating=False))")
-        from .numerical import resolve_options
+        from .problem import resolve_options
 
         opt = resolve_options(options, TrackerOptions(), overrides, "Tracker")
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt < math.inf:
@@ -636,7 +636,7 @@ class Tracker:
                     raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
                 if f not in known:
                     raise UnknownLinkError(f, known)
-            from .numerical import _check_rotation, _check_weight, _per_frame
+            from .problem import _check_rotation, _check_weight, _per_frame
 
             if isinstance(target, dict):
                 rot = _per_frame(self._rotation, list(frames), "rotation", _check_rotation)
@@ -810,7 +810,7 @@ class Tracker:
         clearance_band`` if it were linear (one Gauss-Newton step on the violations' norm, at
         the current configuration), or zeros when every pair is farther: the tick's first
         iteration adds it to the posture motion, in the task's null space."""
-        from .clearance import clearance_residual
+        from .clearance_torch import clearance_residual
 
         band = self.options.clearance_band
         c, g, _ = clearance_residual(self._dist_fn, torch.from_numpy(self._q)[None],
@@ -825,7 +825,7 @@ class Tracker:
         """The tick's answer kept ``margin`` clear (see :mod:`difik.ik.clearance`): where it is
         closer, the penalty loop from it and from the previous configuration, inside the same
         velocity box. Returns ``q, pos_err, rot_err, within tolerances, min distance``."""
-        from . import clearance
+        from . import clearance_torch
 
         qt = torch.from_numpy(q)[None]
         with torch.no_grad():
@@ -853,7 +853,7 @@ class Tracker:
                 tgts.append(p.expand(2, 3))
             frames.append(f)
         opt = self.options
-        q_rows, ok_rows, resid = clearance.solve_rows(
+        q_rows, ok_rows, resid = clearance_torch.solve_rows(
             self._robot64, frames, tgts, prog.weights, rows, lo, hi, self._dist_fn,
             margin=self._margin, pos_tol=opt.pos_tol, rot_tol=opt.rot_tol,
             rot_weight=opt.rot_weight, iterations=12, max_step=float(np.max(self._vdt_np)))
