@@ -499,7 +499,7 @@ class Viewer:
         status = self.server.gui.add_text(f"IK {frame}", "drag the target", multiline=True,
                                           disabled=True)
         q0 = self.q[columns].copy()
-        tracker = difik.ik.Tracker(chain, q0=q0, dt=self.ik_dt, posture=q0)
+        tracker = difik.ik.Tracker(chain, q0=q0, dt=self.ik_dt, q_ref=q0)
         # One step now, at the pose shown: the first one builds the tracker's program (~0.2 s).
         tracker.step(torch.as_tensor(T, dtype=chain.dtype, device=chain.device))
         tracker.reset(q0)

@@ -7,7 +7,7 @@ A control loop at 100 Hz sends the hand a pose every tick: a horizontal circle (
 period, from q = [0, -0.3, 0, -2.2, 0, 2.0, 0.785], for ``--laps`` laps each (``--quick``: one).
 Every tick is one ``Tracker.step(T)``::
 
-    tr = difik.ik.Tracker(robot, q0=q_start, dt=0.01, posture=q_home)
+    tr = difik.ik.Tracker(robot, q0=q_start, dt=0.01, q_ref=q_home)
     for T in poses:               # one per control tick
         q = tr.step(T).q          # |q - q_prev| <= velocity_limits * dt, posture in the null space
 
@@ -76,7 +76,7 @@ def figure_eight(T0: torch.Tensor, radius: float, ticks_per_lap: int, laps: int)
 
 
 def run_difik(robot, poses, q0, dt):
-    tr = difik.ik.Tracker(robot, q0=q0, dt=dt, posture=q0)
+    tr = difik.ik.Tracker(robot, q0=q0, dt=dt, q_ref=q0)
     Q, ms = torch.empty(len(poses), robot.dof, dtype=torch.float64), []
     for k in range(len(poses)):
         t0 = time.perf_counter()

@@ -3,6 +3,7 @@ best effort, the reported errors, bad inputs."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -105,7 +106,7 @@ def test_a_target_one_step_reaches_is_solved(robots):
     for _ in range(60):
         q0 = mid + 0.8 * (robot.sample(1, g)[0] - mid)
         dq = (2 * torch.rand(7, generator=g, dtype=torch.float64) - 1) * 0.95 * vmax * dt
-        tr = ik.Tracker(robot, q0=q0, dt=dt, posture=robot.sample(1, g)[0], posture_gain=20.0)
+        tr = ik.Tracker(robot, q0=q0, dt=dt, q_ref=robot.sample(1, g)[0], posture_gain=20.0)
         res = tr.step(robot.fk(q0 + dq))
         assert bool(res.success), (float(res.pos_err), float(res.rot_err))
         assert bool(((res.q - q0).abs() <= vmax * dt).all())
@@ -179,7 +180,7 @@ def test_posture_is_reached_in_the_null_space(robots):
     robot = robots("panda")
     T = robot.fk(Q_PANDA)
     posture = Q_PANDA + torch.tensor([0.3, 0.0, -0.3, 0.0, 0.2, 0.0, 0.0], dtype=torch.float64)
-    tr = ik.Tracker(robot, q0=Q_PANDA, dt=0.01, posture=posture, posture_gain=20.0,
+    tr = ik.Tracker(robot, q0=Q_PANDA, dt=0.01, q_ref=posture, posture_gain=20.0,
                     limit_margin=0.0)
     for _ in range(600):
         res = tr.step(T)
@@ -196,7 +197,7 @@ def test_limit_margin_keeps_joints_off_their_limits(robots):
     q0 = Q_PANDA.clone()
     q0[0] = float(robot.upper[0]) - 0.01  # joint 1 nearly on its upper limit
     T = robot.fk(q0)
-    tr = ik.Tracker(robot, q0=q0, dt=0.01, posture=q0, limit_margin=0.05)
+    tr = ik.Tracker(robot, q0=q0, dt=0.01, q_ref=q0, limit_margin=0.05)
     for _ in range(400):
         res = tr.step(T)
     assert bool(res.success)
@@ -307,3 +308,25 @@ def test_bad_inputs(robots):
         tr.step(robot.fk(torch.stack([Q_PANDA, Q_PANDA])))
     # the tracker's state is untouched by refused targets
     assert torch.equal(tr.q, Q_PANDA)
+
+
+def test_posture_is_the_deprecated_name_of_q_ref(robots):
+    """Tracker(posture=) and set_posture() still work for one release, with a warning, and give
+    the same ticks as q_ref= / set_q_ref()."""
+    robot = robots("panda")
+    q0 = Q_PANDA.clone()
+    home = robot.clamp(q0 + 0.2)
+    T = robot.fk(q0)
+    new = ik.Tracker(robot, q0=q0, dt=0.01, q_ref=home)
+    with pytest.warns(DeprecationWarning, match="q_ref"):
+        old = ik.Tracker(robot, q0=q0, dt=0.01, posture=home)
+    for _ in range(5):
+        assert torch.equal(new.step(T).q, old.step(T).q)
+    with pytest.warns(DeprecationWarning, match="set_q_ref"):
+        old.set_posture(q0)
+    new.set_q_ref(q0)
+    assert torch.equal(new.step(T).q, old.step(T).q)
+    with pytest.warns(DeprecationWarning):
+        assert np.array_equal(old.posture, new.q_ref)
+    with pytest.raises(difik.InvalidArgumentError, match="q_ref"):
+        ik.Tracker(robot, q0=q0, dt=0.01, q_ref=home, posture=home)

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -466,6 +467,21 @@ def _prioritised(ca, JP, eP, JS, eS, d, lam, n, gate):
     return [dq1[c] + gate * (x[c] + u[c]) for c in range(n)]
 
 
+def _deprecated(old: str, new: str) -> None:
+    warnings.warn(f"{old} is deprecated: use {new} (the name difik.ik.solve uses); the old name "
+                  f"goes in the next release", DeprecationWarning, stacklevel=4)
+
+
+def _renamed(value, old_value, old: str, new: str):
+    """``value``, or ``old_value`` given under its deprecated name (with a warning)."""
+    if old_value is None:
+        return value
+    if value is not None:
+        raise InvalidArgumentError(f"{old} and {new} name the same thing: pass {new} only")
+    _deprecated(old, new)
+    return old_value
+
+
 class Tracker:
     """A stateful IK for control loops and teleoperation (see the module docs for the method).
 
@@ -474,7 +490,9 @@ class Tracker:
         q0: ``(dof,)`` the configuration the robot is at (projected into the limits).
         dt: the control period [s] (> 0): each step moves every joint by at most
             ``velocity_limits * dt``.
-        posture: ``(dof,)`` the configuration redundancy relaxes towards (default ``q0``).
+        q_ref: ``(dof,)`` the configuration redundancy relaxes towards (default ``q0``), as
+            ``q_ref`` in :func:`difik.ik.solve` (``posture=``, its old name, still works this
+            release, with a DeprecationWarning).
         rotation: "full" or "best_effort" (position first), or a dict ``{frame: ...}``, as in
             :func:`difik.ik.solve`.
         weights: several frames: ``{frame: weight}`` scaling a frame's error rows (default 1).
@@ -493,10 +511,11 @@ class Tracker:
     iteration's step.
     """
 
-    def __init__(self, robot, q0, dt: float = 0.01, posture=None, *, rotation="full",
+    def __init__(self, robot, q0, dt: float = 0.01, q_ref=None, *, rotation="full",
                  weights: dict | None = None, velocity_limits=None, world=None,
                  self_collision: bool = False, margin: float = 0.0,
-                 options: TrackerOptions | None = None, **overrides):
+                 options: TrackerOptions | None = None, posture=None, **overrides):
+        q_ref = _renamed(q_ref, posture, "Tracker(posture=)", "q_ref=")
         if not isinstance(robot, Robot):
             raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                                  f"{type(robot).__name__}")
@@ -528,8 +547,7 @@ class Tracker:
         self._convert = robot.dtype != torch.float64 or robot.device.type != "cpu"
         self._last = None  # (program, kind) of the last single-frame target
         self._q = self._clamp(self._vector(q0, "q0"))
-        self.posture = self._vector(posture, "posture") if posture is not None else \
-            self._q.copy()
+        self.q_ref = self._vector(q_ref, "q_ref") if q_ref is not None else self._q.copy()
         self._rotation, self._weights = rotation, weights
         self._programs = {}
         self._dist_fn = None
@@ -557,16 +575,28 @@ class Tracker:
         """``(dof,)`` the current configuration (the last answer)."""
         return self._out(self._q)
 
-    def reset(self, q0, posture=None):
-        """Start again from ``q0`` (and a new ``posture``, default: keep it)."""
+    def reset(self, q0, q_ref=None, *, posture=None):
+        """Start again from ``q0`` (and a new ``q_ref``, default: keep it)."""
+        q_ref = _renamed(q_ref, posture, "Tracker.reset(posture=)", "q_ref=")
         self._q = self._clamp(self._vector(q0, "q0"))
         self._box_wait = 0
-        if posture is not None:
-            self.posture = self._vector(posture, "posture")
+        if q_ref is not None:
+            self.q_ref = self._vector(q_ref, "q_ref")
+
+    def set_q_ref(self, q_ref):
+        """Relax towards ``q_ref (dof,)`` from now on."""
+        self.q_ref = self._vector(q_ref, "q_ref")
 
     def set_posture(self, posture):
-        """Relax towards ``posture (dof,)`` from now on."""
-        self.posture = self._vector(posture, "posture")
+        """Deprecated: :meth:`set_q_ref`."""
+        _deprecated("Tracker.set_posture()", "set_q_ref()")
+        self.set_q_ref(posture)
+
+    @property
+    def posture(self) -> np.ndarray:
+        """Deprecated: :attr:`q_ref`."""
+        _deprecated("Tracker.posture", "Tracker.q_ref")
+        return self.q_ref
 
     def _vector(self, x, name, allow_inf=False):
         n = self.robot.dof
@@ -697,7 +727,7 @@ class Tracker:
         prog.q_prev[:] = self._q
         prog.X[:n] = self._q
         prog.X[n] = self._mu0
-        prog.post[:] = self.posture
+        prog.post[:] = self.q_ref
         if self._dist_fn is not None:
             prog.push[:] = self._repulsion()
         out = prog.run("tick")
