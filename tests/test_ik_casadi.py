@@ -197,12 +197,12 @@ def test_q_ref_outside_limits_and_per_target(robots):
 def test_success_is_truthful_for_unreachable_targets(robots):
     robot = robots("panda")
     far = torch.tensor([[3.0, 0.0, 0.5], [0.0, -2.5, 1.0]], dtype=torch.float64)  # beyond reach
-    res = solve_casadi(robot, far, options=CasadiOptions(n_starts=2))
+    res = solve_casadi(robot, far, options=CasadiOptions(num_seeds=2))
     _check_result(robot, res, far, "position", (2,))
     assert not bool(res.success.any())
     assert float(res.pos_err.min()) > 1.0
     res_ref = solve_casadi(robot, far, q_ref=torch.zeros(robot.dof),
-                           options=CasadiOptions(n_starts=2))
+                           options=CasadiOptions(num_seeds=2))
     _check_result(robot, res_ref, far, "position", (2,))
     assert not bool(res_ref.success.any())
 
@@ -276,7 +276,7 @@ def test_ipopt_is_silent_by_default(robots, capfd):
     solve_casadi(robot, target)
     out = capfd.readouterr()
     assert "Ipopt" not in out.out + out.err and "EXIT" not in out.out + out.err
-    solve_casadi(robot, target, options=CasadiOptions(verbose=True, n_starts=1))
+    solve_casadi(robot, target, options=CasadiOptions(verbose=True, num_seeds=1))
     out = capfd.readouterr()
     assert "EXIT" in out.out + out.err
 
@@ -328,9 +328,32 @@ def test_bad_q0_q_ref_and_options(robots):
     with pytest.raises(InvalidArgumentError, match="q0 contains NaN"):
         solve_casadi(robot, T, q0=torch.full((robot.dof,), float("inf")))
     with pytest.raises(InputTypeError, match="CasadiOptions"):
-        solve_casadi(robot, T, options={"n_starts": 3})
-    for bad in (dict(n_starts=0), dict(pos_tol=-1.0), dict(tol=float("nan")),
+        solve_casadi(robot, T, options={"num_seeds": 3})
+    for bad in (dict(num_seeds=0), dict(pos_tol=-1.0), dict(tol=float("nan")),
                 dict(q_ref_candidates=1.5), dict(ipopt=3)):
         with pytest.raises(InvalidArgumentError):
             CasadiOptions(**bad)
     assert CasadiOptions(ipopt={"max_cpu_time": 1.0}).ipopt == (("max_cpu_time", 1.0),)
+
+
+def test_n_starts_is_the_deprecated_name_of_num_seeds():
+    """CasadiOptions(n_starts=) still works for one release, with a warning (the solvers share
+    the name num_seeds now); bad values are refused under either name."""
+    with pytest.warns(DeprecationWarning, match="num_seeds"):
+        old = CasadiOptions(n_starts=3)
+    assert old == CasadiOptions(num_seeds=3) and old.num_seeds == 3
+    with pytest.warns(DeprecationWarning), pytest.raises(InvalidArgumentError, match="num_seeds"):
+        CasadiOptions(n_starts=0)
+
+
+def test_generator_seeds_the_random_starts_as_in_solve(robots):
+    """solve_casadi(generator=) takes the solvers' shared name for randomness: the same
+    generator state gives the same answers, and a non-generator is refused."""
+    robot = robots("panda")
+    T = robot.fk(robot.sample(3, torch.Generator().manual_seed(5)))
+    opt = CasadiOptions(num_seeds=3)
+    a = solve_casadi(robot, T, options=opt, generator=torch.Generator().manual_seed(1))
+    b = solve_casadi(robot, T, options=opt, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a.q, b.q) and bool(a.success.all())
+    with pytest.raises(InputTypeError, match="generator"):
+        solve_casadi(robot, T, generator=1)

@@ -282,7 +282,7 @@ def test_casadi_q_ref_matches_finite_differences(robots):
     pytest.importorskip("casadi")
     robot = robots("panda")
     q_true, T0, q_ref = _q_ref_case(robot, seed=1)
-    opt = difik.ik.CasadiOptions(n_starts=4, q_ref_candidates=1)
+    opt = difik.ik.CasadiOptions(num_seeds=4, q_ref_candidates=1)
     q_star = difik.ik.solve_casadi(robot, T0, q0=q_true, q_ref=q_ref, options=opt).q
 
     def f(xi, qr):
@@ -308,7 +308,7 @@ def test_casadi_without_q_ref_is_differentiable(robots):
     robot = robots("ur5")
     T0, _ = reached_targets(robot, 1, seed=2)
     xi = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
-    sol = difik.ik.solve_casadi(robot, moved(T0, xi), options=difik.ik.CasadiOptions(n_starts=8))
+    sol = difik.ik.solve_casadi(robot, moved(T0, xi), options=difik.ik.CasadiOptions(num_seeds=8))
     assert bool(sol.success.all())
     D = jacobian_rows(sol.q, xi)
     q = sol.q.detach()

@@ -94,6 +94,7 @@ the convex hulls for the pairs the spheres put closer than ``margin``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -152,7 +153,7 @@ def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | 
 def solve_casadi(robot, target, q0=None, q_ref=None,
                  options: CasadiOptions | None = None, *, kind: str | None = None,
                  rotation: str = "full", world=None, self_collision: bool = False,
-                 margin: float = 0.0) -> IKResult:
+                 margin: float = 0.0, generator: torch.Generator | None = None) -> IKResult:
     """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
 
     Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
@@ -188,6 +189,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             (:func:`difik.collision.pairs`). With ``world`` or ``self_collision``: pose or
             position targets of the end effector, without ``q_ref`` or best effort.
         margin: the clearance [m] (>= 0) the constraints keep and ``success`` requires.
+        generator: a ``torch.Generator`` for the random starts, as in :func:`difik.ik.solve`
+            (default: the starts of :attr:`CasadiOptions.seed`).
 
     With ``world`` or ``self_collision`` each target is first solved without the constraints
     (as above); an answer that meets the tolerances and is ``margin`` clear on the sphere model
@@ -252,6 +255,15 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
                 "solve_casadi with world= / self_collision=True takes pose or position targets "
                 "of the end effector of a fixed-base robot, without q_ref or rotation="
                 "'best_effort' (difik.ik.solve takes several frames with collisions)")
+    if generator is not None:  # the random starts from the generator, as difik.ik.solve's
+        if not isinstance(generator, torch.Generator):
+            raise InputTypeError(f"generator must be a torch.Generator, got "
+                                 f"{type(generator).__name__}")
+        base = options if options is not None else CasadiOptions()
+        if not isinstance(base, CasadiOptions):
+            raise InputTypeError(f"options must be a CasadiOptions, got {type(base).__name__}")
+        seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator))
+        options = dataclasses.replace(base, seed=seed)
     if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
         from . import floating
 
@@ -285,11 +297,11 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     def project(q):  # into the limits; continuous joints wrapped
         return np.where(cont, _wrap(q), np.clip(q, lower, upper))
 
-    # Random starts: always an (n, n_starts, dof) draw, so target b gets the same starts whatever
+    # Random starts: always an (n, num_seeds, dof) draw, so target b gets the same starts whatever
     # q0 and q_ref are (the q_ref mode's guarantee rests on it); q0 takes the last one's place.
-    n_random = opt.n_starts - (1 if q0_np is not None else 0)
+    n_random = opt.num_seeds - (1 if q0_np is not None else 0)
     gen = torch.Generator().manual_seed(int(opt.seed))
-    u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
+    u = torch.rand(n, opt.num_seeds, dof, generator=gen, dtype=torch.float64).numpy()
     bounded = np.isfinite(lower) & np.isfinite(upper)  # a floating base's chart: starts at 0
     random_starts = (np.where(bounded, lower, 0.0) + u * np.where(bounded, upper - lower, 0.0)
                      )[:, :n_random]
@@ -573,7 +585,7 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
     upper = robot.upper.detach().cpu().double().numpy()
     cont = robot.continuous.cpu().numpy()
     gen = torch.Generator().manual_seed(int(opt.seed))
-    u = torch.rand(n, opt.n_starts, dof, generator=gen, dtype=torch.float64).numpy()
+    u = torch.rand(n, opt.num_seeds, dof, generator=gen, dtype=torch.float64).numpy()
     starts_all = lower + u * (upper - lower)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_out = np.zeros((n, dof))
@@ -585,7 +597,7 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
 
     for b in range(n):
         p = prob.params(rows[b])
-        starts = list(seeds[b]) + list(starts_all[b, :opt.n_starts - seeds.shape[1]])
+        starts = list(seeds[b]) + list(starts_all[b, :opt.num_seeds - seeds.shape[1]])
         best = None
         for k, x0 in enumerate(starts):
             q, st, it = prob.solve(x0, p)

@@ -6,8 +6,9 @@ bounds (:class:`CasadiIK`), and the same with one smooth clearance inequality pe
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
-from dataclasses import dataclass, fields
+from dataclasses import InitVar, dataclass, fields
 
 import numpy as np
 import torch
@@ -23,7 +24,8 @@ class CasadiOptions:
     Attributes:
         pos_tol: position tolerance [m] of ``success`` and of the early exit over starts.
         rot_tol: rotation tolerance [rad] (ignored for position targets).
-        n_starts: starts per target: ``q0`` (when given) plus random ones inside the limits
+        num_seeds: starts per target (``n_starts``, its name before 0.3, still works this
+            release with a DeprecationWarning): ``q0`` (when given) plus random ones inside the limits
             (with ``q_ref``, the projected ``q_ref`` is one more, after ``q0``). Without ``q_ref``
             the first start that meets the tolerances ends the search: most targets use 1 or 2
             (one IPOPT solve succeeds from ~60% of random starts on Panda and UR5), a hard one
@@ -58,7 +60,7 @@ class CasadiOptions:
 
     pos_tol: float = 1e-6
     rot_tol: float = 1e-5
-    n_starts: int = 32
+    num_seeds: int = 32
     q_ref_candidates: int = 4
     seed: int = 0
     rot_weight: float = 0.3
@@ -74,8 +76,14 @@ class CasadiOptions:
     clearance_starts: int = 8
     soft_min: float = 1e-3
     ipopt: tuple = ()
+    n_starts: InitVar[int | None] = None
 
-    def __post_init__(self):
+    def __post_init__(self, n_starts):
+        if n_starts is not None:  # the old name (difik.ik.IKOptions says num_seeds)
+            warnings.warn("CasadiOptions(n_starts=) is deprecated: use num_seeds= (the name "
+                          "difik.ik.IKOptions uses); the old name goes in the next release",
+                          DeprecationWarning, stacklevel=3)
+            object.__setattr__(self, "num_seeds", n_starts)
         for name in ("pos_tol", "rot_tol", "rot_weight", "penalty", "tol", "acceptable_tol",
                      "ref_tol", "constr_viol_tol", "soft_min"):
             v = getattr(self, name)
@@ -83,7 +91,7 @@ class CasadiOptions:
                     math.isfinite(v) and v > 0):
                 raise InvalidArgumentError(f"CasadiOptions.{name} must be a finite number > 0, "
                                            f"got {v!r}")
-        for name, least in (("n_starts", 1), ("q_ref_candidates", 1), ("max_iter", 1),
+        for name, least in (("num_seeds", 1), ("q_ref_candidates", 1), ("max_iter", 1),
                             ("clearance_starts", 1),
                             ("seed", 0), ("acceptable_iter", 0), ("refine_iterations", 0)):
             v = getattr(self, name)
@@ -102,7 +110,7 @@ class CasadiOptions:
 
     def _nlp_key(self) -> tuple:
         """The fields baked into the NLPs (the cache key); the rest are per-call."""
-        per_call = {"pos_tol", "rot_tol", "n_starts", "q_ref_candidates", "seed",
+        per_call = {"pos_tol", "rot_tol", "num_seeds", "q_ref_candidates", "seed",
                     "clearance_starts",
                     "refine_iterations"}
         return tuple((f.name, getattr(self, f.name)) for f in fields(self)
