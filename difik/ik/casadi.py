@@ -232,38 +232,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
                              f"{type(robot).__name__}")
     clear = world is not None or self_collision is not False
     if clear or margin != 0.0:
-        from ..collision.cpu import _check_margin
-
-        margin = _check_margin(margin)
-        if world is not None:
-            from ..world import World
-
-            if not isinstance(world, World):
-                raise InputTypeError(f"world must be a difik.World or None, got "
-                                     f"{type(world).__name__}")
-        if not isinstance(self_collision, bool):
-            raise InputTypeError(f"self_collision must be a bool, got {self_collision!r}")
-        if not clear:
-            raise InvalidArgumentError("margin= needs world= or self_collision=True (the "
-                                       "clearance it keeps is from obstacles or between links)")
-        from ..collision import check_request
-
-        check_request(robot, world, self_collision, margin)
-        if robot.floating or isinstance(target, dict) or q_ref is not None or \
-                rotation != "full":
-            raise InvalidArgumentError(
-                "solve_casadi with world= / self_collision=True takes pose or position targets "
-                "of the end effector of a fixed-base robot, without q_ref or rotation="
-                "'best_effort' (difik.ik.solve takes several frames with collisions)")
-    if generator is not None:  # the random starts from the generator, as difik.ik.solve's
-        if not isinstance(generator, torch.Generator):
-            raise InputTypeError(f"generator must be a torch.Generator, got "
-                                 f"{type(generator).__name__}")
-        base = options if options is not None else CasadiOptions()
-        if not isinstance(base, CasadiOptions):
-            raise InputTypeError(f"options must be a CasadiOptions, got {type(base).__name__}")
-        seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator))
-        options = dataclasses.replace(base, seed=seed)
+        margin = _check_clearance(robot, target, q_ref, rotation, world, self_collision, margin)
+    options = _seeded(options, generator)
     if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
         from . import floating
 
@@ -306,41 +276,104 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     random_starts = (np.where(bounded, lower, 0.0) + u * np.where(bounded, upper - lower, 0.0)
                      )[:, :n_random]
 
+    q_out, status, iterations, n_starts_used, n_solves, constrained = _solve_targets(
+        robot, opt, kind, targets, q0_np, q_ref_np, best_effort, random_starts, project, cont,
+        (world, self_collision, margin) if clear else None)
+
+    return _result(robot, opt, t64, kind, q_out, batch, best_effort, status, iterations,
+                   n_starts_used, n_solves, constrained, q_ref, q_ref_np,
+                   (world, self_collision, margin) if clear else None, t_start)
+
+
+def _check_clearance(robot, target, q_ref, rotation, world, self_collision, margin) -> float:
+    """The checked ``margin`` of a collision-aware :func:`solve_casadi` call; refuses what it
+    does not take (several frames, ``q_ref``, best effort, a floating base)."""
+    from ..collision import check_request
+    from ..collision.cpu import _check_margin
+    from ..world import World
+
+    margin = _check_margin(margin)
+    if world is not None and not isinstance(world, World):
+        raise InputTypeError(f"world must be a difik.World or None, got {type(world).__name__}")
+    if not isinstance(self_collision, bool):
+        raise InputTypeError(f"self_collision must be a bool, got {self_collision!r}")
+    if world is None and not self_collision:
+        raise InvalidArgumentError("margin= needs world= or self_collision=True (the "
+                                   "clearance it keeps is from obstacles or between links)")
+    check_request(robot, world, self_collision, margin)
+    if robot.floating or isinstance(target, dict) or q_ref is not None or rotation != "full":
+        raise InvalidArgumentError(
+            "solve_casadi with world= / self_collision=True takes pose or position targets "
+            "of the end effector of a fixed-base robot, without q_ref or rotation="
+            "'best_effort' (difik.ik.solve takes several frames with collisions)")
+    return margin
+
+
+def _seeded(options, generator):
+    """``options`` with the random starts' seed drawn from ``generator`` (None: as they are)."""
+    if generator is None:
+        return options
+    if not isinstance(generator, torch.Generator):
+        raise InputTypeError(f"generator must be a torch.Generator, got "
+                             f"{type(generator).__name__}")
+    base = options if options is not None else CasadiOptions()
+    if not isinstance(base, CasadiOptions):
+        raise InputTypeError(f"options must be a CasadiOptions, got {type(base).__name__}")
+    seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator))
+    return dataclasses.replace(base, seed=seed)
+
+
+def _solve_targets(robot, opt, kind, targets, q0_np, q_ref_np, best_effort, random_starts,
+                   project, cont, clearance):
+    """Every target's IPOPT solves from its starts (``q0``, ``q_ref``, the random ones), then
+    with ``clearance = (world, self_collision, margin)`` the constrained problem for the answers
+    too close. Returns ``q (n, dof), status, iterations, starts, solves, constrained``."""
+    n, dof = len(targets), robot.dof
     q_out = np.zeros((n, dof))
     status, iterations = [], np.zeros(n, dtype=np.int64)
     n_starts_used, n_solves = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-    if n:
-        prob = build_casadi_ik(robot, kind, opt)
-        fk = prob.kinematics.fk
-        w2 = opt.rot_weight ** 2
+    constrained = None
+    if not n:
+        return q_out, status, iterations, n_starts_used, n_solves, constrained
+    prob = build_casadi_ik(robot, kind, opt)
+    fk = prob.kinematics.fk
+    w2 = opt.rot_weight ** 2
 
-        def check(q, b):
-            """(meets the tolerances, pose cost) of a projected q for target b."""
-            pe, re = _errors_np(np.asarray(fk(q), dtype=np.float64), targets[b], kind)
-            ok = pe <= opt.pos_tol and re <= opt.rot_tol
-            return ok, pe * pe + w2 * re * re
+    def check(q, b):
+        """(meets the tolerances, pose cost) of a projected q for target b."""
+        pe, re = _errors_np(np.asarray(fk(q), dtype=np.float64), targets[b], kind)
+        ok = pe <= opt.pos_tol and re <= opt.rot_tol
+        return ok, pe * pe + w2 * re * re
 
-        for b in range(n):
-            p = prob.params(targets[b])
-            starts = [] if q0_np is None else [project(q0_np[b])]
-            if q_ref_np is not None:
-                starts.append(project(q_ref_np[b]))
-            starts.extend(random_starts[b])
-            if best_effort:
-                res = _solve_best_effort(prob, p, starts, b, fk, targets, project, opt)
-            elif q_ref_np is None:
-                res = _solve_error_only(prob, p, starts, b, check, project,
-                                        opt.refine_iterations)
-            else:
-                res = _solve_q_ref(prob, p, starts, b, check, project, q_ref_np[b], cont,
-                                   opt.q_ref_candidates, opt.refine_iterations)
-            q_out[b], st, iterations[b], n_starts_used[b], n_solves[b] = res
-            status.append(st)
-        if clear:
-            _, constrained = _clear_answers(
-                robot, prob, opt, targets, kind, q_out, status, iterations, n_starts_used,
-                n_solves, random_starts, check, project, world, self_collision, margin)
+    for b in range(n):
+        p = prob.params(targets[b])
+        starts = [] if q0_np is None else [project(q0_np[b])]
+        if q_ref_np is not None:
+            starts.append(project(q_ref_np[b]))
+        starts.extend(random_starts[b])
+        if best_effort:
+            res = _solve_best_effort(prob, p, starts, b, fk, targets, project, opt)
+        elif q_ref_np is None:
+            res = _solve_error_only(prob, p, starts, b, check, project,
+                                    opt.refine_iterations)
+        else:
+            res = _solve_q_ref(prob, p, starts, b, check, project, q_ref_np[b], cont,
+                               opt.q_ref_candidates, opt.refine_iterations)
+        q_out[b], st, iterations[b], n_starts_used[b], n_solves[b] = res
+        status.append(st)
+    if clearance is not None:
+        world, self_collision, margin = clearance
+        _, constrained = _clear_answers(
+            robot, prob, opt, targets, kind, q_out, status, iterations, n_starts_used,
+            n_solves, random_starts, check, project, world, self_collision, margin)
+    return q_out, status, iterations, n_starts_used, n_solves, constrained
 
+
+def _result(robot, opt, t64, kind, q_out, batch, best_effort, status, iterations,
+            n_starts_used, n_solves, constrained, q_ref, q_ref_np, clearance, t_start):
+    """The :class:`IKResult` of ``q_out``: clamped into the limits in the robot's dtype, its
+    errors and flags recomputed by FK (and the clearance verdict), the implicit gradient."""
+    n, dof = len(q_out), robot.dof
     # The answer in the robot's dtype/device, exactly inside the limits, and evaluated honestly.
     q = robot.clamp(torch.as_tensor(q_out, dtype=robot.dtype, device=robot.device))
     q = q.reshape(*batch, dof)
@@ -350,9 +383,10 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     extra = {"starts": torch.as_tensor(n_starts_used).reshape(batch),
              "solves": torch.as_tensor(n_solves).reshape(batch)}
     min_distance = None
-    if clear:  # measured on the sphere model at the returned q
+    if clearance is not None:  # measured at the returned q, as solve's verdict
         from ..collision.cpu import measure_function
 
+        world, self_collision, margin = clearance
         qm = q.detach().reshape(n, dof).cpu().double().numpy()
         dm = measure_function(robot, world, self_collision, margin)(qm)
         success = success & torch.as_tensor(dm >= margin, device=success.device).reshape(batch)
