@@ -148,11 +148,10 @@ class TrackerOptions:
                                        f"got {v!r}")
 
 
-class _Program:
-    """The SX tick of one target layout (frames, kinds, best effort, weights), bound to numpy
-    buffers: ``tick`` (evaluation at ``q_prev``, the posture iteration, one more) and ``more``
-    (one iteration), each ``(X = [q, mu], q_prev, target, posture) -> [q, mu, cost, pos_err (F),
-    rot_err (F)]``."""
+class _TickSX:
+    """The symbolic tick of one target layout (the Tracker's step rule in CasADi SX): the
+    constants, the symbols, the task evaluation, one step, a block of steps and the primary rows;
+    :class:`_Program` turns them into functions bound to numpy buffers."""
 
     def __init__(self, tr: "Tracker", frames, kinds, best, weights):
         from ..casadi_kinematics import import_casadi
@@ -161,8 +160,6 @@ class _Program:
         opt = tr.options
         n = tr.robot.dof
         F = len(frames)
-        self.frames, self.kinds, self.F = frames, kinds, F
-        self.best, self.weights = list(best), [float(w) for w in weights]
         fkj = [frame_kinematics(tr.robot, f) for f in frames]
         lo, hi, cont = tr._lower, tr._upper, tr._cont
         vdt = tr._vdt
@@ -204,122 +201,175 @@ class _Program:
             logdet = _logdet(ca, A) if Jm.shape[0] <= n else _logdet(
                 ca, ca.mtimes(Jm.T, Jm) + 1e-9 * ca.SX.eye(n))
             manip = ca.Function("manip_grad", [qs], [ca.gradient(logdet, qs)])
+        self.ca = ca
+        self.n = n
+        self.F = F
+        self.fkj = fkj
+        self.kinds = kinds
+        self.best = best
+        self.weights = weights
+        self.lo = lo
+        self.hi = hi
+        self.cont = cont
+        self.rw = rw
+        self.alpha = alpha
+        self.margin = margin
+        self.floor = floor
+        self.tiny = tiny
+        self.two_pi = two_pi
+        self.band2 = band2
+        self.ptol2 = ptol2
+        self.X = X
+        self.tgt = tgt
+        self.q_prev = q_prev
+        self.post = post
+        self.push = push
+        self.box_lo = box_lo
+        self.box_hi = box_hi
+        self.has_sec = has_sec
+        self.kman = kman
+        self.manip = manip if kman > 0 else None
+        self.m = 0
 
-        def evaluate(q):
-            """Primary rows (e, J), secondary rows (e, J), per-frame errors, of q (list)."""
-            qv = ca.vertcat(*q)
-            eP, JP, eS, JS, perr, rerr = [], [], [], [], [], []
-            for i in range(F):
-                p, R, J = fkj[i](qv)
-                t = tgt[12 * i:12 * i + 12]  # T_target's top three rows, row-major
-                p_t = ca.vertcat(t[3], t[7], t[11])
-                dp = p_t - p
-                perr.append(ca.sqrt(ca.dot(dp, dp)))
-                w = float(weights[i])
+    def evaluate(self, q):
+        """Primary rows (e, J), secondary rows (e, J), per-frame errors, of q (list)."""
+        (ca, n, F, fkj, kinds, best, weights, rw, tgt) = (self.ca, self.n, self.F, self.fkj,
+            self.kinds, self.best, self.weights, self.rw, self.tgt)
+        qv = ca.vertcat(*q)
+        eP, JP, eS, JS, perr, rerr = [], [], [], [], [], []
+        for i in range(F):
+            p, R, J = fkj[i](qv)
+            t = tgt[12 * i:12 * i + 12]  # T_target's top three rows, row-major
+            p_t = ca.vertcat(t[3], t[7], t[11])
+            dp = p_t - p
+            perr.append(ca.sqrt(ca.dot(dp, dp)))
+            w = float(weights[i])
+            for r in range(3):
+                eP.append(w * dp[r])
+                JP.append([w * J[r, c] for c in range(n)])
+            if kinds[i] == "pose":
+                R_t = ca.vertcat(ca.horzcat(t[0], t[1], t[2]), ca.horzcat(t[4], t[5], t[6]),
+                                 ca.horzcat(t[8], t[9], t[10]))
+                er = _log3(ca, ca.mtimes(R_t, R.T))
+                E = ca.mtimes(R_t.T, R)
+                v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+                rerr.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
+                e_rows, J_rows = (eS, JS) if best[i] else (eP, JP)
                 for r in range(3):
-                    eP.append(w * dp[r])
-                    JP.append([w * J[r, c] for c in range(n)])
-                if kinds[i] == "pose":
-                    R_t = ca.vertcat(ca.horzcat(t[0], t[1], t[2]), ca.horzcat(t[4], t[5], t[6]),
-                                     ca.horzcat(t[8], t[9], t[10]))
-                    er = _log3(ca, ca.mtimes(R_t, R.T))
-                    E = ca.mtimes(R_t.T, R)
-                    v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
-                    rerr.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
-                    e_rows, J_rows = (eS, JS) if best[i] else (eP, JP)
-                    for r in range(3):
-                        e_rows.append(w * rw * er[r])
-                        J_rows.append([w * rw * J[3 + r, c] for c in range(n)])
-                else:
-                    rerr.append(ca.SX(0.0))
-            cost = _dot([x * x for x in eP])
-            sec = _dot([x * x for x in eS]) if eS else ca.SX(0.0)
-            return eP, JP, eS, JS, cost, sec, perr, rerr
-
-        def step(q, ev, mu, posture):
-            eP, JP, eS, JS, cost, sec, _, _ = ev
-            mP = len(eP)
-            d = [ca.SX(0.0)] * n
-            if posture:
-                d = []
-                for c in range(n):
-                    dc = post[c] - q[c]
-                    if cont[c]:
-                        dc = dc - two_pi * ca.floor((dc + math.pi) / two_pi)
-                    dc = alpha * dc
-                    if not cont[c] and margin[c] > 0:
-                        dc = dc + ca.fmax(lo[c] + margin[c] - q[c], 0.0) \
-                            - ca.fmax(q[c] - (hi[c] - margin[c]), 0.0)
-                    d.append(dc)
-                d = [d[c] + push[c] for c in range(n)]
-                if kman > 0:
-                    gm = manip(ca.vertcat(*q))
-                    d = [d[c] + kman * gm[c] for c in range(n)]
-            # held joints: on a face of the box, the descent direction pointing out of it
-            g = [_dot([JP[i][c] * eP[i] for i in range(mP)]
-                      + [JS[i][c] * eS[i] for i in range(len(eS))]) + d[c] for c in range(n)]
-            free = [1 - ca.logic_or(ca.logic_and(q[c] <= box_lo[c], g[c] < 0),
-                                    ca.logic_and(q[c] >= box_hi[c], g[c] > 0))
-                    for c in range(n)]
-            JPh = [[JP[i][c] * free[c] for c in range(n)] for i in range(mP)]
-            d = [d[c] * free[c] for c in range(n)]
-            lam = mu * cost + floor
-            if not has_sec:
-                rhs = [eP[i] - _dot([JPh[i][c] * d[c] for c in range(n)]) for i in range(mP)]
-                dq = _dls(ca, JPh, rhs, lam, mP, n, refine=ca.SX(1.0))
-                dq = [dq[c] + d[c] for c in range(n)]
+                    e_rows.append(w * rw * er[r])
+                    J_rows.append([w * rw * J[3 + r, c] for c in range(n)])
             else:
-                # later iterations: the rotation (second priority) only once the position is
-                # well inside its tolerance, so that they polish the position first
-                gate = ca.SX(1.0) if posture else cost <= ptol2 * 1e-2
-                dq = _prioritised(ca, JPh, eP, [[JS[i][c] * free[c] for c in range(n)]
-                                                for i in range(len(eS))], eS, d, lam, n, gate)
-            # one scale for the free joints that have room (the direction kept); those on a
-            # face are projected
-            s = ca.SX(1.0)
+                rerr.append(ca.SX(0.0))
+        cost = _dot([x * x for x in eP])
+        sec = _dot([x * x for x in eS]) if eS else ca.SX(0.0)
+        return eP, JP, eS, JS, cost, sec, perr, rerr
+
+    def step(self, q, ev, mu, posture):
+        (ca, n, lo, hi, cont, alpha, margin, floor, tiny, two_pi, band2, ptol2, post, push,
+            box_lo, box_hi, has_sec, kman) = (self.ca, self.n, self.lo, self.hi, self.cont,
+            self.alpha, self.margin, self.floor, self.tiny, self.two_pi, self.band2, self.ptol2,
+            self.post, self.push, self.box_lo, self.box_hi, self.has_sec, self.kman)
+        eP, JP, eS, JS, cost, sec, _, _ = ev
+        mP = len(eP)
+        d = [ca.SX(0.0)] * n
+        if posture:
+            d = []
             for c in range(n):
-                room = ca.if_else(dq[c] > 0, box_hi[c] - q[c], q[c] - box_lo[c])
-                a = ca.fabs(dq[c])
-                s = ca.if_else(ca.logic_and(room > 1e-12, a > room),
-                               ca.fmin(s, room / ca.fmax(a, tiny)), s)
-            q_c = [ca.fmin(ca.fmax(q[c] + s * dq[c], box_lo[c]), box_hi[c]) for c in range(n)]
-            ev_c = evaluate(q_c)
-            cost_c, sec_c = ev_c[4], ev_c[5]
-            if posture:
-                ok_band = cost_c <= ca.fmax(cost, band2)
-                acc = ca.logic_or(cost_c < cost, ok_band)
-            else:
-                acc = ca.logic_or(cost_c < cost, ca.logic_and(
-                    cost_c <= ca.fmax(cost, ptol2 * 1e-4), sec_c < sec)) if has_sec else \
-                    cost_c < cost
-            q_n = [ca.if_else(acc, q_c[c], q[c]) for c in range(n)]
-            ev_n = _select(ca, acc, ev_c, ev)
-            mu_n = ca.if_else(acc, ca.fmax(mu / 3.0, _MU_MIN), ca.fmin(mu * 8.0,
-                                                                             _MU_MAX))
-            return q_n, ev_n, mu_n
+                dc = post[c] - q[c]
+                if cont[c]:
+                    dc = dc - two_pi * ca.floor((dc + math.pi) / two_pi)
+                dc = alpha * dc
+                if not cont[c] and margin[c] > 0:
+                    dc = dc + ca.fmax(lo[c] + margin[c] - q[c], 0.0) \
+                        - ca.fmax(q[c] - (hi[c] - margin[c]), 0.0)
+                d.append(dc)
+            d = [d[c] + push[c] for c in range(n)]
+            if kman > 0:
+                gm = self.manip(ca.vertcat(*q))
+                d = [d[c] + kman * gm[c] for c in range(n)]
+        # held joints: on a face of the box, the descent direction pointing out of it
+        g = [_dot([JP[i][c] * eP[i] for i in range(mP)]
+                  + [JS[i][c] * eS[i] for i in range(len(eS))]) + d[c] for c in range(n)]
+        free = [1 - ca.logic_or(ca.logic_and(q[c] <= box_lo[c], g[c] < 0),
+                                ca.logic_and(q[c] >= box_hi[c], g[c] > 0))
+                for c in range(n)]
+        JPh = [[JP[i][c] * free[c] for c in range(n)] for i in range(mP)]
+        d = [d[c] * free[c] for c in range(n)]
+        lam = mu * cost + floor
+        if not has_sec:
+            rhs = [eP[i] - _dot([JPh[i][c] * d[c] for c in range(n)]) for i in range(mP)]
+            dq = _dls(ca, JPh, rhs, lam, mP, n, refine=ca.SX(1.0))
+            dq = [dq[c] + d[c] for c in range(n)]
+        else:
+            # later iterations: the rotation (second priority) only once the position is
+            # well inside its tolerance, so that they polish the position first
+            gate = ca.SX(1.0) if posture else cost <= ptol2 * 1e-2
+            dq = _prioritised(ca, JPh, eP, [[JS[i][c] * free[c] for c in range(n)]
+                                            for i in range(len(eS))], eS, d, lam, n, gate)
+        # one scale for the free joints that have room (the direction kept); those on a
+        # face are projected
+        s = ca.SX(1.0)
+        for c in range(n):
+            room = ca.if_else(dq[c] > 0, box_hi[c] - q[c], q[c] - box_lo[c])
+            a = ca.fabs(dq[c])
+            s = ca.if_else(ca.logic_and(room > 1e-12, a > room),
+                           ca.fmin(s, room / ca.fmax(a, tiny)), s)
+        q_c = [ca.fmin(ca.fmax(q[c] + s * dq[c], box_lo[c]), box_hi[c]) for c in range(n)]
+        ev_c = self.evaluate(q_c)
+        cost_c, sec_c = ev_c[4], ev_c[5]
+        if posture:
+            ok_band = cost_c <= ca.fmax(cost, band2)
+            acc = ca.logic_or(cost_c < cost, ok_band)
+        else:
+            acc = ca.logic_or(cost_c < cost, ca.logic_and(
+                cost_c <= ca.fmax(cost, ptol2 * 1e-4), sec_c < sec)) if has_sec else \
+                cost_c < cost
+        q_n = [ca.if_else(acc, q_c[c], q[c]) for c in range(n)]
+        ev_n = _select(ca, acc, ev_c, ev)
+        mu_n = ca.if_else(acc, ca.fmax(mu / 3.0, _MU_MIN), ca.fmin(mu * 8.0,
+                                                                         _MU_MAX))
+        return q_n, ev_n, mu_n
 
-        def block(iterations, posture_first):
-            q = [X[c] for c in range(n)]
-            mu = X[n]
-            ev = evaluate(q)
-            for k in range(iterations):
-                q, ev, mu = step(q, ev, mu, posture_first and k == 0)
-            out = [ca.vertcat(*q), mu, ev[4], *ev[6], *ev[7]]
-            return ca.vertcat(*out)
+    def block(self, iterations, posture_first):
+        ca, n, X = self.ca, self.n, self.X
+        q = [X[c] for c in range(n)]
+        mu = X[n]
+        ev = self.evaluate(q)
+        for k in range(iterations):
+            q, ev, mu = self.step(q, ev, mu, posture_first and k == 0)
+        out = [ca.vertcat(*q), mu, ev[4], *ev[6], *ev[7]]
+        return ca.vertcat(*out)
 
-        def rows():
-            """The primary rows at ``X``'s q: ``[e (mP), J (mP x n, row-major), cost, pos_err (F),
-            rot_err (F)]`` (the exact box step's linearisation)."""
-            q = [X[c] for c in range(n)]
-            eP, JP, _, _, cost, _, perr, rerr = evaluate(q)
-            self.m = len(eP)
-            return ca.vertcat(*eP, *[x for r in JP for x in r], cost, *perr, *rerr)
+    def rows(self):
+        """The primary rows at ``X``'s q: ``[e (mP), J (mP x n, row-major), cost, pos_err (F),
+        rot_err (F)]`` (the exact box step's linearisation)."""
+        ca, n, X = self.ca, self.n, self.X
+        q = [X[c] for c in range(n)]
+        eP, JP, _, _, cost, _, perr, rerr = self.evaluate(q)
+        self.m = len(eP)
+        return ca.vertcat(*eP, *[x for r in JP for x in r], cost, *perr, *rerr)
 
+
+class _Program:
+    """The SX tick of one target layout (frames, kinds, best effort, weights), bound to numpy
+    buffers: ``tick`` (evaluation at ``q_prev``, the posture iteration, one more) and ``more``
+    (one iteration), each ``(X = [q, mu], q_prev, target, posture) -> [q, mu, cost, pos_err (F),
+    rot_err (F)]``."""
+
+    def __init__(self, tr: "Tracker", frames, kinds, best, weights):
+        opt = tr.options
+        n = tr.robot.dof
+        F = len(frames)
+        self.frames, self.kinds, self.F = frames, kinds, F
+        self.best, self.weights = list(best), [float(w) for w in weights]
+        sx = _TickSX(tr, frames, kinds, best, weights)
+        ca, X, q_prev, tgt, post, push = sx.ca, sx.X, sx.q_prev, sx.tgt, sx.post, sx.push
         ins = [X, q_prev, tgt, post, push]
         self.width = n + 3 + 2 * F
-        self.fn = {"tick": ca.Function("tracker_tick", ins, [block(1, True)]),
-                   "more": ca.Function("tracker_more", ins, [block(1, False)]),
-                   "rows": ca.Function("tracker_rows", ins, [rows()])}
+        self.fn = {"tick": ca.Function("tracker_tick", ins, [sx.block(1, True)]),
+                   "more": ca.Function("tracker_more", ins, [sx.block(1, False)]),
+                   "rows": ca.Function("tracker_rows", ins, [sx.rows()])}
+        self.m = sx.m
         self.X = np.zeros(n + 1)
         self.q_prev = np.zeros(n)
         self.tgt = np.zeros(12 * F)
