@@ -254,6 +254,56 @@ def _build(robot, kind: str, cfg: FitConfig, dev):
     return model.to(**kw), _loss_unit(scale, axes)
 
 
+def _resumed(resume, robot, kind: str, cfg: FitConfig):
+    """``(config, training state)`` of a run that resumes from the checkpoint ``resume`` (its
+    architecture options, ``cfg``'s budget and intervals), or ``(cfg, None)``."""
+    if resume is None:
+        return cfg, None
+    ckpt = load_checkpoint_dict(resume, robot)
+    if ckpt["kind"] != kind:
+        raise CheckpointError(f"{os.fspath(resume)}: a {ckpt['kind']} checkpoint, not {kind}")
+    state = ckpt.get("train_state")
+    if not isinstance(state, dict) or "optimizer" not in state:
+        raise CheckpointError(f"{os.fspath(resume)}: no training state to resume from (a "
+                              f"checkpoint of difik.learn.save, not of fit/difik train)")
+    old = FitConfig.from_dict(state["config"])
+    keep = {f: getattr(cfg, f) for f in ("minutes", "checkpoint_every_s", "log_every_s",
+                                         "refine_steps")}
+    return dataclasses.replace(old, **keep), state
+
+
+def _batches(robot, kind: str, cfg: FitConfig, g, pose_target: bool):
+    """A function drawing one batch of training data from the robot's FK (stream ``g``)."""
+    def batch():
+        q = robot.sample(int(cfg.batch_size), generator=g)
+        with torch.no_grad():
+            T = robot.fk(q)
+        if kind == "ik":
+            t = T if pose_target else T[:, :3, 3]
+            return (t.to(dtype=cfg.dtype),)
+        return (q.to(dtype=cfg.dtype), T[:, :3, 3].to(dtype=cfg.dtype),
+                T[:, :3, :3].to(dtype=cfg.dtype))
+
+    return batch
+
+
+def _progress_bar(rank: int, progress: bool, log, budget: float, elapsed0: float, desc: str,
+                  say):
+    """The run's progress over its budget: a bar where stderr is a terminal, plain lines in a
+    log (every 30 s, or a minute without ``progress``), nothing off rank 0."""
+    if rank != 0:
+        mode, every = "off", 0.0
+    elif progress:
+        mode = "bar" if _progress.interactive() else ("lines" if log is not None else "off")
+        every = min(_progress.LINE_EVERY_S, budget / 6)
+    else:  # no bar; a log still gets a line a minute
+        mode = "lines" if log is not None else "off"
+        every = min(_progress.QUIET_LINE_EVERY_S, budget / 2)
+    return _progress.Progress(round(budget), initial=min(round(elapsed0), round(budget)),
+                              unit="s", desc=desc, mode=mode, every_s=every,
+                              write=lambda text: say(text, flush=True))
+
+
 def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=None,
         progress: bool = True, device=None, log=print, **overrides):
     """Train an IK (``kind="ik"``) or FK (``"fk"``) net for ``robot`` on a time budget:
@@ -292,19 +342,7 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
     say = (log if log is not None else (lambda *a, **k: None)) if rank == 0 else \
         (lambda *a, **k: None)
 
-    state = None
-    if resume is not None:
-        ckpt = load_checkpoint_dict(resume, robot)
-        if ckpt["kind"] != kind:
-            raise CheckpointError(f"{os.fspath(resume)}: a {ckpt['kind']} checkpoint, not {kind}")
-        state = ckpt.get("train_state")
-        if not isinstance(state, dict) or "optimizer" not in state:
-            raise CheckpointError(f"{os.fspath(resume)}: no training state to resume from (a "
-                                  f"checkpoint of difik.learn.save, not of fit/difik train)")
-        old = FitConfig.from_dict(state["config"])
-        keep = {f: getattr(cfg, f) for f in ("minutes", "checkpoint_every_s", "log_every_s",
-                                             "refine_steps")}
-        cfg = dataclasses.replace(old, **keep)
+    cfg, state = _resumed(resume, robot, kind, cfg)
     _check(cfg)
     budget = 60.0 * float(cfg.minutes)
     if state is None:
@@ -335,15 +373,7 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
     g = generator(cfg.seed * 1_000_003 + 7919 * (rank + 1) + 104_729 * step)
     pose_target = kind == "ik" and model.target == "pose"
 
-    def batch():
-        q = robot.sample(int(cfg.batch_size), generator=g)
-        with torch.no_grad():
-            T = robot.fk(q)
-        if kind == "ik":
-            t = T if pose_target else T[:, :3, 3]
-            return (t.to(dtype=cfg.dtype),)
-        return (q.to(dtype=cfg.dtype), T[:, :3, 3].to(dtype=cfg.dtype),
-                T[:, :3, :3].to(dtype=cfg.dtype))
+    batch = _batches(robot, kind, cfg, g, pose_target)
 
     history = History(config=dict(cfg.to_dict(), kind=kind, world_size=world))
     history.metric = "train_loss_m2"
@@ -359,17 +389,8 @@ def fit(robot, kind: str, config: FitConfig | None = None, *, out=None, resume=N
         f"{sum(p.numel() for p in model.parameters())} parameters, batch {cfg.batch_size} x "
         f"{world} rank(s), {torch.get_num_threads()} thread(s), device {dev}"
         + (f", resumed at step {step} ({elapsed0:.0f} s)" if state is not None else ""))
-    if rank != 0:
-        mode, every = "off", 0.0
-    elif progress:
-        mode = "bar" if _progress.interactive() else ("lines" if log is not None else "off")
-        every = min(_progress.LINE_EVERY_S, budget / 6)
-    else:  # no bar; a log still gets a line a minute
-        mode = "lines" if log is not None else "off"
-        every = min(_progress.QUIET_LINE_EVERY_S, budget / 2)
-    bar = _progress.Progress(round(budget), initial=min(round(elapsed0), round(budget)),
-                             unit="s", desc=f"train {kind} {robot.name}", mode=mode,
-                             every_s=every, write=lambda text: say(text, flush=True))
+    bar = _progress_bar(rank, progress, log, budget, elapsed0, f"train {kind} {robot.name}",
+                        say)
     t0 = time.perf_counter() - elapsed0
     last_ckpt = last_log = time.perf_counter()
     run_loss, run_n = 0.0, 0
