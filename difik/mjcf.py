@@ -404,29 +404,13 @@ def _descendants(model, b: int) -> set:
     return out
 
 
-def build_tree(model, ee: str | None = None, base: str | None = None,
-               floating: bool | None = None,
-               unlimited_slide: float | None = UNLIMITED_SLIDE) -> MJCFTree:
-    """The :class:`MJCFTree` of a compiled ``mujoco.MjModel``.
-
-    Args:
-        ee: a frame (body or site): the robot is the chain from the base to it (only the joints
-            on the way are coordinates; bodies behind other joints are left out) and it is the
-            default frame of ``fk``/``jacobian``. Default: the single leaf frame if there is one.
-        base: a body: the tree below it (fixed to it). Default: the free body of a floating model,
-            else the world. Naming the free body gives the floating robot.
-        floating: None (default): floating when the model has a free joint. False: a model with a
-            free joint is fixed at its free body (the base). True: also a model without a free
-            joint floats, at ``base`` or its single top-level body.
-        unlimited_slide: half-width [m] of the range of unlimited slide joints about their qpos0;
-            None refuses them (:class:`difik.errors.MJCFError`).
-    """
-    names = model_names(model)
+def _base_body(model, names, base, floating):
+    """``(base_body, free_joint, floating, free joints)``: the body the robot's tree starts at
+    (``base=``, the free body, or the world), its free joint (-1: none) and whether it floats."""
     nb = model.nbody
     jtype = np.asarray(model.jnt_type, dtype=np.int64)
     jbody = np.asarray(model.jnt_bodyid, dtype=np.int64)
     parent = np.asarray(model.body_parentid, dtype=np.int64)
-
     frees = [j for j in range(model.njnt) if jtype[j] == _FREE]
     if len(frees) > 1 and base is None:
         raise MJCFError(
@@ -464,64 +448,107 @@ def build_tree(model, ee: str | None = None, base: str | None = None,
     is_floating = free_joint >= 0 if floating is None else bool(floating)
     if is_floating and base_body == 0:
         raise MJCFError("the world body cannot float: name a body as base=")
+    return base_body, free_joint, is_floating, frees
 
-    # Bodies of the robot: below base_body (base included). The base body's own joints are
-    # the floating base's (a free joint) or fixed (base= some other body: the tree below it).
-    members = _descendants(model, base_body)
-    if not is_floating:  # free bodies below a fixed base (props of a scene) are left out
-        for j in frees:
-            if jbody[j] != base_body:
-                members -= _descendants(model, int(jbody[j]))
-    members = sorted(members)
-    children: dict[int, list] = {b: [] for b in members}
-    for b in members:
-        if b != base_body and int(parent[b]) in children:
-            children[int(parent[b])].append(b)
-    sites_of: dict[int, list] = {b: [] for b in members}
-    for s in range(model.nsite):
-        b = int(model.site_bodyid[s])
-        if b in sites_of:
-            sites_of[b].append(s)
+
+def _body_joints(model, b) -> list:
+    """The MuJoCo joint ids of body ``b``."""
+    adr, num = int(model.body_jntadr[b]), int(model.body_jntnum[b])
+    return list(range(adr, adr + num)) if num > 0 and adr >= 0 else []
+
+
+def _ee_bodies(model, names, members, sites_of, all_frames, base_body, ee):
+    """The bodies on the path from the base to frame ``ee`` (None: no ``ee``, the whole tree)."""
+    parent = np.asarray(model.body_parentid, dtype=np.int64)
+    if ee is None:
+        return None
+    if ee not in all_frames:
+        order = [names.body[b] for b in members] + [names.site[s] for b in members
+                                                     for s in sites_of[b]]
+        close = difflib.get_close_matches(ee, order, n=5, cutoff=0.5)
+        raise UnknownLinkError(ee, close + [n for n in order if n not in close],
+                               what="end-effector frame")
+    kind, i = all_frames[ee]
+    b = i if kind == "body" else int(model.site_bodyid[i])
+    path = set()
+    while b != base_body:
+        path.add(b)
+        b = int(parent[b])
+    return path
+
+
+def _mimic_equalities(model, names, movable, qpos0):
+    """Mimic joints from the model's degree-1 joint equalities: ``({joint: (root joint,
+    multiplier, offset)}, the equalities left out)``."""
+    in_robot = {m[0]: k for k, m in enumerate(movable)}
+    raw_mimic, ignored = {}, []
+    for e in range(model.neq):
+        if int(model.eq_type[e]) != _EQ_JOINT:
+            ignored.append(e)
+            continue
+        j1, j2 = int(model.eq_obj1id[e]), int(model.eq_obj2id[e])
+        c = np.asarray(model.eq_data[e, :5], dtype=np.float64)
+        ok = (bool(model.eq_active0[e]) and j2 >= 0 and j1 != j2 and j1 in in_robot
+              and j2 in in_robot and not np.any(c[2:] != 0) and j1 not in raw_mimic)
+        if not ok:
+            ignored.append(e)
+            continue
+        y0 = float(qpos0[int(model.jnt_qposadr[j1])])
+        x0 = float(qpos0[int(model.jnt_qposadr[j2])])
+        raw_mimic[j1] = (j2, float(c[1]), y0 + float(c[0]) - float(c[1]) * x0)
+
+    def resolve(j, seen):
+        if j not in raw_mimic:
+            return j, 1.0, 0.0
+        if j in seen:
+            raise MJCFError(f"joint equalities form a cycle through joint {names.joint[j]!r}")
+        m, a, b = raw_mimic[j]
+        root, a2, b2 = resolve(m, seen | {j})
+        return root, a * a2, a * b2 + b
+
+    resolved = {j: resolve(j, frozenset()) for j in raw_mimic}
+    return resolved, ignored
+
+
+def _coordinate_limits(model, names, coord_joints, qpos0, unlimited_slide):
+    """``(lower, upper, types)`` of the coordinates: a joint's range, [-pi, pi] for an
+    unlimited hinge, ``qpos0 +- unlimited_slide`` for an unlimited slide (None: refused)."""
+    jtype = np.asarray(model.jnt_type, dtype=np.int64)
+    lower, upper, ctypes, bad_slides = [], [], [], []
+    for j in coord_joints:
+        ref = float(qpos0[int(model.jnt_qposadr[j])])
+        if bool(model.jnt_limited[j]):
+            lo, hi = (float(v) for v in model.jnt_range[j])
+            if not lo <= hi:
+                raise MJCFError(f"joint {names.joint[j]!r} has range {lo} > {hi}")
+            ctypes.append("revolute" if jtype[j] == _HINGE else "prismatic")
+        elif jtype[j] == _HINGE:
+            lo, hi = -math.pi, math.pi
+            ctypes.append("continuous")
+        else:
+            if unlimited_slide is None:
+                bad_slides.append(names.joint[j])
+                continue
+            lo, hi = ref - float(unlimited_slide), ref + float(unlimited_slide)
+            ctypes.append("prismatic")
+        lower.append(lo)
+        upper.append(hi)
+    if bad_slides:
+        raise MJCFError(
+            f"slide joint(s) {', '.join(map(repr, bad_slides))} have no range (limited=\"false\"); "
+            "give them range=, or load with unlimited_slide= a half-width [m]")
+    return lower, upper, ctypes
+
+
+def _walk(model, names, base_body, children, sites_of, only_bodies, qpos0):
+    """The frames (bodies and sites, depth first) and the movable joints below ``base_body``:
+    ``frames, frame_owner, frame_off, frame_parent, frame_kind, frame_id, frame_mass, frame_com,
+    movable`` (``movable``: ``(joint id, type, owner index into movable or None, P)``)."""
+    jtype = np.asarray(model.jnt_type, dtype=np.int64)
 
     def body_joints(b):
-        adr, num = int(model.body_jntadr[b]), int(model.body_jntnum[b])
-        return list(range(adr, adr + num)) if num > 0 and adr >= 0 else []
+        return _body_joints(model, b)
 
-    for b in members:
-        if b == base_body:
-            continue
-        for j in body_joints(b):
-            if jtype[j] == _BALL:
-                raise UnsupportedJointError(names.joint[j], "ball", detail=(
-                    f"an MJCF ball joint (on body {names.body[b]!r}) turns about three axes at "
-                    "once; difik supports hinge and slide joints (one scalar coordinate each) and "
-                    "one free joint on a top-level body (replace the ball by three hinges)"))
-            if jtype[j] not in (_HINGE, _SLIDE):
-                raise UnsupportedJointError(names.joint[j], _JOINT_TYPE_NAMES.get(int(jtype[j]),
-                                                                                  str(jtype[j])))
-
-    # ee: restrict to the joints on the path from the base to it.
-    all_frames = {names.body[b]: ("body", b) for b in members}
-    for b in members:
-        for s in sites_of[b]:
-            all_frames[names.site[s]] = ("site", s)
-    only_bodies = None
-    if ee is not None:
-        if ee not in all_frames:
-            order = [names.body[b] for b in members] + [names.site[s] for b in members
-                                                         for s in sites_of[b]]
-            close = difflib.get_close_matches(ee, order, n=5, cutoff=0.5)
-            raise UnknownLinkError(ee, close + [n for n in order if n not in close],
-                                   what="end-effector frame")
-        kind, i = all_frames[ee]
-        b = i if kind == "body" else int(model.site_bodyid[i])
-        path = set()
-        while b != base_body:
-            path.add(b)
-            b = int(parent[b])
-        only_bodies = path
-
-    qpos0 = np.asarray(model.qpos0, dtype=np.float64)
     frames, frame_owner, frame_off, frame_parent = [], [], [], []
     frame_kind, frame_id, frame_mass, frame_com = [], [], [], []
     movable = []  # (mujoco joint id, type, owner index into movable or None, P)
@@ -575,63 +602,85 @@ def build_tree(model, ee: str | None = None, base: str | None = None,
             visit(c, owner, acc, me)
 
     visit(base_body, None, np.eye(4), -1)
+    return (frames, frame_owner, frame_off, frame_parent, frame_kind, frame_id, frame_mass,
+            frame_com, movable)
+
+
+def build_tree(model, ee: str | None = None, base: str | None = None,
+               floating: bool | None = None,
+               unlimited_slide: float | None = UNLIMITED_SLIDE) -> MJCFTree:
+    """The :class:`MJCFTree` of a compiled ``mujoco.MjModel``.
+
+    Args:
+        ee: a frame (body or site): the robot is the chain from the base to it (only the joints
+            on the way are coordinates; bodies behind other joints are left out) and it is the
+            default frame of ``fk``/``jacobian``. Default: the single leaf frame if there is one.
+        base: a body: the tree below it (fixed to it). Default: the free body of a floating model,
+            else the world. Naming the free body gives the floating robot.
+        floating: None (default): floating when the model has a free joint. False: a model with a
+            free joint is fixed at its free body (the base). True: also a model without a free
+            joint floats, at ``base`` or its single top-level body.
+        unlimited_slide: half-width [m] of the range of unlimited slide joints about their qpos0;
+            None refuses them (:class:`difik.errors.MJCFError`).
+    """
+    names = model_names(model)
+    jtype = np.asarray(model.jnt_type, dtype=np.int64)
+    jbody = np.asarray(model.jnt_bodyid, dtype=np.int64)
+    parent = np.asarray(model.body_parentid, dtype=np.int64)
+
+    base_body, free_joint, is_floating, frees = _base_body(model, names, base, floating)
+
+    # Bodies of the robot: below base_body (base included). The base body's own joints are
+    # the floating base's (a free joint) or fixed (base= some other body: the tree below it).
+    members = _descendants(model, base_body)
+    if not is_floating:  # free bodies below a fixed base (props of a scene) are left out
+        for j in frees:
+            if jbody[j] != base_body:
+                members -= _descendants(model, int(jbody[j]))
+    members = sorted(members)
+    children: dict[int, list] = {b: [] for b in members}
+    for b in members:
+        if b != base_body and int(parent[b]) in children:
+            children[int(parent[b])].append(b)
+    sites_of: dict[int, list] = {b: [] for b in members}
+    for s in range(model.nsite):
+        b = int(model.site_bodyid[s])
+        if b in sites_of:
+            sites_of[b].append(s)
+
+    def body_joints(b):
+        return _body_joints(model, b)
+
+    for b in members:
+        if b == base_body:
+            continue
+        for j in body_joints(b):
+            if jtype[j] == _BALL:
+                raise UnsupportedJointError(names.joint[j], "ball", detail=(
+                    f"an MJCF ball joint (on body {names.body[b]!r}) turns about three axes at "
+                    "once; difik supports hinge and slide joints (one scalar coordinate each) and "
+                    "one free joint on a top-level body (replace the ball by three hinges)"))
+            if jtype[j] not in (_HINGE, _SLIDE):
+                raise UnsupportedJointError(names.joint[j], _JOINT_TYPE_NAMES.get(int(jtype[j]),
+                                                                                  str(jtype[j])))
+
+    # ee: restrict to the joints on the path from the base to it.
+    all_frames = {names.body[b]: ("body", b) for b in members}
+    for b in members:
+        for s in sites_of[b]:
+            all_frames[names.site[s]] = ("site", s)
+    only_bodies = _ee_bodies(model, names, members, sites_of, all_frames, base_body, ee)
+    qpos0 = np.asarray(model.qpos0, dtype=np.float64)
+    (frames, frame_owner, frame_off, frame_parent, frame_kind, frame_id, frame_mass, frame_com,
+     movable) = _walk(model, names, base_body, children, sites_of, only_bodies, qpos0)
     if not movable and not is_floating:
         raise MJCFError(f"the MJCF has no hinge or slide joint below body "
                         f"{names.body[base_body]!r}, so it has no kinematic chain")
 
-    # Mimic joints from degree-1 joint equalities.
-    in_robot = {m[0]: k for k, m in enumerate(movable)}
-    raw_mimic, ignored = {}, []
-    for e in range(model.neq):
-        if int(model.eq_type[e]) != _EQ_JOINT:
-            ignored.append(e)
-            continue
-        j1, j2 = int(model.eq_obj1id[e]), int(model.eq_obj2id[e])
-        c = np.asarray(model.eq_data[e, :5], dtype=np.float64)
-        ok = (bool(model.eq_active0[e]) and j2 >= 0 and j1 != j2 and j1 in in_robot
-              and j2 in in_robot and not np.any(c[2:] != 0) and j1 not in raw_mimic)
-        if not ok:
-            ignored.append(e)
-            continue
-        y0 = float(qpos0[int(model.jnt_qposadr[j1])])
-        x0 = float(qpos0[int(model.jnt_qposadr[j2])])
-        raw_mimic[j1] = (j2, float(c[1]), y0 + float(c[0]) - float(c[1]) * x0)
-
-    def resolve(j, seen):
-        if j not in raw_mimic:
-            return j, 1.0, 0.0
-        if j in seen:
-            raise MJCFError(f"joint equalities form a cycle through joint {names.joint[j]!r}")
-        m, a, b = raw_mimic[j]
-        root, a2, b2 = resolve(m, seen | {j})
-        return root, a * a2, a * b2 + b
-
-    resolved = {j: resolve(j, frozenset()) for j in raw_mimic}
+    resolved, ignored = _mimic_equalities(model, names, movable, qpos0)
     coord_joints = [m[0] for m in movable if m[0] not in resolved]
     coord_index = {j: i for i, j in enumerate(coord_joints)}
-    lower, upper, ctypes, bad_slides = [], [], [], []
-    for j in coord_joints:
-        ref = float(qpos0[int(model.jnt_qposadr[j])])
-        if bool(model.jnt_limited[j]):
-            lo, hi = (float(v) for v in model.jnt_range[j])
-            if not lo <= hi:
-                raise MJCFError(f"joint {names.joint[j]!r} has range {lo} > {hi}")
-            ctypes.append("revolute" if jtype[j] == _HINGE else "prismatic")
-        elif jtype[j] == _HINGE:
-            lo, hi = -math.pi, math.pi
-            ctypes.append("continuous")
-        else:
-            if unlimited_slide is None:
-                bad_slides.append(names.joint[j])
-                continue
-            lo, hi = ref - float(unlimited_slide), ref + float(unlimited_slide)
-            ctypes.append("prismatic")
-        lower.append(lo)
-        upper.append(hi)
-    if bad_slides:
-        raise MJCFError(
-            f"slide joint(s) {', '.join(map(repr, bad_slides))} have no range (limited=\"false\"); "
-            "give them range=, or load with unlimited_slide= a half-width [m]")
+    lower, upper, ctypes = _coordinate_limits(model, names, coord_joints, qpos0, unlimited_slide)
 
     # Joints level by level (stable), as TreeSpec wants.
     level = []
