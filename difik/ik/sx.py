@@ -229,221 +229,7 @@ class Kernel:
             self.row_blocks.append((o, kinds[i] == "pose", wf, wf * w))
             o += rows[i]
 
-        def task(q):
-            """Weighted error (m,) and Jacobian (m, n), the frames' rows stacked, at q."""
-            es, Js = [], []
-            for i in range(F):
-                p, R, J = fkjs[i](q)
-                t = tgt[12 * i:12 * i + 12]
-                _, is_pose, wp, wr = self.row_blocks[i]
-                e = t[0:3] - p
-                es.append(e if wp == 1.0 else wp * e)
-                Js.append(J[0:3, :] if wp == 1.0 else wp * J[0:3, :])
-                if is_pose:
-                    R_t = ca.reshape(t[3:12], 3, 3).T
-                    er = _log3(ca, ca.mtimes(R_t, R.T))
-                    es.append(er if wr == 1.0 else wr * er)
-                    Js.append(J[3:6, :] if wr == 1.0 else wr * J[3:6, :])
-            return ca.vertcat(*es), ca.vertcat(*Js)
-
-        def within(e, p2, r2):
-            """Every frame's squared position error within ``p2`` and its rotation's within
-            ``r2`` (``e`` weighted; best-effort rotations are not judged)."""
-            ok = None
-            for (o, is_pose, wp, wr), b in zip(self.row_blocks, best):
-                c = ca.dot(e[o:o + 3], e[o:o + 3]) <= p2 * wp * wp
-                if is_pose and not b:
-                    c = ca.logic_and(c, ca.dot(e[o + 3:o + 6], e[o + 3:o + 6]) <= r2 * wr * wr)
-                ok = c if ok is None else ca.logic_and(ok, c)
-            return ok
-
-        def wrap(x):
-            return x - two_pi * ca.floor((x + math.pi) / two_pi)
-
         # -- the pieces both iterations (plain / q_ref, and best effort) are made of
-
-        def unpack(x, fresh_seeds):
-            """The row's ``q, e, J, cost, mu, nu, slow, it, near, fresh`` (lists of SX)."""
-            q = [x[i] for i in range(n)]
-            e = [x[L.e.start + i] for i in range(m)]
-            J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
-            fresh = ca.SX(1.0) if fresh_seeds else x[L.fresh]
-            return (q, e, J, x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it], x[L.near],
-                    fresh)
-
-        def towards_ref(q, gn, sec):
-            """``gn sec (q_ref - q)``, continuous joints the short way round."""
-            d = [qref[c] - q[c] for c in range(n)]
-            return [(wrap(v) if cont[c] else v) * (gn * sec) for c, v in enumerate(d)]
-
-        def free_joints(q, g):
-            """Per joint ``1 - held`` (on a bound with the descent direction ``g`` pointing
-            outward: its column drops out of the step), None for a continuous joint."""
-            free = []
-            for c in range(n):
-                if cont[c]:
-                    free.append(None)
-                else:
-                    held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
-                                       ca.logic_and(q[c] >= hi[c], g[c] > 0))
-                    free.append(1 - held)
-            return free
-
-        def masked(v, free):
-            """A joint vector (or, row by row, a matrix) with the held joints' entries zero."""
-            if v and isinstance(v[0], list):
-                return [masked(r, free) for r in v]
-            return [a if f is None else a * f for a, f in zip(v, free)]
-
-        def candidate(q, dq, fresh):
-            """The step capped at ``max_step`` and projected (bounded joints clamped,
-            continuous ones wrapped): ``q_c`` and the step taken ``dq_p`` (zero for a fresh
-            row, whose candidate is its seed)."""
-            if max_step is not None:
-                big = ca.fabs(dq[0])
-                for c in range(1, n):
-                    big = ca.fmax(big, ca.fabs(dq[c]))
-                scale = max_step / ca.fmax(big, max_step)
-                dq = [d * scale for d in dq]
-            q_c, dq_p = [], []
-            for c in range(n):
-                if cont[c]:
-                    qc = wrap(q[c] + dq[c])
-                    dp = dq[c]
-                else:
-                    qc = ca.fmin(ca.fmax(q[c] + dq[c], lo[c]), hi[c])
-                    dp = qc - q[c]
-                q_c.append(ca.if_else(fresh, q[c], qc))
-                dq_p.append(dp * (1 - fresh))
-            return q_c, dq_p
-
-        def secondary_damping(sec, acc, rho, mu, nu):
-            """Nielsen's rule on the primary damping, frozen in the secondary phase."""
-            shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
-            mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
-            nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
-            return ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX), nu_n
-
-        def finish_mode(near_n, fresh, slow_n, band, polish, stat):
-            """The modes' end of an iteration: ``done`` (in the tolerances and stationary,
-            stuck, or polished), rows that can lower the merit no further polish the primary
-            task alone; returns ``done, polish_n, slow_n``."""
-            stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
-            done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
-            unstick = stuck * (1 - near_n) * (1 - fresh)
-            return done, ca.fmin(polish + unstick, 1.0), ca.if_else(unstick, 0.0, slow_n)
-
-        def band_late(band_n, polish_n, near_n, it_n):
-            """A ``q_ref`` row in the band that has not met the tolerances after its seed's
-            iterations polishes the primary task alone from there (its null-space steps
-            towards ``q_ref`` keep it off them: a reference posture near a singularity, where
-            the secondary steps move the primary error by as much as they gain)."""
-            return ca.fmin(polish_n + band_n * (1 - near_n) * (it_n >= seed_its), 1.0)
-
-        def band_stuck(band_n, polish_n, near_n, slow_n):
-            """A ``q_ref`` row in the band that polishes the primary task alone without
-            progress (a limit holds it off the tolerances): stalled, so that other seeds get
-            their turn instead of it spending the budget."""
-            return band_n * (1 - near_n) * polish_n * (slow_n >= _PATIENCE)
-
-        def row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it, new, near_n, stall,
-                tail):
-            """The next row state: the candidate where taken, the counters ``new = (mu_n,
-            nu_n, slow_n, it_n)`` (kept where the row has stopped), ``tail`` (the modes'
-            columns)."""
-            counters = [ca.if_else(stop, old, n_) for old, n_ in zip((mu, nu, slow, it), new)]
-            out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
-                   + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
-                   + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
-                   + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
-            return ca.vertcat(*out)
-
-        def restarted(fresh, mu_n, nu_n, slow_n, it):
-            """A fresh row: its seed evaluated, its counters (re)started."""
-            return (ca.if_else(fresh, damping, mu_n), ca.if_else(fresh, 2.0, nu_n),
-                    ca.if_else(fresh, 0.0, slow_n), ca.if_else(fresh, 0.0, it + 1))
-
-        def iteration(x, fresh_seeds=False):
-            """One iteration of a row; ``fresh_seeds``: of rows known to be fresh seeds (their
-            evaluation alone: the step's arithmetic folds away)."""
-            q, e, J, cost, mu, nu, slow, it, near, fresh = unpack(x, fresh_seeds)
-            g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
-            if ref:
-                band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
-                sec = band * (1 - polish)
-                dref = towards_ref(q, gn, sec)
-                g = [g[c] + dref[c] for c in range(n)]
-                # finished rows stay as they are until the loop looks at them
-                stop = x[L.done]
-            else:
-                stop = near * (1 - fresh)
-            free = free_joints(q, g)
-            Jh = masked(J, free)
-            if ref:
-                dref = masked(dref, free)
-                lam = ca.if_else(sec, _FLOOR,
-                                 mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
-                rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
-                dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
-                dq = [dq[c] + dref[c] for c in range(n)]
-            else:
-                lam = mu * ca.fmin(cost, 1e100) + _FLOOR
-                dq = _dls(ca, Jh, e, lam, m, n)
-            q_c, dq_p = candidate(q, dq, fresh)
-            e_c, J_c = task(ca.vertcat(*q_c))
-            cost_c = ca.dot(e_c, e_c)
-            near_c = within(e_c, ptol2, rtol2)
-            r = [e[i] - _dot([Jh[i][c] * dq_p[c] for c in range(n)]) for i in range(m)]
-            pred = cost - _dot([ri * ri for ri in r])
-            rho = (cost - cost_c) / ca.fmax(pred, tiny)
-            if ref:
-                band_c = within(e_c, bp2, br2)
-                d_c = [qref[c] - q_c[c] for c in range(n)]
-                d_c = [wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
-                h_c = _dot([d * d for d in d_c])
-                merit_ok = (h_c + _NU * ca.sqrt(cost_c)
-                            <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
-                acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
-                mu_n, nu_n = secondary_damping(sec, acc, rho, mu, nu)
-            else:
-                acc = cost_c < cost
-                shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, 0.0), 1.0) - 1) ** 3, 1 / 3)
-                mu_n = ca.if_else(acc, mu * shrink, mu * nu)
-                nu_n = ca.if_else(acc, 2.0, 2 * nu)
-            progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
-            slow_n = ca.if_else(progress, 0.0, slow + 1)
-            if ref:
-                ok_n = sec * acc
-                bad_n = sec * (1 - acc)
-                gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
-                step = ca.fabs(dq_p[0])
-                for c in range(1, n):
-                    step = ca.fmax(step, ca.fabs(dq_p[c]))
-                stat = ok_n * (ca.fabs(h - h_c) <= stationary * h + 1e-30) * (step <= step_tol)
-                slow_n = ca.if_else(ok_n, 0.0, slow_n)
-            mu_n, nu_n, slow_n, it_n = restarted(fresh, mu_n, nu_n, slow_n, it)
-            take = acc * (1 - stop)
-            near_n = ca.if_else(take, near_c, near)
-            cost_n = ca.if_else(take, cost_c, cost)
-            if ref:
-                gn_n = ca.if_else(fresh, gain, gn_n)
-                band_n = ca.if_else(take, band_c, band)
-                done, polish_n, slow_n = finish_mode(near_n, fresh, slow_n, band, polish,
-                                                     stat)
-                polish_n = band_late(band_n, polish_n, near_n, it_n)
-                stall = (1 - band_n) * ca.fmin(
-                    (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
-                    + (1 - (cost_n < np.inf)), 1.0)
-                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
-                tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
-                keep = [h, band, polish, gn, x[L.done]]
-                tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
-            else:
-                stall = (1 - near_n) * ca.fmin((slow_n >= _PATIENCE) + (it_n >= seed_its),
-                                               1.0)
-                tail = []
-            return row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
-                       (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
 
         # best effort: the rows of the primary task (positions, judged rotations) and of the
         # secondary one (best-effort rotations)
@@ -456,114 +242,13 @@ class Kernel:
         stationary_rot = min(_STATIONARY_ROT, 0.1 * opt.pos_tol)
         rtol2_sec = [rtol2 * self.row_blocks[i][3] ** 2 for i in range(F) if best[i]]
 
-        def iteration_best(x, fresh_seeds=False):
-            """One iteration of a best-effort row (the numpy loop's prioritised step: the
-            position first, the rotation in its null space, ``q_ref`` in what is left)."""
-            q, e, J, cost, mu, nu, slow, it, near, fresh = unpack(x, fresh_seeds)
-            band, polish, gn, h, mu_r = x[L.band], x[L.polish], x[L.gn], x[L.h], x[L.mu_r]
-            stop = x[L.done]
-            sec = band * (1 - polish)
-            eP, JP = [e[i] for i in prim], [J[i] for i in prim]
-            eS, JS = [e[i] for i in secr], [J[i] for i in secr]
-            mP, mS = len(eP), len(eS)
-            g = [_dot([JP[i][c] * eP[i] for i in range(mP)] + [JS[i][c] * eS[i]
-                                                                for i in range(mS)])
-                 for c in range(n)]
-            if ref:
-                dref = towards_ref(q, gn, sec)
-                g = [g[c] + dref[c] for c in range(n)]
-            free = free_joints(q, g)
-            JPh, JSh = masked(JP, free), masked(JS, free)
-            lam = ca.if_else(sec, _FLOOR,
-                             mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
-            dq1 = _dls(ca, JPh, eP, lam, mP, n)
-            # Np = I - JPh^T (JPh JPh^T + lam0 I)^-1 JPh
-            A0 = [[_dot([JPh[i][t] * JPh[j][t] for t in range(n)]) + (lam0 if i == j else 0.0)
-                   for j in range(i + 1)] for i in range(mP)]
-            solve0 = _cholesky(ca, A0, mP)
-            Y = [solve0([JPh[i][c] for i in range(mP)]) for c in range(n)]
-            Np = [[(1.0 if r == c else 0.0) - _dot([JPh[i][r] * Y[c][i] for i in range(mP)])
-                   for c in range(n)] for r in range(n)]
-            Jh = [[_dot([JSh[i][t] * Np[t][c] for t in range(n)]) for c in range(n)]
-                  for i in range(mS)]
-            r2 = [eS[i] - _dot([JSh[i][c] * dq1[c] for c in range(n)]) for i in range(mS)]
-            lam_r = mu_r * _dot([v * v for v in eS]) + _FLOOR
-            dq2 = _dls(ca, Jh, r2, lam_r, mS, n)
-            dq = [dq1[c] + dq2[c] * (1 - polish) for c in range(n)]
-            if ref:
-                dref = masked(dref, free)
-                t_ = [_dot([Np[c][k] * dref[k] for k in range(n)]) for c in range(n)]
-                z = _dls(ca, Jh, [_dot([Jh[i][c] * t_[c] for c in range(n)]) for i in range(mS)],
-                         ca.SX(lam0), mS, n)
-                dq = [dq[c] + t_[c] - z[c] for c in range(n)]
-            q_c, dq_p = candidate(q, dq, fresh)
-            e_c, J_c = task(ca.vertcat(*q_c))
-            eP_c = [e_c[i] for i in prim]
-            eS_c = [e_c[i] for i in secr]
-            cost_c = _dot([v * v for v in eP_c])
-            h_c = _dot([v * v for v in eS_c])
-            if ref:
-                d_c = towards_ref(q_c, 1.0, 1.0)
-                h_c = h_c + 1e-9 * _dot([d * d for d in d_c])
-            near_c = within(e_c, ptol2, rtol2)
-            band_c = within(e_c, bp2, br2)
-            r = [eP[i] - _dot([JPh[i][c] * dq_p[c] for c in range(n)]) for i in range(mP)]
-            pred = cost - _dot([ri * ri for ri in r])
-            rho = (cost - cost_c) / ca.fmax(pred, tiny)
-            merit_ok = (h_c + _NU * ca.sqrt(cost_c)
-                        <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
-            acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
-            mu_n, nu_n = secondary_damping(sec, acc, rho, mu, nu)
-            progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
-            slow_n = ca.if_else(progress, 0.0, slow + 1)
-            ok_n = sec * acc
-            bad_n = sec * (1 - acc)
-            mu_r_n = ca.if_else(ok_n, ca.fmax(mu_r / 3, _MU_MIN),
-                                ca.if_else(bad_n, mu_r * 4, mu_r))
-            gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
-            hh = ca.if_else(h < np.inf, h, 0.0)
-            stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh
-                           + 2 * _STATIONARY_ROT_RAD * ca.sqrt(hh) + 1e-30)
-            slow_n = ca.if_else(ok_n, 0.0, slow_n)
-            mu_n, nu_n, slow_n, it_n = restarted(fresh, mu_n, nu_n, slow_n, it)
-            mu_r_n = ca.if_else(fresh, damping, mu_r_n)
-            gn_n = ca.if_else(fresh, gain, gn_n)
-            take = acc * (1 - stop)
-            near_n = ca.if_else(take, near_c, near)
-            cost_n = ca.if_else(take, cost_c, cost)
-            band_n = ca.if_else(take, band_c, band)
-            h_n = ca.if_else(take, h_c, h)
-            done, polish_n, slow_n = finish_mode(near_n, fresh, slow_n, band, polish, stat)
-            if not ref:  # the rotation met as well: nothing left to improve
-                eS_n = [ca.if_else(take, a, b) for a, b in zip(eS_c, eS)]
-                met, o = None, 0
-                for r2tol in rtol2_sec:
-                    c_ = _dot([v * v for v in eS_n[o:o + 3]]) <= r2tol
-                    met = c_ if met is None else ca.logic_and(met, c_)
-                    o += 3
-                done = ca.fmin(done + near_n * met * (1 - fresh), 1.0)
-            stall = (1 - band_n) * ca.fmin(
-                (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
-                + (1 - (cost_n < np.inf)), 1.0)
-            if not ref:
-                stall = ca.fmin(stall + band_n * (1 - near_n) *
-                                (slow_n >= 2 * _NEAR_REJECTS), 1.0)
-            else:
-                polish_n = band_late(band_n, polish_n, near_n, it_n)
-                stall = ca.fmin(stall + band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
-            tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
-            keep = [h, band, polish, gn, x[L.done], mu_r]
-            tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
-            return row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
-                       (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
-
-        if self.best:
-            iteration = iteration_best  # noqa: F811
+        self._sx = types.SimpleNamespace(**{k: v for k, v in locals().items() if k != "self"})
+        step = self._sx_iteration_best if self.best else self._sx_iteration
         ins = [X, tgt] + ([qref] if ref else [])
-        one = ca.Function("ik_iteration", ins, [iteration(X)])
+        one = ca.Function("ik_iteration", ins, [step(X)])
         # the first block of a solve: every row a fresh seed, so its first iteration is the
         # seeds' evaluation alone
-        evaluate = ca.Function("ik_evaluate", ins, [iteration(X, fresh_seeds=True)])
+        evaluate = ca.Function("ik_evaluate", ins, [step(X, fresh_seeds=True)])
         # the returned configuration's errors, for the result: (pos_err, rot_err) per frame
         q = ca.SX.sym("q", n)
         outs = []
@@ -580,6 +265,359 @@ class Kernel:
             else:
                 outs.append(ca.SX(0.0))
         self._build(ins, one, evaluate, ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)]))
+        del self._sx  # (the symbolic pieces are only needed while the functions are built)
+
+    def _sx_task(self, q):
+        """Weighted error (m,) and Jacobian (m, n), the frames' rows stacked, at q."""
+        sx = self._sx
+        (F, fkjs, tgt, ca) = (sx.F, sx.fkjs, sx.tgt, sx.ca)
+        es, Js = [], []
+        for i in range(F):
+            p, R, J = fkjs[i](q)
+            t = tgt[12 * i:12 * i + 12]
+            _, is_pose, wp, wr = self.row_blocks[i]
+            e = t[0:3] - p
+            es.append(e if wp == 1.0 else wp * e)
+            Js.append(J[0:3, :] if wp == 1.0 else wp * J[0:3, :])
+            if is_pose:
+                R_t = ca.reshape(t[3:12], 3, 3).T
+                er = _log3(ca, ca.mtimes(R_t, R.T))
+                es.append(er if wr == 1.0 else wr * er)
+                Js.append(J[3:6, :] if wr == 1.0 else wr * J[3:6, :])
+        return ca.vertcat(*es), ca.vertcat(*Js)
+
+    def _sx_within(self, e, p2, r2):
+        """Every frame's squared position error within ``p2`` and its rotation's within
+        ``r2`` (``e`` weighted; best-effort rotations are not judged)."""
+        sx = self._sx
+        (best, ca) = (sx.best, sx.ca)
+        ok = None
+        for (o, is_pose, wp, wr), b in zip(self.row_blocks, best):
+            c = ca.dot(e[o:o + 3], e[o:o + 3]) <= p2 * wp * wp
+            if is_pose and not b:
+                c = ca.logic_and(c, ca.dot(e[o + 3:o + 6], e[o + 3:o + 6]) <= r2 * wr * wr)
+            ok = c if ok is None else ca.logic_and(ok, c)
+        return ok
+
+    def _sx_wrap(self, x):
+        sx = self._sx
+        (two_pi, ca) = (sx.two_pi, sx.ca)
+        return x - two_pi * ca.floor((x + math.pi) / two_pi)
+
+    def _sx_unpack(self, x, fresh_seeds):
+        """The row's ``q, e, J, cost, mu, nu, slow, it, near, fresh`` (lists of SX)."""
+        sx = self._sx
+        (n, L, m, ca) = (sx.n, sx.L, sx.m, sx.ca)
+        q = [x[i] for i in range(n)]
+        e = [x[L.e.start + i] for i in range(m)]
+        J = [[x[L.J.start + i * n + c] for c in range(n)] for i in range(m)]
+        fresh = ca.SX(1.0) if fresh_seeds else x[L.fresh]
+        return (q, e, J, x[L.cost], x[L.mu], x[L.nu], x[L.slow], x[L.it], x[L.near],
+                fresh)
+
+    def _sx_towards_ref(self, q, gn, sec):
+        """``gn sec (q_ref - q)``, continuous joints the short way round."""
+        sx = self._sx
+        (qref, n, cont) = (sx.qref, sx.n, sx.cont)
+        d = [qref[c] - q[c] for c in range(n)]
+        return [(self._sx_wrap(v) if cont[c] else v) * (gn * sec) for c, v in enumerate(d)]
+
+    def _sx_free_joints(self, q, g):
+        """Per joint ``1 - held`` (on a bound with the descent direction ``g`` pointing
+        outward: its column drops out of the step), None for a continuous joint."""
+        sx = self._sx
+        (n, cont, ca, lo, hi) = (sx.n, sx.cont, sx.ca, sx.lo, sx.hi)
+        free = []
+        for c in range(n):
+            if cont[c]:
+                free.append(None)
+            else:
+                held = ca.logic_or(ca.logic_and(q[c] <= lo[c], g[c] < 0),
+                                   ca.logic_and(q[c] >= hi[c], g[c] > 0))
+                free.append(1 - held)
+        return free
+
+    def _sx_masked(self, v, free):
+        """A joint vector (or, row by row, a matrix) with the held joints' entries zero."""
+        if v and isinstance(v[0], list):
+            return [self._sx_masked(r, free) for r in v]
+        return [a if f is None else a * f for a, f in zip(v, free)]
+
+    def _sx_candidate(self, q, dq, fresh):
+        """The step capped at ``max_step`` and projected (bounded joints clamped,
+        continuous ones wrapped): ``q_c`` and the step taken ``dq_p`` (zero for a fresh
+        row, whose candidate is its seed)."""
+        sx = self._sx
+        (max_step, ca, n, cont, lo, hi) = (sx.max_step, sx.ca, sx.n, sx.cont, sx.lo,
+            sx.hi)
+        if max_step is not None:
+            big = ca.fabs(dq[0])
+            for c in range(1, n):
+                big = ca.fmax(big, ca.fabs(dq[c]))
+            scale = max_step / ca.fmax(big, max_step)
+            dq = [d * scale for d in dq]
+        q_c, dq_p = [], []
+        for c in range(n):
+            if cont[c]:
+                qc = self._sx_wrap(q[c] + dq[c])
+                dp = dq[c]
+            else:
+                qc = ca.fmin(ca.fmax(q[c] + dq[c], lo[c]), hi[c])
+                dp = qc - q[c]
+            q_c.append(ca.if_else(fresh, q[c], qc))
+            dq_p.append(dp * (1 - fresh))
+        return q_c, dq_p
+
+    def _sx_secondary_damping(self, sec, acc, rho, mu, nu):
+        """Nielsen's rule on the primary damping, frozen in the secondary phase."""
+        sx = self._sx
+        ca = sx.ca
+        shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, -1.0), 2.0) - 1) ** 3, 1 / 3)
+        mu_n = ca.if_else(sec, mu, ca.if_else(acc, mu * shrink, mu * nu))
+        nu_n = ca.if_else(sec, nu, ca.if_else(acc, 2.0, 2 * nu))
+        return ca.fmin(ca.fmax(mu_n, _MU_MIN), _MU_MAX), nu_n
+
+    def _sx_finish_mode(self, near_n, fresh, slow_n, band, polish, stat):
+        """The modes' end of an iteration: ``done`` (in the tolerances and stationary,
+        stuck, or polished), rows that can lower the merit no further polish the primary
+        task alone; returns ``done, polish_n, slow_n``."""
+        sx = self._sx
+        ca = sx.ca
+        stuck = band * (1 - polish) * (slow_n >= _NEAR_REJECTS)
+        done = near_n * ca.fmin(stat + stuck + polish, 1.0) * (1 - fresh)
+        unstick = stuck * (1 - near_n) * (1 - fresh)
+        return done, ca.fmin(polish + unstick, 1.0), ca.if_else(unstick, 0.0, slow_n)
+
+    def _sx_band_late(self, band_n, polish_n, near_n, it_n):
+        """A ``q_ref`` row in the band that has not met the tolerances after its seed's
+        iterations polishes the primary task alone from there (its null-space steps
+        towards ``q_ref`` keep it off them: a reference posture near a singularity, where
+        the secondary steps move the primary error by as much as they gain)."""
+        sx = self._sx
+        (ca, seed_its) = (sx.ca, sx.seed_its)
+        return ca.fmin(polish_n + band_n * (1 - near_n) * (it_n >= seed_its), 1.0)
+
+    def _sx_band_stuck(self, band_n, polish_n, near_n, slow_n):
+        """A ``q_ref`` row in the band that polishes the primary task alone without
+        progress (a limit holds it off the tolerances): stalled, so that other seeds get
+        their turn instead of it spending the budget."""
+        return band_n * (1 - near_n) * polish_n * (slow_n >= _PATIENCE)
+
+    def _sx_row(self, take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it, new,
+                near_n, stall, tail):
+        """The next row state: the candidate where taken, the counters ``new = (mu_n,
+        nu_n, slow_n, it_n)`` (kept where the row has stopped), ``tail`` (the modes'
+        columns)."""
+        sx = self._sx
+        (ca, n, m) = (sx.ca, sx.n, sx.m)
+        counters = [ca.if_else(stop, old, n_) for old, n_ in zip((mu, nu, slow, it), new)]
+        out = ([ca.if_else(take, q_c[c], q[c]) for c in range(n)]
+               + [ca.if_else(take, e_c[i], e[i]) for i in range(m)]
+               + [ca.if_else(take, J_c[i, c], J[i][c]) for i in range(m) for c in range(n)]
+               + [cost_n] + counters + [near_n, 0.0, stall * (1 - stop)] + tail)
+        return ca.vertcat(*out)
+
+    def _sx_restarted(self, fresh, mu_n, nu_n, slow_n, it):
+        """A fresh row: its seed evaluated, its counters (re)started."""
+        sx = self._sx
+        (ca, damping) = (sx.ca, sx.damping)
+        return (ca.if_else(fresh, damping, mu_n), ca.if_else(fresh, 2.0, nu_n),
+                ca.if_else(fresh, 0.0, slow_n), ca.if_else(fresh, 0.0, it + 1))
+
+    def _sx_iteration(self, x, fresh_seeds=False):
+        """One iteration of a row; ``fresh_seeds``: of rows known to be fresh seeds (their
+        evaluation alone: the step's arithmetic folds away)."""
+        sx = self._sx
+        (m, n, ref, L, ca, ptol2, rtol2, tiny, bp2, br2, qref, cont, eps64, gain,
+            stationary, step_tol, seed_its) = (sx.m, sx.n, sx.ref, sx.L, sx.ca,
+            sx.ptol2, sx.rtol2, sx.tiny, sx.bp2, sx.br2, sx.qref, sx.cont, sx.eps64,
+            sx.gain, sx.stationary, sx.step_tol, sx.seed_its)
+        q, e, J, cost, mu, nu, slow, it, near, fresh = self._sx_unpack(x, fresh_seeds)
+        g = [_dot([J[i][c] * e[i] for i in range(m)]) for c in range(n)]
+        if ref:
+            band, polish, gn, h = x[L.band], x[L.polish], x[L.gn], x[L.h]
+            sec = band * (1 - polish)
+            dref = self._sx_towards_ref(q, gn, sec)
+            g = [g[c] + dref[c] for c in range(n)]
+            # finished rows stay as they are until the loop looks at them
+            stop = x[L.done]
+        else:
+            stop = near * (1 - fresh)
+        free = self._sx_free_joints(q, g)
+        Jh = self._sx_masked(J, free)
+        if ref:
+            dref = self._sx_masked(dref, free)
+            lam = ca.if_else(sec, _FLOOR,
+                             mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
+            rhs = [e[i] - _dot([Jh[i][c] * dref[c] for c in range(n)]) for i in range(m)]
+            dq = _dls(ca, Jh, rhs, lam, m, n, refine=sec)
+            dq = [dq[c] + dref[c] for c in range(n)]
+        else:
+            lam = mu * ca.fmin(cost, 1e100) + _FLOOR
+            dq = _dls(ca, Jh, e, lam, m, n)
+        q_c, dq_p = self._sx_candidate(q, dq, fresh)
+        e_c, J_c = self._sx_task(ca.vertcat(*q_c))
+        cost_c = ca.dot(e_c, e_c)
+        near_c = self._sx_within(e_c, ptol2, rtol2)
+        r = [e[i] - _dot([Jh[i][c] * dq_p[c] for c in range(n)]) for i in range(m)]
+        pred = cost - _dot([ri * ri for ri in r])
+        rho = (cost - cost_c) / ca.fmax(pred, tiny)
+        if ref:
+            band_c = self._sx_within(e_c, bp2, br2)
+            d_c = [qref[c] - q_c[c] for c in range(n)]
+            d_c = [self._sx_wrap(d) if cont[c] else d for c, d in enumerate(d_c)]
+            h_c = _dot([d * d for d in d_c])
+            merit_ok = (h_c + _NU * ca.sqrt(cost_c)
+                        <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
+            acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
+            mu_n, nu_n = self._sx_secondary_damping(sec, acc, rho, mu, nu)
+        else:
+            acc = cost_c < cost
+            shrink = ca.fmax(1 - (2 * ca.fmin(ca.fmax(rho, 0.0), 1.0) - 1) ** 3, 1 / 3)
+            mu_n = ca.if_else(acc, mu * shrink, mu * nu)
+            nu_n = ca.if_else(acc, 2.0, 2 * nu)
+        progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
+        slow_n = ca.if_else(progress, 0.0, slow + 1)
+        if ref:
+            ok_n = sec * acc
+            bad_n = sec * (1 - acc)
+            gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
+            step = ca.fabs(dq_p[0])
+            for c in range(1, n):
+                step = ca.fmax(step, ca.fabs(dq_p[c]))
+            stat = ok_n * (ca.fabs(h - h_c) <= stationary * h + 1e-30) * (step <= step_tol)
+            slow_n = ca.if_else(ok_n, 0.0, slow_n)
+        mu_n, nu_n, slow_n, it_n = self._sx_restarted(fresh, mu_n, nu_n, slow_n, it)
+        take = acc * (1 - stop)
+        near_n = ca.if_else(take, near_c, near)
+        cost_n = ca.if_else(take, cost_c, cost)
+        if ref:
+            gn_n = ca.if_else(fresh, gain, gn_n)
+            band_n = ca.if_else(take, band_c, band)
+            done, polish_n, slow_n = self._sx_finish_mode(near_n, fresh, slow_n, band, polish,
+                                                 stat)
+            polish_n = self._sx_band_late(band_n, polish_n, near_n, it_n)
+            stall = (1 - band_n) * ca.fmin(
+                (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
+                + (1 - (cost_n < np.inf)), 1.0)
+            stall = ca.fmin(stall + self._sx_band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
+            tail = [ca.if_else(take, h_c, h), band_n, polish_n, gn_n, done]
+            keep = [h, band, polish, gn, x[L.done]]
+            tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
+        else:
+            stall = (1 - near_n) * ca.fmin((slow_n >= _PATIENCE) + (it_n >= seed_its),
+                                           1.0)
+            tail = []
+        return self._sx_row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
+                   (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
+
+    def _sx_iteration_best(self, x, fresh_seeds=False):
+        """One iteration of a best-effort row (the numpy loop's prioritised step: the
+        position first, the rotation in its null space, ``q_ref`` in what is left)."""
+        sx = self._sx
+        (L, prim, secr, n, ref, ca, lam0, ptol2, rtol2, bp2, br2, tiny, eps64, gain,
+            stationary_rot, damping, rtol2_sec, seed_its) = (sx.L, sx.prim, sx.secr,
+            sx.n, sx.ref, sx.ca, sx.lam0, sx.ptol2, sx.rtol2, sx.bp2, sx.br2,
+            sx.tiny, sx.eps64, sx.gain, sx.stationary_rot, sx.damping, sx.rtol2_sec,
+            sx.seed_its)
+        q, e, J, cost, mu, nu, slow, it, near, fresh = self._sx_unpack(x, fresh_seeds)
+        band, polish, gn, h, mu_r = x[L.band], x[L.polish], x[L.gn], x[L.h], x[L.mu_r]
+        stop = x[L.done]
+        sec = band * (1 - polish)
+        eP, JP = [e[i] for i in prim], [J[i] for i in prim]
+        eS, JS = [e[i] for i in secr], [J[i] for i in secr]
+        mP, mS = len(eP), len(eS)
+        g = [_dot([JP[i][c] * eP[i] for i in range(mP)] + [JS[i][c] * eS[i]
+                                                            for i in range(mS)])
+             for c in range(n)]
+        if ref:
+            dref = self._sx_towards_ref(q, gn, sec)
+            g = [g[c] + dref[c] for c in range(n)]
+        free = self._sx_free_joints(q, g)
+        JPh, JSh = self._sx_masked(JP, free), self._sx_masked(JS, free)
+        lam = ca.if_else(sec, _FLOOR,
+                         mu * ca.if_else(cost < np.inf, cost, 0.0) + _FLOOR)
+        dq1 = _dls(ca, JPh, eP, lam, mP, n)
+        # Np = I - JPh^T (JPh JPh^T + lam0 I)^-1 JPh
+        A0 = [[_dot([JPh[i][t] * JPh[j][t] for t in range(n)]) + (lam0 if i == j else 0.0)
+               for j in range(i + 1)] for i in range(mP)]
+        solve0 = _cholesky(ca, A0, mP)
+        Y = [solve0([JPh[i][c] for i in range(mP)]) for c in range(n)]
+        Np = [[(1.0 if r == c else 0.0) - _dot([JPh[i][r] * Y[c][i] for i in range(mP)])
+               for c in range(n)] for r in range(n)]
+        Jh = [[_dot([JSh[i][t] * Np[t][c] for t in range(n)]) for c in range(n)]
+              for i in range(mS)]
+        r2 = [eS[i] - _dot([JSh[i][c] * dq1[c] for c in range(n)]) for i in range(mS)]
+        lam_r = mu_r * _dot([v * v for v in eS]) + _FLOOR
+        dq2 = _dls(ca, Jh, r2, lam_r, mS, n)
+        dq = [dq1[c] + dq2[c] * (1 - polish) for c in range(n)]
+        if ref:
+            dref = self._sx_masked(dref, free)
+            t_ = [_dot([Np[c][k] * dref[k] for k in range(n)]) for c in range(n)]
+            z = _dls(ca, Jh, [_dot([Jh[i][c] * t_[c] for c in range(n)]) for i in range(mS)],
+                     ca.SX(lam0), mS, n)
+            dq = [dq[c] + t_[c] - z[c] for c in range(n)]
+        q_c, dq_p = self._sx_candidate(q, dq, fresh)
+        e_c, J_c = self._sx_task(ca.vertcat(*q_c))
+        eP_c = [e_c[i] for i in prim]
+        eS_c = [e_c[i] for i in secr]
+        cost_c = _dot([v * v for v in eP_c])
+        h_c = _dot([v * v for v in eS_c])
+        if ref:
+            d_c = self._sx_towards_ref(q_c, 1.0, 1.0)
+            h_c = h_c + 1e-9 * _dot([d * d for d in d_c])
+        near_c = self._sx_within(e_c, ptol2, rtol2)
+        band_c = self._sx_within(e_c, bp2, br2)
+        r = [eP[i] - _dot([JPh[i][c] * dq_p[c] for c in range(n)]) for i in range(mP)]
+        pred = cost - _dot([ri * ri for ri in r])
+        rho = (cost - cost_c) / ca.fmax(pred, tiny)
+        merit_ok = (h_c + _NU * ca.sqrt(cost_c)
+                    <= h + _NU * ca.sqrt(cost) + 8 * eps64 * h)
+        acc = ca.if_else(sec, ca.logic_and(band_c, merit_ok), cost_c < cost)
+        mu_n, nu_n = self._sx_secondary_damping(sec, acc, rho, mu, nu)
+        progress = ca.logic_and(acc, cost_c <= (1 - _PROGRESS) * cost)
+        slow_n = ca.if_else(progress, 0.0, slow + 1)
+        ok_n = sec * acc
+        bad_n = sec * (1 - acc)
+        mu_r_n = ca.if_else(ok_n, ca.fmax(mu_r / 3, _MU_MIN),
+                            ca.if_else(bad_n, mu_r * 4, mu_r))
+        gn_n = ca.if_else(ok_n, ca.fmin(gn * 2, gain), ca.if_else(bad_n, gn * 0.5, gn))
+        hh = ca.if_else(h < np.inf, h, 0.0)
+        stat = ok_n * (ca.fabs(h - h_c) <= stationary_rot * hh
+                       + 2 * _STATIONARY_ROT_RAD * ca.sqrt(hh) + 1e-30)
+        slow_n = ca.if_else(ok_n, 0.0, slow_n)
+        mu_n, nu_n, slow_n, it_n = self._sx_restarted(fresh, mu_n, nu_n, slow_n, it)
+        mu_r_n = ca.if_else(fresh, damping, mu_r_n)
+        gn_n = ca.if_else(fresh, gain, gn_n)
+        take = acc * (1 - stop)
+        near_n = ca.if_else(take, near_c, near)
+        cost_n = ca.if_else(take, cost_c, cost)
+        band_n = ca.if_else(take, band_c, band)
+        h_n = ca.if_else(take, h_c, h)
+        done, polish_n, slow_n = self._sx_finish_mode(near_n, fresh, slow_n, band, polish, stat)
+        if not ref:  # the rotation met as well: nothing left to improve
+            eS_n = [ca.if_else(take, a, b) for a, b in zip(eS_c, eS)]
+            met, o = None, 0
+            for r2tol in rtol2_sec:
+                c_ = _dot([v * v for v in eS_n[o:o + 3]]) <= r2tol
+                met = c_ if met is None else ca.logic_and(met, c_)
+                o += 3
+            done = ca.fmin(done + near_n * met * (1 - fresh), 1.0)
+        stall = (1 - band_n) * ca.fmin(
+            (slow_n >= _PATIENCE) + (mu_n >= _MU_MAX) + (it_n >= seed_its)
+            + (1 - (cost_n < np.inf)), 1.0)
+        if not ref:
+            stall = ca.fmin(stall + band_n * (1 - near_n) *
+                            (slow_n >= 2 * _NEAR_REJECTS), 1.0)
+        else:
+            polish_n = self._sx_band_late(band_n, polish_n, near_n, it_n)
+            stall = ca.fmin(stall + self._sx_band_stuck(band_n, polish_n, near_n, slow_n), 1.0)
+        tail = [h_n, band_n, polish_n, gn_n, done, mu_r_n]
+        keep = [h, band, polish, gn, x[L.done], mu_r]
+        tail = [ca.if_else(stop, k_, t_) for k_, t_ in zip(keep, tail)]
+        return self._sx_row(take, stop, q, q_c, e, e_c, J, J_c, cost_n, mu, nu, slow, it,
+                   (mu_n, nu_n, slow_n, it_n), near_n, stall, tail)
+
 
     def _build(self, ins, one, evaluate, errors):
         """The blocks of iterations from ``one`` (an iteration) and ``evaluate`` (the seeds'
