@@ -73,24 +73,19 @@ def _more_seeds(have, n_open: int, rows_cap: int, opt):
     return np.minimum(np.maximum(cap - have, 0), np.maximum(have, opt.num_seeds))
 
 
-def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
-    L, ref, modes = kern.L, kern.ref, kern.modes
+def _first_seeds(kern: Kernel, tgt, seeds0, opt, sample, table):
+    """The first rows' seeds ``q (R, n)`` and ``warm`` (given seeds), ``late`` (random seeds that
+    join after the table's first block), ``late_table`` (the table's further entries) and
+    ``compare`` (best effort compares several answers)."""
     N, S0, n = seeds0.shape
-
-    fresh_row = kern.fresh_row
-
-    def fill(Xa, q):
-        """Fresh rows from seeds ``q`` into the state rows ``Xa`` (in place)."""
-        Xa[:] = fresh_row
-        Xa[:, L.q] = q
-
     # best effort from random seeds: several answers (local minima of the rotation error on the
     # position's solutions) are compared (the numpy loop's ``candidates``)
     compare = kern.best and not S0 and opt.candidates > 1
+    late, late_table = 0, None
     if S0:
         q = seeds0.reshape(N * S0, n)
         warm = True
-    elif table is not None and not ref:
+    elif table is not None and not kern.ref:
         # the table's nearest seed runs the first block alone; then the other seeds join,
         # random (other branches), where the target is still open
         R_t = tgt[:, 3:].reshape(N, 3, 3) if kern.pose and kern.F == 1 else None
@@ -103,8 +98,95 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     else:
         q = sample(N * opt.num_seeds)
         warm = False
-    if not (table is not None and not ref and not S0):
-        late = 0
+    return q, warm, late, late_table, compare
+
+
+def _compared(kern: Kernel, opt, X, fin, pid, cands, seeds_used, solved, sample, fill):
+    """Best effort's comparison of answers: the finished rows ``fin`` count as candidates of
+    their targets; a target is solved once it has ``opt.candidates`` of them (or one meets the
+    rotation tolerances); the other finished rows restart from random seeds (in place)."""
+    L, N = kern.L, len(solved)
+    np.add.at(cands, pid[fin], 1)
+    met = np.zeros(len(X), bool)
+    o = 0
+    for (st, is_pose, _, wr), b in zip(kern.row_blocks, kern.best_frames):
+        if b:
+            es = X[:, L.e.start + st + 3:L.e.start + st + 6]
+            ok_ = (es * es).sum(-1) <= (opt.rot_tol * (1 - 1e-9) * wr) ** 2
+            met = ok_ if o == 0 else met & ok_
+            o += 1
+    met &= fin
+    full = cands >= opt.candidates
+    full[pid[met]] = True
+    done_t = np.unique(pid[fin]) if N > 1 else np.zeros(1, np.int64)
+    solved[done_t[full[done_t]]] = True
+    again = fin & ~solved[pid]
+    if again.any():  # a done row restarts from a random seed for another answer
+        _reseed(X, again, pid, seeds_used, sample, fill)
+
+
+def _open_targets(L, modes, X, pid, solved, loop, full_rows):
+    """``(targets that get more seeds, rows cap, full_rows)``; targets None where the rows are
+    full already (the plain mode)."""
+    N = len(solved)
+    if modes:
+        if N == 1:  # band is 0 or 1: no row of the target in its band
+            open_ = np.zeros(int(not solved[0] and X[:, L.band].sum() == 0), np.int64)
+        else:
+            want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
+            open_ = np.nonzero(want)[0]
+        return open_, TAIL_ROWS, full_rows
+    if loop >= _LONG_AFTER:
+        full_rows = max(full_rows, LONG_ROWS)
+    if len(X) >= full_rows:
+        return None, TAIL_ROWS, full_rows
+    open_ = np.nonzero(~solved)[0]
+    # targets still open after many iterations (hard or unreachable ones) get many seeds: the
+    # best of them is the answer
+    return open_, (TAIL_ROWS if loop < _LONG_AFTER else LONG_ROWS), full_rows
+
+
+def _record_finished(L, X, fin, pid, q_out, iters_out, solved):
+    """Each target's first finished row ``fin`` is its answer (in place)."""
+    uniq, first = np.unique(pid[fin], return_index=True)
+    idx = np.nonzero(fin)[0][first]
+    q_out[uniq] = X[idx, L.q]
+    iters_out[uniq] = X[idx, L.it].astype(np.int64)
+    solved[uniq] = True
+
+
+def _late_seeds(pid, solved, seeds_used, late, late_table, sample, n):
+    """After the table's first block: ``late`` more seeds per open target (the table's further
+    entries, then random ones). Returns the rows' targets and the new seeds ``(k, n)``."""
+    open_ = np.nonzero(~solved)[0]
+    np.add.at(seeds_used, open_, late)
+    pid = np.concatenate([pid, np.repeat(open_, late)])
+    extra = np.concatenate([late_table[open_], sample(
+        len(open_) * (late - late_table.shape[1])).reshape(len(open_), -1, n)], 1)
+    return pid, extra.reshape(-1, n)
+
+
+def _reseed(X, rows, pid, seeds_used, sample, fill):
+    """The rows ``rows`` of ``X`` restart from random seeds (in place)."""
+    k_ = int(rows.sum())
+    np.add.at(seeds_used, pid[rows], 1)
+    Xs = X[rows]
+    fill(Xs, sample(k_))
+    X[rows] = Xs
+
+
+def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
+    L, ref, modes = kern.L, kern.ref, kern.modes
+    N, S0, n = seeds0.shape
+
+    fresh_row = kern.fresh_row
+
+    def fill(Xa, q):
+        """Fresh rows from seeds ``q`` into the state rows ``Xa`` (in place)."""
+        Xa[:] = fresh_row
+        Xa[:, L.q] = q
+
+    q, warm, late, late_table, compare = _first_seeds(kern, tgt, seeds0, opt, sample, table)
     first = FIRST if late else FIRST_WARM
     per = len(q) // N
     pid = np.repeat(np.arange(N), per) if N > 1 else np.zeros(len(q), np.int64)
@@ -125,8 +207,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
     cands = np.zeros(N, dtype=np.int64)
     tail = (COMPARE_BLOCK if compare else SINGLE_BLOCK) if N == 1 else \
         SINGLE_BLOCK if N <= SINGLE_BLOCK_TARGETS else BLOCK
-    evaluations = 0
-    done_it = 0
+    evaluations = done_it = 0
 
     rank_cols = [L.cost, L.near, L.h] if modes else [L.cost]
 
@@ -184,27 +265,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
             fin = X[:, fin_col] > 0
         if fin is not None and compare and fin.any():
             keep_best(X, fin)
-            np.add.at(cands, pid[fin], 1)
-            met = np.zeros(len(X), bool)
-            o = 0
-            for (st, is_pose, _, wr), b in zip(kern.row_blocks, kern.best_frames):
-                if b:
-                    es = X[:, L.e.start + st + 3:L.e.start + st + 6]
-                    ok_ = (es * es).sum(-1) <= (opt.rot_tol * (1 - 1e-9) * wr) ** 2
-                    met = ok_ if o == 0 else met & ok_
-                    o += 1
-            met &= fin
-            full = cands >= opt.candidates
-            full[pid[met]] = True
-            done_t = np.unique(pid[fin]) if N > 1 else np.zeros(1, np.int64)
-            solved[done_t[full[done_t]]] = True
-            again = fin & ~solved[pid]
-            if again.any():  # a done row restarts from a random seed for another answer
-                k_ = int(again.sum())
-                np.add.at(seeds_used, pid[again], 1)
-                Xs = X[again]
-                fill(Xs, sample(k_))
-                X[again] = Xs
+            _compared(kern, opt, X, fin, pid, cands, seeds_used, solved, sample, fill)
             keep = ~solved[pid]
             if not keep.any():
                 break
@@ -219,12 +280,7 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
                 q_out[0], iters_out[0] = X[i, L.q], int(X[i, L.it])
                 solved[0] = True
                 break
-            p = pid[fin]
-            uniq, first = np.unique(p, return_index=True)
-            idx = np.nonzero(fin)[0][first]
-            q_out[uniq] = X[idx, L.q]
-            iters_out[uniq] = X[idx, L.it].astype(np.int64)
-            solved[uniq] = True
+            _record_finished(L, X, fin, pid, q_out, iters_out, solved)
             keep = ~solved[pid]
             if not keep.any():
                 break
@@ -234,12 +290,8 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         if done_it >= budget:
             break
         if late:  # the table's seeds had their block: the random ones join
-            open_ = np.nonzero(~solved)[0]
-            np.add.at(seeds_used, open_, late)
-            pid = np.concatenate([pid, np.repeat(open_, late)])
-            extra = np.concatenate([late_table[open_], sample(
-                len(open_) * (late - late_table.shape[1])).reshape(len(open_), -1, n)], 1)
-            ws = moved(pid, extra=extra.reshape(-1, n))
+            pid, extra = _late_seeds(pid, solved, seeds_used, late, late_table, sample, n)
+            ws = moved(pid, extra=extra)
             X = ws.state
             late = 0
             continue
@@ -248,33 +300,14 @@ def _solve(kern: Kernel, tgt, seeds0, q_ref, opt, sample, table):
         stall = X[:, L.stall] > 0
         if stall.any():
             keep_best(X, stall)
-            k_ = int(stall.sum())
-            np.add.at(seeds_used, pid[stall], 1)
-            Xs = X[stall]
-            fill(Xs, sample(k_))
-            X[stall] = Xs
+            _reseed(X, stall, pid, seeds_used, sample, fill)
         # more seeds: after the warm start's iterations, and as targets take long
         if warm and loop >= opt.warm_iterations:
             warm = False
         if warm or loop < _GROW_AFTER:
             continue
-        if modes:
-            if N == 1:  # band is 0 or 1: no row of the target in its band
-                open_ = np.zeros(int(not solved[0] and X[:, L.band].sum() == 0), np.int64)
-            else:
-                want = ~solved & (np.bincount(pid, weights=X[:, L.band], minlength=N) == 0)
-                open_ = np.nonzero(want)[0]
-            rows_cap = TAIL_ROWS
-        else:
-            if loop >= _LONG_AFTER:
-                full_rows = max(full_rows, LONG_ROWS)
-            if len(X) >= full_rows:
-                continue
-            open_ = np.nonzero(~solved)[0]
-            # targets still open after many iterations (hard or unreachable ones) get many
-            # seeds: the best of them is the answer
-            rows_cap = TAIL_ROWS if loop < _LONG_AFTER else LONG_ROWS
-        if not len(open_):
+        open_, rows_cap, full_rows = _open_targets(L, modes, X, pid, solved, loop, full_rows)
+        if open_ is None or not len(open_):
             continue
         have = np.bincount(pid, minlength=N)[open_]
         add = _more_seeds(have, len(open_), rows_cap, opt)
