@@ -10,9 +10,11 @@ errors; the Tracker's two tick functions), with:
 
 - a disk cache: ``$DIFIK_CACHE_DIR``, else ``$XDG_CACHE_HOME/difik/sx``, else
   ``~/.cache/difik/sx``: one ``<name>-<hash>.so`` per library, the hash over the generated C
-  (CasADi's version is in its first line), the compiler's ``--version`` and the flags, so a
-  second process loads it at once (and a changed kernel, CasADi or compiler never loads a stale
-  one); at most :data:`CACHE_MAX` files, the least recently used removed first;
+  (CasADi's version is in its first line), the compiler's ``--version``, the flags and the
+  platform (:func:`platform_tag`: the OS and the architecture), so a second process loads it at
+  once (and a changed kernel, CasADi, compiler or machine never loads a stale one); written to a
+  temporary name and renamed into place, so processes that build the same library at once each
+  load a whole one; at most :data:`CACHE_MAX` files, the least recently used removed first;
 - a background compile: one worker thread runs the compiler (a subprocess under ``nice``, so the
   GIL and the caller's core stay free) while the callers keep evaluating in the VM, and they
   switch over between two calls once the library is built (:meth:`Library.poll`). A first call
@@ -38,11 +40,13 @@ from __future__ import annotations
 import atexit
 import hashlib
 import os
+import platform
 import queue
 import re
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -96,6 +100,13 @@ def cflags(instructions: int = 0) -> tuple:
     if v:
         return tuple(v.split()) + _LINK
     return ("-O2" if instructions <= O2_MAX else "-O1",) + CFLAGS + _LINK
+
+
+def platform_tag() -> str:
+    """The operating system and the machine's architecture (``linux-x86_64``): part of every
+    compiled library's cache key, so that a cache shared between machines (a network home, a
+    container image) never loads a library built for another one."""
+    return f"{sys.platform}-{platform.machine() or 'unknown'}"
 
 
 def cache_dir() -> Path:
@@ -188,7 +199,7 @@ class Library:
                 cg.generate(tmp + os.sep)
                 src = Path(tmp, "difik_sx.c").read_text()
             self.flags = cflags(sum(f.n_instructions() for f in self._sx.values()))
-            key = "\n".join([src, cc[1] if cc else "", " ".join(self.flags)])
+            key = "\n".join([src, cc[1] if cc else "", " ".join(self.flags), platform_tag()])
             h = hashlib.sha256(key.encode()).hexdigest()[:20]
             # unique exported symbols: f -> f_<hash> (f_work, f_n_in, ... follow)
             names = "|".join(re.escape(n) for n in sorted(self._sx, key=len, reverse=True))

@@ -85,3 +85,66 @@ def test_the_numpy_search_without_c(panda, monkeypatch):
     X = cpu._kinematics(panda).positions(panda.sample(5).numpy())
     np.testing.assert_array_equal(pairs.near(X)[0], pairs.near_numpy(X)[0])
     monkeypatch.setattr(cnear, "_lib", None)  # (the next test builds it again)
+
+
+def test_the_cache_key_names_the_platform():
+    """A cache shared between machines never hands a library built for another one: the key of
+    the SX libraries and of the broad phase includes the OS and the architecture."""
+    import platform
+    import sys
+
+    from difik import jit
+
+    assert jit.platform_tag() == f"{sys.platform}-{platform.machine()}"
+
+
+def test_an_unwritable_cache_falls_back_to_numpy(panda, tmp_path, monkeypatch):
+    """No place to put the library (a file where the cache folder should be, which stops root
+    too): the broad phase is numpy, with the same distances, and the solve still works."""
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("DIFIK_CACHE_DIR", str(tmp_path / "file" / "sx"))
+    monkeypatch.setattr(cnear, "_lib", None)
+    world = difik.World().add_box("table", center=(0.55, 0.0, 0.1), size=(0.6, 1.0, 0.04))
+    pairs = cpu._pair_set(panda, world, True)
+    assert cnear.make(pairs) is None
+    X = cpu._kinematics(panda).positions(panda.sample(8, torch.Generator().manual_seed(3)).numpy())
+    d = pairs.min(X)
+    assert np.isfinite(d).all()
+    T = panda.fk(panda.sample(2, torch.Generator().manual_seed(4)))
+    res = difik.ik.solve(panda, T, world=world, self_collision=True)
+    assert res.min_distance.shape == (2,)
+    monkeypatch.setattr(cnear, "_lib", None)  # (the next test builds it again)
+
+
+CONCURRENT = """
+import sys, numpy as np, torch, difik
+from difik.collision import cnear, cpu
+panda = difik.load("panda")
+pairs = cpu._pair_set(panda, None, True)
+c = cnear.make(pairs)
+X = cpu._kinematics(panda).positions(panda.sample(16, torch.Generator().manual_seed(5)).numpy())
+dmin = pairs.near(X, 0.05)[0]  # (in C where it was built)
+np.save(sys.argv[1], np.stack([dmin, pairs.near_numpy(X, 0.05)[0]]))
+print("built" if c is not None else "numpy")
+"""
+
+
+def test_processes_building_one_cache_at_once(tmp_path):
+    """Two processes that compile the broad phase into the same empty cache at the same time both
+    load a whole library (built under a temporary name, renamed into place) and agree."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "build.py"
+    script.write_text(CONCURRENT)
+    env = dict(os.environ, DIFIK_CACHE_DIR=str(tmp_path / "cache"), DIFIK_SX_JIT="1")
+    procs = [subprocess.Popen([sys.executable, str(script), str(tmp_path / f"d{i}.npy")], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    assert [o[0].strip() for o in outs] == ["built", "built"], outs
+    a, b = np.load(tmp_path / "d0.npy"), np.load(tmp_path / "d1.npy")
+    assert np.array_equal(a, b) and np.allclose(a[0], a[1], rtol=0, atol=1e-12)
+    assert len(list((tmp_path / "cache").glob("near-*.so"))) == 1

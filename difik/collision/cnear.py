@@ -283,7 +283,8 @@ def _build():
     if cc is None:
         return None
     flags = ("-O2",) + jit.CFLAGS + ("-fPIC", "-shared")
-    h = hashlib.sha256((SOURCE + cc[1] + " ".join(flags)).encode()).hexdigest()[:16]
+    key = "\n".join([SOURCE, cc[1], " ".join(flags), jit.platform_tag()])
+    h = hashlib.sha256(key.encode()).hexdigest()[:16]
     d = jit.cache_dir()
     path = d / f"near-{h}.so"
     try:
