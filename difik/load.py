@@ -47,9 +47,14 @@ def load(source, ee: str | None = None, base: str | None = None, dtype: torch.dt
             at the origin. True on a source whose root already floats is an error.
 
     Raises:
-        UnknownRobotError (KeyError), RobotFileNotFoundError (FileNotFoundError),
-        URDFParseError (ValueError), UnknownLinkError (KeyError), UnsupportedJointError
-        (ValueError), InvalidArgumentError (ValueError): a device this machine does not have.
+        UnknownRobotError: a name that is no bundled robot, no example-robot-data robot, no
+            file and no URDF text (a ``KeyError``; the message lists the known names).
+        RobotFileNotFoundError: a path that does not exist (a ``FileNotFoundError``).
+        URDFParseError: a URDF or MJCF that cannot be read (a ``ValueError``).
+        UnknownLinkError: an ``ee`` or ``base`` that is not a link of the robot (a ``KeyError``;
+            the message lists the links, closest first).
+        UnsupportedJointError: a joint difik does not model (a ``ValueError``).
+        InvalidArgumentError: a device this machine does not have (a ``ValueError``).
     """
     if floating is not None and not isinstance(floating, bool):
         raise InputTypeError(f"floating must be True, False or None, got {floating!r}")

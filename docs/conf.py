@@ -50,7 +50,8 @@ autodoc_mock_imports = ["viser", "yourdfpy", "trimesh"]
 
 html_theme = "furo"
 html_title = f"difik {release}"
-html_static_path = []
+html_static_path = ["_static"]
+html_css_files = ["wrap.css"]  # code blocks wrap at the page's width
 # No network during the build: no intersphinx, no remote images.
 
 # difik's module docstrings open with an indented code sketch after a plain paragraph (readable

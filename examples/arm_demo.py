@@ -57,14 +57,15 @@ def available_models():
     return available()
 
 
-def network_only(robot, model, targets) -> difik.ik.IKResult:
-    """The learned IK's answers alone, judged like a solver's (1 cm / 0.035 rad)."""
+def network_only(robot, model, targets, steps: int = 0) -> difik.ik.IKResult:
+    """The learned IK's answers, judged like a solver's (1 cm / 0.035 rad): the network alone
+    (``steps=0``), or after its ``steps`` built-in Gauss-Newton steps on the exact FK."""
     from difik.geometry import as_target
     from difik.ik import IKResult, evaluate
 
     t0 = time.perf_counter()
     with torch.no_grad():
-        q = model(targets.to(dtype=next(model.parameters()).dtype)).to(robot.dtype)
+        q = model(targets.to(dtype=next(model.parameters()).dtype), steps=steps).to(robot.dtype)
     dt = time.perf_counter() - t0
     t, kind = as_target(targets, robot.dtype, robot.device)
     pos, rot, ok = evaluate(robot, t, kind, q, 1e-2, 0.035)
@@ -171,7 +172,11 @@ def _run(name: str, args) -> int:
     if (name, "ik") in available_models() and kind == "pose":
         shipped = difik.learn.pretrained(name, robot=robot)  # trained for 28 min (README)
         rows.append(row("shipped IK model alone", network_only(robot, shipped, targets),
-                        note="difik.learn.pretrained, judged at 1 cm / 0.035 rad"))
+                        note="difik.learn.pretrained, net(T, steps=0), judged at 1 cm / 0.035 rad"))
+        if shipped.refine_steps:
+            rows.append(row(f"shipped IK model + its {shipped.refine_steps} built-in steps",
+                            network_only(robot, shipped, targets, steps=shipped.refine_steps),
+                            note="net(T): Gauss-Newton on the exact FK inside the model"))
 
     print_table(rows)
     inside = bool(robot.within_limits(res.q).all() and robot.within_limits(cas.q).all()
