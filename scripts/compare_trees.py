@@ -115,7 +115,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.worker:
         return work(args.worker)
-    out = args.out or tempfile.mkdtemp(prefix="difik-compare-")
+    out = os.path.abspath(args.out or tempfile.mkdtemp(prefix="difik-compare-"))
+    os.makedirs(out, exist_ok=True)
     trees = {"before": os.path.abspath(args.before), "after": os.path.abspath(args.after)}
     runs = {k: [] for k in trees}
     for r in range(args.rounds):
