@@ -201,33 +201,14 @@ class _TickSX:
             logdet = _logdet(ca, A) if Jm.shape[0] <= n else _logdet(
                 ca, ca.mtimes(Jm.T, Jm) + 1e-9 * ca.SX.eye(n))
             manip = ca.Function("manip_grad", [qs], [ca.gradient(logdet, qs)])
-        self.ca = ca
-        self.n = n
-        self.F = F
-        self.fkj = fkj
-        self.kinds = kinds
-        self.best = best
-        self.weights = weights
-        self.lo = lo
-        self.hi = hi
-        self.cont = cont
-        self.rw = rw
-        self.alpha = alpha
-        self.margin = margin
-        self.floor = floor
-        self.tiny = tiny
-        self.two_pi = two_pi
-        self.band2 = band2
-        self.ptol2 = ptol2
-        self.X = X
-        self.tgt = tgt
-        self.q_prev = q_prev
-        self.post = post
-        self.push = push
-        self.box_lo = box_lo
-        self.box_hi = box_hi
-        self.has_sec = has_sec
-        self.kman = kman
+        # the constants and symbols the pieces below share
+        self.ca, self.n, self.F, self.fkj = ca, n, F, fkj
+        self.kinds, self.best, self.weights, self.lo = kinds, best, weights, lo
+        self.hi, self.cont, self.rw, self.alpha = hi, cont, rw, alpha
+        self.margin, self.floor, self.tiny, self.two_pi = margin, floor, tiny, two_pi
+        self.band2, self.ptol2, self.X, self.tgt = band2, ptol2, X, tgt
+        self.q_prev, self.post, self.push, self.box_lo = q_prev, post, push, box_lo
+        self.box_hi, self.has_sec, self.kman = box_hi, has_sec, kman
         self.manip = manip if kman > 0 else None
         self.m = 0
 
@@ -837,7 +818,7 @@ class Tracker:
         a face of the box by the posture iteration, the others unable to finish without it).
         Returns ``out`` (the better of the two answers by the primary cost), within the
         tolerances, the iterations taken."""
-        n, F = len(self._q), prog.F
+        n = len(self._q)
         m = prog.m
         lo, hi = self._box()
         best = out
