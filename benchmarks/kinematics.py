@@ -1,7 +1,8 @@
 """Kinematics speed: difik vs pytorch-kinematics vs a Pinocchio loop, side by side.
 
     python benchmarks/kinematics.py [--robot panda] [--batches 1 1000 100000] [--threads N]
-                                    [--section chain|tree|all] [--trees allegro_right baxter ...]
+                                    [--section chain|tree|floating|all]
+                                    [--trees allegro_right baxter ...]
 
 Prints configurations per second for FK and the Jacobian, float32 and float64, and difik's speed-up
 over each peer measured in the same run. The Pinocchio loop (float64, its only precision) calls
@@ -13,6 +14,10 @@ pytorch-kinematics' ``Chain.forward_kinematics``, its whole-tree FK, and a Pinoc
 ``framesForwardKinematics`` loop), and the Jacobians of several frames at once (difik
 ``jacobian(q, frame=[...])`` against one pytorch-kinematics ``SerialChain.jacobian`` per frame,
 and a Pinocchio ``computeJointJacobians`` + ``getFrameJacobian`` loop), at batch 1, 1000, 10000.
+
+The floating section times the G1 on a free flyer against the same tree on a fixed base (batch
+10000, float32): every frame's pose (the base pose applied inside the tree kernel's pass) and the
+Jacobians of its four leaves; the goal is >= 0.5x the fixed tree for both.
 """
 
 from __future__ import annotations
@@ -171,7 +176,7 @@ def main(argv=None):
     ap.add_argument("--batches", type=int, nargs="+", default=None,
                     help="default: 1 1000 100000 (chain), 1 1000 10000 (trees)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
-    ap.add_argument("--section", choices=["chain", "tree", "all"], default="all")
+    ap.add_argument("--section", choices=["chain", "tree", "floating", "all"], default="all")
     ap.add_argument("--trees", nargs="+", default=list(TREE_FRAMES), choices=list(TREE_FRAMES))
     args = ap.parse_args(argv)
     if args.threads:
@@ -181,6 +186,31 @@ def main(argv=None):
         chain_section(args.robot, args.batches or [1, 1000, 100000])
     if args.section in ("tree", "all"):
         tree_section(args.trees, args.batches or [1, 1000, 10000])
+    if args.section in ("floating", "all"):
+        floating_section(args.batches or [10000])
+
+
+def floating_section(batches):
+    """The G1 on a free flyer against the same tree bolted down: configurations per second."""
+    fl = difik.load("g1", floating=True, dtype=torch.float32)
+    fixed = fl.fixed
+    leaves = ["left_rubber_hand", "right_rubber_hand", "left_ankle_roll_link",
+              "right_ankle_roll_link"]
+    print(f"# g1 floating ({fl.nq} q, {len(fl.frames)} frames) against its fixed-base tree, "
+          f"float32")
+    for B in batches:
+        g = torch.Generator().manual_seed(2)
+        qj = fixed.sample(B, generator=g)
+        quat = torch.nn.functional.normalize(torch.randn(B, 4, generator=g), dim=-1)
+        q = torch.cat([torch.randn(B, 3, generator=g), quat, qj], -1)
+        for what, f_fixed, f_float in (
+                ("every frame's pose", lambda: fixed.frame_poses(qj), lambda: fl.frame_poses(q)),
+                ("4 leaves' Jacobians", lambda: fixed.jacobian(qj, frame=leaves),
+                 lambda: fl.jacobian(q, frame=leaves))):
+            a, b = rate(f_fixed, B), rate(f_float, B)
+            ok = "PASS" if b >= 0.5 * a else "FAIL"
+            print(f"  batch {B:6d} {what:22s} fixed {a:9.3g}/s  floating {b:9.3g}/s  "
+                  f"{b / a:5.2f}x  (goal >= 0.5x: {ok})")
 
 
 def chain_section(robot_name, batches):

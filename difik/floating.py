@@ -325,7 +325,9 @@ class FloatingRobot(Robot):
         for a list of frames (as :meth:`Robot.fk`, with the base's pose in front; a list may
         come back as a strided view, ``.contiguous()`` makes it dense)."""
         p, R, qj = self.split(q)
-        return _in_world(_homogeneous(R, p), self.fixed.fk(qj, frame))
+        Tb = _homogeneous(R, p)
+        T = self.fixed._poses_on_root(qj, frame, Tb)  # in the kernel's pass, where it runs
+        return T if T is not None else _in_world(Tb, self.fixed.fk(qj, frame))
 
     def jacobian(self, q, frame=None, point=None) -> torch.Tensor:
         """``(*batch, 6, nv)`` (or ``(*batch, F, 6, nv)``): rows ``[v; w]`` in the world at the

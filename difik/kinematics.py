@@ -418,15 +418,16 @@ class _TreePlan:
             self._frame_runs = _strided_runs([int(v) for v in self.frame_pos])
         return self._frame_runs
 
-    def frame_pass(self, C: int) -> _FramePass:
+    def frame_pass(self, C: int, root: bool = False) -> _FramePass:
         """The large-batch pass over chunks of ``C`` configurations, one per thread (it works in
-        its own buffers), cached."""
-        key = (threading.get_ident(), C)
+        its own buffers), cached; ``root``: with a per-configuration base pose (a floating
+        robot's), which the first level's joints then take as their parent."""
+        key = (threading.get_ident(), C, bool(root))
         p = self._passes.get(key)
         if p is None:
             if len(self._passes) > 8:
                 self._passes.clear()
-            p = self._passes[key] = _FramePass(self, C, self.P.dtype, self.P.device)
+            p = self._passes[key] = _FramePass(self, C, self.P.dtype, self.P.device, root)
         return p
 
     def theta(self, q):
@@ -545,14 +546,20 @@ class TreeKernel:
 
     # ---------------------------------------------------------------- public
 
-    def frames(self, q, plan: _TreePlan, want_jac: bool = False, points=None):
+    def frames(self, q, plan: _TreePlan, want_jac: bool = False, points=None, root=None):
         """q (B, dof) -> T (B, F, 4, 4) of the plan's frames, and J (B, F, 6, dof) or None at
         ``points`` ((F, 3) in each frame's coordinates, or None for the origins).
+
+        ``root (B, 4, 4)``: the base's pose per configuration (a floating robot's), applied
+        inside the large-batch pass (every frame's pose then comes out in the world); only for
+        the large-batch poses alone (:meth:`root_in_pass` says when).
 
         Large batches of poses alone, without autograd, run through :class:`_FramePass` in
         chunks sized for the CPU's last-level cache, written straight into a frame-major output
         returned as a ``(B, F, 4, 4)`` view (each frame's ``(B, 4, 4)`` block contiguous)."""
         Bn = q.shape[0]
+        if root is not None and not self.root_in_pass(q, want_jac):
+            raise ValueError("root= is applied in the large-batch pass only (root_in_pass)")
         if Bn < SOA_MIN_BATCH:
             return self._finish(plan, self._small(plan, plan.theta(q)), 4, want_jac, points)
         if want_jac or (torch.is_grad_enabled() and q.requires_grad):
@@ -568,8 +575,17 @@ class TreeKernel:
         finite = q.device.type == "cpu" and plan.plain and math.isfinite(float(q.sum()))
         for b0 in range(0, Bn, chunk):
             b1 = min(Bn, b0 + chunk)
-            plan.frame_pass(b1 - b0).run(q[b0:b1], T[:, b0:b1], finite)
+            plan.frame_pass(b1 - b0, root is not None).run(
+                q[b0:b1], T[:, b0:b1], finite, None if root is None else root[b0:b1])
         return T.transpose(0, 1), None
+
+    @staticmethod
+    def root_in_pass(q, want_jac: bool = False) -> bool:
+        """Whether :meth:`frames` runs the large-batch pass for ``q`` (where a base pose can be
+        applied inside it): a batch of at least :data:`SOA_MIN_BATCH`, poses alone, no
+        autograd."""
+        return (q.shape[0] >= SOA_MIN_BATCH and not want_jac
+                and not (torch.is_grad_enabled() and q.requires_grad))
 
     def _finish(self, plan, X, rows, want_jac, points):
         """Joint poses ``X (1 + n, B, rows, 4)`` -> the frames' poses and Jacobians."""
@@ -703,10 +719,10 @@ class _FramePass:
     #: Rows per slot: 12 pose, 6 scratch (the first of them the ones row of the frames).
     ROWS = 18
 
-    def __init__(self, plan, C: int, dtype, device):
+    def __init__(self, plan, C: int, dtype, device, root: bool = False):
         kw = dict(dtype=dtype, device=device)
         n, F = plan.n, len(plan.frames)
-        self.C, self.plan = C, plan
+        self.C, self.plan, self.root = C, plan, bool(root)
         R = self.ROWS
         Cp = self.Cp = C + SLOT_PAD
         S = self.S = torch.zeros(1 + n, R, Cp, **kw)
@@ -736,7 +752,8 @@ class _FramePass:
             xy = S[1 + lo:1 + mid, 0:6].view(L, 2, 3, Cp)
             col3, col2 = S[1 + mid:1 + hi, 9:12], S[1 + mid:1 + hi, 6:9]
             th = self.th[mid:hi].view(hi - mid, 1, Cp)
-            if k == 0:  # parents: the base, so the pose is the constant offset, turned
+            if k == 0 and not root:  # parents: the base (the identity), so the pose is the
+                # constant offset, turned
                 n0 = hi
                 # (n, 6, 3, 1): the rows of P6 are the new columns, their first 3 entries the
                 # pose's rows when the parent is the identity
@@ -789,10 +806,13 @@ class _FramePass:
             torch.addcmul(plan.offset[:, None], q.index_select(1, plan.coord).t(),
                           plan.scale[:, None], out=th)
 
-    def run(self, q, out, finite: bool = False):
+    def run(self, q, out, finite: bool = False, root=None):
         """q (C, dof): the chunk's configurations -> out (F, C, 4, 4), written. ``finite``: q is
-        known to be finite (the joint values may then come from the selecting GEMM)."""
+        known to be finite (the joint values may then come from the selecting GEMM). ``root
+        (C, 4, 4)``: the base's pose per configuration (a pass built with ``root=True``)."""
         C = self.C
+        if self.root:  # the base slot: pose entry (r, c) in row 3 c + r
+            self.S[0, :12, :C].view(4, 3, C).copy_(root[:, :3, :].permute(2, 1, 0))
         self._theta(q, finite)
         th = self.th[:, :C]
         torch.cos(th, out=self.c[:, :C])

@@ -550,6 +550,21 @@ class Robot:
             J = J.reshape(*batch, *J.shape[1:])
         return T, (J if want_jac else None)
 
+    def _poses_on_root(self, q, frame, root):
+        """``(B, F, 4, 4)``: the poses of the frames ``frame`` (a list) on a per-configuration
+        base pose ``root (B, 4, 4)``, applied inside the tree kernel's large-batch pass (a
+        floating robot's world poses at the fixed tree's speed); None where that pass does not
+        run (small batches, autograd, one frame): the caller applies ``root`` after."""
+        if isinstance(frame, str) or frame is None or q.dim() != 2 or \
+                not self._tree_kernel.root_in_pass(q) or \
+                (torch.is_grad_enabled() and root.requires_grad):
+            return None
+        single, idx = self._frames_arg(frame)
+        if single:
+            return None
+        plan = self._tree_kernel.plan(idx)
+        return self._tree_kernel.frames(q, plan, root=root.to(self.dtype))[0]
+
     def _frames_by_chain(self, q, idx, pts):
         """q (B, dof) -> T (B, F, 4, 4) and J (B, F, 6, dof), both views of frame-major
         buffers, one chain pass per frame."""

@@ -46,6 +46,31 @@ def test_every_frame_and_jacobian_against_pinocchio_free_flyer(name):
     assert err["jacobian"] < 1e-12, err
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_large_batches_pose_the_base_inside_the_tree_kernel(g1, dtype):
+    """From SOA_MIN_BATCH configurations on, every frame's world pose comes out of the tree
+    kernel's pass with the base pose as its root (not a product after it): Pinocchio's poses to
+    1e-12 in float64, and the product's to the dtype's rounding."""
+    from difik.floating import _homogeneous, _in_world
+    from difik.kinematics import SOA_MIN_BATCH
+
+    robot = g1 if dtype == torch.float64 else g1.to(torch.float32)
+    q = random_q(g1, 2 * SOA_MIN_BATCH + 7, seed=3).to(dtype)
+    eye = torch.eye(4, dtype=dtype).expand(len(q), 4, 4)
+    assert robot.fixed._poses_on_root(robot.split(q)[2], robot.fixed.frames, eye) is not None
+    T = robot.frame_poses(q)
+    p, R, qj = robot.split(q)
+    after = _in_world(_homogeneous(R, p), robot.fixed.frame_poses(qj))
+    tol = 1e-14 if dtype == torch.float64 else 2e-6
+    assert T.shape == after.shape and float((T - after).abs().max()) < tol
+    if dtype == torch.float64:
+        err = difik.reference.compare(robot, q, jacobian_frames=["pelvis"])
+        assert err["fk_pos"] < 1e-12 and err["fk_rot"] < 1e-12, err
+    # autograd and small batches keep the product after the kernel, with the same numbers
+    small = robot.frame_poses(q[:5])
+    assert float((small - T[:5]).abs().max()) < tol
+
+
 def test_shapes_and_the_base_frame(g1):
     q = random_q(g1, 3)
     assert g1.fk(q, frame="pelvis").shape == (3, 4, 4)
