@@ -337,6 +337,11 @@ class FloatingRobot(Robot):
 
     def fk_and_jacobian(self, q, frame=None, point=None) -> tuple[torch.Tensor, torch.Tensor]:
         p, R, qj = self.split(q)
+        Tb = _homogeneous(R, p)
+        hit = self.fixed._jacobians_on_root(qj, frame, point, Tb, lead=6)
+        if hit is not None:  # the base inside the chain kernels: world poses and joint columns
+            return hit[0], _base_columns(R, p, hit[0], hit[1], self._points_arg(
+                point, hit[0].shape[1], False) if point is not None else None)
         T, J = self.fixed.fk_and_jacobian(qj, frame, point)
         many = T.dim() > p.dim() + 1
         # The point's offset from the base origin, in the base frame: (*batch, [F,] 3).
@@ -390,6 +395,28 @@ def _in_world(Tb: torch.Tensor, X: torch.Tensor, rows: int = 4) -> torch.Tensor:
     Xs = X.reshape(B, -1, rows, k).permute(0, 2, 1, 3).reshape(B, rows, -1)
     out = torch.bmm(M.reshape(B, rows, rows), Xs)  # (B, rows, F k)
     return out.reshape(B, rows, -1, k).permute(0, 2, 1, 3).reshape(*batch, *inner, rows, k)
+
+
+def _base_columns(R, p, Tw, J, pts):
+    """Fill the base twist's six columns of the floating Jacobian ``J (B, F, 6, 6 + n)`` (a
+    view of a ``(F, 6 + n, 6, B)`` buffer whose joint columns are written) from the base's
+    ``R (B, 3, 3)``, ``p (B, 3)`` and the frames' world poses ``Tw (B, F, 4, 4)`` (at ``pts
+    (F, 3)`` in the frames' coordinates, or their origins): ``v_base -> R``, ``w_base -> R``
+    (angular) and ``R e_c x (x - p)`` (linear), as :func:`_jacobian_batch_inner`. Returns J."""
+    buf = J.permute(1, 3, 2, 0)  # (F, 6 + n, 6, B)
+    Rs = R.permute(1, 2, 0)  # (3, 3, B)
+    x = Tw[..., :3, 3]
+    if pts is not None:
+        x = x + (Tw[..., :3, :3] @ pts[..., None])[..., 0]
+    w = (x - p[:, None]).permute(1, 2, 0)  # (F, 3, B): the point's offset in the world
+    for c in range(3):
+        col = Rs[:, c]  # (3, B): R e_c
+        buf[:, c, :3, :] = col  # v_base -> R
+        buf[:, 3 + c, 3:, :] = col  # w_base -> R (angular)
+        buf[:, 3 + c, 0, :] = col[1] * w[:, 2] - col[2] * w[:, 1]
+        buf[:, 3 + c, 1, :] = col[2] * w[:, 0] - col[0] * w[:, 2]
+        buf[:, 3 + c, 2, :] = col[0] * w[:, 1] - col[1] * w[:, 0]
+    return J
 
 
 def _jacobian_batch_inner(R, d, J):

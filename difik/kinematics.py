@@ -254,11 +254,14 @@ class Kernel:
         J = self._jac_from(z, p, Te[3].unsqueeze(0), dim=1)  # (n, 6, B)
         return T_out, J.permute(2, 1, 0).contiguous()
 
-    def _soa_inplace(self, q, want_jac: bool):
+    def _soa_inplace(self, q, want_jac: bool, root=None):
         """The structure-of-arrays pass without autograd, in place.
 
         The pose ping-pongs between two (4, 3, B) buffers that stay in cache; the Jacobian keeps
-        only each joint's axis and origin (a full prefix buffer would be n times larger)."""
+        only each joint's axis and origin (a full prefix buffer would be n times larger).
+        ``root (4, 3, B)``: a pose per configuration under the chain's base (its columns' rows,
+        a floating robot's base in the world): the chain's poses and Jacobian come out in that
+        frame."""
         Bn, n = q.shape[0], self.dof
         kw = dict(dtype=q.dtype, device=q.device)
         qt = q.t().contiguous()
@@ -270,8 +273,10 @@ class Kernel:
         tmp = torch.empty(3, Bn, **kw)
         for i in range(n):
             Xi = X[i % 2]
-            if i == 0:
+            if i == 0 and root is None:
                 Xi.copy_(self.Pt[0, :, :3].unsqueeze(-1).expand(4, 3, Bn))
+            elif i == 0:
+                torch.matmul(self.Pt[0], root.reshape(4, -1), out=Xi.view(4, -1))
             else:
                 torch.matmul(self.Pt[i], X[(i - 1) % 2].view(4, -1), out=Xi.view(4, -1))
             if self.rev_list[i]:

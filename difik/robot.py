@@ -184,13 +184,18 @@ class _FrameKernel:
         Jt = J.permute(2, 1, 0)
         return Jt if self.plain else Jt * self.scale[:, None, None]
 
-    def add_jacobian_into(self, q, J_out):
+    def add_jacobian_into(self, q, J_out, root=None):
         """Large batches without autograd: the frame's pose ``(B, 4, 4)``, its Jacobian added
-        into ``J_out (dof, 6, B)`` (joint-major, the chain kernel's own layout)."""
+        into ``J_out (dof, 6, B)`` (joint-major, the chain kernel's own layout). ``root``: the
+        base's pose per configuration, ``(B, 4, 4)``: both come out in the world."""
         Bn = q.shape[0]
         if self.kernel is None:
-            return self.pose.expand(Bn, 4, 4).clone()
-        T, J = self.kernel.fk_and_jacobian(q if self.identity else self.theta(q), True)
+            return self.pose.expand(Bn, 4, 4).clone() if root is None else root @ self.pose
+        qc = q if self.identity else self.theta(q)
+        if root is None:
+            T, J = self.kernel.fk_and_jacobian(qc, True)
+        else:  # the root's columns' rows, (4, 3, B), under the chain's first joint
+            T, J = self.kernel._soa_inplace(qc, True, root[:, :3, :].permute(2, 1, 0))
         J_out.index_add_(0, self.coord, self._scaled_columns(J))
         return T
 
@@ -565,15 +570,35 @@ class Robot:
         plan = self._tree_kernel.plan(idx)
         return self._tree_kernel.frames(q, plan, root=root.to(self.dtype))[0]
 
-    def _frames_by_chain(self, q, idx, pts):
+    def _jacobians_on_root(self, q, frame, point, root, lead: int):
+        """The poses ``(B, F, 4, 4)`` and Jacobians ``(B, F, 6, lead + dof)`` (the first
+        ``lead`` columns zero, for the caller) of a list of frames on the base pose ``root (B,
+        4, 4)``, in the chain kernels' large-batch pass; None where that pass does not run
+        (small batches, autograd, one frame)."""
+        if isinstance(frame, str) or frame is None or q.dim() != 2 or \
+                q.shape[0] < SOA_MIN_BATCH or (torch.is_grad_enabled() and (
+                    q.requires_grad or root.requires_grad or
+                    (isinstance(point, torch.Tensor) and point.requires_grad))):
+            return None
+        single, idx = self._frames_arg(frame)
+        if single:
+            return None
+        pts = self._points_arg(point, len(idx), single)
+        return self._frames_by_chain(q, idx, pts, root=root.to(self.dtype), lead=lead)
+
+    def _frames_by_chain(self, q, idx, pts, root=None, lead: int = 0):
         """q (B, dof) -> T (B, F, 4, 4) and J (B, F, 6, dof), both views of frame-major
-        buffers, one chain pass per frame."""
+        buffers, one chain pass per frame. ``root (B, 4, 4)``: the base's pose per
+        configuration (poses and Jacobians in the world); ``lead``: columns left in front of
+        the joints' in the Jacobian's buffer (a floating base's six, filled by the caller: J is
+        then ``(B, F, 6, lead + dof)``)."""
         Bn, F = q.shape[0], len(idx)
         # large buffers from their own huge-page mapping (zeroed by the kernel, few page faults)
         T = empty_output((F, Bn, 4, 4), self.dtype, self.device)
-        J = empty_output((F, self.dof, 6, Bn), self.dtype, self.device, zero=True)
+        Jl = empty_output((F, lead + self.dof, 6, Bn), self.dtype, self.device, zero=True)
+        J = Jl[:, lead:]
         for k, fi in enumerate(idx):
-            T[k] = self._frame_kernel(fi).add_jacobian_into(q, J[k])
+            T[k] = self._frame_kernel(fi).add_jacobian_into(q, J[k], root)
             if pts is not None:  # v += w x (R point), in the (dof, 6, B) layout
                 d = torch.matmul(T[k, :, :3, :3], pts[k]).t()  # (3, B)
                 w = J[k, :, 3:]
@@ -581,7 +606,7 @@ class Robot:
                 v[:, 0].addcmul_(w[:, 1], d[2]).addcmul_(w[:, 2], d[1], value=-1.0)
                 v[:, 1].addcmul_(w[:, 2], d[0]).addcmul_(w[:, 0], d[2], value=-1.0)
                 v[:, 2].addcmul_(w[:, 0], d[1]).addcmul_(w[:, 1], d[0], value=-1.0)
-        return T.transpose(0, 1), J.permute(3, 0, 2, 1)
+        return T.transpose(0, 1), Jl.permute(3, 0, 2, 1)
 
     # ------------------------------------------------------------------ sampling
 

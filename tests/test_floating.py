@@ -71,6 +71,29 @@ def test_large_batches_pose_the_base_inside_the_tree_kernel(g1, dtype):
     assert float((small - T[:5]).abs().max()) < tol
 
 
+@pytest.mark.parametrize("point", [None, [0.05, -0.1, 0.2]])
+def test_large_batch_jacobians_run_the_base_inside_the_chain_kernels(g1, point):
+    """Several frames' Jacobians at a large batch come from the chain kernels with the base pose
+    as their root (world columns, the base's six filled after): the same numbers as each frame's
+    own Jacobian (the product after the kernel), which Pinocchio checks in the test above."""
+    from difik.kinematics import SOA_MIN_BATCH
+
+    q = random_q(g1, SOA_MIN_BATCH + 44, seed=5)
+    p, R, qj = g1.split(q)
+    from difik.floating import _homogeneous
+
+    pts = None if point is None else [point] * len(G1_FEET_HANDS)
+    assert g1.fixed._jacobians_on_root(qj, G1_FEET_HANDS, pts, _homogeneous(R, p), 6) is not None
+    T, J = g1.fk_and_jacobian(q, frame=G1_FEET_HANDS, point=pts)
+    assert J.shape == (len(q), len(G1_FEET_HANDS), 6, g1.nv)
+    for k, f in enumerate(G1_FEET_HANDS):
+        Tk, Jk = g1.fk_and_jacobian(q, frame=f, point=point)
+        assert float((T[:, k] - Tk).abs().max()) < 1e-14
+        assert float((J[:, k] - Jk).abs().max()) < 1e-14
+    err = difik.reference.compare(g1, q[:8], jacobian_frames=G1_FEET_HANDS)
+    assert err["jacobian"] < 1e-12, err
+
+
 def test_shapes_and_the_base_frame(g1):
     q = random_q(g1, 3)
     assert g1.fk(q, frame="pelvis").shape == (3, 4, 4)
