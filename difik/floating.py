@@ -402,13 +402,22 @@ def _base_columns(R, p, Tw, J, pts):
     view of a ``(F, 6 + n, 6, B)`` buffer whose joint columns are written) from the base's
     ``R (B, 3, 3)``, ``p (B, 3)`` and the frames' world poses ``Tw (B, F, 4, 4)`` (at ``pts
     (F, 3)`` in the frames' coordinates, or their origins): ``v_base -> R``, ``w_base -> R``
-    (angular) and ``R e_c x (x - p)`` (linear), as :func:`_jacobian_batch_inner`. Returns J."""
+    (angular) and ``R e_c x (x - p)`` (linear) (:func:`_fill_base_columns`). Returns J."""
     buf = J.permute(1, 3, 2, 0)  # (F, 6 + n, 6, B)
     Rs = R.permute(1, 2, 0)  # (3, 3, B)
     x = Tw[..., :3, 3]
     if pts is not None:
         x = x + (Tw[..., :3, :3] @ pts[..., None])[..., 0]
     w = (x - p[:, None]).permute(1, 2, 0)  # (F, 3, B): the point's offset in the world
+    _fill_base_columns(buf, Rs, w)
+    return J
+
+
+def _fill_base_columns(buf, Rs, w):
+    """The base twist's columns of a ``(F, 6 + n, 6, B)`` Jacobian buffer (zero there), from
+    ``Rs (3, 3, B)`` (the base's rotation) and ``w (F, 3, B)`` (the point's offset from the base
+    origin, in the world): ``v_base -> R``, ``w_base -> R`` (angular) and ``R e_c x w``
+    (linear)."""
     for c in range(3):
         col = Rs[:, c]  # (3, B): R e_c
         buf[:, c, :3, :] = col  # v_base -> R
@@ -416,7 +425,6 @@ def _base_columns(R, p, Tw, J, pts):
         buf[:, 3 + c, 0, :] = col[1] * w[:, 2] - col[2] * w[:, 1]
         buf[:, 3 + c, 1, :] = col[2] * w[:, 0] - col[0] * w[:, 2]
         buf[:, 3 + c, 2, :] = col[0] * w[:, 1] - col[1] * w[:, 0]
-    return J
 
 
 def _jacobian_batch_inner(R, d, J):
@@ -439,14 +447,7 @@ def _jacobian_batch_inner(R, d, J):
     # w = R d (the point's offset in the world), then the base twist's columns.
     w = Rs[None, :, 0] * ds[:, 0:1] + Rs[None, :, 1] * ds[:, 1:2] + Rs[None, :, 2] * ds[:, 2:3]
     out[:, :6].zero_()
-    for c in range(3):
-        col = Rs[:, c]  # (3, B): R e_c
-        out[:, c, :3, :] = col  # v_base -> R
-        out[:, 3 + c, 3:, :] = col  # w_base -> R (angular)
-        # w_base -> R e_c x w (linear)
-        out[:, 3 + c, 0, :] = col[1] * w[:, 2] - col[2] * w[:, 1]
-        out[:, 3 + c, 1, :] = col[2] * w[:, 0] - col[0] * w[:, 2]
-        out[:, 3 + c, 2, :] = col[0] * w[:, 1] - col[1] * w[:, 0]
+    _fill_base_columns(out, Rs, w)
     return out.permute(3, 0, 2, 1)
 
 

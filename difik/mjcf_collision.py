@@ -55,6 +55,7 @@ import numpy as np
 
 from .errors import InvalidArgumentError, MJCFError
 from .mjcf import _model_and_tree, _pose, model_names, mujoco_module
+from .placement import group_ids
 from .shapes import Placement, Shape
 
 __all__ = ["adjacent_groups", "collision_geoms", "collision_shapes", "disabled_pairs",
@@ -288,20 +289,11 @@ def rigid_groups(robot) -> dict[str, int]:
     model = bd.model
     inc = set(bd.included)
     tree_joints = {int(j) for j in bd.mt.joint_ids}
-    group = {b: b for b in bd.included}
-
-    def find(a):
-        while group[a] != a:
-            group[a] = group[group[a]]
-            a = group[a]
-        return a
-
-    for b in bd.included:
-        p = int(model.body_parentid[b])
-        if b != 0 and p in inc and not _robot_joints(model, b, tree_joints):
-            group[find(b)] = find(p)
-    ids: dict[int, int] = {}
-    return {bd.names.body[b]: ids.setdefault(find(b), len(ids)) for b in bd.included}
+    parent = {b: int(model.body_parentid[b]) for b in bd.included}
+    joins = [(b, parent[b]) for b in bd.included
+             if b != 0 and parent[b] in inc and not _robot_joints(model, b, tree_joints)]
+    ids = group_ids(list(bd.included), joins)
+    return {bd.names.body[b]: ids[b] for b in bd.included}
 
 
 def _robot_joints(model, b: int, tree_joints: set) -> list[int]:

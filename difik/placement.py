@@ -15,7 +15,7 @@ import numpy as np
 from .shapes import Placement
 from .urdf import _mimic_of, origin_matrix, parse_urdf, root_link
 
-__all__ = ["Placement", "placements", "rigid_groups"]
+__all__ = ["Placement", "group_ids", "placements", "rigid_groups"]
 
 
 def _joint_motion(j, value: float) -> np.ndarray:
@@ -88,7 +88,14 @@ def rigid_groups(robot) -> dict[str, int]:
     joints, or by joints that are not coordinates of ``robot`` (nor mimic joints of them)."""
     model = parse_urdf(robot.urdf)
     moving = set(robot.tree.joint_names)
-    group = {link.name: link.name for link in model.links}
+    return group_ids([link.name for link in model.links],
+                     [(j.child, j.parent) for j in model.joints if j.name not in moving])
+
+
+def group_ids(nodes, joins) -> dict:
+    """``{node: group id}`` of the classes that the ``(a, b)`` pairs of ``joins`` join (union
+    find), ids numbered in the order of ``nodes``."""
+    group = {n: n for n in nodes}
 
     def find(a):
         while group[a] != a:
@@ -96,11 +103,10 @@ def rigid_groups(robot) -> dict[str, int]:
             a = group[a]
         return a
 
-    for j in model.joints:
-        if j.name not in moving:
-            group[find(j.child)] = find(j.parent)
-    ids: dict[str, int] = {}
-    return {link.name: ids.setdefault(find(link.name), len(ids)) for link in model.links}
+    for a, b in joins:
+        group[find(a)] = find(b)
+    ids: dict = {}
+    return {n: ids.setdefault(find(n), len(ids)) for n in nodes}
 
 
 def _adjacent_groups(robot, groups) -> set[tuple[int, int]]:

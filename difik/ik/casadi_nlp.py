@@ -25,8 +25,8 @@ class CasadiOptions:
         pos_tol: position tolerance [m] of ``success`` and of the early exit over starts.
         rot_tol: rotation tolerance [rad] (ignored for position targets).
         num_seeds: starts per target (``n_starts``, its name before 0.3, still works this
-            release with a DeprecationWarning): ``q0`` (when given) plus random ones inside the limits
-            (with ``q_ref``, the projected ``q_ref`` is one more, after ``q0``). Without ``q_ref``
+            release with a DeprecationWarning): ``q0`` (when given) plus random ones inside the
+            limits (with ``q_ref``, the projected ``q_ref`` is one more, after ``q0``). Without ``q_ref``
             the first start that meets the tolerances ends the search: most targets use 1 or 2
             (one IPOPT solve succeeds from ~60% of random starts on Panda and UR5), a hard one
             may need 20+, and an unreachable one pays for all.
@@ -265,20 +265,7 @@ class CasadiIK:
         """Minimum-norm Gauss-Newton steps on the position residual alone (they leave the
         rotation where it is to first order), projected into the bounds, kept while the
         position error drops."""
-        r, J = self._pos_residual(q, p)
-        r, J = np.asarray(r).reshape(-1), np.asarray(J)
-        cost = float(r @ r)
-        for _ in range(iterations):
-            if not cost > 0.0:
-                break
-            q_new = np.clip(q + np.linalg.lstsq(J, -r, rcond=None)[0], self.lbx, self.ubx)
-            r_new, J_new = self._pos_residual(q_new, p)
-            r_new = np.asarray(r_new).reshape(-1)
-            cost_new = float(r_new @ r_new)
-            if not cost_new < cost:
-                break
-            q, r, J, cost = q_new, r_new, np.asarray(J_new), cost_new
-        return q
+        return self._gauss_newton(self._pos_residual, q, p, iterations)[0]
 
     def params(self, target_row: np.ndarray) -> np.ndarray:
         """The parameter vector of one target: ``(4, 4)`` pose or ``(3,)`` position, float64."""
@@ -303,7 +290,12 @@ class CasadiIK:
     def refine(self, q, p, iterations: int = 3):
         """Gauss-Newton steps on the residual (minimum-norm least squares, projected into the
         bounds), each kept only if it lowers the cost: ``q (dof,) -> (q, cost)``."""
-        r, J = self._residual(q, p)
+        return self._gauss_newton(self._residual, q, p, iterations)
+
+    def _gauss_newton(self, residual, q, p, iterations: int):
+        """Gauss-Newton on ``residual(q, p) -> (r, J)``: minimum-norm least-squares steps
+        projected into the bounds, each kept only if it lowers ``|r|^2``: ``(q, cost)``."""
+        r, J = residual(q, p)
         r, J = np.asarray(r).reshape(-1), np.asarray(J)
         cost = float(r @ r)
         for _ in range(iterations):
@@ -311,7 +303,7 @@ class CasadiIK:
                 break
             dq = np.linalg.lstsq(J, -r, rcond=None)[0]
             q_new = np.clip(q + dq, self.lbx, self.ubx)
-            r_new, J_new = self._residual(q_new, p)
+            r_new, J_new = residual(q_new, p)
             r_new = np.asarray(r_new).reshape(-1)
             cost_new = float(r_new @ r_new)
             if not cost_new < cost:
