@@ -199,7 +199,8 @@ def _solve_torch(robot, target, q0, q_ref, opt, generator, *, kind, rotation, we
     N, dof, batch = problem.n, robot.dof, problem.batch
     dist_fn = distance_function(robot, world, self_collision)
     # the verdict is solve's on the CPU (spheres, then the hulls below the margin): one measure
-    measure = measure_function(robot.to(torch.float64, "cpu"), world, self_collision, margin)
+    # (its float64 CPU copy and pair set are built once and cached on the robot)
+    measure = measure_function(robot, world, self_collision, margin)
     q = plain.q.reshape(N, dof).detach().clone()
     dmin = torch.from_numpy(measure(q.cpu().double().numpy())).to(q.device)
     bad = (~(dmin >= margin)).nonzero().squeeze(-1)
