@@ -13,7 +13,7 @@ import difik
 import difik.ik as ik
 from difik import errors
 from difik.geometry import rotation_angle
-from difik.ik import numerical
+from difik.ik import lm
 
 POS_TOL, ROT_TOL = 1e-5, 1e-4
 
@@ -420,10 +420,12 @@ def test_structure_of_arrays_step_matches_lapack(robots, m, name, monkeypatch):
     J = J[:, :m]
     e = 0.05 * torch.randn(300, m, generator=gen(48), dtype=torch.float64)
     lam = 10 ** (-6 * torch.rand(300, generator=gen(49), dtype=torch.float64))
-    monkeypatch.setattr(numerical, "SOA_MIN_ROWS", 10 ** 9)
-    lapack = numerical._lm_step(J, e, lam, q, robot, math.inf)
-    monkeypatch.setattr(numerical, "SOA_MIN_ROWS", 1)
-    soa = numerical._lm_step(J, e, lam, q, robot, math.inf)
+    lo = torch.where(robot.continuous, -math.inf, robot.lower)
+    hi = torch.where(robot.continuous, math.inf, robot.upper)
+    monkeypatch.setattr(lm, "SOA_MIN_ROWS", 10 ** 9)
+    lapack = lm.step(J, e, lam, q, lo, hi, math.inf)
+    monkeypatch.setattr(lm, "SOA_MIN_ROWS", 1)
+    soa = lm.step(J, e, lam, q, lo, hi, math.inf)
     torch.testing.assert_close(soa, lapack, atol=1e-9, rtol=1e-7)
     # The held joints (on a bound, pushed outward) do not move.
     g = (J.transpose(-1, -2) @ e.unsqueeze(-1)).squeeze(-1)

@@ -11,7 +11,7 @@ import torch
 from difik import ik, reference
 from difik.errors import InvalidArgumentError, InvalidTargetError, ShapeError
 from difik.geometry import log_so3
-from difik.ik import sx, sx_solve
+from difik.ik import sx, sx_math, sx_solve
 from difik.ik.numerical import IKOptions
 
 pytest.importorskip("casadi")
@@ -103,7 +103,7 @@ def test_one_step_is_the_projected_damped_least_squares_step(robots):
 def test_rotation_log_near_pi_matches_geometry(robots):
     ca = pytest.importorskip("casadi")
     M = ca.SX.sym("M", 3, 3)
-    f = ca.Function("log3", [M], [sx._log3(ca, M)])
+    f = ca.Function("log3", [M], [sx_math._log3(ca, M)])
     g = gen(4)
     axes = torch.randn(6, 3, generator=g, dtype=torch.float64)
     axes = axes / axes.norm(dim=-1, keepdim=True)

@@ -379,6 +379,27 @@ def test_casadi_several_frames(baxter):
         ik.solve_casadi(baxter, {"left_gripper": T[:, 0]}, q_ref=torch.zeros(baxter.dof))
 
 
+def test_casadi_frame_weights_as_in_solve(robots):
+    # Two frames that cannot both be met: the weighted frame wins, in IPOPT as in solve.
+    pytest.importorskip("casadi")
+    panda = robots("panda")
+    T = panda.fk(panda.sample(1, gen(37)), frame="panda_hand")[0]
+    p4 = panda.fk(panda.sample(1, gen(38)), frame="panda_link4")[0, :3, 3] + 0.3
+    target = {"panda_hand": T, "panda_link4": p4}
+    errs = {}
+    for w in (0.1, 10.0):
+        wts = {"panda_hand": w, "panda_link4": 1.0}
+        res = ik.solve_casadi(panda, target, weights=wts,
+                              options=ik.CasadiOptions(num_seeds=4))
+        ref = ik.solve(panda, target, weights=wts, generator=gen(39))
+        errs[w] = (float(res.pos_err[0]), float(ref.pos_err[0]))
+        assert not bool(res.success)
+    assert errs[10.0][0] < 0.3 * errs[0.1][0]  # the hand's error, IPOPT
+    assert errs[10.0][1] < 0.3 * errs[0.1][1]  # and solve
+    with pytest.raises(InvalidArgumentError, match="several frames"):
+        ik.solve_casadi(panda, T, weights={"panda_hand": 2.0})
+
+
 def test_q_ref_alone_is_the_first_seed(robots):
     # Without q0, q_ref (clamped into the limits) is the first seed, alone for seed_iterations:
     # the answer is the one its own descent reaches, as with q0 = q_ref (bit for bit), not that

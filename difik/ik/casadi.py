@@ -153,7 +153,8 @@ def _broadcast_q(robot, value, name: str, batch: tuple, n: int) -> np.ndarray | 
 def solve_casadi(robot, target, q0=None, q_ref=None,
                  options: CasadiOptions | None = None, *, kind: str | None = None,
                  rotation: str = "full", world=None, self_collision: bool = False,
-                 margin: float = 0.0, generator: torch.Generator | None = None) -> IKResult:
+                 margin: float = 0.0, generator: torch.Generator | None = None,
+                 weights=None) -> IKResult:
     """IK with IPOPT under hard joint limits: ``target (*batch, 4, 4) | (*batch, 3)`` -> IKResult.
 
     Without ``q_ref`` it minimises the pose error; with ``q_ref`` it returns the configuration
@@ -174,7 +175,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
             Several frames: ``target`` a dict ``{frame: pose or position}`` (as
             :func:`difik.ik.solve`), solved by minimising the sum of the frames' pose costs over
             the starts (the first start that meets every frame's tolerances wins); ``q_ref`` and
-            ``rotation="best_effort"`` are single-frame only there.
+            ``rotation="best_effort"`` are single-frame only there. ``weights={frame: w}``
+            (default 1 each, as in :func:`difik.ik.solve`) scales each frame's cost by ``w^2``.
         rotation: "full", or "best_effort" (pose targets): the optimal baseline of
             ``difik.ik.solve(..., rotation="best_effort")``: ``min 1/2 |R(q) - R_t|_F^2`` (the
             rotation angle, monotonically) subject to ``p(q) = p_t`` and the hard limits, over
@@ -238,12 +240,16 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         from . import floating
 
         return floating.solve(solve_casadi, robot, target, q0, q_ref, options, kind=kind,
-                              rotation=rotation)
+                              rotation=rotation, weights=weights)
     opt = options if options is not None else CasadiOptions()
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")
     if isinstance(target, dict):
-        return _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
+        return _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start,
+                                    weights)
+    if weights is not None:
+        raise InvalidArgumentError("weights= is for several frames (a dict target); for one "
+                                   "frame use CasadiOptions.rot_weight")
 
     if rotation not in ("full", "best_effort"):
         raise InvalidArgumentError(f"rotation must be 'full' or 'best_effort', got {rotation!r}")
@@ -601,7 +607,7 @@ def _solve_q_ref(prob, p, starts, b, check, project, q_ref, cont, n_candidates, 
 # ------------------------------------------------------------------------------------------------
 
 
-def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start):
+def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start, weights=None):
     """solve_casadi for a dict of frame targets (pose-error minimisation over the starts)."""
     from .problem import build_problem
 
@@ -609,12 +615,12 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
         raise InvalidArgumentError("solve_casadi with several frames minimises the pose error: "
                                    "q_ref and rotation='best_effort' are single-frame options "
                                    "there (difik.ik.solve takes both with several frames)")
-    problem = build_problem(robot, target, q0, kind=kind)
+    problem = build_problem(robot, target, q0, kind=kind, weights=weights)
     batch, n, dof = problem.batch, problem.n, robot.dof
     frames, kinds = problem.frames, problem.kinds
     rows = [[problem.target[f].reshape(n, *((4, 4) if k == "pose" else (3,)))[b]
              .detach().cpu().double().numpy() for f, k in zip(frames, kinds)] for b in range(n)]
-    prob = build_casadi_frames_ik(robot, frames, kinds, opt)
+    prob = build_casadi_frames_ik(robot, frames, kinds, opt, problem.weights)
     lower = robot.lower.detach().cpu().double().numpy()
     upper = robot.upper.detach().cpu().double().numpy()
     cont = robot.continuous.cpu().numpy()
@@ -650,7 +656,8 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start)
     pos_err, rot_err, success = evaluate(robot, problem.target, "frames", q, opt.pos_tol,
                                          opt.rot_tol, frames=frames, kinds=kinds,
                                          best=problem.best)
-    terms = [(f, k, problem.target[f], (1.0, opt.rot_weight)) for f, k in zip(frames, kinds)]
+    terms = [(f, k, problem.target[f], (w, w * opt.rot_weight))
+             for f, k, w in zip(frames, kinds, problem.weights)]
     if torch.is_grad_enabled() and any(t[2].requires_grad for t in terms):  # implicit.py
         q = implicit.attach(robot, q, terms, success, residual="chordal")
     return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,

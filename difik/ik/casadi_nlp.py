@@ -357,23 +357,12 @@ def build_casadi_ik(robot, kind: str = "pose", options: CasadiOptions | None = N
 # ------------------------------------------------------------------------------------------------
 
 
-def _soft_min(ca, v, tau: float):
-    """``m - tau log sum exp((m - v_k) / tau)`` with ``m = min v``: a smooth lower bound of
-    ``min v`` (within ``tau log len(v)`` of it). The shift ``m`` cancels exactly in value and in
-    every derivative (the expression's derivative in ``m`` is identically zero), so the
-    non-smooth ``mmin`` only keeps the exponentials <= 1."""
-    if v.numel() == 1:
-        return v
-    m = ca.mmin(v)
-    return m - tau * ca.log(ca.sum1(ca.exp((m - v) / tau)))
-
-
 class CasadiClearanceIK:
     """The pose-error NLP of :class:`CasadiIK` with hard clearance constraints::
 
         min_q  pose cost     s.t.  lower <= q <= upper,   s_k(q) >= margin  for every checked pair
 
-    ``s_k`` is the soft minimum (:func:`_soft_min`, length ``options.soft_min``) of a link pair's
+    ``s_k`` is the soft minimum (:func:`difik.collision.symbolic.soft_min`, length ``options.soft_min``) of a link pair's
     sphere distances ``|c_i - c_j| - r_i - r_j`` (the self-collision pairs of
     :func:`difik.collision.pairs`) or of a moving link's spheres against one obstacle
     (``sdf(c_i) - r_i``, :meth:`difik.World.signed_distance_casadi`), all from the same sphere
@@ -388,44 +377,14 @@ class CasadiClearanceIK:
     """
 
     def __init__(self, robot, kind: str, options: CasadiOptions, world, self_pairs):
-        from ..casadi_kinematics import symbolic_kinematics as sym_fk
         from ..collision.cpu import _kinematics
+        from ..collision.symbolic import clearances
 
         base = self.base = build_casadi_ik(robot, kind, options)
         ca = self._ca = base._ca
         q = base.kinematics.q
-        r64 = _kinematics(robot).robot
-        model = r64.collision
-        poses = []
-        for a in model.anchor_frames:
-            sk = sym_fk(r64, frame=a, name=f"anchor_{len(poses)}")
-            poses.append(ca.Function(f"difik_anchor_{len(poses)}", [sk.q], [sk.p, sk.R])(q))
-        local = model._local_np
-        anchor = model.sphere_anchor.cpu().numpy()
-        r = model.sphere_radius.cpu().double().numpy()
-        X = ca.horzcat(*[poses[a][0] + ca.mtimes(poses[a][1], ca.DM(local[i]))
-                         for i, a in enumerate(anchor.tolist())])  # (3, S)
-        tau = float(options.soft_min)
-        g, names = [], []
-        link = model.sphere_link.cpu().numpy()
-        if self_pairs:  # every sphere pair at once, then a soft minimum per link pair
-            I, J, seg = model.self_sphere_pairs(self_pairs)
-            D = X[:, I.tolist()] - X[:, J.tolist()]
-            d = ca.sqrt(ca.sum1(D * D)) - ca.DM(r[I] + r[J]).T  # (1, pairs)
-            for k, pair in enumerate(self_pairs):
-                g.append(_soft_min(ca, d[0, np.flatnonzero(seg == k).tolist()].T, tau))
-                names.append(tuple(pair))
-        if world is not None and len(world):
-            checked = [n for n in model.links if model.moving[n]]
-            W = np.concatenate([np.flatnonzero(link == model.link_index(n)) for n in checked])
-            sd = world.signed_distance_casadi(X[:, W.tolist()])  # per obstacle (rows, |W|)
-            rW = ca.DM(r[W]).T
-            for o, name in zip(sd, world.names):
-                o = o - ca.repmat(rW, o.shape[0], 1)
-                for n in checked:
-                    cols = np.flatnonzero(link[W] == model.link_index(n)).tolist()
-                    g.append(_soft_min(ca, ca.vec(o[:, cols]), tau))
-                    names.append((n, name))
+        g, names = clearances(ca, _kinematics(robot).robot, q, self_pairs, world,
+                              float(options.soft_min))
         self.names = names
         self.n_constraints = len(g)
         gv = ca.vertcat(*g) if g else ca.SX(0, 1)
@@ -488,7 +447,7 @@ class CasadiFramesIK:
     the robot's constants), fed with ``scale * q[coord] + offset`` (mimic joints follow their
     masters); joints shared by several frames are one variable."""
 
-    def __init__(self, robot, frames, kinds, options: CasadiOptions):
+    def __init__(self, robot, frames, kinds, options: CasadiOptions, weights=None):
         from ..casadi_kinematics import symbolic_kinematics as sym_fk
 
         ca = import_casadi()
@@ -500,7 +459,8 @@ class CasadiFramesIK:
         self.ubx = np.where(cont, np.inf, robot.upper.detach().cpu().double().numpy())
         q = ca.SX.sym("q", dof)
         cost, params, outs = 0, [], []
-        for i, (f, k) in enumerate(zip(frames, kinds)):
+        weights = [1.0] * len(frames) if weights is None else [float(w) for w in weights]
+        for i, (f, k, w) in enumerate(zip(frames, kinds, weights)):
             ch = robot.chain(f)
             if ch.spec is None or len(ch.coord) == 0:
                 T0 = robot.fk(torch.zeros(dof, dtype=torch.float64), frame=f).cpu().numpy()
@@ -513,11 +473,13 @@ class CasadiFramesIK:
                 p_f, R_f = fk_f(th)
             p_t = ca.SX.sym(f"p_t{i}", 3)
             params.append(p_t)
-            cost = cost + ca.sumsqr(p_f - p_t)
+            w2 = w * w  # the frame's weight, as in solve (1.0 * x is x, bit for bit)
+            cost = cost + w2 * ca.sumsqr(p_f - p_t)
             if k == "pose":
                 r_t = ca.SX.sym(f"R_t{i}", 9)
                 params.append(r_t)
-                cost = cost + 0.5 * options.rot_weight ** 2 * ca.sumsqr(R_f - ca.reshape(r_t, 3, 3))
+                cost = cost + (w2 * 0.5 * options.rot_weight ** 2) * ca.sumsqr(
+                    R_f - ca.reshape(r_t, 3, 3))
             outs += [p_f, R_f]
         self._fk = ca.Function("difik_fk_frames", [q], outs)
         self._solver = ca.nlpsol("difik_ik_frames", "ipopt",
@@ -566,12 +528,14 @@ def _ipopt_options(o: CasadiOptions) -> dict:
     return opts
 
 
-def build_casadi_frames_ik(robot, frames, kinds, options: CasadiOptions) -> "CasadiFramesIK":
-    """The cached :class:`CasadiFramesIK` of ``robot`` for these frames and kinds."""
-    key = (robot.fingerprint, tuple(frames), tuple(kinds), options._nlp_key(), "frames")
+def build_casadi_frames_ik(robot, frames, kinds, options: CasadiOptions,
+                           weights=None) -> "CasadiFramesIK":
+    """The cached :class:`CasadiFramesIK` of ``robot`` for these frames, kinds and weights."""
+    weights = tuple(1.0 for _ in frames) if weights is None else tuple(float(w) for w in weights)
+    key = (robot.fingerprint, tuple(frames), tuple(kinds), options._nlp_key(), "frames", weights)
     prob = _CACHE.get(key)
     if prob is None:
-        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, options)
+        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, options, weights)
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
     return prob

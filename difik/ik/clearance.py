@@ -72,6 +72,9 @@ from ..collision.cpu import (PairSet, SphereKinematics, _check_margin, _kinemati
                             _narrow, _pair_set, point_pull)
 from ..jit import Mapped
 from ..world import _dot3
+from . import lm
+from .problem import pack_targets, problem_targets
+from .sx_math import task_error
 from .clearance_torch import BAND, CLEARANCE_WEIGHT, _solve_torch
 
 
@@ -108,12 +111,11 @@ class _TaskRows:
         o = 0
         for i, (f, k, w) in enumerate(zip(frames, kinds, weights)):
             p, R, J = sx.frame_kinematics(kin.robot, kin.robot.ee if f is None else f)(q)
-            t = tgt[12 * i:12 * i + 12]
-            es.append(w * (t[0:3] - p))
+            e, er = task_error(ca, p, R, tgt[12 * i:12 * i + 12], k == "pose")
+            es.append(w * e)
             Js.append(w * J[0:3, :])
             if k == "pose":
-                R_t = ca.reshape(t[3:12], 3, 3).T
-                es.append(w * rot_weight * sx._log3(ca, ca.mtimes(R_t, R.T)))
+                es.append(w * rot_weight * er)
                 Js.append(w * rot_weight * J[3:6, :])
             self.blocks.append((o, k == "pose", w, w * rot_weight))
             o += 6 if k == "pose" else 3
@@ -588,7 +590,6 @@ class _Repair:
         slow = np.zeros(R, dtype=np.int64)
         polish = np.zeros(R, dtype=bool)  # the task alone, kept clear
         lo, hi = self.lower, self.upper
-        eye = np.eye(n)
         for it in range(iterations + 1):
             ct, ch, Ht, Hh, bt, bh, e, dmin = st
             cost = np.where(polish, ct, ct + w2 * ch)
@@ -619,16 +620,7 @@ class _Repair:
             H = np.where(pm, Ht, Ht + w2 * Hh)
             b = np.where(polish[:, None], bt, bt + w2 * bh)
             lam = mu * cost + self.floor
-            H = H + lam[:, None, None] * eye
-            # joints on a bound whose descent direction points out of the box are held
-            held = ((q <= lo) & (b < 0)) | ((q >= hi) & (b > 0))
-            if held.any():
-                f = (~held).astype(np.float64)
-                H = H * f[:, :, None] * f[:, None, :] + (1 - f)[:, :, None] * eye
-                b = b * f
-            dq = np.linalg.solve(H, b[..., None])[..., 0]
-            big = np.abs(dq).max(-1, keepdims=True)
-            dq *= opt.max_step / np.maximum(big, opt.max_step)
+            dq = lm.step_normal(H, b, lam, q, lo, hi, opt.max_step)
             q_c = np.minimum(np.maximum(q + dq, lo), hi)
             sc = self.evaluate(q_c, tgt[live], None if exempt is None else exempt[live])
             cost_c = np.where(polish, sc[0], sc[0] + w2 * sc[1])
@@ -638,7 +630,7 @@ class _Repair:
             st = [np.where(acc.reshape(-1, *([1] * (a.ndim - 1))), c, a) for a, c in zip(st, sc)]
             gain = np.where(acc, cost - cost_c, 0.0)
             slow = np.where(gain > PROGRESS * cost, 0, slow + 1)
-            mu = np.where(acc, np.maximum(mu / 3, 1e-12), np.minimum(mu * 4, 1e3))
+            mu = lm.damping_update(acc, mu)
         ct, ch = st[0], st[1]
         q_out[live], cost_out[live] = q, ct + w2 * ch
         return q_out, ok_out, cost_out
@@ -670,30 +662,15 @@ def _table_seeds(robot, problem, bad, tgt_bad, kin, pairs, margin, count):
 
 
 def _target_rows(problem, idx):
-    """``(k, 12 F)`` the targets ``idx`` in the SX loop's layout, the frames, their kinds for
-    the penalty loop (a best-effort pose is a position there) and weights."""
-    n = problem.n
-    batch = problem.batch
+    """``(k, 12 F)`` the targets ``idx`` in the packed layout (:func:`pack_targets`), the
+    frames, their kinds for the penalty loop (a best-effort pose is a position there) and
+    weights."""
+    tgt = pack_targets([t[idx] for t in problem_targets(problem)])
     if problem.frames is None:
-        tgt = np.zeros((len(idx), 12))
-        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy().reshape(n, 3)[idx]
         pose = problem.R_target is not None and not problem.best[0]
-        if problem.R_target is not None:
-            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)[idx]
         return tgt, [None], ["pose" if pose else "position"], [1.0]
-    F = len(problem.frames)
-    tgt = np.zeros((len(idx), 12 * F))
-    kinds = []
-    for i, (f, k, b) in enumerate(zip(problem.frames, problem.kinds, problem.best)):
-        t = problem.target[f].detach().cpu().double().numpy()
-        if k == "pose":
-            t = t.reshape(n, 4, 4)[idx]
-            tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
-            tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(len(idx), 9)
-        else:
-            tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)[idx]
-        kinds.append("position" if k == "position" or b else "pose")
-    del batch
+    kinds = ["position" if k == "position" or b else "pose"
+             for k, b in zip(problem.kinds, problem.best)]
     return tgt, list(problem.frames), kinds, list(problem.weights)
 
 

@@ -14,8 +14,7 @@ import torch
 
 from ..collision.cpu import measure_function
 from ..collision.distances import distance_function
-from ..geometry import log_so3
-from . import numerical
+from . import lm, numerical
 from .result import IKResult, evaluate
 
 #: Default weight of the clearance row [task units per m] and the band above the margin [m].
@@ -36,24 +35,6 @@ def clearance_residual(dist_fn, q, margin: float, band: float, weight: float):
     return torch.where(active, c, 0.0).detach(), torch.where(active[:, None], g, 0.0), d.detach()
 
 
-def task_residual(robot, q, frames, targets, weights, rot_weight):
-    """Stacked weighted task error ``(R, m)`` and Jacobian ``(R, m, dof)`` of rows ``q`` for
-    per-row targets ``targets[i]``: ``(R, 4, 4)`` poses or ``(R, 3)`` positions of
-    ``frames[i]`` (None: the end effector)."""
-    es, Js = [], []
-    for f, t, w in zip(frames, targets, weights):
-        T, J = robot.fk_and_jacobian(q) if f is None else robot.fk_and_jacobian(q, frame=f)
-        if t.shape[-1] == 3 and t.dim() == 2:
-            es.append(w * (t - T[:, :3, 3]))
-            Js.append(w * J[:, :3])
-        else:
-            ep = t[:, :3, 3] - T[:, :3, 3]
-            er = log_so3(t[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))
-            es.append(torch.cat([w * ep, w * rot_weight * er], -1))
-            Js.append(torch.cat([w * J[:, :3], w * rot_weight * J[:, 3:]], -2))
-    return torch.cat(es, -1), torch.cat(Js, -2)
-
-
 def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *, margin,
                pos_tol, rot_tol, rot_weight, iterations=40, band=BAND,
                weight=CLEARANCE_WEIGHT, damping=0.1, max_step=0.5, pid=None):
@@ -70,7 +51,7 @@ def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *
     live = torch.arange(R, device=dev)  # the rows still iterating
 
     def residual(idx, q):
-        e, J = task_residual(robot, q, frames, [t[idx] for t in targets], weights, rot_weight)
+        e, J = lm.task_rows(robot, q, frames, [t[idx] for t in targets], weights, rot_weight)
         c, gc, d = clearance_residual(dist_fn, q, margin, band, weight)
         r = torch.cat([e, c[:, None]], -1)
         A = torch.cat([J, -gc[:, None, :]], -2)  # d(c)/dq enters with r = target - model
@@ -111,19 +92,7 @@ def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *
         if it == iterations:
             break
         lam = mu * cost + floor
-        H = A.transpose(-1, -2) @ A
-        H.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
-        g = (A.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
-        # joints on a bound whose descent direction points out of the box are held
-        held = ((q <= lo) & (g < 0)) | ((q >= hi) & (g > 0))
-        if bool(held.any()):
-            keep_ = (~held).to(dt)
-            H = H * keep_[:, :, None] * keep_[:, None, :]
-            H.diagonal(dim1=-2, dim2=-1).add_(1 - keep_)
-            g = g * keep_
-        dq = torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
-        big = dq.abs().amax(-1, keepdim=True)
-        dq = dq * (max_step / big.clamp_min(max_step))
+        dq = lm.step(A, r, lam, q, lo, hi, max_step)
         q_c = torch.minimum(torch.maximum(q + dq, lo), hi)
         r_c, A_c, e_c, d_c = residual(live, q_c)
         cost_c = (r_c * r_c).sum(-1)
@@ -133,7 +102,7 @@ def solve_rows(robot, frames, targets, weights, q_rows, lower, upper, dist_fn, *
         r, e, d = torch.where(a, r_c, r), torch.where(a, e_c, e), torch.where(a, d_c, d)
         A = torch.where(a[..., None], A_c, A)
         cost = torch.where(acc, cost_c, cost)
-        mu = torch.where(acc, (mu / 3).clamp_min(1e-12), (mu * 4).clamp_max(1e3))
+        mu = lm.damping_update(acc, mu)
     return q_out, ok_out, res_out
 
 

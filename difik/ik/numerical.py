@@ -61,12 +61,16 @@ import numpy as np
 import torch
 
 from ..errors import InputTypeError, InvalidArgumentError
-from ..geometry import ORTHONORMAL_TOL, log_so3, nearest_turn
+from ..geometry import ORTHONORMAL_TOL, nearest_turn
 from ..robot import Robot
 from ..threads import torch_threads
-from . import implicit, sx, sx_solve
-from .problem import (IKOptions, IKProblem, _check_rotation, _check_weight, _per_frame,
-                      build_problem, resolve_options)
+from . import implicit, lm, sx, sx_solve
+from .lm import MU_MAX as _MU_MAX
+from .lm import MU_MIN as _MU_MIN
+from .lm import PATIENCE as _PATIENCE
+from .lm import PROGRESS as _PROGRESS
+from .problem import (IKOptions, IKProblem, build_problem, judge, layout_of, pack_targets,
+                      problem_targets, resolve_options)
 from .result import IKResult, evaluate
 from .seeds import draw_bounds, fk_function, frames_table, sampler, seed_table
 
@@ -307,11 +311,6 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
             return None
         batched = ts[0][1]
         ts = [t for t, _ in ts]
-        try:
-            rot = _per_frame(rotation, frames, "rotation", _check_rotation)
-            wts = _per_frame(weights, frames, "weights", _check_weight)
-        except InvalidArgumentError:
-            return None
     else:
         if robot.ee is None or weights is not None or isinstance(rotation, dict) or \
                 isinstance(kind, dict):
@@ -320,10 +319,14 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
         if t is None or rotation not in ("full", "best_effort", None):
             return None
         (t, batched), frames = t, None
-        ts, rot, wts = [t], [rotation or "full"], [1.0]
+        ts, rotation = [t], rotation or "full"
     N = len(ts[0])
     kinds = ["pose" if t.ndim == 3 else "position" for t in ts]
-    best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+    try:
+        lay = layout_of(frames, kinds, rotation, weights)
+    except InvalidArgumentError:
+        return None  # the general path raises
+    best, wts = list(lay.best), list(lay.weights)
     n = robot.dof
     qs = []
     for x in (q0, q_ref):
@@ -340,13 +343,7 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
             not best[0] and q_ref_np is None:
         return None  # the PyTorch loop's batch (_solve)
     lo_, hi_, cont, any_cont, bounds = _limits_np(robot)
-    tgt = np.zeros((N, 12 * len(ts)))
-    for i, t in enumerate(ts):
-        if t.ndim == 3:
-            tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
-            tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(N, 9)
-        else:
-            tgt[:, 12 * i:12 * i + 3] = t
+    tgt = pack_targets(ts)
     if q0_np is None:
         seeds = np.empty((N, 0, n))
     else:  # robot.clamp: bounded joints clamped, continuous ones wrapped
@@ -364,28 +361,12 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
         mask, neutral = held
         q[:, mask] = (seeds[:, 0] if q0_np is not None else neutral)[..., mask]
     judged = [k == "pose" and not b for k, b in zip(kinds, best)]
-    if N == 1:  # one target: plain Python
-        q, pos, rot_e = q[0], pos[0, ...], rot_e[0, ...]
-        lo, hi = lo_.tolist(), hi_.tolist()
-        ok = all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN fails them
-        if frames is None:
-            ok = ok and float(pos) <= opt.pos_tol and (not judged[0] or
-                                                       float(rot_e) <= opt.rot_tol)
-        else:
-            ok = ok and all(float(p_) <= opt.pos_tol for p_ in pos) and all(
-                float(r_) <= opt.rot_tol for r_, j in zip(rot_e, judged) if j)
-        ok, it = np.array(ok), it[0, ...].copy()
+    if N == 1:  # one target
+        q, pos, rot_e, it = q[0], pos[0, ...], rot_e[0, ...], it[0, ...].copy()
         extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
-    else:  # judged as in _solve
-        ok = ((q >= lo_) & (q <= hi_)).all(-1)  # NaN fails them
-        if frames is None:
-            ok &= pos <= opt.pos_tol
-            if judged[0]:
-                ok &= rot_e <= opt.rot_tol
-        else:
-            ok &= (pos <= opt.pos_tol).all(-1)
-            ok &= ((rot_e <= opt.rot_tol) | ~np.array(judged)).all(-1)
+    else:
         extra["seeds_used"] = torch.from_numpy(np.asarray(extra["seeds_used"], np.int64))
+    ok = judge(q, pos, rot_e, lo_, hi_, judged, opt.pos_tol, opt.rot_tol)
     extra["path"] = "lean"
     # tensors from numpy (torch.tensor of a Python number costs a few times as much)
     res = IKResult(q=torch.from_numpy(q), success=torch.from_numpy(ok),
@@ -624,21 +605,7 @@ def _solve(robot, problem, opt, generator):
         return q, it, extra
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_ref = None if problem.q_ref is None else problem.q_ref.detach().cpu().double().numpy()
-    F = 1 if problem.frames is None else len(problem.frames)
-    tgt = np.zeros((n, 12 * F))
-    if problem.frames is None:
-        tgt[:, :3] = problem.p_target.detach().cpu().double().numpy()
-        if problem.R_target is not None:
-            tgt[:, 3:] = problem.R_target.detach().cpu().double().numpy().reshape(n, 9)
-    else:
-        for i, (f, k) in enumerate(zip(problem.frames, problem.kinds)):
-            t = problem.target[f].detach().cpu().double().numpy()
-            if k == "pose":
-                t = t.reshape(n, 4, 4)
-                tgt[:, 12 * i:12 * i + 3] = t[:, :3, 3]
-                tgt[:, 12 * i + 3:12 * i + 12] = t[:, :3, :3].reshape(n, 9)
-            else:
-                tgt[:, 12 * i:12 * i + 3] = t.reshape(n, 3)
+    tgt = pack_targets(problem_targets(problem))
     kinds = [problem.kind] if problem.frames is None else list(problem.kinds)
     q, it, extra, pos, rot = _lean(
         robot, opt, problem.frames, kinds, problem.weights, problem.best, tgt, seeds, q_ref,
@@ -647,16 +614,9 @@ def _solve(robot, problem, opt, generator):
     extra["path"] = "lean"
     if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
         lo, hi = _limits_np(robot)[:2]
-        ok = ((q >= lo) & (q <= hi)).all(-1) & np.isfinite(q).all(-1)
-        judged = np.array([k == "pose" and not b for k, b in zip(problem.kinds, problem.best)])
-        if problem.frames is None:
-            ok &= pos <= opt.pos_tol
-            if judged[0]:
-                ok &= rot <= opt.rot_tol
-        else:
-            ok &= (pos <= opt.pos_tol).all(-1)
-            ok &= ((rot <= opt.rot_tol) | ~judged).all(-1)
-        extra["_errors"] = (pos, rot, ok)
+        judged = [k == "pose" and not b for k, b in zip(problem.kinds, problem.best)]
+        extra["_errors"] = (pos, rot, judge(q, pos, rot, lo, hi, judged, opt.pos_tol,
+                                            opt.rot_tol))
     return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
             torch.as_tensor(it, device=robot.device), extra)
 
@@ -679,9 +639,6 @@ def _result(robot, problem, opt, q, iterations, extra, t_start):
                     rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start, extra=extra)
 
 
-#: Below this many rows the step uses batched LAPACK (few ops); from it on, the structure-of-arrays
-#: Cholesky (many ops, each streaming over all rows), which is ~5x faster on large batches.
-SOA_MIN_ROWS = 1024
 #: When fewer rows than this are left, the open targets get extra seeds (up to ``max_seeds``):
 #: an iteration over a few hundred rows costs about the same as over a few.
 TAIL_ROWS = 512
@@ -734,6 +691,8 @@ def _solve_problem(problem: IKProblem, opt: IKOptions, generator):
     m = 6 if pose else 3
     cont = robot.continuous
     any_cont = bool(cont.any())
+    lo_free = torch.where(cont, -math.inf, robot.lower)  # the box a step is held on
+    hi_free = torch.where(cont, math.inf, robot.upper)
     w = torch.ones(m, dtype=dt, device=dev)  # error weights (square roots of the cost's)
     if pose:
         w[3:] = opt.rot_weight
@@ -782,7 +741,7 @@ def _solve_problem(problem: IKProblem, opt: IKOptions, generator):
         else:
             # (A fresh row's cost is inf and its step is discarded: keep its lambda finite.)
             lam = rows.mu * torch.nan_to_num(rows.cost, posinf=0.0) + floor
-            dq = _lm_step(rows.Jw, rows.ew, lam, rows.q, robot, opt.max_step)
+            dq = lm.step(rows.Jw, rows.ew, lam, rows.q, lo_free, hi_free, opt.max_step)
             q_c = robot.clamp(rows.q + dq)
             # The step taken: a wrapped continuous joint moved by dq, not by dq - 2 pi.
             dq_p = torch.where(cont, dq, q_c - rows.q) if any_cont else q_c - rows.q
@@ -796,7 +755,8 @@ def _solve_problem(problem: IKProblem, opt: IKOptions, generator):
         # 2. One FK + Jacobian pass over every row; accept the candidates that lower the cost.
         T, J = robot.fk_and_jacobian(q_c)
         evaluations += q_c.shape[0]
-        ew = _error(T, rows.pid, problem.p_target, problem.R_target)
+        ew = lm.pose_error(T, problem.p_target[rows.pid],
+                           None if problem.R_target is None else problem.R_target[rows.pid])
         Jw = J if pose else J[:, :3]
         if weighted:
             ew, Jw = ew * w, J * w[:, None]
@@ -871,104 +831,3 @@ def _solve_problem(problem: IKProblem, opt: IKOptions, generator):
              "seeds_used": seeds_used.reshape(problem.batch)}
     return q_out, iters_out, extra
 
-
-#: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
-#: ``_PATIENCE`` iterations in a row is stalled (in a local minimum, often against a limit).
-_PROGRESS = 0.05
-_PATIENCE = 6
-#: The range of the damping factor mu; a row whose mu reaches _MU_MAX is stuck.
-_MU_MIN, _MU_MAX = 1e-12, 1e3
-
-
-def _error(T, pid, p_target, R_target):
-    """Rows' errors ``(R, 6)`` ``[p_t - p; log(R_t R^T)]`` or ``(R, 3)`` ``p_t - p`` [m, rad]."""
-    ep = p_target[pid] - T[:, :3, 3]
-    if R_target is None:
-        return ep
-    er = log_so3(R_target[pid] @ T[:, :3, :3].transpose(-1, -2))
-    return torch.cat([ep, er], -1)
-
-
-def _lm_step(Jw, ew, lam, q, robot, max_step):
-    """The projected LM step ``(R, dof)`` of every row.
-
-    Minimises ``|ew - Jw dq|^2 + lam |dq|^2`` over the joints that are free: a bounded joint on a
-    bound whose descent direction ``g = Jw^T ew`` points outward is held (its column dropped).
-    The smaller system is solved: ``(Jw Jw^T + lam I) y = ew, dq = Jw^T y`` (m x m) when m <= dof,
-    else ``(Jw^T Jw + lam I) dq = Jw^T ew`` (dof x dof); both give the same dq.
-    """
-    R, m, dof = Jw.shape
-    g = (Jw.transpose(-1, -2) @ ew.unsqueeze(-1)).squeeze(-1)
-    held = ~robot.continuous & (((q <= robot.lower) & (g < 0)) | ((q >= robot.upper) & (g > 0)))
-    if bool(held.any()):
-        Jw = Jw * (~held).to(Jw.dtype).unsqueeze(-2)
-        g = g.masked_fill(held, 0.0)
-    if R >= SOA_MIN_ROWS:
-        dq = _solve_soa(Jw, ew, g, lam).t()
-    elif m <= dof:
-        A = Jw @ Jw.transpose(-1, -2)
-        A.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
-        dq = (Jw.transpose(-1, -2) @ torch.linalg.solve(A, ew.unsqueeze(-1))).squeeze(-1)
-    else:
-        H = Jw.transpose(-1, -2) @ Jw
-        H.diagonal(dim1=-2, dim2=-1).add_(lam[:, None])
-        dq = torch.linalg.solve(H, g.unsqueeze(-1)).squeeze(-1)
-    if math.isfinite(max_step):  # cap the step's infinity norm, keeping its direction
-        big = dq.abs().amax(-1, keepdim=True)
-        dq = dq * (max_step / big.clamp_min(max_step))
-    return dq
-
-
-def _solve_soa(Jw, ew, g, lam):
-    """The damped least-squares step in structure-of-arrays layout: ``(dof, R)``.
-
-    Rows last, so every op streams over all rows; a batched matmul or LAPACK call on thousands
-    of 6x7 matrices is several times slower on the CPU.
-    """
-    R, m, dof = Jw.shape
-    if m <= dof:
-        Jn = Jw.permute(2, 1, 0).contiguous()  # (dof, m, R)
-        A = Jn[0, :, None] * Jn[0, None, :]  # (m, m, R) = sum over joints of J_i J_i^T
-        for i in range(1, dof):
-            A.addcmul_(Jn[i, :, None], Jn[i, None, :])
-        A.diagonal(dim1=0, dim2=1).add_(lam[:, None])
-        y = _cholesky_solve_soa(A, ew.t())
-        return (Jn * y.unsqueeze(0)).sum(1)
-    Jm = Jw.permute(1, 2, 0).contiguous()  # (m, dof, R)
-    H = Jm[0, :, None] * Jm[0, None, :]  # (dof, dof, R) = sum over error rows
-    for k in range(1, m):
-        H.addcmul_(Jm[k, :, None], Jm[k, None, :])
-    H.diagonal(dim1=0, dim2=1).add_(lam[:, None])
-    return _cholesky_solve_soa(H, g.t())
-
-
-def _cholesky_solve_soa(A, b):
-    """Solve ``A x = b`` for SPD ``A (k, k, R)`` (lower triangle read), ``b (k, R)`` -> ``(k, R)``.
-
-    Unrolled Cholesky ``A = L L^T`` on ``(R,)`` vectors, then the two triangular solves.
-    """
-    k = A.shape[0]
-    L = [[None] * k for _ in range(k)]
-    inv = [None] * k  # 1 / L_jj
-    for j in range(k):
-        for i in range(j, k):
-            s = A[i, j]
-            for p in range(j):
-                s = torch.addcmul(s, L[i][p], L[j][p], value=-1.0)
-            if i == j:
-                inv[j] = s.rsqrt()
-            else:
-                L[i][j] = s * inv[j]
-    y = [None] * k
-    for i in range(k):
-        s = b[i]
-        for p in range(i):
-            s = torch.addcmul(s, L[i][p], y[p], value=-1.0)
-        y[i] = s * inv[i]
-    x = [None] * k
-    for i in reversed(range(k)):
-        s = y[i]
-        for p in range(i + 1, k):
-            s = torch.addcmul(s, L[p][i], x[p], value=-1.0)
-        x[i] = s * inv[i]
-    return torch.stack(x)

@@ -9,6 +9,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
@@ -157,12 +158,77 @@ class IKProblem:
         return math.prod(self.batch)
 
     @property
+    def layout(self) -> Layout:
+        return Layout(None if self.frames is None else tuple(self.frames), tuple(self.kinds),
+                      tuple(self.best), tuple(self.weights))
+
+    @property
     def plain(self) -> bool:
         """One frame, rotation in full (or a position), no q_ref: the PyTorch loop's case."""
         return self.frames is None and not any(self.best) and self.q_ref is None
 
 
 _ROTATIONS = ("full", "best_effort")
+
+
+def check_frames(robot, frames, com_ok: bool = True) -> None:
+    """Refuse a frame name the robot does not have (a :class:`difik.errors.UnknownLinkError`
+    naming the ones it has; the centre of mass's names where ``com_ok``) or a key that is not
+    a string."""
+    for f in frames:
+        if not isinstance(f, str):
+            raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
+    known = getattr(robot, "frames", None)
+    if known is None:
+        raise InvalidArgumentError("several frames need a robot with named frames "
+                                   "(robot.frames); this one has only its end effector")
+    from . import com
+
+    missing = [f for f in frames if f not in known and not (com_ok and com.is_com(robot, f))]
+    if missing:
+        from ..errors import UnknownLinkError
+        raise UnknownLinkError(missing[0], list(known) + ([com.COM, com.COM_XY] if com_ok
+                                                          else []))
+
+
+def layout_of(frames, kinds, rotation, weights):
+    """The :class:`Layout` of targets of ``kinds`` on ``frames`` (None: the end effector), from
+    the ``rotation`` and ``weights`` options (one value, or a dict per frame; refused where
+    they do not fit): what :func:`build_problem`, the plain front end of :func:`solve` and the
+    Tracker each read from their arguments."""
+    if frames is None:
+        if weights is not None:
+            raise InvalidArgumentError("weights= is for several frames (a dict target); for one "
+                                       "frame use rot_weight")
+        if isinstance(rotation, dict):
+            raise InvalidArgumentError("a rotation dict is for several frames; pass 'full' or "
+                                       "'best_effort'")
+        rot, wts = [_check_rotation(rotation)], [1.0]
+    else:
+        rot = _per_frame(rotation, list(frames), "rotation", _check_rotation)
+        wts = _per_frame(weights, list(frames), "weights", _check_weight)
+    best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+    return Layout(None if frames is None else tuple(frames), tuple(kinds), tuple(best),
+                  tuple(wts))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What a target asks apart from its values, and the key of every kernel compiled for it:
+    the frames (None: the end effector), each one's kind ("pose" / "position"), whether its
+    rotation is best effort (position first, the rotation as close as the joints allow) and
+    its weight. Two calls whose targets differ only in value share a layout, hence their
+    compiled kernels."""
+
+    frames: tuple | None
+    kinds: tuple
+    best: tuple
+    weights: tuple
+
+    @property
+    def judged(self) -> list:
+        """Per frame: a rotation success needs (a pose in full)."""
+        return [k == "pose" and not b for k, b in zip(self.kinds, self.best)]
 
 
 def _per_frame(value, frames, name, check):
@@ -254,21 +320,10 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
         if not target:
             raise InvalidArgumentError("a dict target needs at least one {frame: target}")
         frames = list(target)
-        for f in frames:
-            if not isinstance(f, str):
-                raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
-        known = getattr(robot, "frames", None)
-        if known is None:
-            raise InvalidArgumentError("several frames need a robot with named frames "
-                                       "(robot.frames); this one has only its end effector")
+        check_frames(robot, frames)
         from . import com
 
-        missing = [f for f in frames if f not in known and not com.is_com(robot, f)]
-        if missing:
-            from ..errors import UnknownLinkError
-            raise UnknownLinkError(missing[0], list(known) + [com.COM, com.COM_XY])
-        rot = _per_frame(rotation, frames, "rotation", _check_rotation)
-        wts = _per_frame(weights, frames, "weights", _check_weight)
+        layout_of(frames, ["pose"] * len(frames), rotation, weights)  # the options' checks
         kind_of = kind if isinstance(kind, dict) else {f: kind for f in frames}
         ts, kinds = {}, []
         for f in frames:
@@ -297,12 +352,7 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
                 f"robot {robot.name!r} is a tree without a single end effector: pass the targets "
                 "as a dict {frame: pose (*batch, 4, 4) or position (*batch, 3)}, frames from "
                 "robot.frames (e.g. its leaves: " + ", ".join(robot.leaves[:4]) + ")")
-        if weights is not None:
-            raise InvalidArgumentError("weights= is for several frames (a dict target); for one "
-                                       "frame use rot_weight")
-        if isinstance(rotation, dict):
-            raise InvalidArgumentError("a rotation dict is for several frames; pass 'full' or "
-                                       "'best_effort'")
+        layout_of(None, ["pose"], rotation, weights)  # the options' checks, first
         t, kind_all = as_target(target, robot.dtype, robot.device, kind=kind)
         batch = tuple(t.shape[:-2]) if kind_all == "pose" else tuple(t.shape[:-1])
         n = math.prod(batch)
@@ -311,10 +361,10 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
             p_target, R_target = flat[:, :3, 3].contiguous(), flat[:, :3, :3].contiguous()
         else:
             p_target, R_target = t.reshape(n, 3), None
-        frames, kinds, wts = None, [kind_all], [1.0]
-        rot = [_check_rotation(rotation)]
+        frames, kinds = None, [kind_all]
         t_all = t
-    best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
+    lay = layout_of(frames, kinds, rotation, weights)
+    best, wts = list(lay.best), list(lay.weights)
     n = math.prod(batch)
     qr = None if q_ref is None else _as_seeds(robot, q_ref, "q_ref", batch, n,
                                               per_row_extra_axis=False)
@@ -327,6 +377,67 @@ def build_problem(robot, target, q0=None, q_ref=None, kind=None, rotation="full"
     return IKProblem(robot=robot, kind=kind_all, target=t_all, batch=batch, p_target=p_target,
                      R_target=R_target, seeds=seeds, frames=frames, kinds=kinds, best=best,
                      weights=wts, q_ref=qr)
+
+
+# --------------------------------------------------------------------------------------------
+# The targets' one packed layout, and the one judgement of a returned q
+# --------------------------------------------------------------------------------------------
+
+
+def pack_targets(ts, out=None) -> np.ndarray:
+    """The targets of every frame in the one layout every CPU loop reads (the SX kernels, the
+    penalty loop, the Tracker's tick): 12 numbers per frame, ``p_t`` then ``R_t`` row-major
+    (zeros for a position's rotation). ``ts``: per frame a float64 numpy ``(N, 4, 4)`` pose or
+    ``(N, 3)`` position (or ``(4, 4)`` / ``(3,)`` with ``out`` of shape ``(12 F,)``); written
+    into ``out`` where given (a position leaves that frame's rotation entries as they are)."""
+    if out is None:
+        out = np.zeros((len(ts[0]), 12 * len(ts)))
+    for i, t in enumerate(ts):
+        o = out[..., 12 * i:12 * i + 12]
+        if t.shape[-2:] == (4, 4):
+            o[..., :3] = t[..., :3, 3]
+            o[..., 3:] = t[..., :3, :3].reshape(*t.shape[:-2], 9)
+        else:
+            o[..., :3] = t
+    return out
+
+
+def problem_targets(problem) -> list:
+    """The problem's targets per frame as float64 numpy ``(N, 4, 4)`` or ``(N, 3)`` (the
+    input of :func:`pack_targets`)."""
+    n = problem.n
+    if problem.frames is None:
+        if problem.R_target is None:
+            return [problem.p_target.detach().cpu().double().numpy().reshape(n, 3)]
+        T = np.zeros((n, 4, 4))
+        T[:, :3, 3] = problem.p_target.detach().cpu().double().numpy()
+        T[:, :3, :3] = problem.R_target.detach().cpu().double().numpy()
+        return [T]
+    return [problem.target[f].detach().cpu().double().numpy().reshape(
+        (n, 4, 4) if k == "pose" else (n, 3)) for f, k in zip(problem.frames, problem.kinds)]
+
+
+def judge(q, pos, rot, lower, upper, judged, pos_tol, rot_tol):
+    """``success``: every frame within ``pos_tol`` (``pos (N, F)`` or ``(N,)``), every judged
+    rotation (``judged (F,)``: a full-rotation pose) within ``rot_tol``, and ``q (N, dof)``
+    inside ``[lower, upper]`` (NaN fails). Numpy; one row (``q (dof,)``) in plain Python, a
+    single call's cost."""
+    judged = np.asarray(judged, dtype=bool)
+    if q.ndim == 1:
+        lo, hi = lower.tolist(), upper.tolist()
+        ok = all(lo[j] <= x <= hi[j] and math.isfinite(x) for j, x in enumerate(q.tolist()))
+        ps, rs = np.atleast_1d(pos).tolist(), np.atleast_1d(rot).tolist()
+        ok = ok and all(p_ <= pos_tol for p_ in ps) and all(
+            r_ <= rot_tol for r_, j in zip(rs, judged.tolist()) if j)
+        return np.array(ok)
+    ok = ((q >= lower) & (q <= upper)).all(-1) & np.isfinite(q).all(-1)
+    if pos.ndim == 1:
+        ok &= pos <= pos_tol
+        if judged[0]:
+            ok &= rot <= rot_tol
+        return ok
+    ok &= (pos <= pos_tol).all(-1)
+    return ok & ((rot <= rot_tol) | ~judged).all(-1)
 
 
 def resolve_options(options, default, overrides: dict, what: str):

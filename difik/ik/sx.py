@@ -59,14 +59,12 @@ import numpy as np
 from ..errors import InvalidArgumentError
 from .. import jit
 from . import seeds
-from .sx_math import _cholesky, _dls, _dot, _log3
+from .lm import MU_MAX as _MU_MAX  # the step rule's constants, the array backends' own
+from .lm import MU_MIN as _MU_MIN
+from .lm import PATIENCE as _PATIENCE
+from .lm import PROGRESS as _PROGRESS
+from .sx_math import _cholesky, _dls, _dot, frame_errors, task_error
 
-#: The step rule's constants (the PyTorch loop of :mod:`difik.ik.numerical` has the same ones).
-#: A step "makes progress" when it lowers the cost by this fraction; a row that makes none for
-#: ``_PATIENCE`` iterations in a row is stalled.
-_PROGRESS = 0.05
-_PATIENCE = 6
-_MU_MIN, _MU_MAX = 1e-12, 1e3
 #: Damping of the null-space projectors (nearly exact projections, kept SPD).
 _LAM0 = 1e-10
 #: The secondary objective is stationary when one step lowers it by less than this fraction.
@@ -254,16 +252,7 @@ class Kernel:
         outs = []
         for i in range(F):
             p, R, _ = fkjs[i](q)
-            t = tgt[12 * i:12 * i + 12]
-            dp = p - t[0:3]
-            outs.append(ca.sqrt(ca.dot(dp, dp)))
-            if kinds[i] == "pose":
-                R_t = ca.reshape(t[3:12], 3, 3).T
-                E = ca.mtimes(R_t.T, R)
-                v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
-                outs.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
-            else:
-                outs.append(ca.SX(0.0))
+            outs.extend(frame_errors(ca, p, R, tgt[12 * i:12 * i + 12], kinds[i] == "pose"))
         self._build(ins, one, evaluate, ca.Function("ik_errors", [q, tgt], [ca.vertcat(*outs)]))
         del self._sx  # (the symbolic pieces are only needed while the functions are built)
 
@@ -274,14 +263,11 @@ class Kernel:
         es, Js = [], []
         for i in range(F):
             p, R, J = fkjs[i](q)
-            t = tgt[12 * i:12 * i + 12]
             _, is_pose, wp, wr = self.row_blocks[i]
-            e = t[0:3] - p
+            e, er = task_error(ca, p, R, tgt[12 * i:12 * i + 12], is_pose)
             es.append(e if wp == 1.0 else wp * e)
             Js.append(J[0:3, :] if wp == 1.0 else wp * J[0:3, :])
             if is_pose:
-                R_t = ca.reshape(t[3:12], 3, 3).T
-                er = _log3(ca, ca.mtimes(R_t, R.T))
                 es.append(er if wr == 1.0 else wr * er)
                 Js.append(J[3:6, :] if wr == 1.0 else wr * J[3:6, :])
         return ca.vertcat(*es), ca.vertcat(*Js)

@@ -92,3 +92,35 @@ def _log3(ca, M):
     axis = col / ca.fmax(ca.sqrt(ca.dot(col, col)), 1e-300)
     sign = ca.if_else(ca.dot(axis, vee) < 0, -1.0, 1.0)
     return ca.if_else(c < -2.0 + 1e-6, axis * sign * th, w)
+
+
+# --------------------------------------------------------------------------------------------
+# The task error in SX (the torch one: difik.ik.lm.pose_error)
+# --------------------------------------------------------------------------------------------
+
+
+def unpack_target(ca, t):
+    """``(p_t (3,), R_t (3, 3))`` of one frame's 12 packed numbers
+    (:func:`difik.ik.problem.pack_targets`: ``p_t`` then ``R_t`` row-major)."""
+    return t[0:3], ca.reshape(t[3:12], 3, 3).T
+
+
+def task_error(ca, p, R, t, pose: bool):
+    """One frame's task error in SX against its packed target ``t``: ``p_t - p`` and, for a
+    pose, ``log(R_t R^T)`` (None for a position): the residual in the Jacobian's convention
+    (rows ``[v; w]``, base-aligned)."""
+    p_t, R_t = unpack_target(ca, t)
+    return p_t - p, (_log3(ca, ca.mtimes(R_t, R.T)) if pose else None)
+
+
+def frame_errors(ca, p, R, t, pose: bool):
+    """``(|p_t - p|, angle of R_t^T R)`` [m, rad] of one frame (0 for a position's rotation),
+    the angle computed stably (``atan2`` of the sine and cosine parts)."""
+    p_t, R_t = unpack_target(ca, t)
+    dp = p_t - p
+    if not pose:
+        return ca.sqrt(ca.dot(dp, dp)), ca.SX(0.0)
+    E = ca.mtimes(R_t.T, R)
+    v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
+    return (ca.sqrt(ca.dot(dp, dp)),
+            ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))

@@ -69,13 +69,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import InputTypeError, InvalidArgumentError, ShapeError, UnknownLinkError
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
 from .. import jit
+from .problem import check_frames, judge, layout_of, pack_targets
 from .result import IKResult
 from .sx import _FLOOR, _MU_MAX, _MU_MIN, frame_kinematics
-from .sx_math import _cholesky, _dls, _dot, _log3
+from .sx_math import _cholesky, _dls, _dot, frame_errors, task_error
 
 #: The posture iteration's step is kept while the task error stays within this [m, or rad times
 #: rot_weight] (the tick's next iterations remove it): a null-space motion of ``s`` rad moves
@@ -220,27 +221,21 @@ class _TickSX:
         eP, JP, eS, JS, perr, rerr = [], [], [], [], [], []
         for i in range(F):
             p, R, J = fkj[i](qv)
-            t = tgt[12 * i:12 * i + 12]  # T_target's top three rows, row-major
-            p_t = ca.vertcat(t[3], t[7], t[11])
-            dp = p_t - p
-            perr.append(ca.sqrt(ca.dot(dp, dp)))
+            t = tgt[12 * i:12 * i + 12]  # the packed layout (problem.pack_targets)
+            pose = kinds[i] == "pose"
+            dp, er = task_error(ca, p, R, t, pose)
+            pe, re = frame_errors(ca, p, R, t, pose)
+            perr.append(pe)
+            rerr.append(re)
             w = float(weights[i])
             for r in range(3):
                 eP.append(w * dp[r])
                 JP.append([w * J[r, c] for c in range(n)])
-            if kinds[i] == "pose":
-                R_t = ca.vertcat(ca.horzcat(t[0], t[1], t[2]), ca.horzcat(t[4], t[5], t[6]),
-                                 ca.horzcat(t[8], t[9], t[10]))
-                er = _log3(ca, ca.mtimes(R_t, R.T))
-                E = ca.mtimes(R_t.T, R)
-                v = ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1])
-                rerr.append(ca.atan2(ca.sqrt(ca.dot(v, v)), E[0, 0] + E[1, 1] + E[2, 2] - 1.0))
+            if pose:
                 e_rows, J_rows = (eS, JS) if best[i] else (eP, JP)
                 for r in range(3):
                     e_rows.append(w * rw * er[r])
                     J_rows.append([w * rw * J[3 + r, c] for c in range(n)])
-            else:
-                rerr.append(ca.SX(0.0))
         cost = _dot([x * x for x in eP])
         sec = _dot([x * x for x in eS]) if eS else ca.SX(0.0)
         return eP, JP, eS, JS, cost, sec, perr, rerr
@@ -401,6 +396,16 @@ class _Program:
         if lib.state == "built" and not self._force_vm and lib.poll() is not None:
             self.use_backend("c")
         return self.out[which]
+
+
+def _unpacked(t):
+    """The float64 ``(4, 4)`` pose of one frame's 12 packed numbers (a position: identity
+    rotation)."""
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, 3] = torch.from_numpy(t[:3].copy())
+    if t[3:].any():
+        T[:3, :3] = torch.from_numpy(t[3:].reshape(3, 3).copy())
+    return T
 
 
 def _bvls(H, g, lo, hi, max_iterations=None):
@@ -572,7 +577,6 @@ class Tracker:
         self.velocity_limits = v
         self._vdt = (v * self.dt * (1 - 1e-12)).tolist()
         self._vdt_np = v * self.dt * (1 - 1e-9)
-        self._lower_list, self._upper_list = self._lower.tolist(), self._upper.tolist()
         self._cont_np = np.asarray(self._cont, dtype=bool)
         self._any_cont = bool(self._cont_np.any())
         self._convert = robot.dtype != torch.float64 or robot.device.type != "cpu"
@@ -667,10 +671,7 @@ class Tracker:
             a = self._target_array(target, None)
             if a.shape == last[1]:
                 prog = last[0]
-                if a.shape == (4, 4):
-                    prog.tgt[:] = a[:3].reshape(12)
-                else:
-                    prog.tgt[3::4] = a
+                pack_targets([a], prog.tgt)
                 return prog
         if isinstance(target, dict):
             if not target:
@@ -691,32 +692,15 @@ class Tracker:
         key = (frames, kinds)
         prog = self._programs.get(key)
         if prog is None:
-            known = robot.frames
-            for f in frames:
-                if not isinstance(f, str):
-                    raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
-                if f not in known:
-                    raise UnknownLinkError(f, known)
-            from .problem import _check_rotation, _check_weight, _per_frame
-
             if isinstance(target, dict):
-                rot = _per_frame(self._rotation, list(frames), "rotation", _check_rotation)
-                wts = _per_frame(self._weights, list(frames), "weights", _check_weight)
-            else:
-                if isinstance(self._rotation, dict) or self._weights is not None:
-                    raise InvalidArgumentError("a rotation dict and weights= are for several "
-                                               "frames (a dict target)")
-                rot, wts = [_check_rotation(self._rotation)], [1.0]
-            best = [r == "best_effort" and k == "pose" for r, k in zip(rot, kinds)]
-            prog = self._programs[key] = _Program(self, list(frames), kinds, best, wts)
+                check_frames(robot, frames, com_ok=False)
+            lay = layout_of(frames if isinstance(target, dict) else None, kinds, self._rotation,
+                            self._weights)
+            prog = self._programs[key] = _Program(self, list(frames), kinds, list(lay.best),
+                                                  list(lay.weights))
         if not isinstance(target, dict):
             self._last = (prog, arrays[0].shape)
-        buf = prog.tgt
-        for i, a in enumerate(arrays):
-            if a.shape == (4, 4):
-                buf[12 * i:12 * i + 12] = a[:3].reshape(12)
-            else:
-                buf[12 * i + 3:12 * i + 12:4] = a
+        pack_targets(arrays, prog.tgt)
         return prog
 
     def _target_array(self, t, frame):
@@ -789,8 +773,9 @@ class Tracker:
             q = np.where(self._cont_np, np.remainder(q + math.pi, 2 * math.pi) - math.pi, q)
         saturated = bool((np.abs(q - self._q) >= self._vdt_np).any())
         self._q = q
-        lo, hi = self._lower_list, self._upper_list
-        success = ok and all(lo[j] <= x <= hi[j] for j, x in enumerate(q.tolist()))  # NaN: False
+        opt = self.options  # the one judgement of a returned q (and the clearance, in ok)
+        success = bool(ok) and bool(judge(q, pe, re, self._lower, self._upper, prog.judged,
+                                          opt.pos_tol, opt.rot_tol))
         if F == 1 and not isinstance(target, dict):
             pe, re = pe[0, ...], re[0, ...]
         res = IKResult(q=torch.from_numpy(q.copy()), success=torch.from_numpy(np.array(success)),
@@ -904,14 +889,8 @@ class Tracker:
         hi = torch.from_numpy(box_hi).expand(2, n)
         frames, tgts = [], []
         for i, (f, k, b) in enumerate(zip(prog.frames, prog.kinds, prog.best)):
-            t = prog.tgt[12 * i:12 * i + 12]
-            p = torch.tensor([t[3], t[7], t[11]], dtype=torch.float64)
-            if k == "pose" and not b:
-                T = torch.eye(4, dtype=torch.float64)
-                T[:3] = torch.from_numpy(t.reshape(3, 4).copy())
-                tgts.append(T.expand(2, 4, 4))
-            else:
-                tgts.append(p.expand(2, 3))
+            T = _unpacked(prog.tgt[12 * i:12 * i + 12])
+            tgts.append(T.expand(2, 4, 4) if k == "pose" and not b else T[:3, 3].expand(2, 3))
             frames.append(f)
         opt = self.options
         q_rows, ok_rows, resid = clearance_torch.solve_rows(
@@ -927,9 +906,7 @@ class Tracker:
         re = np.empty(len(prog.frames))
         ok = True
         for i, (k, b) in enumerate(zip(prog.kinds, prog.best)):
-            T_t = torch.eye(4, dtype=torch.float64)
-            T_t[:3] = torch.from_numpy(prog.tgt[12 * i:12 * i + 12].reshape(3, 4).copy())
-            p_err, r_err = pose_errors(T_t, Ts[i])
+            p_err, r_err = pose_errors(_unpacked(prog.tgt[12 * i:12 * i + 12]), Ts[i])
             pe[i], re[i] = float(p_err), float(r_err) if k == "pose" else 0.0
             ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
         dmin = float(d.amin()) if d.numel() else math.inf

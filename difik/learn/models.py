@@ -450,7 +450,7 @@ class IKNet(nn.Module):
         bounds, so the answer stays inside the limits. Runs in the robot's dtype, returns the
         network's; differentiable (plain torch operations).
         """
-        from ..geometry import log_so3  # noqa: PLC0415
+        from ..ik import lm  # noqa: PLC0415
 
         robot = self._require_robot("for its Gauss-Newton steps")
         out_dtype = q.dtype
@@ -468,22 +468,19 @@ class IKNet(nn.Module):
         def residual(qq):
             T, J = robot.fk_and_jacobian(qq)
             if pose:
-                r = torch.cat([(tf[:, :3, 3] - T[:, :3, 3]).index_select(-1, idx),
-                               s * log_so3(tf[:, :3, :3] @ T[:, :3, :3].transpose(-1, -2))], -1)
+                e = lm.pose_error(T, tf[:, :3, 3], tf[:, :3, :3])
+                r = torch.cat([e[:, :3].index_select(-1, idx), s * e[:, 3:]], -1)
                 Jr = torch.cat([J[:, :3].index_select(1, idx), s * J[:, 3:]], 1)
             else:
-                r = (tf - T[:, :3, 3]).index_select(-1, idx)
+                r = lm.pose_error(T, tf).index_select(-1, idx)
                 Jr = J[:, :3].index_select(1, idx)
             return r, Jr
 
         r, Jr = residual(qf)
         cost = (r * r).sum(-1)
         lam = self.config["refine_damping"] * (1.0 + cost)
-        eye = torch.eye(r.shape[-1], dtype=robot.dtype, device=robot.device)
         for _ in range(int(steps)):
-            A = Jr @ Jr.transpose(1, 2) + lam[:, None, None] * eye
-            dq = (Jr.transpose(1, 2) @ torch.linalg.solve(A, r[..., None])).squeeze(-1)
-            dq = dq * (0.5 / dq.abs().amax(-1).clamp_min(0.5))[:, None]
+            dq = lm.step(Jr, r, lam, qf, -math.inf, math.inf, 0.5)  # clamped below
             q_new = qf + dq
             wrapped = torch.remainder(q_new + math.pi, 2 * math.pi) - math.pi
             q_new = torch.where(bounded, torch.minimum(torch.maximum(q_new, lo), hi), wrapped)
