@@ -5,6 +5,7 @@ on many scenes drawn at random, judged on the worst one.
                                    [--ik-n 100] [--single-n 40] [--n 400] [--casadi-n 20]
                                    [--seed 0] [--threads 1] [--jit eager|off|lazy]
                                    [--json out.json]
+    python benchmarks/collision.py --sections broadphase    # C against numpy, a few seconds
     nice python benchmarks/collision.py --sections scenes --ik-n 60     # ~1-1.5 min here
 
 The reference (:mod:`coal_reference`, class ``Coal``) is Pinocchio's geometry model of the same
@@ -372,10 +373,44 @@ def section_casadi(n: int, seed: int) -> dict:
             "ms_per_target": 1e3 * t / n, "build_s": t_build}
 
 
+def section_broadphase(seed: int) -> list:
+    """The broad phase in C (``difik/collision/cnear.py``) against its numpy fallback, interleaved
+    in one process: ``PairSet.near(X, 0.02)`` on the table scene (self pairs and the world) for
+    2 and 144 configurations, the median of 15 calls each."""
+    from difik.collision.cpu import _kinematics, _pair_set
+
+    w = (difik.World().add_box("table", center=(0.55, 0, 0.1), size=(0.6, 1.0, 0.04))
+         .add_sphere("ball", center=(0.35, 0.35, 0.55), radius=0.08))
+    rows = []
+    print("Broad phase, C against its numpy fallback (the same pairs; near(X, 0.02 m)):")
+    for name in ("panda", "baxter"):
+        robot = difik.load(name)
+        kin, ps = _kinematics(robot), _pair_set(robot, w, True)
+        if ps.compiled() is None:
+            print(f"  {name}: no C compiler here: the numpy search runs")
+            continue
+        for R in (2, 144):
+            X = kin.positions(robot.sample(R, torch.Generator().manual_seed(seed)).numpy())
+            tc, tn = [], []
+            for _ in range(16):
+                t = time.perf_counter()
+                ps.near(X, 0.02, False)
+                tc.append(time.perf_counter() - t)
+                t = time.perf_counter()
+                ps.near_numpy(X, 0.02, False)
+                tn.append(time.perf_counter() - t)
+            c, n = 1e3 * float(np.median(tc[1:])), 1e3 * float(np.median(tn[1:]))
+            rows.append(dict(robot=name, sphere_pairs=len(ps.I), rows=R, c_ms=c, numpy_ms=n))
+            print(f"  {name:7s} {len(ps.I):6d} sphere pairs, {R:4d} configurations: C {c:7.3f} ms, "
+                  f"numpy {n:7.3f} ms ({n / c:4.1f}x)")
+    print()
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sections", nargs="+", default=["distances", "scenes", "casadi"],
-                    choices=["distances", "scenes", "casadi"])
+                    choices=["distances", "scenes", "casadi", "broadphase"])
     ap.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES),
                     help="scene kinds of the scenes section (default: all)")
     ap.add_argument("--n", type=int, default=400, help="configurations of the distance check")
@@ -416,6 +451,8 @@ def main(argv=None):
               f"{100 * d['false_alarms']:.1f}% of the others")
         print(f"  time per configuration: difik {d['ms_per_config_difik']:.3f} ms (batched), "
               f"coal {d['ms_per_config_coal']:.2f} ms\n")
+    if "broadphase" in args.sections:
+        report["broadphase"] = section_broadphase(args.seed)
     if "scenes" in args.sections:
         rows = []
         for kind in args.scenes:
