@@ -1,0 +1,488 @@
+"""IK along a whole path: :func:`solve_path`, exact at every waypoint, no jumps, inside the
+velocity limits, the whole path in view.
+
+The answer is the optimum of one stated problem over the joint path ``Q = (q_0 .. q_{N-1})``::
+
+    min_Q  1/2 sum_k |q_k - q_{k-1}|^2 / dt_k^2                      (the path's squared speed;
+           + 1/2 w_ref sum_k |q_k - q_ref|^2                          q_{-1} = q0 where given)
+           + 1/2 w_rot sum_k |log(R_t,k R_k^T)|^2   (best-effort rotations only)
+           + barriers: joint limits, velocity limits, clearance (below)
+    s.t.   e_k(q_k) = 0 for every waypoint (the pose or position of every frame: exact)
+
+The barriers are quadratic penalties that start inside the limits: a joint closer to a limit
+than ``limit_margin`` of its range, a step above ``velocity_margin`` of ``v_max dt``, a sphere
+pair closer than ``margin + clearance_band``. Their weights grow until the answer is inside
+the real limits (a continuation), so the optimum the path settles on uses the joints' whole
+range only where the path needs it.
+
+**The method: sequential quadratic programming with the whole path in view.**
+
+1. *A start*: a causal pass from ``q0`` (or from a solve of the first waypoint): each waypoint's
+   IK warm-started from the previous answer (``difik.ik.solve`` with one seed: no jump), exact
+   where the previous answer leads to it, lagging where a joint limit stops it.
+2. *Path steps*: the task rows of every waypoint linearised at once (one batched FK and
+   Jacobian pass), each step ``dq_k = J_k^+ e_k + N_k z_k`` (the correction to the constraint,
+   plus a motion in the Jacobian's null space ``N_k``), with the null-space motions ``z`` of the
+   whole path minimising the quadratic model of the objective: a block-tridiagonal
+   positive-definite system (the path's coupling is between neighbours), solved by a block
+   Cholesky in ``O(N r^3)`` (``r`` the redundancy: 1 for a 7-joint arm on poses). A line search
+   on the exact-penalty merit function ``F + mu sum_k |e_k|`` accepts it. This is where a
+   choice of self-motion made early (the one that dooms a causal solver many waypoints later)
+   is revised: the whole path moves.
+3. *Polish*: a few Newton steps per waypoint onto its constraint (batched), then the verdict.
+
+**The verdict** per waypoint, recomputed from the returned ``q``: every frame within
+``pos_tol``/``rot_tol`` (:func:`difik.ik.result.evaluate`), inside the joint limits, the step
+from the previous waypoint (or ``q0``) within ``velocity_limits * dt`` per joint, and with
+``world=``/``self_collision=`` clear by ``margin`` on the collision verdict every solver uses
+(:func:`difik.collision.cpu.measure_function`). The first waypoint that fails ends the path
+that can be executed: ``fraction`` is the share before it (MoveIt's word), ``first_failure``
+its index and ``reason`` why: "out of reach" (no configuration inside the limits reaches it:
+a plain ``solve`` of it fails too), "joint limit" (reachable alone, not along this path),
+"velocity limit" (reached, but the step from its predecessor is too fast), "collision".
+Every waypoint after it is a failure too.
+
+**The gradient**: the answer is a KKT point of the problem above, so autograd through
+``PathResult.q`` uses the implicit function theorem on its optimality conditions: the
+multipliers by least squares at the answer, the Hessian of the Lagrangian (the objective's
+block-tridiagonal part analytic, the constraints' curvature by autograd through the FK), one
+block-tridiagonal solve in the null spaces per backward pass.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError
+from ..robot import Robot
+from . import path_nlp
+from .problem import build_problem, pack_targets, resolve_options
+
+
+@dataclass(frozen=True)
+class PathOptions:
+    """Options of :func:`solve_path`.
+
+    Attributes:
+        pos_tol, rot_tol: the tolerances of every waypoint [m, rad] (those of ``solve``).
+        tracks: candidate answers per waypoint that the dynamic programme chooses among (each
+            a track of warm-started solves along the path).
+        tol: IPOPT's tolerance on the path problem (optimality and constraint violation).
+        max_iterations: IPOPT's iterations.
+        ref_weight: weight of ``1/2 |q_k - q_ref|^2`` against the path's squared motion.
+        rotation_weight: weight of a best-effort rotation's ``1/2 |R - R_t|_F^2`` against
+            the path's squared motion [rad^2 per unit]: large, so the rotation comes as close
+            as the exact positions and the limits allow.
+    """
+
+    pos_tol: float = 1e-5
+    rot_tol: float = 1e-4
+    tracks: int = 8
+    tol: float = 1e-10
+    max_iterations: int = 300
+    ref_weight: float = 1e-3
+    rotation_weight: float = 1e2
+
+    def __post_init__(self):
+        for name in ("pos_tol", "rot_tol", "tol", "rotation_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    v > 0 and math.isfinite(v)):
+                raise InvalidArgumentError(f"PathOptions.{name} must be a finite number > 0, "
+                                           f"got {v!r}")
+        v = self.ref_weight
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                v >= 0 and math.isfinite(v)):
+            raise InvalidArgumentError(f"PathOptions.ref_weight must be a finite number >= 0, "
+                                       f"got {v!r}")
+        for name, least in (("tracks", 1), ("max_iterations", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise InvalidArgumentError(f"PathOptions.{name} must be an int >= {least}, got "
+                                           f"{v!r}")
+
+
+@dataclass
+class PathResult:
+    """A joint path for a path of targets (:func:`solve_path`).
+
+    Attributes:
+        q: ``(N, dof)`` one configuration per waypoint.
+        success: ``(N,)`` True for the waypoints of the executable prefix: each within the
+            tolerances, inside the joint limits, its step from the previous one within
+            ``velocity_limits * dt``, clear by ``margin`` where collisions are asked for.
+        pos_err, rot_err: ``(N,)`` (``(N, F)`` for several frames) errors [m, rad].
+        step_ratio: ``(N,)`` the largest ``|q_k - q_{k-1}| / (v_max dt_k)`` over the joints
+            (<= 1 inside the velocity limits; 0 for a first waypoint without ``q0``).
+        min_distance: ``(N,)`` the least clearance [m] where collisions are asked for, else None.
+        fraction: the share of waypoints before the first failure (1.0: the whole path).
+        first_failure: the index of the first failing waypoint, or None.
+        reason: why it fails ("out of reach", "joint limit", "velocity limit", "collision"), or
+            None; ``reasons`` per waypoint ("" where it passes, "after" behind a failure).
+        iterations: path steps taken; time_s: wall time of the call [s].
+    """
+
+    q: torch.Tensor
+    success: torch.Tensor
+    pos_err: torch.Tensor
+    rot_err: torch.Tensor
+    step_ratio: torch.Tensor
+    fraction: float
+    first_failure: int | None
+    reason: str | None
+    reasons: list = field(default_factory=list)
+    min_distance: torch.Tensor | None = None
+    iterations: int = 0
+    pos_tol: float = 1e-5
+    rot_tol: float = 1e-4
+    time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        n = self.success.numel()
+        tail = "" if self.first_failure is None else (
+            f", first failure at waypoint {self.first_failure} ({self.reason})")
+        return (f"PathResult({int(self.success.sum())}/{n} waypoints, fraction "
+                f"{self.fraction:.3f}{tail}, time {self.time_s:.3f} s)")
+
+
+# --------------------------------------------------------------------------------------------
+# The problem
+# --------------------------------------------------------------------------------------------
+
+
+class _Path:
+    """The path's data on the float64 CPU robot: targets per frame, the layout, the limits."""
+
+    def __init__(self, robot, problem, dt, q0, q_ref, opt: PathOptions):
+        self.robot, self.opt = robot, opt
+        self.N, self.n = problem.n, robot.dof
+        self.frames = [None] if problem.frames is None else list(problem.frames)
+        if problem.frames is None:
+            t = problem.target.reshape(self.N, *((4, 4) if problem.kind == "pose" else (3,)))
+            self.targets = [t.detach()]
+        else:
+            self.targets = [problem.target[f].reshape(
+                self.N, *((4, 4) if k == "pose" else (3,))).detach()
+                for f, k in zip(problem.frames, problem.kinds)]
+        self.layout = problem.layout
+        self.kinds, self.best = list(problem.kinds), list(problem.best)
+        self.dt = dt  # (N,)
+        self.c = 1.0 / (dt * dt)  # the speed weights
+        self.q0, self.q_ref = q0, q_ref
+        self.lo, self.hi = robot.lower.double(), robot.upper.double()
+        self.cont = robot.continuous
+        self.vmax = robot.velocity_limits.double()
+        self.vdt = self.vmax[None, :] * dt[:, None]  # (N, n)
+        self.soft = torch.zeros(self.N, dtype=torch.bool)  # out of reach: least squares
+        self.grad_leaves = []  # the inputs a gradient is asked of
+
+    def steps(self, Q):
+        """``(N, n)``: ``q_k - q_{k-1}`` (the first: from ``q0``, zero without it)."""
+        first = (Q[:1] - self.q0[None]) if self.q0 is not None else torch.zeros_like(Q[:1])
+        return torch.cat([first, Q[1:] - Q[:-1]])
+
+    def packed(self) -> np.ndarray:
+        return pack_targets([t.numpy() for t in self.targets])
+
+
+# --------------------------------------------------------------------------------------------
+# The whole path in view: candidates, a dynamic programme, IPOPT
+# --------------------------------------------------------------------------------------------
+
+
+def _tracks(robot, path, q_start, generator, K):
+    """``(N, K, n)`` candidate configurations per waypoint and ``(N, K)`` whether each is an
+    answer (exact, inside the limits): ``K`` tracks along the path, each waypoint's IK
+    warm-started from the track's previous answer (one seed, no restart: a track stays on its
+    stretch of the self-motion), all tracks of a waypoint in one batched solve. Track 0 starts
+    from ``q_start``; the others from random seeds. A track that fails or runs into another
+    starts again from a random seed (the DP decides whether a jump to it is allowed)."""
+    from .solve import solve
+
+    opt = path.opt
+    N, n = path.N, path.n
+    kw = dict(pos_tol=opt.pos_tol, rot_tol=opt.rot_tol)
+    C = torch.empty(N, K, n, dtype=torch.float64)
+    ok = torch.zeros(N, K, dtype=torch.bool)
+    q = q_start[None].expand(K, n).clone()
+    fresh = torch.ones(K, dtype=torch.bool)
+    fresh[0] = False
+    for k in range(N):
+        tk = _path_targets(path, torch.full((K,), k, dtype=torch.long))
+        if bool(fresh.any()):
+            idx = fresh.nonzero().squeeze(-1)
+            r = solve(robot, _path_targets(path, torch.full((len(idx),), k, dtype=torch.long)),
+                      generator=generator, num_seeds=2, **kw)
+            q[idx] = r.q
+        res = solve(robot, tk, q0=q, num_seeds=0, restarts=False, max_iterations=12, **kw)
+        q = res.q
+        C[k], ok[k] = q, res.success
+        # tracks that failed, or that met another one, start again
+        dup = torch.zeros(K, dtype=torch.bool)
+        if K > 1:
+            dist = (q[:, None] - q[None]).abs().amax(-1)
+            dist = dist + torch.triu(torch.full((K, K), math.inf, dtype=torch.float64))
+            dup = (dist < 1e-3).any(-1)
+        fresh = ~res.success | dup
+        fresh[0] = fresh[0] & bool((~res.success[1:]).all()) if K > 1 else fresh[0]
+    return C, ok
+
+
+def _dp(path, C, ok, q0):
+    """The least-cost sequence of candidates (one per waypoint): cost ``sum_k |q_k -
+    q_{k-1}|^2 / dt_k^2`` (plus ``q_ref``'s term), a transition allowed only inside the
+    velocity limits (a hair inside) and only between answers; where no
+    allowed sequence exists, the violations are paid for instead (and the verdict reports
+    them). Returns ``(N, n)``."""
+    N, K, n = C.shape
+    Cn, okn = C.numpy(), ok.numpy()
+    c = path.c.numpy()
+    bound = path.vdt.numpy() * 0.999  # the velocity limits, a hair inside
+    big = 1e6
+    q_ref = None if path.q_ref is None else path.q_ref.numpy()
+
+    def own(k):
+        v = np.where(okn[k], 0.0, big * 1e3)
+        if q_ref is not None:
+            v = v + 0.5 * path.opt.ref_weight * ((Cn[k] - q_ref) ** 2).sum(-1)
+        return v
+
+    if q0 is not None:
+        d = Cn[0] - q0.numpy()[None]
+        V = own(0) + 0.5 * c[0] * (d * d).sum(-1) + big * (
+            (np.abs(d) - bound[0]).clip(min=0) ** 2).sum(-1) * c[0]
+    else:
+        V = own(0)
+    back = np.zeros((N, K), dtype=np.int64)
+    for k in range(1, N):
+        d = Cn[k][None, :, :] - Cn[k - 1][:, None, :]  # (from, to, n)
+        cost = 0.5 * c[k] * (d * d).sum(-1) + big * c[k] * (
+            (np.abs(d) - bound[k]).clip(min=0) ** 2).sum(-1)
+        tot = V[:, None] + cost
+        back[k] = tot.argmin(0)
+        V = tot[back[k], np.arange(K)] + own(k)
+    i = int(V.argmin())
+    out = np.empty((N, n))
+    for k in reversed(range(N)):
+        out[k] = Cn[k, i]
+        i = back[k, i]
+    return torch.from_numpy(out)
+
+
+def _waypoint(path, k):
+    if path.frames == [None]:
+        return path.targets[0][k]
+    return {f: t[k] for f, t in zip(path.frames, path.targets)}
+
+
+def _path_targets(path, idx):
+    if path.frames == [None]:
+        return path.targets[0][idx]
+    return {f: t[idx] for f, t in zip(path.frames, path.targets)}
+
+
+def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotation="full",
+               weights=None, world=None, self_collision: bool = False, margin: float = 0.0,
+               options: PathOptions | None = None, generator: torch.Generator | None = None,
+               **overrides) -> PathResult:
+    """IK along a whole path: one joint path exact at every waypoint, within the joint and
+    velocity limits, no jumps, the optimum of the problem in the module docs.
+
+    Args:
+        robot: a fixed-base :class:`difik.Robot` (float64 or float32, any device: solved in
+            float64 on the CPU).
+        targets: ``(N, 4, 4)`` poses, ``(N, 3)`` positions, or a dict ``{frame: (N, ...)}`` as
+            in :func:`difik.ik.solve`.
+        q0: ``(dof,)`` the configuration the robot starts in: the first waypoint's step is
+            from it (within the velocity limits). None: the start is free (the first waypoint
+            from a plain ``solve``).
+        dt: the time between waypoints [s]: a number or ``(N,)`` per waypoint (``dt[0]``: from
+            ``q0`` to the first).
+        q_ref: optional ``(dof,)`` posture the path relaxes towards (a secondary term).
+        kind, rotation, weights: as in :func:`difik.ik.solve` (``rotation="best_effort"``: the
+            positions exact, the rotations as close as they allow).
+        world, self_collision, margin: collision-aware, as in ``solve``; judged by the same
+            verdict.
+        options: :class:`PathOptions`; ``**overrides`` set single fields.
+        generator: seeds the free start's solve.
+
+    Returns:
+        :class:`PathResult`.
+
+    Raises:
+        ShapeError: targets without one batch axis, ``q0``/``q_ref``/``dt`` of the wrong shape.
+        InvalidArgumentError: a floating robot, a non-positive ``dt``, bad options.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(robot, Robot):
+        raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
+                             f"{type(robot).__name__}")
+    if robot.floating:
+        raise InvalidArgumentError("solve_path does not support floating-base robots yet")
+    opt = resolve_options(options, PathOptions(), overrides, "path")
+    r64 = robot if (robot.dtype == torch.float64 and robot.device.type == "cpu") else \
+        robot.to(torch.float64, "cpu")
+    tg = {f: _cpu64(t) for f, t in targets.items()} if isinstance(targets, dict) else \
+        _cpu64(targets)
+    problem = build_problem(r64, tg, kind=kind, rotation=rotation, weights=weights)
+    if len(problem.batch) != 1 or problem.n < 1:
+        raise ShapeError("targets", tuple(problem.batch), "a path: (N, 4, 4) poses, (N, 3) "
+                         "positions or a dict of them, N >= 1")
+    N = problem.n
+    dt_t = _as_dt(dt, N)
+    q0_t = None if q0 is None else _vector(r64, q0, "q0")
+    q_ref_t = None if q_ref is None else _vector(r64, q_ref, "q_ref")
+    measure = None
+    if world is not None or self_collision:
+        from ..collision.cpu import measure_function
+        from ..collision.model import check_request
+
+        check_request(r64, world, self_collision)
+        measure = measure_function(r64, world, self_collision)
+    path = _Path(r64, problem, dt_t, q0_t, q_ref_t, opt)
+    path.margin = float(margin)
+    # 1. a start for the path: the first waypoint from q0 (or a plain solve of it)
+    if q0_t is not None:
+        q_start = r64.clamp(q0_t)
+    else:
+        from .solve import solve
+
+        q_start = solve(r64, _waypoint(path, 0), q_ref=q_ref_t, generator=generator,
+                        pos_tol=opt.pos_tol, rot_tol=opt.rot_tol).q
+    # 2. candidates along the path and the dynamic programme's choice among them
+    C, ok = _tracks(r64, path, q_start, generator, opt.tracks)
+    Q_dp = _dp(path, C, ok, q0_t)
+    path.soft = _out_of_reach(r64, path, C, ok, generator)
+    # 3. the whole path at once (IPOPT), from the programme's path
+    nlp = path_nlp.build(r64, path.layout, path.N, q0_t is not None, opt.tol,
+                         opt.max_iterations)
+    dt_mean = float(dt_t.mean())
+    Q, status, its, lam_g, lam_x = nlp.solve(
+        Q_dp.numpy(), path.packed(), path.soft.numpy(), ((dt_mean / dt_t) ** 2).numpy(),
+        None if q0_t is None else q0_t.numpy(), None if q_ref_t is None else q_ref_t.numpy(),
+        opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight,
+        path.lo.numpy(), path.hi.numpy(), path.vdt.numpy())
+    Q = torch.from_numpy(Q)
+    res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
+    if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level") or res.fraction < 1:
+        alt = _verdict(r64, robot, problem, path, Q_dp, measure, 0, t_start)
+        if (alt.fraction, int(alt.success.sum())) > (res.fraction, int(res.success.sum())):
+            res = alt
+            status = "dynamic programme (IPOPT: " + status + ")"
+    res.extra.update(status=status, start=Q_dp, nlp=(nlp, lam_g, lam_x))
+    res.time_s = time.perf_counter() - t_start
+    return res
+
+
+def _cpu64(t):
+    if isinstance(t, torch.Tensor):
+        return t.detach().to(torch.float64, copy=False).cpu() if not t.requires_grad else \
+            t.to(torch.float64).cpu()
+    return t
+
+
+def _as_dt(dt, N):
+    d = torch.as_tensor(dt, dtype=torch.float64).detach().cpu()
+    if d.dim() == 0:
+        d = d.expand(N).clone()
+    if d.shape != (N,):
+        raise ShapeError("dt", tuple(d.shape), f"a number or ({N},): one per waypoint")
+    if not bool((d > 0).all()) or not bool(torch.isfinite(d).all()):
+        raise InvalidArgumentError(f"dt must be finite and > 0, got {d.tolist()[:5]}...")
+    return d
+
+
+def _vector(robot, x, name):
+    v = torch.as_tensor(x, dtype=torch.float64).detach().cpu()
+    if v.shape != (robot.dof,):
+        raise ShapeError(name, tuple(v.shape), f"({robot.dof},): one configuration")
+    if not bool(torch.isfinite(v).all()):
+        raise InvalidArgumentError(f"{name} has NaN or inf entries")
+    return v
+
+
+def _out_of_reach(robot, path, C, ok, generator):
+    """``(N,)`` bool: the waypoints no track reached that a plain solve (random seeds, inside
+    the limits) does not reach either."""
+    from .solve import solve
+
+    far = ~ok.any(-1)
+    soft = torch.zeros(path.N, dtype=torch.bool)
+    if bool(far.any()):
+        idx = far.nonzero().squeeze(-1)
+        rot = {f: ("best_effort" if b else "full") for f, b in zip(path.frames, path.best)} \
+            if path.frames != [None] else ("best_effort" if path.best[0] else "full")
+        res = solve(robot, _path_targets(path, idx), generator=generator,
+                    pos_tol=path.opt.pos_tol, rot_tol=path.opt.rot_tol, rotation=rot)
+        soft[idx[~res.success]] = True
+    return soft
+
+
+def _verdict(r64, robot, problem, path, Q, measure, its, t_start):
+    """The result: every waypoint judged from the returned ``q`` (module docs)."""
+    from .result import evaluate
+
+    opt = path.opt
+    cont = path.cont
+    Qw = torch.where(cont, torch.remainder(Q + math.pi, 2 * math.pi) - math.pi, Q) \
+        if bool(cont.any()) else Q
+    with torch.no_grad():
+        pos, rot, ok = evaluate(r64, problem.target, problem.kind, Qw, opt.pos_tol, opt.rot_tol,
+                                frames=problem.frames, kinds=problem.kinds, best=problem.best)
+        pos, rot = pos.reshape(problem.batch + pos.shape[1:]), rot.reshape(problem.batch +
+                                                                           rot.shape[1:])
+        ok = ok.reshape(-1)
+        ratio = (path.steps(Q).abs() / path.vdt).amax(-1)
+        vel_ok = ratio <= 1.0
+    dmin = None
+    clear = torch.ones(path.N, dtype=torch.bool)
+    if measure is not None:
+        dmin = torch.from_numpy(np.asarray(measure(Qw.numpy()), dtype=np.float64))
+        clear = dmin >= path.margin
+    own = ok & vel_ok & clear
+    reasons = []
+    for k in range(path.N):
+        if bool(own[k]):
+            reasons.append("")
+        elif not bool(ok[k]):
+            if bool(path.soft[k]):
+                reasons.append("out of reach")
+            else:
+                near = bool(((Qw[k] - path.lo).abs() < 1e-6).any() or
+                            ((path.hi - Qw[k]).abs() < 1e-6).any())
+                reasons.append("joint limit" if near or not bool(
+                    r64.within_limits(Qw[k])) else "velocity limit")
+        elif not bool(vel_ok[k]):
+            reasons.append("velocity limit")
+        else:
+            reasons.append("collision")
+    bad = (~own).nonzero()
+    first = int(bad[0, 0]) if len(bad) else None
+    success = own.clone()
+    if first is not None:
+        success[first:] = False
+        for k in range(first + 1, path.N):
+            reasons[k] = reasons[k] or "after"
+    q_out = Qw
+    if torch.is_grad_enabled() and path.grad_leaves:
+        q_out = _attach(path, Q, Qw)
+    dev, dtp = robot.device, robot.dtype
+    return PathResult(
+        q=q_out.to(dtype=dtp, device=dev), success=success.to(dev),
+        pos_err=pos.to(dtype=dtp, device=dev), rot_err=rot.to(dtype=dtp, device=dev),
+        step_ratio=ratio.to(dtype=dtp, device=dev), fraction=(first if first is not None
+                                                              else path.N) / path.N,
+        first_failure=first, reason=None if first is None else reasons[first], reasons=reasons,
+        min_distance=None if dmin is None else dmin.to(dtype=dtp, device=dev), iterations=its,
+        pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, time_s=time.perf_counter() - t_start,
+        extra={"out_of_reach": path.soft.clone()})
+
+
+def _attach(path, Q, Qw):
+    raise NotImplementedError

@@ -1,0 +1,139 @@
+"""The path problem of :func:`difik.ik.solve_path` as one sparse NLP for IPOPT (CasADi SX):
+the whole joint path at once, the waypoints' poses as equality constraints, the joint limits
+as bounds, the velocity limits as linear inequalities between neighbours.
+
+Variables ``X (n, N)``: the path's configurations. Parameters (one layout, any values): the
+targets packed per waypoint (:func:`difik.ik.problem.pack_targets`: 12 numbers a frame),
+``q0``, the speed weights ``c_k = (dt_mean / dt_k)^2``, ``q_ref`` and its weight, and per
+waypoint ``s_k`` (1: out of reach, its task a least-squares term instead of constraints)::
+
+    min  1/2 sum_k c_k |q_k - q_{k-1}|^2 + 1/2 w_ref |q_k - q_ref|^2
+         + 1/2 w_rot sum_(best-effort frames) |R - R_t|_F^2 + 1/2 W sum_k s_k |r_k|^2
+    s.t. p_f(q_k) - p_t = 0,  vee(R_t^T R_f(q_k)) / 2 = 0,  trace(R_t^T R_f) >= 1   (each frame)
+         -v dt_k <= q_k - q_{k-1} <= v dt_k,      lower <= q_k <= upper
+
+``vee(R_t^T R) = 0`` with ``trace >= 1`` is ``R = R_t`` (the other root, a half turn, has trace
+-1), as in :func:`difik.ik.solve_casadi`'s ``q_ref`` mode. The NLP of a layout (frames, kinds,
+best effort, N, with or without ``q0``) is built once and cached; a new path of the same
+layout only sets parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import numpy as np
+
+from ..casadi_kinematics import import_casadi
+from .sx_math import unpack_target
+
+_CACHE: "OrderedDict[tuple, PathNLP]" = OrderedDict()
+
+#: The weight of an out-of-reach waypoint's least-squares task term (against the path's speed).
+SOFT_WEIGHT = 1e6
+#: The velocity rows' bound is ``v dt (1 - VELOCITY_SLACK)``: IPOPT meets inequalities to its
+#: constraint tolerance, the verdict judges ``|dq| <= v dt`` itself.
+VELOCITY_SLACK = 1e-6
+
+
+class PathNLP:
+    """The cached NLP of one layout (module docs)."""
+
+    def __init__(self, robot, frames, kinds, best, weights, N: int, has_q0: bool,
+                 tol: float, max_iter: int):
+        from .sx import frame_kinematics
+
+        ca = import_casadi()
+        n = robot.dof
+        F = len(frames)
+        self.N, self.n, self.F, self.has_q0 = N, n, F, has_q0
+        q1 = ca.SX.sym("q", n)
+        t1 = ca.SX.sym("t", 12 * F)
+        s1 = ca.SX.sym("s")
+        eq, ineq, soft, be = [], [], [], []
+        for i, (f, k, b, w) in enumerate(zip(frames, kinds, best, weights)):
+            p, R, _ = frame_kinematics(robot, robot.ee if f is None else f)(q1)
+            p_t, R_t = unpack_target(ca, t1[12 * i:12 * i + 12])
+            eq.append(p - p_t)
+            soft.append(w * (p - p_t))
+            if k == "pose":
+                if b:
+                    be.append(ca.sumsqr(R - R_t))
+                else:
+                    E = ca.mtimes(R_t.T, R)
+                    eq.append(0.5 * ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0],
+                                               E[1, 0] - E[0, 1]))
+                    ineq.append(E[0, 0] + E[1, 1] + E[2, 2])
+                    soft.append(w * math.sqrt(0.5) * ca.vec(R - R_t))
+        self.m = int(sum(e.shape[0] for e in eq))
+        self.mi = len(ineq)
+        local = ca.Function("path_waypoint", [q1, t1, s1], [
+            ca.vertcat(*eq), ca.vertcat(*ineq) if ineq else ca.SX(0, 1),
+            0.5 * s1 * SOFT_WEIGHT * ca.sumsqr(ca.vertcat(*soft)),
+            (0.5 * sum(be)) if be else ca.SX(0)])
+        X = ca.SX.sym("X", n, N)
+        T = ca.SX.sym("T", 12 * F, N)
+        S = ca.SX.sym("S", 1, N)
+        c = ca.SX.sym("c", 1, N)
+        q0 = ca.SX.sym("q0", n)
+        q_ref = ca.SX.sym("q_ref", n)
+        w_ref = ca.SX.sym("w_ref")
+        w_rot = ca.SX.sym("w_rot")
+        G, GI, SOFT, BE = local.map(N)(X, T, S)
+        D = ca.horzcat(X[:, 0] - q0, X[:, 1:] - X[:, :-1]) if has_q0 else X[:, 1:] - X[:, :-1]
+        cD = c if has_q0 else c[:, 1:]
+        f = 0.5 * ca.sum2(cD * ca.sum1(D * D)) + 0.5 * w_ref * ca.sumsqr(
+            X - ca.repmat(q_ref, 1, N)) + ca.sum2(SOFT) + w_rot * ca.sum2(BE)
+        g = ca.vertcat(ca.vec(G), ca.vec(GI), ca.vec(D))
+        self.n_vel = int(D.numel())
+        p = ca.vertcat(ca.vec(T), ca.vec(S), ca.vec(c), q0, q_ref, w_ref, w_rot)
+        self.solver = ca.nlpsol("difik_path", "ipopt", {"x": ca.vec(X), "p": p, "f": f, "g": g},
+                                {"print_time": False, "error_on_fail": False,
+                                 "ipopt.print_level": 0, "ipopt.sb": "yes",
+                                 "ipopt.tol": float(tol), "ipopt.constr_viol_tol": float(tol),
+                                 "ipopt.max_iter": int(max_iter),
+                                 "ipopt.mu_strategy": "adaptive",
+                                 "ipopt.bound_relax_factor": 0.0})
+
+    def solve(self, X0, tgt, soft, c, q0, q_ref, w_ref, w_rot, lower, upper, vdt):
+        """``X0 (N, n)`` the start, ``tgt (N, 12 F)`` packed targets, ``soft (N,)``, ``c (N,)``,
+        ``vdt (N, n)`` the velocity bounds: ``(Q (N, n), status, iterations, lam_g, lam_x)``."""
+        N, n = self.N, self.n
+        soft = np.asarray(soft, dtype=np.float64)
+        p = np.concatenate([tgt.reshape(-1), soft, c, np.zeros(n) if q0 is None else q0,
+                            np.zeros(n) if q_ref is None else q_ref, [w_ref, w_rot]])
+        # the task rows of a waypoint out of reach are free
+        lbg_eq = np.where(np.repeat(soft[:, None] > 0, self.m, 1), -np.inf, 0.0).reshape(-1)
+        ubg_eq = -lbg_eq
+        lbg_in = np.where(np.repeat(soft[:, None] > 0, self.mi, 1), -np.inf, 1.0).reshape(-1)
+        v = vdt * (1 - VELOCITY_SLACK)
+        v = v if self.has_q0 else v[1:]
+        lbg = np.concatenate([lbg_eq, lbg_in, -v.reshape(-1)])
+        ubg = np.concatenate([ubg_eq, np.full(lbg_in.shape, np.inf), v.reshape(-1)])
+        x0 = np.clip(X0, lower, upper).reshape(-1)
+        sol = self.solver(x0=x0, p=p, lbx=np.tile(lower, N), ubx=np.tile(upper, N), lbg=lbg,
+                          ubg=ubg)
+        st = self.solver.stats()
+        Q = np.asarray(sol["x"], dtype=np.float64).reshape(N, n)
+        return (Q, str(st.get("return_status", "unknown")), int(st.get("iter_count", 0)),
+                np.asarray(sol["lam_g"], dtype=np.float64).ravel(),
+                np.asarray(sol["lam_x"], dtype=np.float64).reshape(N, n))
+
+
+def build(robot, layout, N: int, has_q0: bool, tol: float, max_iter: int) -> PathNLP:
+    """The cached :class:`PathNLP` of ``robot`` for ``layout`` (:class:`difik.ik.problem.Layout`)
+    and ``N`` waypoints."""
+    frames = [None] if layout.frames is None else list(layout.frames)
+    key = (robot.fingerprint, tuple(frames), layout.kinds, layout.best, layout.weights, N,
+           bool(has_q0), float(tol), int(max_iter))
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        return hit
+    nlp = PathNLP(robot, frames, list(layout.kinds), list(layout.best), list(layout.weights), N,
+                  has_q0, tol, max_iter)
+    _CACHE[key] = nlp
+    while len(_CACHE) > 8:
+        _CACHE.popitem(last=False)
+    return nlp
