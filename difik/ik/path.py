@@ -82,7 +82,7 @@ class PathOptions:
 
     pos_tol: float = 1e-5
     rot_tol: float = 1e-4
-    tracks: int = 8
+    tracks: int = 16
     tol: float = 1e-10
     max_iterations: int = 300
     ref_weight: float = 1e-3
@@ -171,6 +171,8 @@ class _Path:
                 self.N, *((4, 4) if k == "pose" else (3,))).detach()
                 for f, k in zip(problem.frames, problem.kinds)]
         self.layout = problem.layout
+        self.weights = None if problem.frames is None else dict(zip(problem.frames,
+                                                                    problem.weights))
         self.kinds, self.best = list(problem.kinds), list(problem.best)
         self.dt = dt  # (N,)
         self.c = 1.0 / (dt * dt)  # the speed weights
@@ -180,7 +182,6 @@ class _Path:
         self.vmax = robot.velocity_limits.double()
         self.vdt = self.vmax[None, :] * dt[:, None]  # (N, n)
         self.soft = torch.zeros(self.N, dtype=torch.bool)  # out of reach: least squares
-        self.grad_leaves = []  # the inputs a gradient is asked of
 
     def steps(self, Q):
         """``(N, n)``: ``q_k - q_{k-1}`` (the first: from ``q0``, zero without it)."""
@@ -207,7 +208,8 @@ def _tracks(robot, path, q_start, generator, K):
 
     opt = path.opt
     N, n = path.N, path.n
-    kw = dict(pos_tol=opt.pos_tol, rot_tol=opt.rot_tol)
+    kw = dict(pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, kind=_kind(path),
+              rotation=_rotation(path), weights=path.weights)
     C = torch.empty(N, K, n, dtype=torch.float64)
     ok = torch.zeros(N, K, dtype=torch.bool)
     q = q_start[None].expand(K, n).clone()
@@ -273,6 +275,17 @@ def _dp(path, C, ok, q0):
         out[k] = Cn[k, i]
         i = back[k, i]
     return torch.from_numpy(out)
+
+
+def _kind(path):
+    """The ``kind=`` of the path's targets for ``solve`` (a batch of three positions is
+    ambiguous without it)."""
+    return path.kinds[0] if path.frames == [None] else dict(zip(path.frames, path.kinds))
+
+
+def _rotation(path):
+    return ("best_effort" if path.best[0] else "full") if path.frames == [None] else {
+        f: ("best_effort" if b else "full") for f, b in zip(path.frames, path.best)}
 
 
 def _waypoint(path, k):
@@ -347,6 +360,9 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
         measure = measure_function(r64, world, self_collision)
     path = _Path(r64, problem, dt_t, q0_t, q_ref_t, opt)
     path.margin = float(margin)
+    path.leaf_targets = [targets[f] for f in path.frames] if isinstance(targets, dict) else \
+        [targets]
+    path.q0_leaf, path.q_ref_leaf = q0, q_ref
     # 1. a start for the path: the first waypoint from q0 (or a plain solve of it)
     if q0_t is not None:
         q_start = r64.clamp(q0_t)
@@ -354,7 +370,8 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
         from .solve import solve
 
         q_start = solve(r64, _waypoint(path, 0), q_ref=q_ref_t, generator=generator,
-                        pos_tol=opt.pos_tol, rot_tol=opt.rot_tol).q
+                        pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, kind=_kind(path),
+                        rotation=_rotation(path), weights=path.weights).q
     # 2. candidates along the path and the dynamic programme's choice among them
     C, ok = _tracks(r64, path, q_start, generator, opt.tracks)
     Q_dp = _dp(path, C, ok, q0_t)
@@ -362,20 +379,50 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
     # 3. the whole path at once (IPOPT), from the programme's path
     nlp = path_nlp.build(r64, path.layout, path.N, q0_t is not None, opt.tol,
                          opt.max_iterations)
-    dt_mean = float(dt_t.mean())
-    Q, status, its, lam_g, lam_x = nlp.solve(
-        Q_dp.numpy(), path.packed(), path.soft.numpy(), ((dt_mean / dt_t) ** 2).numpy(),
-        None if q0_t is None else q0_t.numpy(), None if q_ref_t is None else q_ref_t.numpy(),
-        opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight,
-        path.lo.numpy(), path.hi.numpy(), path.vdt.numpy())
+    weights_c = ((float(dt_t.mean()) / dt_t) ** 2).numpy()
+
+    def run(X0, soft):
+        return nlp.solve(X0, path.packed(), soft.numpy(), weights_c,
+                         None if q0_t is None else q0_t.numpy(),
+                         None if q_ref_t is None else q_ref_t.numpy(),
+                         opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight,
+                         path.lo.numpy(), path.hi.numpy(), path.vdt.numpy())
+
+    Q, status, its, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
+    path.soft_used = path.soft.clone()
     Q = torch.from_numpy(Q)
     res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
-    if status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level") or res.fraction < 1:
+    if res.fraction < 1:
+        # 4. honest when the path cannot be followed: the waypoints from the first failure on
+        # become least-squares terms (the path as close as the limits let it come, no jump);
+        # where even that prefix is infeasible, an earlier one
         alt = _verdict(r64, robot, problem, path, Q_dp, measure, 0, t_start)
-        if (alt.fraction, int(alt.success.sum())) > (res.fraction, int(res.success.sum())):
-            res = alt
-            status = "dynamic programme (IPOPT: " + status + ")"
-    res.extra.update(status=status, start=Q_dp, nlp=(nlp, lam_g, lam_x))
+        best = max((res, Q, status), (alt, Q_dp, "dynamic programme (IPOPT: " + status + ")"),
+                   key=lambda r: (r[0].fraction, int(r[0].success.sum())))
+        j = best[0].first_failure
+        for _ in range(4):
+            soft = path.soft | (torch.arange(path.N) >= j)
+            Qs, st, k, lg, lx = run(best[1].numpy(), soft)
+            its += k
+            Qs = torch.from_numpy(Qs)
+            rs = _verdict(r64, robot, problem, path, Qs, measure, its, t_start)
+            if st in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+                best = (rs, Qs, st + f" (from waypoint {j} on: least squares)")
+                lam_g, lam_x, path.soft_used = lg, lx, soft
+                break
+            j = max(0, j - max(1, path.N // 8))
+        res, Q, status = best
+        if status.startswith("dynamic"):
+            path.soft_used = None
+    res.extra.update(status=status, start=Q_dp)
+    if torch.is_grad_enabled() and path.soft_used is not None and status.startswith(
+            ("Solve_Succeeded", "Solved_To_Acceptable")):
+        p = nlp.params(path.packed(), path.soft_used.numpy(), weights_c,
+                       None if q0_t is None else q0_t.numpy(),
+                       None if q_ref_t is None else q_ref_t.numpy(),
+                       opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight)
+        info = (nlp, Q.numpy().reshape(-1).copy(), p, lam_g, lam_x, path.soft_used.numpy())
+        res.q = _attach(path, res.q, info)
     res.time_s = time.perf_counter() - t_start
     return res
 
@@ -416,10 +463,9 @@ def _out_of_reach(robot, path, C, ok, generator):
     soft = torch.zeros(path.N, dtype=torch.bool)
     if bool(far.any()):
         idx = far.nonzero().squeeze(-1)
-        rot = {f: ("best_effort" if b else "full") for f, b in zip(path.frames, path.best)} \
-            if path.frames != [None] else ("best_effort" if path.best[0] else "full")
         res = solve(robot, _path_targets(path, idx), generator=generator,
-                    pos_tol=path.opt.pos_tol, rot_tol=path.opt.rot_tol, rotation=rot)
+                    pos_tol=path.opt.pos_tol, rot_tol=path.opt.rot_tol, kind=_kind(path),
+                    rotation=_rotation(path), weights=path.weights)
         soft[idx[~res.success]] = True
     return soft
 
@@ -470,8 +516,6 @@ def _verdict(r64, robot, problem, path, Q, measure, its, t_start):
         for k in range(first + 1, path.N):
             reasons[k] = reasons[k] or "after"
     q_out = Qw
-    if torch.is_grad_enabled() and path.grad_leaves:
-        q_out = _attach(path, Q, Qw)
     dev, dtp = robot.device, robot.dtype
     return PathResult(
         q=q_out.to(dtype=dtp, device=dev), success=success.to(dev),
@@ -484,5 +528,51 @@ def _verdict(r64, robot, problem, path, Q, measure, its, t_start):
         extra={"out_of_reach": path.soft.clone()})
 
 
-def _attach(path, Q, Qw):
-    raise NotImplementedError
+class _PathGrad(torch.autograd.Function):
+    """``Q`` unchanged forward; backward: the implicit function theorem on the path problem's
+    KKT conditions at the answer (:meth:`difik.ik.path_nlp.PathNLP.adjoint`)."""
+
+    @staticmethod
+    def forward(ctx, info, Q, *leaves):
+        ctx.info = info
+        ctx.shapes = [(t.shape, t.dtype, t.device) for t in leaves]
+        return Q.detach().clone()
+
+    @staticmethod
+    def backward(ctx, gQ):
+        nlp, x, p, lam_g, lam_x, soft, slots = ctx.info
+        gp = nlp.adjoint(x, p, lam_g, lam_x, gQ.detach().double().cpu().reshape(-1).numpy(),
+                         soft)
+        N, n, F = nlp.N, nlp.n, nlp.F
+        T = gp[:12 * F * N].reshape(N, 12 * F)
+        o_q0 = 12 * F * N + 2 * N
+        grads = []
+        for (kind, i), (shape, dtype, device) in zip(slots, ctx.shapes):
+            if kind == "pose":
+                G = torch.zeros(N, 4, 4, dtype=torch.float64)
+                G[:, :3, 3] = torch.from_numpy(T[:, 12 * i:12 * i + 3])
+                G[:, :3, :3] = torch.from_numpy(T[:, 12 * i + 3:12 * i + 12].reshape(N, 3, 3))
+            elif kind == "position":
+                G = torch.from_numpy(T[:, 12 * i:12 * i + 3].copy())
+            elif kind == "q0":
+                G = torch.from_numpy(gp[o_q0:o_q0 + n].copy())
+            else:  # q_ref
+                G = torch.from_numpy(gp[o_q0 + n:o_q0 + 2 * n].copy())
+            grads.append(G.reshape(shape).to(dtype=dtype, device=device))
+        return (None, None, *grads)
+
+
+def _attach(path, Q, info):
+    """``Q`` with the gradient of the path problem's optimum attached (module docs)."""
+    leaves, slots = [], []
+    for i, (t, k) in enumerate(zip(path.leaf_targets, path.kinds)):
+        if isinstance(t, torch.Tensor) and t.requires_grad:
+            leaves.append(t)
+            slots.append((k, i))
+    for name, t in (("q0", path.q0_leaf), ("q_ref", path.q_ref_leaf)):
+        if isinstance(t, torch.Tensor) and t.requires_grad:
+            leaves.append(t)
+            slots.append((name, None))
+    if not leaves:
+        return Q
+    return _PathGrad.apply(info + (slots,), Q, *leaves)

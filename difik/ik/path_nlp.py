@@ -88,6 +88,8 @@ class PathNLP:
         g = ca.vertcat(ca.vec(G), ca.vec(GI), ca.vec(D))
         self.n_vel = int(D.numel())
         p = ca.vertcat(ca.vec(T), ca.vec(S), ca.vec(c), q0, q_ref, w_ref, w_rot)
+        self._sym = (ca.vec(X), p, f, g)  # for the sensitivities (adjoint)
+        self._adjoint = None
         self.solver = ca.nlpsol("difik_path", "ipopt", {"x": ca.vec(X), "p": p, "f": f, "g": g},
                                 {"print_time": False, "error_on_fail": False,
                                  "ipopt.print_level": 0, "ipopt.sb": "yes",
@@ -96,13 +98,63 @@ class PathNLP:
                                  "ipopt.mu_strategy": "adaptive",
                                  "ipopt.bound_relax_factor": 0.0})
 
+    def params(self, tgt, soft, c, q0, q_ref, w_ref, w_rot) -> np.ndarray:
+        n = self.n
+        return np.concatenate([tgt.reshape(-1), np.asarray(soft, dtype=np.float64), c,
+                               np.zeros(n) if q0 is None else q0,
+                               np.zeros(n) if q_ref is None else q_ref, [w_ref, w_rot]])
+
+    def adjoint(self, x, p, lam_g, lam_x, gx, soft, active_tol: float = 1e-7):
+        """``dl/dp`` for the loss gradient ``gx (N n,)`` at the optimum ``x`` with multipliers
+        ``lam_g``, ``lam_x`` (``soft (N,)``: the waypoints whose task rows were relaxed): the
+        implicit function theorem on the KKT conditions with the
+        active set fixed (the equality rows; the velocity rows and bounds whose multipliers are
+        nonzero). The Hessian of the Lagrangian, the constraint Jacobian and the parameter
+        derivatives are CasADi's own, of the same expressions IPOPT solved."""
+        ca = import_casadi()
+        if self._adjoint is None:
+            xs, ps, f, g = self._sym
+            lg = ca.SX.sym("lam_g", g.shape[0])
+            u = ca.SX.sym("u", xs.shape[0])
+            w = ca.SX.sym("w", g.shape[0])
+            lag = f + ca.dot(lg, g)
+            grad = ca.gradient(lag, xs)
+            H = ca.hessian(lag, xs)[0]
+            self._adjoint = (
+                ca.Function("path_kkt", [xs, ps, lg], [H, ca.jacobian(g, xs)]),
+                ca.Function("path_sens", [xs, ps, lg, u, w],
+                            [ca.gradient(ca.dot(u, grad) + ca.dot(w, g), ps)]))
+        kkt, sens = self._adjoint
+        H, A = kkt(x, p, lam_g)
+        H, A = H.sparse(), A.sparse()
+        nx, ng = H.shape[0], A.shape[0]
+        scale = 1.0 + float(np.abs(lam_g).max(initial=0.0)) + float(np.abs(lam_x).max(initial=0.0))
+        m_eq = self.m * self.N
+        rows = np.zeros(ng, dtype=bool)
+        rows[:m_eq] = np.repeat(~np.asarray(soft, dtype=bool), self.m)  # the hard task rows
+        rows[m_eq + self.mi * self.N:] = np.abs(lam_g[m_eq + self.mi * self.N:]) > \
+            active_tol * scale
+        rows[m_eq:m_eq + self.mi * self.N] = np.abs(lam_g[m_eq:m_eq + self.mi * self.N]) > \
+            active_tol * scale
+        bound = np.abs(lam_x.reshape(-1)) > active_tol * scale
+        idx = np.flatnonzero(rows)
+        B = ca.DM(A)[idx.tolist(), :] if len(idx) else ca.DM(0, nx)
+        E = ca.DM.eye(nx)[np.flatnonzero(bound).tolist(), :] if bound.any() else ca.DM(0, nx)
+        C = ca.vertcat(B, E)
+        K = ca.vertcat(ca.horzcat(ca.DM(H), C.T), ca.horzcat(C, ca.DM(C.shape[0], C.shape[0])))
+        rhs = np.concatenate([gx, np.zeros(C.shape[0])])
+        sol = np.asarray(ca.solve(K, ca.DM(rhs), "qr")).ravel()
+        u = sol[:nx]
+        w = np.zeros(ng)
+        w[idx] = sol[nx:nx + len(idx)]
+        return -np.asarray(sens(x, p, lam_g, u, w)).ravel()
+
     def solve(self, X0, tgt, soft, c, q0, q_ref, w_ref, w_rot, lower, upper, vdt):
         """``X0 (N, n)`` the start, ``tgt (N, 12 F)`` packed targets, ``soft (N,)``, ``c (N,)``,
         ``vdt (N, n)`` the velocity bounds: ``(Q (N, n), status, iterations, lam_g, lam_x)``."""
         N, n = self.N, self.n
         soft = np.asarray(soft, dtype=np.float64)
-        p = np.concatenate([tgt.reshape(-1), soft, c, np.zeros(n) if q0 is None else q0,
-                            np.zeros(n) if q_ref is None else q_ref, [w_ref, w_rot]])
+        p = self.params(tgt, soft, c, q0, q_ref, w_ref, w_rot)
         # the task rows of a waypoint out of reach are free
         lbg_eq = np.where(np.repeat(soft[:, None] > 0, self.m, 1), -np.inf, 0.0).reshape(-1)
         ubg_eq = -lbg_eq
