@@ -156,6 +156,29 @@ def test_implicit_gradient_matches_central_differences(panda):
     assert float(q0g.grad[1]) == pytest.approx(fd, rel=1e-5, abs=1e-7)
 
 
+def test_collision_aware_path_is_clear_where_the_plain_one_is_not(panda):
+    # A ball where the plain answer's elbow passes, clear of the path the poses came from by
+    # 3.7 cm (so a clear path inside the velocity limits exists): the collision-aware path is
+    # exact at every waypoint and clear, judged by the same verdict as solve.
+    N, dt = 60, 0.2
+    q_traj = joint_sines(panda, N, 3, amplitude=0.4)
+    T = panda.fk(q_traj)
+    world = difik.World().add_sphere("ball", center=(-0.2298, 0.1533, 0.4865), radius=0.03)
+    assert float(difik.collision.min_distance(panda, q_traj, world=world,
+                                              self_collision=False).min()) > 0.03
+    plain = ik.solve_path(panda, T, q0=q_traj[0], dt=dt)
+    assert plain.min_distance is None
+    assert float(difik.collision.min_distance(panda, plain.q, world=world,
+                                              self_collision=False).min()) < 0
+    res = ik.solve_path(panda, T, q0=q_traj[0], dt=dt, world=world)
+    assert bool(res.success.all()) and float(res.min_distance.min()) >= 0.0
+    ok, step_ok = check_path(panda, res, T, q_traj[0], dt)
+    assert bool(ok.all() and step_ok.all())
+    d = difik.collision.min_distance(panda, res.q, world=world, self_collision=False,
+                                     hulls_below=0.0)
+    torch.testing.assert_close(res.min_distance, d)
+
+
 def test_honest_when_the_path_cannot_be_followed(panda):
     q0 = start(panda)
     T0 = panda.fk(q0)

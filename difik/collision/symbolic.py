@@ -36,11 +36,12 @@ def sphere_centres(ca, robot64, q):
                         for i, a in enumerate(anchor.tolist())])
 
 
-def clearances(ca, robot64, q, self_pairs, world, tau: float):
+def clearances(ca, robot64, q, self_pairs, world, tau: float, world_pairs=None):
     """``(g, names)``: per checked link pair (``self_pairs``, then each moving link against each
     obstacle of ``world``) the soft minimum (:func:`soft_min`, length ``tau``) of its sphere
     distances ``|c_i - c_j| - r_i - r_j`` or ``sdf(c_i) - r_i``: SX lower bounds of the
-    sphere model's distances, with exact first and second derivatives."""
+    sphere model's distances, with exact first and second derivatives. ``world_pairs``: the
+    ``(link, obstacle)`` pairs to keep (default: all)."""
     model = robot64.collision
     X = sphere_centres(ca, robot64, q)  # (3, S)
     r = model.sphere_radius.cpu().double().numpy()
@@ -61,6 +62,8 @@ def clearances(ca, robot64, q, self_pairs, world, tau: float):
         for o, name in zip(sd, world.names):
             o = o - ca.repmat(rW, o.shape[0], 1)
             for n in checked:
+                if world_pairs is not None and (n, name) not in world_pairs:
+                    continue
                 cols = np.flatnonzero(link[W] == model.link_index(n)).tolist()
                 g.append(soft_min(ca, ca.vec(o[:, cols]), tau))
                 names.append((n, name))

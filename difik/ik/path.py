@@ -209,7 +209,7 @@ def _tracks(robot, path, q_start, generator, K):
     opt = path.opt
     N, n = path.N, path.n
     kw = dict(pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, kind=_kind(path),
-              rotation=_rotation(path), weights=path.weights)
+              rotation=_rotation(path), weights=path.weights, **path.collision)
     C = torch.empty(N, K, n, dtype=torch.float64)
     ok = torch.zeros(N, K, dtype=torch.bool)
     q = q_start[None].expand(K, n).clone()
@@ -275,6 +275,27 @@ def _dp(path, C, ok, q0):
         out[k] = Cn[k, i]
         i = back[k, i]
     return torch.from_numpy(out)
+
+
+#: Pairs the spheres put closer than ``margin`` + this [m] at a waypoint get a clearance
+#: constraint there.
+CLEARANCE_BAND = 0.03
+
+
+def _near_pairs(robot, path, paths, world, self_collision) -> dict:
+    """``{waypoint: (self pairs, world pairs)}`` closer than ``margin + CLEARANCE_BAND`` on the
+    spheres in any of ``paths`` (each ``(N, n)``)."""
+    from ..collision.distances import distances
+
+    out = {}
+    for Q in paths:
+        with torch.no_grad():
+            d = distances(robot, Q, world=world, self_collision=self_collision)
+        near = (d.values < path.margin + CLEARANCE_BAND).nonzero().tolist()
+        for k, i in near:
+            sp, wp = out.setdefault(k, (set(), set()))
+            (wp if bool(d.is_world[i]) else sp).add(tuple(d.pairs[i]))
+    return out
 
 
 def _kind(path):
@@ -357,7 +378,7 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
         from ..collision.model import check_request
 
         check_request(r64, world, self_collision)
-        measure = measure_function(r64, world, self_collision)
+        measure = measure_function(r64, world, self_collision, float(margin))
     path = _Path(r64, problem, dt_t, q0_t, q_ref_t, opt)
     path.margin = float(margin)
     path.leaf_targets = [targets[f] for f in path.frames] if isinstance(targets, dict) else \
@@ -373,6 +394,8 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
                         pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, kind=_kind(path),
                         rotation=_rotation(path), weights=path.weights).q
     # 2. candidates along the path and the dynamic programme's choice among them
+    path.collision = dict(world=world, self_collision=self_collision, margin=margin) if (
+        world is not None or self_collision) else {}
     C, ok = _tracks(r64, path, q_start, generator, opt.tracks)
     Q_dp = _dp(path, C, ok, q0_t)
     path.soft = _out_of_reach(r64, path, C, ok, generator)
@@ -386,12 +409,36 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
                          None if q0_t is None else q0_t.numpy(),
                          None if q_ref_t is None else q_ref_t.numpy(),
                          opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight,
-                         path.lo.numpy(), path.hi.numpy(), path.vdt.numpy())
+                         path.lo.numpy(), path.hi.numpy(), path.vdt.numpy(), path.margin)
 
     Q, status, its, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
     path.soft_used = path.soft.clone()
     Q = torch.from_numpy(Q)
     res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
+    if measure is not None:
+        # clearance: constraints on the (waypoint, pair)s the spheres put near, added until
+        # the answer is clear (from the programme's path, whose candidates are clear)
+        sel = {}
+        for _ in range(3):
+            if not bool((res.min_distance < path.margin).any()):
+                break
+            new = _near_pairs(r64, path, (Q, Q_dp), world, self_collision)
+            grown = False
+            for k, (sp, wp) in new.items():
+                old_sp, old_wp = sel.get(k, (set(), set()))
+                if not (sp <= old_sp and wp <= old_wp):
+                    sel[k] = (old_sp | sp, old_wp | wp)
+                    grown = True
+            if not grown:
+                break
+            nlp = path_nlp.build(r64, path.layout, path.N, q0_t is not None, opt.tol,
+                                 opt.max_iterations, world=world, clear_sel=[
+                                     (k, sorted(sp), sorted(wp)) for k, (sp, wp) in
+                                     sorted(sel.items())])
+            Qn, status, k_it, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
+            its += k_it
+            Q = torch.from_numpy(Qn)
+            res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
     if res.fraction < 1:
         # 4. honest when the path cannot be followed: the waypoints from the first failure on
         # become least-squares terms (the path as close as the limits let it come, no jump);
@@ -499,6 +546,8 @@ def _verdict(r64, robot, problem, path, Q, measure, its, t_start):
         elif not bool(ok[k]):
             if bool(path.soft[k]):
                 reasons.append("out of reach")
+            elif dmin is not None and float(dmin[k]) < path.margin + 1e-4:
+                reasons.append("collision")  # held off the target by the clearance
             else:
                 near = bool(((Qw[k] - path.lo).abs() < 1e-6).any() or
                             ((path.hi - Qw[k]).abs() < 1e-6).any())

@@ -35,13 +35,15 @@ SOFT_WEIGHT = 1e6
 #: The velocity rows' bound is ``v dt (1 - VELOCITY_SLACK)``: IPOPT meets inequalities to its
 #: constraint tolerance, the verdict judges ``|dq| <= v dt`` itself.
 VELOCITY_SLACK = 1e-6
+#: Added to ``margin`` in the clearance rows [m] (as in solve_casadi).
+CLEARANCE_SLACK = 1e-6
 
 
 class PathNLP:
     """The cached NLP of one layout (module docs)."""
 
     def __init__(self, robot, frames, kinds, best, weights, N: int, has_q0: bool,
-                 tol: float, max_iter: int):
+                 tol: float, max_iter: int, world=None, clear_sel=None, tau: float = 1e-3):
         from .sx import frame_kinematics
 
         ca = import_casadi()
@@ -81,11 +83,12 @@ class PathNLP:
         w_ref = ca.SX.sym("w_ref")
         w_rot = ca.SX.sym("w_rot")
         G, GI, SOFT, BE = local.map(N)(X, T, S)
+        CL = self._clearance_rows(ca, robot, X, world, clear_sel, tau)
         D = ca.horzcat(X[:, 0] - q0, X[:, 1:] - X[:, :-1]) if has_q0 else X[:, 1:] - X[:, :-1]
         cD = c if has_q0 else c[:, 1:]
         f = 0.5 * ca.sum2(cD * ca.sum1(D * D)) + 0.5 * w_ref * ca.sumsqr(
             X - ca.repmat(q_ref, 1, N)) + ca.sum2(SOFT) + w_rot * ca.sum2(BE)
-        g = ca.vertcat(ca.vec(G), ca.vec(GI), ca.vec(D))
+        g = ca.vertcat(ca.vec(G), ca.vec(GI), ca.vec(D), CL)
         self.n_vel = int(D.numel())
         p = ca.vertcat(ca.vec(T), ca.vec(S), ca.vec(c), q0, q_ref, w_ref, w_rot)
         self._sym = (ca.vec(X), p, f, g)  # for the sensitivities (adjoint)
@@ -97,6 +100,29 @@ class PathNLP:
                                  "ipopt.max_iter": int(max_iter),
                                  "ipopt.mu_strategy": "adaptive",
                                  "ipopt.bound_relax_factor": 0.0})
+
+    def _clearance_rows(self, ca, robot, X, world, clear_sel, tau):
+        """The clearance rows of the selected ``(waypoint, pairs)``: ``clear_sel`` a list of
+        ``(k, self_pairs, world_pairs)`` (:func:`difik.collision.symbolic.clearances`)."""
+        self.mc = 0
+        if not clear_sel:
+            return ca.SX(0, 1)
+        from ..collision.cpu import _kinematics
+        from ..collision.symbolic import clearances
+
+        r64 = _kinematics(robot).robot
+        q1 = ca.SX.sym("q", self.n)
+        fns, rows = {}, []
+        for k, sp, wp in clear_sel:
+            key = (tuple(sp), tuple(sorted(wp)))
+            if key not in fns:
+                g = clearances(ca, r64, q1, list(sp), world if wp else None, tau,
+                               world_pairs=set(wp))[0]
+                fns[key] = ca.Function(f"path_clear_{len(fns)}", [q1], [ca.vertcat(*g)])
+            rows.append(fns[key](X[:, k]))
+        CL = ca.vertcat(*rows)
+        self.mc = int(CL.shape[0])
+        return CL
 
     def params(self, tgt, soft, c, q0, q_ref, w_ref, w_rot) -> np.ndarray:
         n = self.n
@@ -149,7 +175,8 @@ class PathNLP:
         w[idx] = sol[nx:nx + len(idx)]
         return -np.asarray(sens(x, p, lam_g, u, w)).ravel()
 
-    def solve(self, X0, tgt, soft, c, q0, q_ref, w_ref, w_rot, lower, upper, vdt):
+    def solve(self, X0, tgt, soft, c, q0, q_ref, w_ref, w_rot, lower, upper, vdt,
+              margin: float = 0.0):
         """``X0 (N, n)`` the start, ``tgt (N, 12 F)`` packed targets, ``soft (N,)``, ``c (N,)``,
         ``vdt (N, n)`` the velocity bounds: ``(Q (N, n), status, iterations, lam_g, lam_x)``."""
         N, n = self.N, self.n
@@ -161,8 +188,11 @@ class PathNLP:
         lbg_in = np.where(np.repeat(soft[:, None] > 0, self.mi, 1), -np.inf, 1.0).reshape(-1)
         v = vdt * (1 - VELOCITY_SLACK)
         v = v if self.has_q0 else v[1:]
-        lbg = np.concatenate([lbg_eq, lbg_in, -v.reshape(-1)])
-        ubg = np.concatenate([ubg_eq, np.full(lbg_in.shape, np.inf), v.reshape(-1)])
+        nc = self.mc
+        lbg = np.concatenate([lbg_eq, lbg_in, -v.reshape(-1),
+                              np.full(nc, margin + CLEARANCE_SLACK)])
+        ubg = np.concatenate([ubg_eq, np.full(lbg_in.shape, np.inf), v.reshape(-1),
+                              np.full(nc, np.inf)])
         x0 = np.clip(X0, lower, upper).reshape(-1)
         sol = self.solver(x0=x0, p=p, lbx=np.tile(lower, N), ubx=np.tile(upper, N), lbg=lbg,
                           ubg=ubg)
@@ -173,19 +203,24 @@ class PathNLP:
                 np.asarray(sol["lam_x"], dtype=np.float64).reshape(N, n))
 
 
-def build(robot, layout, N: int, has_q0: bool, tol: float, max_iter: int) -> PathNLP:
-    """The cached :class:`PathNLP` of ``robot`` for ``layout`` (:class:`difik.ik.problem.Layout`)
-    and ``N`` waypoints."""
+def build(robot, layout, N: int, has_q0: bool, tol: float, max_iter: int, world=None,
+          clear_sel=None) -> PathNLP:
+    """The cached :class:`PathNLP` of ``robot`` for ``layout`` (:class:`difik.ik.problem.Layout`),
+    ``N`` waypoints and, where given, the clearance rows ``clear_sel`` of ``world`` (as it is
+    now)."""
     frames = [None] if layout.frames is None else list(layout.frames)
+    sel = None if not clear_sel else tuple((k, tuple(sp), tuple(sorted(wp)))
+                                           for k, sp, wp in clear_sel)
     key = (robot.fingerprint, tuple(frames), layout.kinds, layout.best, layout.weights, N,
-           bool(has_q0), float(tol), int(max_iter))
+           bool(has_q0), float(tol), int(max_iter), id(world),
+           None if world is None else world._version, sel)
     hit = _CACHE.get(key)
-    if hit is not None:
+    if hit is not None and hit[0] is world:
         _CACHE.move_to_end(key)
-        return hit
+        return hit[1]
     nlp = PathNLP(robot, frames, list(layout.kinds), list(layout.best), list(layout.weights), N,
-                  has_q0, tol, max_iter)
-    _CACHE[key] = nlp
+                  has_q0, tol, max_iter, world=world, clear_sel=clear_sel)
+    _CACHE[key] = (world, nlp)
     while len(_CACHE) > 8:
         _CACHE.popitem(last=False)
     return nlp
