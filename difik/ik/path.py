@@ -344,7 +344,8 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
         world, self_collision, margin: collision-aware, as in ``solve``; judged by the same
             verdict.
         options: :class:`PathOptions`; ``**overrides`` set single fields.
-        generator: seeds the free start's solve.
+        generator: seeds the candidates' random starts (default: a fixed seed, so the same
+            path gives the same answer).
 
     Returns:
         :class:`PathResult`.
@@ -360,6 +361,8 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
     if robot.floating:
         raise InvalidArgumentError("solve_path does not support floating-base robots yet")
     opt = resolve_options(options, PathOptions(), overrides, "path")
+    if generator is None:  # the same path gives the same answer
+        generator = torch.Generator().manual_seed(0)
     r64 = robot if (robot.dtype == torch.float64 and robot.device.type == "cpu") else \
         robot.to(torch.float64, "cpu")
     tg = {f: _cpu64(t) for f, t in targets.items()} if isinstance(targets, dict) else \
