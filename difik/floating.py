@@ -22,6 +22,7 @@ Poses are in the world frame: ``fk(q, frame=robot.base)`` is the base's pose its
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -219,8 +220,9 @@ class FloatingRobot(Robot):
     @property
     def collision(self):
         raise InvalidArgumentError(
-            "collision models of floating-base robots are not supported yet: load the robot "
-            "with a fixed base for collision checks")
+            "a floating robot's collision model is its fixed robot's, in the base frame: "
+            "robot.fixed.collision; difik.collision.distances / min_distance, solve(world=, "
+            "self_collision=) and solve_casadi take the floating robot and its q directly")
 
     def fingerprint(self) -> str:
         return "float-" + self.fixed.fingerprint()[:10]
@@ -469,3 +471,121 @@ def make_robot(tree: TreeSpec, urdf: str, name: str, dtype=torch.float64, device
     if floating:
         return FloatingRobot(**kw)
     return Robot(**kw)
+
+
+# ------------------------------------------------------------------------------------------
+# The lifted robot: the same tree on six virtual joints (what the solvers and the collision
+# checks see of a floating robot)
+# ------------------------------------------------------------------------------------------
+
+#: virtual coordinates of the lifted robot, before the tree's
+LIFT_COORDS = ("base_tx", "base_ty", "base_tz", "base_rx", "base_ry", "base_rz")
+WORLD_FRAME = "difik_floating_world"
+
+
+def _rot_y(deg):
+    a = math.radians(deg)
+    c, s = round(math.cos(a)), round(math.sin(a))
+    return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def _rot_x(deg):
+    a = math.radians(deg)
+    c, s = round(math.cos(a)), round(math.sin(a))
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def lifted_tree(tree):
+    """The :class:`difik.urdf.TreeSpec` of ``tree`` on the six virtual joints."""
+    A = {"x": _rot_y(90), "y": _rot_x(-90), "z": np.eye(4)}  # each takes z onto its axis
+    axes = "xyzxyz"
+    P, prev = [], np.eye(4)
+    for a in axes:
+        P.append(prev.T @ A[a])
+        prev = A[a]
+    # prev is A["z"] = I: the tree's joints and base frames hang off the last one unchanged.
+    n6 = 6
+    parent = np.concatenate([np.arange(-1, 5), np.where(tree.joint_parent < 0, 5,
+                                                        tree.joint_parent + n6)])
+    frame_joint = np.where(tree.frame_joint < 0, 5, tree.frame_joint + n6)
+    mass = None if tree.frame_mass is None else np.concatenate([[0.0], tree.frame_mass])
+    com = None if tree.frame_com is None else np.concatenate([np.zeros((1, 3)), tree.frame_com])
+    inf = np.full(6, np.inf)
+    return dataclasses.replace(
+        tree,
+        base=WORLD_FRAME,
+        coord_names=LIFT_COORDS + tuple(tree.coord_names),
+        coord_types=("prismatic",) * 3 + ("revolute",) * 3 + tuple(tree.coord_types),
+        lower=np.concatenate([-inf, tree.lower]),
+        upper=np.concatenate([inf, tree.upper]),
+        joint_names=LIFT_COORDS + tuple(tree.joint_names),
+        joint_types=("prismatic",) * 3 + ("revolute",) * 3 + tuple(tree.joint_types),
+        joint_parent=parent.astype(tree.joint_parent.dtype),
+        joint_level=np.concatenate([np.arange(1, 7), tree.joint_level + n6]).astype(
+            tree.joint_level.dtype),
+        joint_P=np.concatenate([np.stack(P), tree.joint_P]),
+        joint_coord=np.concatenate([np.arange(6), tree.joint_coord + n6]).astype(
+            tree.joint_coord.dtype),
+        joint_scale=np.concatenate([np.ones(6), tree.joint_scale]),
+        joint_offset=np.concatenate([np.zeros(6), tree.joint_offset]),
+        frame_names=(WORLD_FRAME,) + tuple(tree.frame_names),
+        frame_parent=np.concatenate([[-1], np.where(tree.frame_parent < 0, 0,
+                                                    tree.frame_parent + 1)]).astype(
+            tree.frame_parent.dtype),
+        frame_joint=np.concatenate([[-1], frame_joint]).astype(tree.frame_joint.dtype),
+        frame_offset=np.concatenate([np.eye(4)[None], tree.frame_offset]),
+        velocity=None if tree.velocity is None else np.concatenate([inf, tree.velocity]),
+        frame_mass=mass, frame_com=com)
+
+
+def lifted(robot):
+    """The fixed-base robot the solvers see for the floating ``robot`` (cached on it)."""
+    L = robot.data.memo.get("lifted")
+    if L is None:
+        assert len(robot.tree.frame_names) + 1 == len(lifted_tree(robot.tree).frame_names)
+        L = Robot(tree=lifted_tree(robot.tree), urdf=robot.urdf, name=robot.name + " (lifted)",
+                  dtype=robot.dtype, device=robot.device, urdf_path=robot.urdf_path,
+                  source_format=robot.source_format)
+        robot.data.memo["lifted"] = L
+    return L
+
+
+# ------------------------------------------------------------------------------------------
+# Charts
+# ------------------------------------------------------------------------------------------
+
+
+def euler_xyz(R: torch.Tensor) -> torch.Tensor:
+    """``(a, b, c)`` with ``R = Rx(a) Ry(b) Rz(c)``, ``(*batch, 3, 3)`` -> ``(*batch, 3)``."""
+    b = torch.atan2(R[..., 0, 2], torch.sqrt(R[..., 0, 0] ** 2 + R[..., 0, 1] ** 2))
+    a = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
+    c = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
+    return torch.stack([a, b, c], -1)
+
+
+def euler_matrix(e: torch.Tensor) -> torch.Tensor:
+    """``Rx(a) Ry(b) Rz(c)`` of ``(*batch, 3)``."""
+    ca, cb, cc = torch.cos(e).unbind(-1)
+    sa, sb, sc = torch.sin(e).unbind(-1)
+    R = torch.stack([cb * cc, -cb * sc, sb,
+                     ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
+                     sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb], -1)
+    return R.reshape(*e.shape[:-1], 3, 3)
+
+
+def to_chart(p0, R0, q):
+    """Floating ``q (..., nq)`` -> lifted ``(..., 6 + n)`` in the chart at ``(p0, R0)``
+    (broadcast against ``q``'s leading axes)."""
+    R = quat_to_matrix(q[..., 3:7])
+    R0t = R0.transpose(-1, -2)
+    t = (R0t @ (q[..., :3] - p0)[..., None])[..., 0]
+    return torch.cat([t, euler_xyz(R0t @ R), q[..., 7:]], -1)
+
+
+def from_chart(p0, R0, quat0, qL):
+    """Lifted ``(..., 6 + n)`` -> floating ``(..., nq)``, the quaternion in ``quat0``'s
+    hemisphere."""
+    p = p0 + (R0 @ qL[..., :3, None])[..., 0]
+    quat = matrix_to_quat(R0 @ euler_matrix(qL[..., 3:6]))
+    quat = torch.where((quat * quat0).sum(-1, keepdim=True) < 0, -quat, quat)
+    return torch.cat([p, quat, qL[..., 6:]], -1)

@@ -147,6 +147,31 @@ class World:
                              "row, in the base frame [m]")
         return self._add(Points(name, p, _radius(f"radius of {what}", radius)))
 
+    def in_frame(self, position, rotation) -> "World":
+        """A new World of the same obstacles expressed in the frame at ``position (3,)``,
+        ``rotation (3, 3)`` (that frame's pose in this world's frame): the world as a robot
+        standing at that pose sees it in its base frame."""
+        p = _array("position", position, (3,))
+        R = _rotation("rotation", rotation)
+        Rt = R.T
+
+        def pt(x):
+            return Rt @ (np.asarray(x, dtype=np.float64) - p)
+
+        out = World()
+        for o in self:
+            if isinstance(o, Box):
+                out.add_box(o.name, pt(o.center), o.size, Rt @ o.rotation)
+            elif isinstance(o, Sphere):
+                out.add_sphere(o.name, pt(o.center), o.radius)
+            elif isinstance(o, Capsule):
+                out.add_capsule(o.name, pt(o.p0), pt(o.p1), o.radius)
+            elif isinstance(o, HalfSpace):
+                out.add_halfspace(o.name, Rt @ o.normal, o.offset - float(o.normal @ p))
+            else:
+                out.add_points(o.name, (o.points - p) @ R, o.radius)
+        return out
+
     def remove(self, name: str) -> "World":
         """Drop the obstacle ``name``."""
         if name not in self._obstacles:

@@ -321,9 +321,8 @@ def test_floating_ik_bad_inputs(g1):
     q0[3:7] = 0
     with pytest.raises(difik.InvalidArgumentError, match="quaternion"):
         difik.ik.solve(g1, {"left_rubber_hand": P}, q0=q0)
-    with pytest.raises(difik.InvalidArgumentError, match="floating"):
-        difik.ik.solve(g1, {"left_rubber_hand": P}, world=difik.World().add_sphere(
-            "s", center=(2, 0, 0), radius=0.1))
+    with pytest.raises(difik.InvalidArgumentError, match="robot.fixed.collision"):
+        g1.collision
     with pytest.raises(difik.ShapeError):
         difik.ik.solve(g1, {"left_rubber_hand": P}, q0=g1.neutral()[:-1])
 
@@ -372,3 +371,74 @@ def test_large_batches_take_the_same_answers_as_single_configurations(g1):
         assert torch.allclose(P[b], g1.frame_poses(q[b]), atol=1e-14)
         Tb, Jb = g1.fk_and_jacobian(q[b], frame=g1.leaves, point=[0.01, 0.02, -0.03])
         assert torch.allclose(T[b], Tb, atol=1e-14) and torch.allclose(J[b], Jb, atol=1e-14)
+
+
+def _moved_world(p, R):
+    """The test world (a floor, a ball, a turned box) in the frame of the base pose (p, R)."""
+    Rt = R.T.numpy()
+    pt = -(R.T @ p).numpy()
+    up = np.array([0.0, 0.0, 1.0])
+    rot = np.array([[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]])
+    return (difik.World()
+            .add_halfspace("floor", normal=Rt @ up, offset=0.05 - up @ p.numpy())
+            .add_sphere("ball", center=Rt @ np.array([0.5, 0.1, 0.4]) + pt, radius=0.08)
+            .add_box("box", center=Rt @ np.array([0.3, -0.3, 0.3]) + pt, size=(0.2, 0.1, 0.3),
+                     rotation=Rt @ rot))
+
+
+def test_floating_distances_are_the_fixed_robots_with_the_world_moved_into_the_base_frame():
+    # The floating robot's spheres posed by its base: self pairs as the fixed robot's, world
+    # pairs as the fixed robot's against the world moved into the base frame (every link checked,
+    # the base moves them all); differentiable in the base pose too.
+    robot = difik.load("panda", floating=True)
+    g = torch.Generator().manual_seed(5)
+    q = robot.neutral().repeat(5, 1)
+    q[:, 7:] = robot.fixed.sample(5, g)
+    q[:, :3] = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.2, 0.3], [0.5, 0.4, -0.1],
+                             [0.0, 0.0, 0.1], [-0.3, 0.2, 0.2]], dtype=torch.float64)
+    quat = torch.randn(5, 4, generator=g, dtype=torch.float64)
+    q[:, 3:7] = quat / quat.norm(dim=-1, keepdim=True)
+    world = _moved_world(torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64))
+    d = difik.collision.distances(robot, q, world=world, self_collision=True)
+    p, R, qj = robot.split(q)
+    for i in range(len(q)):
+        ref = difik.collision.distances(robot.fixed, qj[i], world=_moved_world(p[i], R[i]),
+                                        self_collision=True, include_fixed_links=True)
+        assert ref.pairs == d.pairs
+        torch.testing.assert_close(d.values[i], ref.values, atol=1e-13, rtol=0)
+    assert bool((d.values < 0).any())  # some pairs in contact: the test sees both signs
+    # the one verdict (spheres, then coal on the hulls near contact), the lifted robot's
+    m = difik.collision.min_distance(robot, q, world=world, hulls_below=0.02)
+    assert bool((m >= d.min - 1e-12).all())
+    qg = q.clone().requires_grad_(True)
+    difik.collision.min_distance(robot, qg, world=world).sum().backward()
+    assert bool(torch.isfinite(qg.grad).all()) and float(qg.grad[:, :3].abs().sum()) > 0
+
+
+def test_collision_aware_ik_on_a_floating_robot_keeps_it_above_the_floor():
+    # A floating Panda whose hand is asked 5 cm under a floor its base stands 20 cm above:
+    # the plain solve moves the base and puts links through the floor; the collision-aware
+    # solve is honest (no success in collision), and a target above the floor it reaches clear.
+    robot = difik.load("panda", floating=True)
+    q0 = robot.neutral()
+    q0[7:] = robot.fixed.clamp(torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785],
+                                            dtype=torch.float64))
+    q0[2] = 0.2
+    floor = difik.World().add_halfspace("floor", normal=(0, 0, 1), offset=0.0)
+    assert float(difik.collision.min_distance(robot, q0, world=floor, self_collision=False)) > 0
+    T = robot.fk(q0)
+    low = T.clone()
+    low[2, 3] = -0.05
+    plain = difik.ik.solve(robot, low, q0=q0)
+    assert bool(plain.success)
+    assert float(difik.collision.min_distance(robot, plain.q, world=floor,
+                                              self_collision=False)) < 0
+    aware = difik.ik.solve(robot, low, q0=q0, world=floor)
+    d = difik.collision.min_distance(robot, aware.q, world=floor, self_collision=False,
+                                     hulls_below=0.0)
+    assert not bool(aware.success) or float(d) >= 0
+    assert float(aware.min_distance) == pytest.approx(float(d), abs=1e-9)
+    up = T.clone()
+    up[:3, 3] += torch.tensor([0.1, 0.05, 0.1], dtype=torch.float64)
+    ok = difik.ik.solve(robot, up, q0=q0, world=floor)
+    assert bool(ok.success) and float(ok.min_distance) >= 0

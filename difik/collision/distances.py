@@ -85,6 +85,8 @@ def distances(robot, q, world: World | None = None, self_collision=True,
     Returns:
         :class:`Distances`: ``values (*batch, P)`` [m], ``pairs``, ``min``, ``closest``.
     """
+    if getattr(robot, "floating", False):
+        return _floating_distances(robot, q, world, self_collision, model)
     if model is None:
         model = robot.collision
     elif not isinstance(model, CollisionModel) or model.robot.fingerprint != robot.fingerprint:
@@ -108,6 +110,49 @@ def distances(robot, q, world: World | None = None, self_collision=True,
     n_self = len(names)
     if world is not None and len(world):
         v, wn = model._world_values(X, world, include_fixed_links)
+        values.append(v)
+        names += wn
+    if values:
+        vals = torch.cat(values, -1) if len(values) > 1 else values[0]
+    else:
+        vals = q.new_zeros(*q.shape[:-1], 0)
+    is_world = torch.zeros(len(names), dtype=torch.bool, device=q.device)
+    is_world[n_self:] = True
+    return Distances(vals, names, is_world)
+
+
+def _floating_distances(robot, q, world, self_collision, model):
+    """:func:`distances` of a floating robot: the fixed-base robot's spheres (``robot.fixed``,
+    in the base frame) posed by the base pose of each ``q``; the self pairs' distances are the
+    fixed robot's (rigid motion keeps them), the world's are those of the posed spheres, every
+    link checked (the base moves them all): the fixed robot's distances with the world moved
+    into its base frame."""
+    fixed = robot.fixed
+    if model is None:
+        model = fixed.collision
+    elif not isinstance(model, CollisionModel) or model.robot.fingerprint != fixed.fingerprint:
+        raise InputTypeError("model must be a difik.collision.CollisionModel of robot.fixed "
+                             "(the floating robot's links in its base frame)")
+    q = robot.as_q(q)
+    if world is not None and not isinstance(world, World):
+        raise InputTypeError(f"world must be a difik.World or None, got {type(world).__name__}")
+    check_request(fixed, world, self_collision, include_fixed_links=True, model=model)
+    p, R, qj = robot.split(q)
+    X = model.sphere_positions(qj)  # (*batch, S, 3) in the base frame
+    if self_collision is True:
+        self_p = tuple(self_pairs(fixed, model=model).pairs)
+    elif self_collision is False or self_collision is None:
+        self_p = ()
+    else:
+        self_p = tuple(_check_pairs(model, self_collision))
+    values, names = [], []
+    if self_p:
+        values.append(model._self_values(X, self_p))
+        names += list(self_p)
+    n_self = len(names)
+    if world is not None and len(world):
+        Xw = p[..., None, :] + (R[..., None, :, :] @ X[..., None])[..., 0]
+        v, wn = model._world_values(Xw, world, True)
         values.append(v)
         names += wn
     if values:
@@ -150,6 +195,12 @@ def min_distance(robot, q, world: World | None = None, self_collision=True,
     if q.requires_grad and torch.is_grad_enabled():
         raise InvalidArgumentError("hulls_below= is not differentiable: pass a q that does "
                                    "not require grad (or leave hulls_below=None)")
+    if getattr(robot, "floating", False):  # the lifted robot, its base frame the world's
+        from ..floating import lifted, to_chart
+
+        z = torch.zeros(3, dtype=q.dtype, device=q.device)
+        q = to_chart(z, torch.eye(3, dtype=q.dtype, device=q.device), q)
+        robot = lifted(robot)
     if world is not None and not isinstance(world, World):
         raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
     check_request(robot, world, self_collision)

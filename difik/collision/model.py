@@ -565,6 +565,8 @@ def check_request(robot, world, self_collision, margin: float = 0.0,
     """
     if world is None and not self_collision:
         return
+    if getattr(robot, "floating", False) and model is None:  # its links, all moved by the base
+        robot, include_fixed_links = robot.fixed, True
     model = robot.collision if model is None else model
     if world is not None and len(world):
         if not any(model.moving[n] or include_fixed_links for n in model.links):

@@ -240,7 +240,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         from . import floating
 
         return floating.solve(solve_casadi, robot, target, q0, q_ref, options, kind=kind,
-                              rotation=rotation, weights=weights)
+                              rotation=rotation, weights=weights, world=world,
+                              self_collision=self_collision, margin=margin)
     opt = options if options is not None else CasadiOptions()
     if not isinstance(opt, CasadiOptions):
         raise InputTypeError(f"options must be a CasadiOptions, got {type(opt).__name__}")

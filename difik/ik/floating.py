@@ -19,129 +19,11 @@ from the start); turns of the base beyond that in one call are solved again from
 
 from __future__ import annotations
 
-import dataclasses
-import math
-
 import numpy as np
 import torch
 
 from ..errors import InvalidArgumentError, ShapeError
-from ..floating import matrix_to_quat, quat_to_matrix
-
-#: virtual coordinates of the lifted robot, before the tree's
-LIFT_COORDS = ("base_tx", "base_ty", "base_tz", "base_rx", "base_ry", "base_rz")
-WORLD_FRAME = "difik_floating_world"
-
-
-def _rot_y(deg):
-    a = math.radians(deg)
-    c, s = round(math.cos(a)), round(math.sin(a))
-    return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1]], dtype=np.float64)
-
-
-def _rot_x(deg):
-    a = math.radians(deg)
-    c, s = round(math.cos(a)), round(math.sin(a))
-    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]], dtype=np.float64)
-
-
-def lifted_tree(tree):
-    """The :class:`difik.urdf.TreeSpec` of ``tree`` on the six virtual joints."""
-    A = {"x": _rot_y(90), "y": _rot_x(-90), "z": np.eye(4)}  # each takes z onto its axis
-    axes = "xyzxyz"
-    P, prev = [], np.eye(4)
-    for a in axes:
-        P.append(prev.T @ A[a])
-        prev = A[a]
-    # prev is A["z"] = I: the tree's joints and base frames hang off the last one unchanged.
-    n6 = 6
-    parent = np.concatenate([np.arange(-1, 5), np.where(tree.joint_parent < 0, 5,
-                                                        tree.joint_parent + n6)])
-    frame_joint = np.where(tree.frame_joint < 0, 5, tree.frame_joint + n6)
-    mass = None if tree.frame_mass is None else np.concatenate([[0.0], tree.frame_mass])
-    com = None if tree.frame_com is None else np.concatenate([np.zeros((1, 3)), tree.frame_com])
-    inf = np.full(6, np.inf)
-    return dataclasses.replace(
-        tree,
-        base=WORLD_FRAME,
-        coord_names=LIFT_COORDS + tuple(tree.coord_names),
-        coord_types=("prismatic",) * 3 + ("revolute",) * 3 + tuple(tree.coord_types),
-        lower=np.concatenate([-inf, tree.lower]),
-        upper=np.concatenate([inf, tree.upper]),
-        joint_names=LIFT_COORDS + tuple(tree.joint_names),
-        joint_types=("prismatic",) * 3 + ("revolute",) * 3 + tuple(tree.joint_types),
-        joint_parent=parent.astype(tree.joint_parent.dtype),
-        joint_level=np.concatenate([np.arange(1, 7), tree.joint_level + n6]).astype(
-            tree.joint_level.dtype),
-        joint_P=np.concatenate([np.stack(P), tree.joint_P]),
-        joint_coord=np.concatenate([np.arange(6), tree.joint_coord + n6]).astype(
-            tree.joint_coord.dtype),
-        joint_scale=np.concatenate([np.ones(6), tree.joint_scale]),
-        joint_offset=np.concatenate([np.zeros(6), tree.joint_offset]),
-        frame_names=(WORLD_FRAME,) + tuple(tree.frame_names),
-        frame_parent=np.concatenate([[-1], np.where(tree.frame_parent < 0, 0,
-                                                    tree.frame_parent + 1)]).astype(
-            tree.frame_parent.dtype),
-        frame_joint=np.concatenate([[-1], frame_joint]).astype(tree.frame_joint.dtype),
-        frame_offset=np.concatenate([np.eye(4)[None], tree.frame_offset]),
-        velocity=None if tree.velocity is None else np.concatenate([inf, tree.velocity]),
-        frame_mass=mass, frame_com=com)
-
-
-def lifted(robot):
-    """The fixed-base robot the solvers see for the floating ``robot`` (cached on it)."""
-    L = robot.data.memo.get("lifted")
-    if L is None:
-        from ..robot import Robot
-
-        assert len(robot.tree.frame_names) + 1 == len(lifted_tree(robot.tree).frame_names)
-        L = Robot(tree=lifted_tree(robot.tree), urdf=robot.urdf, name=robot.name + " (lifted)",
-                  dtype=robot.dtype, device=robot.device, urdf_path=robot.urdf_path,
-                  source_format=robot.source_format)
-        robot.data.memo["lifted"] = L
-    return L
-
-
-# ------------------------------------------------------------------------------------------
-# Charts
-# ------------------------------------------------------------------------------------------
-
-
-def euler_xyz(R: torch.Tensor) -> torch.Tensor:
-    """``(a, b, c)`` with ``R = Rx(a) Ry(b) Rz(c)``, ``(*batch, 3, 3)`` -> ``(*batch, 3)``."""
-    b = torch.atan2(R[..., 0, 2], torch.sqrt(R[..., 0, 0] ** 2 + R[..., 0, 1] ** 2))
-    a = torch.atan2(-R[..., 1, 2], R[..., 2, 2])
-    c = torch.atan2(-R[..., 0, 1], R[..., 0, 0])
-    return torch.stack([a, b, c], -1)
-
-
-def euler_matrix(e: torch.Tensor) -> torch.Tensor:
-    """``Rx(a) Ry(b) Rz(c)`` of ``(*batch, 3)``."""
-    ca, cb, cc = torch.cos(e).unbind(-1)
-    sa, sb, sc = torch.sin(e).unbind(-1)
-    R = torch.stack([cb * cc, -cb * sc, sb,
-                     ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
-                     sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb], -1)
-    return R.reshape(*e.shape[:-1], 3, 3)
-
-
-def to_chart(p0, R0, q):
-    """Floating ``q (..., nq)`` -> lifted ``(..., 6 + n)`` in the chart at ``(p0, R0)``
-    (broadcast against ``q``'s leading axes)."""
-    R = quat_to_matrix(q[..., 3:7])
-    R0t = R0.transpose(-1, -2)
-    t = (R0t @ (q[..., :3] - p0)[..., None])[..., 0]
-    return torch.cat([t, euler_xyz(R0t @ R), q[..., 7:]], -1)
-
-
-def from_chart(p0, R0, quat0, qL):
-    """Lifted ``(..., 6 + n)`` -> floating ``(..., nq)``, the quaternion in ``quat0``'s
-    hemisphere."""
-    p = p0 + (R0 @ qL[..., :3, None])[..., 0]
-    quat = matrix_to_quat(R0 @ euler_matrix(qL[..., 3:6]))
-    quat = torch.where((quat * quat0).sum(-1, keepdim=True) < 0, -quat, quat)
-    return torch.cat([p, quat, qL[..., 6:]], -1)
-
+from ..floating import from_chart, lifted, quat_to_matrix, to_chart
 
 def _target_in_chart(value, p0, R0, kind_hint):
     """A pose ``(*b, 4, 4)`` or a position ``(*b, 3)`` in the chart's frame (the base pose's
@@ -220,16 +102,21 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
           self_collision=False, **kwargs):
     """``solver(lifted, ...)`` for the floating ``robot`` (``solver`` is
     :func:`difik.ik.solve` or :func:`difik.ik.solve_casadi`), its answers on the free flyer."""
-    if world is not None or self_collision:
-        raise InvalidArgumentError(
-            "collision-aware IK (world=, self_collision=) does not support floating-base robots "
-            "yet: fix the base (difik.load(..., floating=False)) for collision checks")
     L = lifted(robot)
     batch = _batch_of(target)
     p0, R0, quat0 = _chart(robot, q0, q_ref, batch)
     if isinstance(target, dict) and "com_xy" in target:
         # The horizontal projection stays horizontal in a chart that turns about z alone.
         R0 = _yaw_only(R0)
+    collide = {}
+    if world is not None or self_collision:
+        # the obstacles in the chart's frame: one chart for the batch (its first start's)
+        if p0.dim() > 1:
+            p0, R0, quat0 = (p0.reshape(-1, 3)[0], R0.reshape(-1, 3, 3)[0],
+                             quat0.reshape(-1, 4)[0])
+        collide = dict(world=None if world is None else world.in_frame(
+            p0.detach().cpu().double().numpy(), R0.detach().cpu().double().numpy()),
+            self_collision=self_collision)
     tgt = _map_targets(target, p0, R0, kind)
     if q0 is not None:
         q0_ = robot.as_q(q0, "q0")
@@ -242,12 +129,12 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
     else:  # q_ref alone: random seeds, the base at q_ref's (the chart's origin)
         qL0 = None
     qLr = None if q_ref is None else to_chart(p0, R0, robot.as_q(q_ref, "q_ref"))
-    res = solver(L, tgt, qL0, qLr, *args, kind=kind, **kwargs)
+    res = solver(L, tgt, qL0, qLr, *args, kind=kind, **collide, **kwargs)
     q = from_chart(p0, R0, quat0, res.q)
     # One more round from the answer (a fresh chart) where the chart's pitch neared +-90 deg.
     pitch = res.q[..., 4].detach().abs()
     redo = ~res.success & (pitch > 1.2)
-    if bool(redo.any()) and not torch.is_grad_enabled():
+    if bool(redo.any()) and not torch.is_grad_enabled() and not collide:
         res2 = solve(solver, robot, target, q.detach(), None, *args, kind=kind, **kwargs)
         better = res2.success | ~res.success
         q = torch.where(redo[..., None] & better[..., None], res2.q, q)
