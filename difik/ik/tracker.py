@@ -73,6 +73,8 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
 from .. import jit
+from . import com
+from .tracker_floating import FloatingState
 from .problem import check_frames, judge, layout_of, pack_targets
 from .result import IKResult
 from .sx import _FLOOR, _MU_MAX, _MU_MIN, frame_kinematics
@@ -166,7 +168,8 @@ class _TickSX:
         vdt = tr._vdt
         rw = float(opt.rot_weight)
         alpha = min(1.0, opt.posture_gain * tr.dt)
-        margin = [opt.limit_margin * (hi[c] - lo[c]) for c in range(n)]
+        margin = [opt.limit_margin * (hi[c] - lo[c]) if math.isfinite(hi[c] - lo[c]) else 0.0
+                  for c in range(n)]  # (a free coordinate, a lifted base: no margin)
         floor = _FLOOR
         tiny = float(np.finfo(np.float64).tiny)
         two_pi = 2.0 * math.pi
@@ -342,9 +345,11 @@ class _Program:
         ca, X, q_prev, tgt, post, push = sx.ca, sx.X, sx.q_prev, sx.tgt, sx.post, sx.push
         ins = [X, q_prev, tgt, post, push]
         self.width = n + 3 + 2 * F
-        self.fn = {"tick": ca.Function("tracker_tick", ins, [sx.block(1, True)]),
-                   "more": ca.Function("tracker_more", ins, [sx.block(1, False)]),
-                   "rows": ca.Function("tracker_rows", ins, [sx.rows()])}
+        # dense outputs: a structural zero (a joint that moves no target, the centre of mass's
+        # height in "com_xy") must still take its place in the numpy buffer
+        self.fn = {"tick": ca.Function("tracker_tick", ins, [ca.densify(sx.block(1, True))]),
+                   "more": ca.Function("tracker_more", ins, [ca.densify(sx.block(1, False))]),
+                   "rows": ca.Function("tracker_rows", ins, [ca.densify(sx.rows())])}
         self.m = sx.m
         self.X = np.zeros(n + 1)
         self.q_prev = np.zeros(n)
@@ -555,11 +560,19 @@ class Tracker:
         if not isinstance(robot, Robot):
             raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                                  f"{type(robot).__name__}")
-        if robot.floating:
-            raise InvalidArgumentError(
-                "the Tracker does not support floating-base robots yet (its velocity box and "
-                "posture pull are written for joint coordinates): use difik.ik.solve(robot, T, "
-                "q0=q_prev) per step, or fix the base (difik.load(..., floating=False))")
+        if robot.floating:  # the lifted robot's Tracker, in a chart at each tick's base pose
+            def make(L, q0_L, dt_, q_ref_L, v, kw):
+                return Tracker(L, q0_L, dt_, q_ref_L, velocity_limits=v, **kw)
+
+            self._floating = FloatingState(
+                make, robot, q0, dt, q_ref, velocity_limits, world,
+                dict(rotation=rotation, weights=weights, self_collision=self_collision,
+                     margin=margin, options=options, **overrides))
+            self.robot, self.dt = robot, float(dt)
+            self.options = self._floating.inner.options
+            self.velocity_limits = self._floating.inner.velocity_limits
+            return
+        self._floating = None
         from .problem import resolve_options
 
         opt = resolve_options(options, TrackerOptions(), overrides, "Tracker")
@@ -608,11 +621,15 @@ class Tracker:
     @property
     def q(self) -> torch.Tensor:
         """``(dof,)`` the current configuration (the last answer)."""
+        if self._floating is not None:
+            return self._floating.q.to(dtype=self.robot.dtype, device=self.robot.device)
         return self._out(self._q)
 
     def reset(self, q0, q_ref=None, *, posture=None):
         """Start again from ``q0`` (and a new ``q_ref``, default: keep it)."""
         q_ref = _renamed(q_ref, posture, "Tracker.reset(posture=)", "q_ref=")
+        if self._floating is not None:
+            return self._floating.reset(q0, q_ref)
         self._q = self._clamp(self._vector(q0, "q0"))
         self._box_wait = 0
         if q_ref is not None:
@@ -620,6 +637,8 @@ class Tracker:
 
     def set_q_ref(self, q_ref):
         """Relax towards ``q_ref (dof,)`` from now on."""
+        if self._floating is not None:
+            return self._floating.set_q_ref(q_ref)
         self.q_ref = self._vector(q_ref, "q_ref")
 
     def set_posture(self, posture):
@@ -686,14 +705,15 @@ class Tracker:
                     "robot.frames (e.g. its leaves: " + ", ".join(robot.leaves[:4]) + ")")
             frames = (robot.ee,)
             items = [target]
-        arrays = [self._target_array(t, f if isinstance(target, dict) else None)
+        arrays = [self._com_array(t, f) if isinstance(target, dict) and com.is_com(robot, f)
+                  else self._target_array(t, f if isinstance(target, dict) else None)
                   for t, f in zip(items, frames)]
         kinds = tuple("pose" if a.shape == (4, 4) else "position" for a in arrays)
         key = (frames, kinds)
         prog = self._programs.get(key)
         if prog is None:
             if isinstance(target, dict):
-                check_frames(robot, frames, com_ok=False)
+                check_frames(robot, frames)
             lay = layout_of(frames if isinstance(target, dict) else None, kinds, self._rotation,
                             self._weights)
             prog = self._programs[key] = _Program(self, list(frames), kinds, list(lay.best),
@@ -702,6 +722,17 @@ class Tracker:
             self._last = (prog, arrays[0].shape)
         pack_targets(arrays, prog.tgt)
         return prog
+
+    def _com_array(self, t, frame):
+        """A centre-of-mass target as a float64 ``(3,)`` position (``"com_xy"``: ``(2,)`` padded
+        with a zero height, which its task's zero row matches)."""
+        if isinstance(t, np.ndarray) and t.dtype == np.float64 and t.shape == (
+                2 if frame == com.COM_XY else 3,) and np.isfinite(t).all():
+            return np.append(t, 0.0) if frame == com.COM_XY else t
+        tt = com.as_target(t, frame, torch.float64, torch.device("cpu"))
+        if tt.dim() != 1:
+            raise ShapeError(f"target[{frame!r}]", tuple(tt.shape), "one target per step")
+        return tt.numpy()
 
     def _target_array(self, t, frame):
         """A validated float64 ``(4, 4)`` or ``(3,)`` array of one target (plain-Python checks
@@ -736,6 +767,8 @@ class Tracker:
         """One control tick towards ``target`` (pose ``(4, 4)``, position ``(3,)`` or a dict of
         frames); returns the :class:`IKResult` of the new configuration, which becomes the
         state."""
+        if self._floating is not None:
+            return self._floating.step(target)
         t0 = time.perf_counter()
         prog = self._program(target)
         n, F = self.robot.dof, prog.F
