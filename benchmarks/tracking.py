@@ -1,6 +1,6 @@
 """Tracking benchmark: difik.ik.Tracker beside pink (Pinocchio's differential IK), one run.
 
-    python benchmarks/tracking.py [--sections circle replays so101 baxter] [--laps 6]
+    python benchmarks/tracking.py [--sections circle replays so101 baxter humanoid] [--laps 6]
                                   [--no-pink] [--json out.json]
 
 Every section feeds the same targets to difik and to pink (``pin-pink`` with ``daqp``, a
@@ -19,6 +19,11 @@ benchmark-only dependency: ``pip install pin-pink daqp``), one control tick at a
   position reached at every tick, the rotation error that remains.
 - ``baxter``: both Baxter grippers on mirrored circles (a dict target), beside the left gripper
   alone.
+- ``humanoid``: the G1 on a free flyer, standing: both feet held as poses, the CoM's horizontal
+  projection held, the left hand on a 5 cm circle; the Tracker beside pink (``PinkHumanoid``: a
+  free-flyer model, frame tasks, a CoM task on x and y, a posture task, configuration and
+  velocity limits); then a whole-body ``solve`` (feet poses, both hands' positions, ``com_xy``,
+  ``q0 = q_ref`` = standing) beside a Panda pose call.
 
 Times are wall-clock medians on this machine (shared: run twice when a figure matters).
 """
@@ -287,6 +292,137 @@ def section_baxter(use_pink, laps=2):
 # ------------------------------------------------------------------------------------------------
 
 
+class PinkHumanoid:
+    """pink on a floating robot: a Pinocchio model of its URDF on a free flyer (reduced to
+    difik's joints), frame tasks for the feet (pose) and a hand (position), a CoM task on its
+    horizontal projection, a small posture task, configuration and velocity limits."""
+
+    def __init__(self, robot, feet, hand, q0, posture_cost=1e-3):
+        import pinocchio as pin
+        import pink
+        from pink.limits import ConfigurationLimit, VelocityLimit
+        from pink.tasks import ComTask, FrameTask, PostureTask
+
+        from difik.urdf import quiet
+
+        self.pin, self.pink = pin, pink
+        with quiet():
+            full = pin.buildModelFromXML(robot.urdf, pin.JointModelFreeFlyer())
+        keep = set(robot.fixed.joint_names)
+        lock = [j for j in range(2, full.njoints) if full.names[j] not in keep]
+        self.model = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full
+        self.idx = [self.model.joints[self.model.getJointId(n)].idx_q
+                    for n in robot.fixed.joint_names]
+        self.data = self.model.createData()
+        q = pin.neutral(self.model)
+        q[:7] = q0[:7].numpy()
+        q[self.idx] = q0[7:].numpy()
+        self.conf = pink.Configuration(self.model, self.data, q)
+        self.feet = {f: FrameTask(f, position_cost=1.0, orientation_cost=1.0) for f in feet}
+        self.hand = FrameTask(hand, position_cost=1.0, orientation_cost=0.0)
+        self.com = ComTask(cost=[1.0, 1.0, 0.0])
+        self.posture = PostureTask(cost=posture_cost)
+        self.posture.set_target(q)
+        self.limits = [ConfigurationLimit(self.model), VelocityLimit(self.model)]
+
+    def q_difik(self):
+        q = self.conf.q
+        return torch.from_numpy(np.concatenate([q[:7], q[self.idx]]))
+
+    def run(self, foot_T: dict, hand_p, com_xy, dt):
+        pin = self.pin
+        tasks = list(self.feet.values()) + [self.hand, self.com, self.posture]
+        for f, T in foot_T.items():
+            T = T.numpy()
+            self.feet[f].set_target(pin.SE3(T[:3, :3], T[:3, 3]))
+        Q, times = [], []
+        for p in hand_p.numpy():
+            t0 = time.perf_counter()
+            self.hand.set_target(pin.SE3(np.eye(3), p))
+            self.com.set_target(np.array([com_xy[0], com_xy[1], 0.0]))
+            v = self.pink.solve_ik(self.conf, tasks, dt, solver="daqp", limits=self.limits)
+            self.conf.integrate_inplace(v, dt)
+            times.append(time.perf_counter() - t0)
+            Q.append(self.q_difik())
+        return torch.stack(Q), times
+
+
+def humanoid_judge(robot, Q, feet_T, hand, hand_p, com_xy, q0, dt, times):
+    pos, rot = [], []
+    for f, T in feet_T.items():
+        P = robot.fk(Q, frame=f)
+        pos.append((P[:, :3, 3] - T[:3, 3]).norm(dim=-1))
+        rot.append(difik.geometry.rotation_error(T[:3, :3].expand(len(Q), 3, 3), P[:, :3, :3]))
+    hand_err = (robot.fk(Q, frame=hand)[:, :3, 3] - hand_p).norm(dim=-1)
+    com_err = (robot.com(Q)[:, :2] - com_xy).norm(dim=-1)
+    feet_pos, feet_rot = torch.stack(pos).amax(0), torch.stack(rot).amax(0)
+    ok = (feet_pos <= TOL[0]) & (feet_rot <= TOL[1]) & (hand_err <= TOL[0]) & (com_err <= TOL[0])
+    prev = torch.cat([q0[None], Q[:-1]])
+    vj = ((Q[:, 7:] - prev[:, 7:]).abs() / dt / robot.velocity_limits[6:]).max()
+    return {"ticks": len(Q), "ok": float(ok.double().mean()), "max_hand_err": float(hand_err.max()),
+            "max_feet_err": float(feet_pos.max()), "max_com_err": float(com_err.max()),
+            "velocity_ratio": float(vj), "ms_median": 1e3 * float(np.median(times))}
+
+
+def section_humanoid(use_pink, laps=2, ticks_per_lap=200, dt=0.01):
+    """The G1 standing: both feet held (poses), the CoM's projection held, the left hand on a
+    5 cm circle; the Tracker beside pink; then a whole-body single call beside a Panda call."""
+    robot = difik.load("g1", floating=True)
+    q0 = robot.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hand = "left_rubber_hand"
+    P = robot.fk(q0, frame=feet + [hand])
+    c = robot.com(q0)[:2]
+    a = 2 * math.pi * torch.arange(laps * ticks_per_lap, dtype=torch.float64) / ticks_per_lap
+    hand_p = P[2, :3, 3] + torch.stack([torch.zeros_like(a), 0.05 * torch.sin(a),
+                                        0.05 * (1 - torch.cos(a))], -1)
+    feet_T = {f: P[i] for i, f in enumerate(feet)}
+    rows = {}
+    tr = ik.Tracker(robot, q0=q0, dt=dt)
+    t0 = time.perf_counter()
+    tr.step({**feet_T, hand: hand_p[0], "com_xy": c})  # the layout's program, compiled once
+    first_s = time.perf_counter() - t0
+    tr.reset(q0)
+    Q, times = [], []
+    for p in hand_p:
+        t0 = time.perf_counter()
+        res = tr.step({**feet_T, hand: p, "com_xy": c})
+        times.append(time.perf_counter() - t0)
+        Q.append(res.q)
+    rows["difik Tracker"] = humanoid_judge(robot, torch.stack(Q), feet_T, hand, hand_p, c, q0,
+                                           dt, times)
+    rows["difik Tracker"]["first_tick_s"] = first_s
+    if use_pink:
+        Qp, tp = PinkHumanoid(robot, feet, hand, q0).run(feet_T, hand_p, c, dt)
+        rows["pink (daqp)"] = humanoid_judge(robot, Qp, feet_T, hand, hand_p, c, q0, dt, tp)
+    # the whole-body single call: feet poses, hand positions, com_xy, q0 = q_ref = standing
+    hands = ["left_rubber_hand", "right_rubber_hand"]
+    Ph = robot.fk(q0, frame=hands)[:, :3, 3]
+    g = torch.Generator().manual_seed(0)
+    calls, ok = [], []
+    panda = difik.load("panda")
+    Tp = panda.fk(panda.sample(30, g))
+    ik.solve(panda, Tp[0])
+    tgt0 = {**feet_T, hands[0]: Ph[0], hands[1]: Ph[1], "com_xy": c}
+    ik.solve(robot, tgt0, q0=q0, q_ref=q0)  # compiled once
+    for k in range(30):
+        off = 0.1 * (torch.rand(2, 3, generator=g, dtype=torch.float64) - 0.5)
+        tgt = {**feet_T, hands[0]: Ph[0] + off[0], hands[1]: Ph[1] + off[1], "com_xy": c}
+        t0 = time.perf_counter()
+        r = ik.solve(robot, tgt, q0=q0, q_ref=q0)
+        calls.append(time.perf_counter() - t0)
+        ok.append(bool(r.success))
+    pc = []
+    for k in range(30):
+        t0 = time.perf_counter()
+        ik.solve(panda, Tp[k])
+        pc.append(time.perf_counter() - t0)
+    rows["_whole_body"] = {"ms_median": 1e3 * float(np.median(calls)),
+                           "panda_ms_median": 1e3 * float(np.median(pc)),
+                           "success": float(np.mean(ok))}
+    return rows
+
+
 def table(rows: dict, judged=True):
     head = (f"  {'':36s} {'ticks ok':>9s} {'max pos err':>12s} {'max rot err':>12s} "
             f"{'v / v_max':>10s} {'drift':>9s} {'ms/tick':>8s}")
@@ -300,8 +436,9 @@ def table(rows: dict, judged=True):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sections", nargs="+", default=["circle", "replays", "so101", "baxter"],
-                    choices=["circle", "replays", "so101", "baxter"])
+    ap.add_argument("--sections", nargs="+",
+                    default=["circle", "replays", "so101", "baxter", "humanoid"],
+                    choices=["circle", "replays", "so101", "baxter", "humanoid"])
     ap.add_argument("--laps", type=int, default=6, help="laps of the Panda circle")
     ap.add_argument("--no-pink", action="store_true", help="difik alone")
     ap.add_argument("--json", help="write the figures here")
@@ -312,7 +449,7 @@ def main(argv=None):
         try:
             import daqp  # noqa: F401
             import pink  # noqa: F401
-        except ImportError:
+        except ImportError:  # pragma: no cover
             print("pink is not installed (pip install pin-pink daqp): difik alone")
             use_pink = False
     print(f"difik tracking benchmark: torch {torch.__version__}, {platform.processor() or ''} "
@@ -333,6 +470,35 @@ def main(argv=None):
             ratio = d["ms_median"] / p["ms_median"]
             goals += [(f"median time per tick <= pink's (ratio {ratio:.2f})", ratio <= 1),
                       (f"stretch: <= 1/3 of pink's (ratio {ratio:.2f})", ratio <= 1 / 3)]
+        for g, ok in goals:
+            print(f"    [{'met' if ok else 'NOT met'}] {g}")
+        print()
+    if "humanoid" in args.sections:
+        rows = report["humanoid"] = section_humanoid(use_pink)
+        print("G1 on a free flyer, standing: both feet held (poses), the CoM's projection held, "
+              "the left hand on a 5 cm circle (2 s a lap, 100 Hz, 2 laps); a tick is ok when "
+              "feet, hand and CoM are within 1e-5 m (feet 1e-4 rad)")
+        print(f"  {'':20s} {'ticks ok':>9s} {'hand err':>10s} {'feet err':>10s} {'CoM err':>10s} "
+              f"{'v / v_max':>10s} {'ms/tick':>8s}")
+        for name, r in rows.items():
+            if name.startswith("_"):
+                continue
+            print(f"  {name:20s} {100 * r['ok']:8.2f}% {r['max_hand_err']:10.2e} "
+                  f"{r['max_feet_err']:10.2e} {r['max_com_err']:10.2e} "
+                  f"{r['velocity_ratio']:10.3f} {r['ms_median']:8.3f}")
+        d = rows["difik Tracker"]
+        print(f"  the Tracker's first tick (its program compiled): {d['first_tick_s']:.2f} s")
+        goals = [("ticks exact >= 99.9%", d["ok"] >= 0.999),
+                 ("every step within the velocity limits", d["velocity_ratio"] <= 1 + 1e-9)]
+        if "pink (daqp)" in rows:
+            ratio = d["ms_median"] / rows["pink (daqp)"]["ms_median"]
+            goals.append((f"median tick <= pink's (ratio {ratio:.2f})", ratio <= 1))
+        wb = rows["_whole_body"]
+        ratio = wb["ms_median"] / wb["panda_ms_median"]
+        print(f"  whole-body call (feet poses, both hands' positions, com_xy, q0 = q_ref = "
+              f"standing): {wb['ms_median']:.2f} ms median, {100 * wb['success']:.0f}% success; "
+              f"a Panda pose call {wb['panda_ms_median']:.3f} ms ({ratio:.1f}x)")
+        goals.append((f"whole-body call <= 20x a Panda call ({ratio:.1f}x)", ratio <= 20))
         for g, ok in goals:
             print(f"    [{'met' if ok else 'NOT met'}] {g}")
         print()

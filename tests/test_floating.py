@@ -338,9 +338,43 @@ def test_casadi_moves_the_floating_base_too():
     assert torch.allclose(res.q[:, 3:7].norm(dim=-1), torch.ones(2, dtype=torch.float64))
 
 
-def test_the_tracker_refuses_a_floating_robot_clearly(g1):
-    with pytest.raises(difik.InvalidArgumentError, match="floating"):
-        difik.ik.Tracker(g1, g1.neutral())
+def test_the_tracker_on_a_floating_robot_holds_feet_and_com_while_a_hand_moves(g1):
+    # Feet held as poses, the CoM's projection held, the left hand on a circle: every tick
+    # exact (recomputed by FK here), the joints inside their velocity limits, the base on the
+    # manifold (unit quaternion), and each tick's answer a solution solve also accepts.
+    q0 = g1.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hand = "left_rubber_hand"
+    P = g1.fk(q0, frame=feet + [hand])
+    c = g1.com(q0)[:2]
+    dt = 0.01
+    tr = difik.ik.Tracker(g1, q0=q0, dt=dt)
+    q_prev = q0
+    vmax = g1.velocity_limits[6:]
+    for k in range(60):
+        a = 2 * math.pi * k / 60
+        p_hand = P[2, :3, 3] + torch.tensor([0.0, 0.05 * math.sin(a), 0.05 * (1 - math.cos(a))],
+                                            dtype=torch.float64)
+        tgt = {feet[0]: P[0], feet[1]: P[1], hand: p_hand, "com_xy": c}
+        res = tr.step(tgt)
+        q = res.q
+        assert bool(res.success), k
+        for i, f in enumerate(feet):
+            p_err, r_err = difik.geometry.pose_errors(P[i], g1.fk(q, frame=f))
+            assert float(p_err) <= 1e-5 and float(r_err) <= 1e-4
+        assert float((g1.fk(q, frame=hand)[:3, 3] - p_hand).norm()) <= 1e-5
+        assert float((g1.com(q)[:2] - c).norm()) <= 1e-5
+        assert float(q[3:7].norm()) == pytest.approx(1.0, abs=1e-12)
+        assert bool(((q[7:] - q_prev[7:]).abs() <= vmax * dt + 1e-12).all())
+        q_prev = q
+    check = difik.ik.solve(g1, tgt, q0=q, num_seeds=0, max_iterations=1)
+    assert bool(check.success)
+    tr.reset(q0)
+    assert torch.equal(tr.q, q0)
+    with pytest.raises(difik.InvalidArgumentError, match="world"):
+        difik.ik.Tracker(g1, q0, world=difik.World().add_halfspace("floor", (0, 0, 1), 0.0))
+    with pytest.raises(difik.ShapeError, match="nv|twist"):
+        difik.ik.Tracker(g1, q0, velocity_limits=torch.ones(g1.nq))
 
 
 @pytest.mark.parametrize("name", ["g1", "talos"])

@@ -403,78 +403,112 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
     Q_dp = _dp(path, C, ok, q0_t)
     path.soft = _out_of_reach(r64, path, C, ok, generator)
     # 3. the whole path at once (IPOPT), from the programme's path
-    nlp = path_nlp.build(r64, path.layout, path.N, q0_t is not None, opt.tol,
-                         opt.max_iterations)
-    weights_c = ((float(dt_t.mean()) / dt_t) ** 2).numpy()
-
-    def run(X0, soft):
-        return nlp.solve(X0, path.packed(), soft.numpy(), weights_c,
-                         None if q0_t is None else q0_t.numpy(),
-                         None if q_ref_t is None else q_ref_t.numpy(),
-                         opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight,
-                         path.lo.numpy(), path.hi.numpy(), path.vdt.numpy(), path.margin)
-
+    run = _Run(r64, path, opt, q0_t, q_ref_t, dt_t)
     Q, status, its, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
     path.soft_used = path.soft.clone()
     Q = torch.from_numpy(Q)
     res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
-    if measure is not None:
-        # clearance: constraints on the (waypoint, pair)s the spheres put near, added until
-        # the answer is clear (from the programme's path, whose candidates are clear)
-        sel = {}
-        for _ in range(3):
-            if not bool((res.min_distance < path.margin).any()):
-                break
-            new = _near_pairs(r64, path, (Q, Q_dp), world, self_collision)
-            grown = False
-            for k, (sp, wp) in new.items():
-                old_sp, old_wp = sel.get(k, (set(), set()))
-                if not (sp <= old_sp and wp <= old_wp):
-                    sel[k] = (old_sp | sp, old_wp | wp)
-                    grown = True
-            if not grown:
-                break
-            nlp = path_nlp.build(r64, path.layout, path.N, q0_t is not None, opt.tol,
-                                 opt.max_iterations, world=world, clear_sel=[
-                                     (k, sorted(sp), sorted(wp)) for k, (sp, wp) in
-                                     sorted(sel.items())])
-            Qn, status, k_it, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
-            its += k_it
-            Q = torch.from_numpy(Qn)
-            res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
-    if res.fraction < 1:
-        # 4. honest when the path cannot be followed: the waypoints from the first failure on
-        # become least-squares terms (the path as close as the limits let it come, no jump);
-        # where even that prefix is infeasible, an earlier one
-        alt = _verdict(r64, robot, problem, path, Q_dp, measure, 0, t_start)
-        best = max((res, Q, status), (alt, Q_dp, "dynamic programme (IPOPT: " + status + ")"),
-                   key=lambda r: (r[0].fraction, int(r[0].success.sum())))
-        j = best[0].first_failure
-        for _ in range(4):
-            soft = path.soft | (torch.arange(path.N) >= j)
-            Qs, st, k, lg, lx = run(best[1].numpy(), soft)
-            its += k
-            Qs = torch.from_numpy(Qs)
-            rs = _verdict(r64, robot, problem, path, Qs, measure, its, t_start)
-            if st in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-                best = (rs, Qs, st + f" (from waypoint {j} on: least squares)")
-                lam_g, lam_x, path.soft_used = lg, lx, soft
-                break
-            j = max(0, j - max(1, path.N // 8))
-        res, Q, status = best
-        if status.startswith("dynamic"):
-            path.soft_used = None
+    if measure is not None:  # 4. clearance where the spheres come near, until clear
+        Q, res, status, lam_g, lam_x, its = _clearance_stage(
+            r64, robot, problem, path, run, Q, Q_dp, res, measure, world, self_collision, its,
+            t_start, (status, lam_g, lam_x))
+    if res.fraction < 1:  # 5. honest when the path cannot be followed
+        res, Q, status, lam_g, lam_x, its = _honest(r64, robot, problem, path, run, res, Q,
+                                                    Q_dp, status, measure, its, t_start,
+                                                    (lam_g, lam_x))
     res.extra.update(status=status, start=Q_dp)
     if torch.is_grad_enabled() and path.soft_used is not None and status.startswith(
             ("Solve_Succeeded", "Solved_To_Acceptable")):
-        p = nlp.params(path.packed(), path.soft_used.numpy(), weights_c,
-                       None if q0_t is None else q0_t.numpy(),
-                       None if q_ref_t is None else q_ref_t.numpy(),
-                       opt.ref_weight if q_ref_t is not None else 0.0, opt.rotation_weight)
-        info = (nlp, Q.numpy().reshape(-1).copy(), p, lam_g, lam_x, path.soft_used.numpy())
+        info = (run.nlp, Q.numpy().reshape(-1).copy(), run.params(path.soft_used), lam_g,
+                lam_x, path.soft_used.numpy())
         res.q = _attach(path, res.q, info)
     res.time_s = time.perf_counter() - t_start
     return res
+
+
+class _Run:
+    """IPOPT on the path's NLP (:mod:`difik.ik.path_nlp`) from a start, with a set of
+    waypoints relaxed to least squares."""
+
+    def __init__(self, r64, path, opt, q0, q_ref, dt):
+        self.r64, self.path, self.opt, self.q0, self.q_ref = r64, path, opt, q0, q_ref
+        self.nlp = path_nlp.build(r64, path.layout, path.N, q0 is not None, opt.tol,
+                                  opt.max_iterations)
+        self.c = ((float(dt.mean()) / dt) ** 2).numpy()
+
+    def _args(self, soft):
+        opt = self.opt
+        return (self.path.packed(), soft.numpy(), self.c,
+                None if self.q0 is None else self.q0.numpy(),
+                None if self.q_ref is None else self.q_ref.numpy(),
+                opt.ref_weight if self.q_ref is not None else 0.0, opt.rotation_weight)
+
+    def __call__(self, X0, soft):
+        path = self.path
+        return self.nlp.solve(X0, *self._args(soft), path.lo.numpy(), path.hi.numpy(),
+                              path.vdt.numpy(), path.margin)
+
+    def params(self, soft):
+        return self.nlp.params(*self._args(soft))
+
+    def with_clearance(self, world, sel):
+        opt = self.opt
+        self.nlp = path_nlp.build(self.r64, self.path.layout, self.path.N, self.q0 is not None,
+                                  opt.tol, opt.max_iterations, world=world, clear_sel=[
+                                      (k, sorted(sp), sorted(wp))
+                                      for k, (sp, wp) in sorted(sel.items())])
+
+
+def _clearance_stage(r64, robot, problem, path, run, Q, Q_dp, res, measure, world,
+                     self_collision, its, t_start, last):
+    """Clearance constraints on the (waypoint, pair)s the spheres put near, added until the
+    answer is clear (each run from the programme's path, whose candidates are clear)."""
+    status, lam_g, lam_x = last
+    sel = {}
+    for _ in range(3):
+        if not bool((res.min_distance < path.margin).any()):
+            break
+        grown = False
+        for k, (sp, wp) in _near_pairs(r64, path, (Q, Q_dp), world, self_collision).items():
+            old_sp, old_wp = sel.get(k, (set(), set()))
+            if not (sp <= old_sp and wp <= old_wp):
+                sel[k] = (old_sp | sp, old_wp | wp)
+                grown = True
+        if not grown:
+            break
+        run.with_clearance(world, sel)
+        Qn, status, k_it, lam_g, lam_x = run(Q_dp.numpy(), path.soft)
+        its += k_it
+        Q = torch.from_numpy(Qn)
+        res = _verdict(r64, robot, problem, path, Q, measure, its, t_start)
+    return Q, res, status, lam_g, lam_x, its
+
+
+def _honest(r64, robot, problem, path, run, res, Q, Q_dp, status, measure, its, t_start,
+            last):
+    """The waypoints from the first failure on as least-squares terms (the path as close as
+    the limits let it come, no jump); where even that prefix is infeasible, an earlier one.
+    Returns the best answer: its result, ``Q``, status, multipliers and the steps taken."""
+    lam_g, lam_x = last
+    alt = _verdict(r64, robot, problem, path, Q_dp, measure, 0, t_start)
+    best = max((res, Q, status), (alt, Q_dp, "dynamic programme (IPOPT: " + status + ")"),
+               key=lambda r: (r[0].fraction, int(r[0].success.sum())))
+    j = best[0].first_failure
+    for _ in range(4):
+        soft = path.soft | (torch.arange(path.N) >= j)
+        Qs, st, k, lg, lx = run(best[1].numpy(), soft)
+        its += k
+        Qs = torch.from_numpy(Qs)
+        rs = _verdict(r64, robot, problem, path, Qs, measure, its, t_start)
+        if st in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
+            best = (rs, Qs, st + f" (from waypoint {j} on: least squares)")
+            lam_g, lam_x, path.soft_used = lg, lx, soft
+            break
+        j = max(0, j - max(1, path.N // 8))
+    res, Q, status = best
+    if status.startswith("dynamic"):
+        path.soft_used = None
+    return res, Q, status, lam_g, lam_x, its
 
 
 def _cpu64(t):
