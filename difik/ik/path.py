@@ -364,7 +364,9 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
     if generator is None:  # the same path gives the same answer
         generator = torch.Generator().manual_seed(0)
     r64 = robot if (robot.dtype == torch.float64 and robot.device.type == "cpu") else \
-        robot.to(torch.float64, "cpu")
+        robot.data.memo.get("float64_cpu")
+    if r64 is None:  # one float64 CPU copy per robot: its compiled kernels are kept
+        r64 = robot.data.memo["float64_cpu"] = robot.to(torch.float64, "cpu")
     tg = {f: _cpu64(t) for f, t in targets.items()} if isinstance(targets, dict) else \
         _cpu64(targets)
     problem = build_problem(r64, tg, kind=kind, rotation=rotation, weights=weights)
