@@ -7,6 +7,8 @@ results).
 ``BEFORE_DIR`` and ``AFTER_DIR`` are project roots (e.g. ``git worktree add ../before main``).
 Each round runs one process per tree (the order alternates), one thread each; the table gives
 the largest difference of every output between the trees, and the median time of each call.
+Both trees run with ``DIFIK_SX_JIT=eager`` (unless set): their SX kernels compiled before the
+timed calls, so neither is timed in CasADi's VM.
 """
 
 from __future__ import annotations
@@ -123,7 +125,10 @@ def main() -> None:
         order = list(trees.items()) if r % 2 == 0 else list(reversed(trees.items()))
         for k, path in order:
             tag = os.path.join(out, f"{k}_{r}")
+            # compiled kernels in both trees (the default compiles lazily, after 0.5 s in the
+            # VM: a tree whose libraries are not cached yet would be timed in the VM)
             env = dict(os.environ, PYTHONPATH=path)
+            env.setdefault("DIFIK_SX_JIT", "eager")
             subprocess.run([sys.executable, os.path.abspath(__file__), args.before, args.after,
                             "--worker", tag], env=env, check=True, cwd=out)
             runs[k].append(tag)
