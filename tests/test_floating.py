@@ -476,3 +476,25 @@ def test_collision_aware_ik_on_a_floating_robot_keeps_it_above_the_floor():
     up[:3, 3] += torch.tensor([0.1, 0.05, 0.1], dtype=torch.float64)
     ok = difik.ik.solve(robot, up, q0=q0, world=floor)
     assert bool(ok.success) and float(ok.min_distance) >= 0
+
+
+def test_the_trackers_numpy_chart_is_difiks_chart():
+    from difik.floating import from_chart, to_chart
+    from difik.ik import tracker_floating as tf
+
+    robot = difik.load("panda", floating=True)
+    g = torch.Generator().manual_seed(9)
+    for _ in range(20):
+        q = robot.neutral()
+        q[:3] = torch.randn(3, generator=g, dtype=torch.float64)
+        quat = torch.randn(4, generator=g, dtype=torch.float64)
+        q[3:7] = quat / quat.norm()
+        q[7:] = robot.fixed.sample(1, g)[0]
+        p0 = torch.randn(3, generator=g, dtype=torch.float64)
+        R0 = quat_to_matrix(torch.randn(4, generator=g, dtype=torch.float64))
+        qL = to_chart(p0, R0, q)
+        np.testing.assert_allclose(tf._to_chart(p0.numpy(), R0.numpy(), q.numpy()), qL.numpy(),
+                                   atol=1e-13)
+        np.testing.assert_allclose(tf._from_chart(p0.numpy(), R0.numpy(), q[3:7].numpy(),
+                                                  qL.numpy()),
+                                   from_chart(p0, R0, q[3:7], qL).numpy(), atol=1e-13)
