@@ -1,35 +1,33 @@
 """IK along a whole path: :func:`solve_path`, exact at every waypoint, no jumps, inside the
-velocity limits, the whole path in view.
+velocity limits, the whole path in view (``docs/path.md``).
 
-The answer is the optimum of one stated problem over the joint path ``Q = (q_0 .. q_{N-1})``::
+The answer is the optimum of one stated problem over the joint path ``Q = (q_0 .. q_{N-1})``
+(:mod:`difik.ik.path_nlp`)::
 
-    min_Q  1/2 sum_k |q_k - q_{k-1}|^2 / dt_k^2                      (the path's squared speed;
-           + 1/2 w_ref sum_k |q_k - q_ref|^2                          q_{-1} = q0 where given)
-           + 1/2 w_rot sum_k |log(R_t,k R_k^T)|^2   (best-effort rotations only)
-           + barriers: joint limits, velocity limits, clearance (below)
-    s.t.   e_k(q_k) = 0 for every waypoint (the pose or position of every frame: exact)
+    min_Q  1/2 sum_k (dt_mean / dt_k)^2 |q_k - q_{k-1}|^2       the least total joint motion
+           + 1/2 w_ref sum_k |q_k - q_ref|^2                     (with q_ref)
+           + 1/2 w_rot sum_k |R_k - R_t,k|_F^2                   (best-effort rotations only)
+    s.t.   every frame of every waypoint exact (position; vee(R_t^T R) = 0, trace >= 1)
+           |q_k - q_{k-1}| <= v_max dt_k per joint (q_{-1} = q0 where given)
+           lower <= q_k <= upper;  clearance(q_k) >= margin (world=, self_collision=)
 
-The barriers are quadratic penalties that start inside the limits: a joint closer to a limit
-than ``limit_margin`` of its range, a step above ``velocity_margin`` of ``v_max dt``, a sphere
-pair closer than ``margin + clearance_band``. Their weights grow until the answer is inside
-the real limits (a continuation), so the optimum the path settles on uses the joints' whole
-range only where the path needs it.
+**The method, the whole path in view.**
 
-**The method: sequential quadratic programming with the whole path in view.**
-
-1. *A start*: a causal pass from ``q0`` (or from a solve of the first waypoint): each waypoint's
-   IK warm-started from the previous answer (``difik.ik.solve`` with one seed: no jump), exact
-   where the previous answer leads to it, lagging where a joint limit stops it.
-2. *Path steps*: the task rows of every waypoint linearised at once (one batched FK and
-   Jacobian pass), each step ``dq_k = J_k^+ e_k + N_k z_k`` (the correction to the constraint,
-   plus a motion in the Jacobian's null space ``N_k``), with the null-space motions ``z`` of the
-   whole path minimising the quadratic model of the objective: a block-tridiagonal
-   positive-definite system (the path's coupling is between neighbours), solved by a block
-   Cholesky in ``O(N r^3)`` (``r`` the redundancy: 1 for a 7-joint arm on poses). A line search
-   on the exact-penalty merit function ``F + mu sum_k |e_k|`` accepts it. This is where a
-   choice of self-motion made early (the one that dooms a causal solver many waypoints later)
-   is revised: the whole path moves.
-3. *Polish*: a few Newton steps per waypoint onto its constraint (batched), then the verdict.
+1. *Candidates*: ``PathOptions.tracks`` tracks of IK answers along the path
+   (:func:`_tracks`): each waypoint's solve warm-started from the track's previous answer (one
+   seed, no restart, so a track stays on its stretch of the self-motion), all tracks of a
+   waypoint in one batched ``solve``; track 0 starts from ``q0``, the others from random seeds,
+   and a track that fails or meets another starts again.
+2. *A dynamic programme* (:func:`_dp`) picks one candidate per waypoint: the least total squared
+   motion among the sequences whose steps stay inside the velocity limits. This is where a
+   choice of self-motion that dooms a causal solver many waypoints later is avoided.
+3. *IPOPT on the whole path* from the programme's path: one sparse NLP whose Jacobian is
+   block-diagonal and Hessian block-tridiagonal, cached per layout (frames, kinds, ``N``).
+4. *Collisions*: clearance constraints on the (waypoint, pair)s the spheres put within
+   :data:`CLEARANCE_BAND` of the margin, added until the answer is clear.
+5. *Honest*: where the path cannot be followed, the waypoints from the first failure on become
+   least-squares terms of the same problem (the path as close as the limits let it come, still
+   inside the velocity limits, no jump).
 
 **The verdict** per waypoint, recomputed from the returned ``q``: every frame within
 ``pos_tol``/``rot_tol`` (:func:`difik.ik.result.evaluate`), inside the joint limits, the step
@@ -38,15 +36,14 @@ from the previous waypoint (or ``q0``) within ``velocity_limits * dt`` per joint
 (:func:`difik.collision.cpu.measure_function`). The first waypoint that fails ends the path
 that can be executed: ``fraction`` is the share before it (MoveIt's word), ``first_failure``
 its index and ``reason`` why: "out of reach" (no configuration inside the limits reaches it:
-a plain ``solve`` of it fails too), "joint limit" (reachable alone, not along this path),
-"velocity limit" (reached, but the step from its predecessor is too fast), "collision".
-Every waypoint after it is a failure too.
+a plain ``solve`` of it fails too), "joint limit" / "velocity limit" (reachable alone, not
+along this path), "collision" (held off the target by the clearance). Every waypoint after it
+is a failure too.
 
 **The gradient**: the answer is a KKT point of the problem above, so autograd through
-``PathResult.q`` uses the implicit function theorem on its optimality conditions: the
-multipliers by least squares at the answer, the Hessian of the Lagrangian (the objective's
-block-tridiagonal part analytic, the constraints' curvature by autograd through the FK), one
-block-tridiagonal solve in the null spaces per backward pass.
+``PathResult.q`` applies the implicit function theorem to its optimality conditions at IPOPT's
+answer (:meth:`difik.ik.path_nlp.PathNLP.adjoint`: IPOPT's multipliers and active set, CasADi's
+Hessian of the Lagrangian, constraint Jacobian and parameter derivatives, one sparse solve).
 """
 
 from __future__ import annotations
@@ -232,7 +229,8 @@ def _tracks(robot, path, q_start, generator, K):
             dist = dist + torch.triu(torch.full((K, K), math.inf, dtype=torch.float64))
             dup = (dist < 1e-3).any(-1)
         fresh = ~res.success | dup
-        fresh[0] = fresh[0] & bool((~res.success[1:]).all()) if K > 1 else fresh[0]
+        if K > 1:  # track 0, the one from q0, lags rather than jumps while another track holds
+            fresh[0] = fresh[0] & bool((~res.success[1:]).all())
     return C, ok
 
 
