@@ -404,7 +404,9 @@ def section_humanoid(use_pink, laps=2, ticks_per_lap=200, dt=0.01):
     Tp = panda.fk(panda.sample(30, g))
     ik.solve(panda, Tp[0])
     tgt0 = {**feet_T, hands[0]: Ph[0], hands[1]: Ph[1], "com_xy": c}
-    ik.solve(robot, tgt0, q0=q0, q_ref=q0)  # compiled once
+    t0 = time.perf_counter()
+    ik.solve(robot, tgt0, q0=q0, q_ref=q0)  # the layout's kernel, compiled once
+    first_call_s = time.perf_counter() - t0
     for k in range(30):
         off = 0.1 * (torch.rand(2, 3, generator=g, dtype=torch.float64) - 0.5)
         tgt = {**feet_T, hands[0]: Ph[0] + off[0], hands[1]: Ph[1] + off[1], "com_xy": c}
@@ -417,7 +419,7 @@ def section_humanoid(use_pink, laps=2, ticks_per_lap=200, dt=0.01):
         t0 = time.perf_counter()
         ik.solve(panda, Tp[k])
         pc.append(time.perf_counter() - t0)
-    rows["_whole_body"] = {"ms_median": 1e3 * float(np.median(calls)),
+    rows["_whole_body"] = {"ms_median": 1e3 * float(np.median(calls)), "first_call_s": first_call_s,
                            "panda_ms_median": 1e3 * float(np.median(pc)),
                            "success": float(np.mean(ok))}
     return rows
@@ -497,7 +499,9 @@ def main(argv=None):
         ratio = wb["ms_median"] / wb["panda_ms_median"]
         print(f"  whole-body call (feet poses, both hands' positions, com_xy, q0 = q_ref = "
               f"standing): {wb['ms_median']:.2f} ms median, {100 * wb['success']:.0f}% success; "
-              f"a Panda pose call {wb['panda_ms_median']:.3f} ms ({ratio:.1f}x)")
+              f"a Panda pose call {wb['panda_ms_median']:.3f} ms ({ratio:.1f}x); the layout's "
+              f"first call (its kernel compiled, or loaded from the disk cache) "
+              f"{wb['first_call_s']:.2f} s, later calls with other values compile nothing")
         goals.append((f"whole-body call <= 20x a Panda call ({ratio:.1f}x)", ratio <= 20))
         for g, ok in goals:
             print(f"    [{'met' if ok else 'NOT met'}] {g}")
