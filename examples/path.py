@@ -146,8 +146,9 @@ def main(argv=None) -> int:
     print(f"A Panda drawing a star: {len(T)} waypoints at {HZ} Hz, from q = {Q_START}")
     t = time.perf_counter()
     Qg, q = [], q0
-    for k in range(len(T)):
-        q = difik.ik.solve(robot, T[k], q0=q, q_ref=q).q
+    for k in range(len(T)):  # (seeded: the same run gives the same picture)
+        q = difik.ik.solve(robot, T[k], q0=q, q_ref=q,
+                           generator=torch.Generator().manual_seed(k)).q
         Qg.append(q)
     Qg = torch.stack(Qg)
     fg = figures(robot, T, Qg, q0, dt, time.perf_counter() - t)

@@ -68,7 +68,8 @@ class PathOptions:
     Attributes:
         pos_tol, rot_tol: the tolerances of every waypoint [m, rad] (those of ``solve``).
         tracks: candidate answers per waypoint that the dynamic programme chooses among (each
-            a track of warm-started solves along the path).
+            a track along the path: a few damped Gauss-Newton steps a waypoint from the track's
+            last answer).
         tol: IPOPT's tolerance on the path problem (optimality and constraint violation).
         max_iterations: IPOPT's iterations.
         ref_weight: weight of ``1/2 |q_k - q_ref|^2`` against the path's squared motion.
@@ -194,44 +195,125 @@ class _Path:
 # --------------------------------------------------------------------------------------------
 
 
+class _TrackStep:
+    """One waypoint's step of every track, compiled (one SX function over the tracks' rows,
+    :class:`difik.jit.Mapped`): ``ITERATIONS`` damped Gauss-Newton steps on the waypoint's task
+    rows from the track's last answer, each capped at ``MAX_STEP`` and clamped into the joint
+    limits, then the frames' errors: ``(q (K, n), tgt (K, 12 F)) -> [q, pos_err (F),
+    rot_err (F)]``. Built once per robot and layout (the robot's data)."""
+
+    ITERATIONS, MAX_STEP = 4, 0.2
+
+    def __init__(self, robot, layout, rot_weight):
+        from ..casadi_kinematics import import_casadi
+        from ..jit import Mapped
+        from .sx import frame_kinematics
+        from .sx_math import _dls, frame_errors, task_error
+
+        ca = import_casadi()
+        n = robot.dof
+        frames = [robot.ee] if layout.frames is None else list(layout.frames)
+        F = len(frames)
+        fk = [frame_kinematics(robot, f) for f in frames]
+        lo = robot.lower.detach().cpu().double().numpy()
+        hi = robot.upper.detach().cpu().double().numpy()
+        cont = robot.continuous.cpu().numpy()
+        q0, t = ca.SX.sym("q", n), ca.SX.sym("t", 12 * F)
+        q = q0
+        for _ in range(self.ITERATIONS):
+            es, Js = [], []
+            for i, (k, b, w) in enumerate(zip(layout.kinds, layout.best, layout.weights)):
+                p, R, J = fk[i](q)
+                full = k == "pose" and not b
+                dp, er = task_error(ca, p, R, t[12 * i:12 * i + 12], full)
+                es += [w * dp[r] for r in range(3)]
+                Js += [[w * J[r, c] for c in range(n)] for r in range(3)]
+                if full:
+                    es += [w * rot_weight * er[r] for r in range(3)]
+                    Js += [[w * rot_weight * J[3 + r, c] for c in range(n)] for r in range(3)]
+            lam = 1e-9 + 1e-4 * sum(e * e for e in es)
+            dq = ca.vertcat(*_dls(ca, Js, es, lam, len(es), n))
+            big = ca.mmax(ca.fabs(dq))
+            dq = dq * (self.MAX_STEP / ca.fmax(big, self.MAX_STEP))
+            q = ca.vertcat(*[q[c] + dq[c] if cont[c] else ca.fmin(ca.fmax(q[c] + dq[c], lo[c]),
+                                                                  hi[c]) for c in range(n)])
+        errs = []
+        for i, k in enumerate(layout.kinds):
+            p, R, _ = fk[i](q)
+            errs.append(frame_errors(ca, p, R, t[12 * i:12 * i + 12], k == "pose"))
+        out = ca.vertcat(q, *[e[0] for e in errs], *[e[1] for e in errs])
+        self.F, self.n = F, n
+        self.judged = [k == "pose" and not b for k, b in zip(layout.kinds, layout.best)]
+        self.lo, self.hi = lo, hi
+        self.fn = Mapped(ca.Function("difik_path_track", [q0, t], [ca.densify(out)]),
+                         "path_track")
+
+    def __call__(self, q, tgt, pos_tol, rot_tol):
+        """``(q (K, n), ok (K,))`` one waypoint on: the new answers and which are exact."""
+        from .problem import judge
+
+        out = self.fn(q, tgt)
+        n, F = self.n, self.F
+        qn, pos, rot = out[:, :n], out[:, n:n + F], out[:, n + F:]
+        return qn, judge(qn, pos, rot, self.lo, self.hi, self.judged, pos_tol, rot_tol)
+
+
+#: The rotation rows' weight [m/rad] in the tracks' Gauss-Newton steps (their scaling only).
+TRACK_ROT_WEIGHT = 0.3
+
+
+def _track_step(robot, layout, rot_weight):
+    cache = robot.data.ik.setdefault("path_tracks", {})
+    key = (layout, float(rot_weight))
+    st = cache.get(key)
+    if st is None:
+        st = cache[key] = _TrackStep(robot, layout, rot_weight)
+    return st
+
+
 def _tracks(robot, path, q_start, generator, K):
     """``(N, K, n)`` candidate configurations per waypoint and ``(N, K)`` whether each is an
-    answer (exact, inside the limits): ``K`` tracks along the path, each waypoint's IK
-    warm-started from the track's previous answer (one seed, no restart: a track stays on its
-    stretch of the self-motion), all tracks of a waypoint in one batched solve. Track 0 starts
-    from ``q_start``; the others from random seeds. A track that fails or runs into another
-    starts again from a random seed (the DP decides whether a jump to it is allowed)."""
+    answer (exact, inside the limits): ``K`` tracks along the path, each waypoint's answer a few
+    damped Gauss-Newton steps from the track's previous one (:class:`_TrackStep`, all tracks in
+    one compiled call: a track stays on its stretch of the self-motion). Track 0 starts from
+    ``q_start``; the others from random seeds. A track that fails or runs into another starts
+    again from a plain solve (random seeds; the DP decides whether a jump to it is allowed)."""
     from .solve import solve
 
     opt = path.opt
     N, n = path.N, path.n
     kw = dict(pos_tol=opt.pos_tol, rot_tol=opt.rot_tol, kind=_kind(path),
               rotation=_rotation(path), weights=path.weights, **path.collision)
-    C = torch.empty(N, K, n, dtype=torch.float64)
-    ok = torch.zeros(N, K, dtype=torch.bool)
-    q = q_start[None].expand(K, n).clone()
-    fresh = torch.ones(K, dtype=torch.bool)
+    step = None if path.collision else _track_step(robot, path.layout, TRACK_ROT_WEIGHT)
+    tgt_all = path.packed()
+    C = np.empty((N, K, n))
+    ok = np.zeros((N, K), dtype=bool)
+    q = np.repeat(q_start.numpy()[None], K, 0)
+    fresh = np.ones(K, dtype=bool)
     fresh[0] = False
     for k in range(N):
-        tk = _path_targets(path, torch.full((K,), k, dtype=torch.long))
-        if bool(fresh.any()):
-            idx = fresh.nonzero().squeeze(-1)
+        if fresh.any():
+            idx = np.flatnonzero(fresh)
             r = solve(robot, _path_targets(path, torch.full((len(idx),), k, dtype=torch.long)),
                       generator=generator, num_seeds=2, **kw)
-            q[idx] = r.q
-        res = solve(robot, tk, q0=q, num_seeds=0, restarts=False, max_iterations=12, **kw)
-        q = res.q
-        C[k], ok[k] = q, res.success
+            q[idx] = r.q.numpy()
+        if step is not None:
+            q, good = step(q, np.repeat(tgt_all[k:k + 1], K, 0), opt.pos_tol, opt.rot_tol)
+        else:  # collision-aware candidates: the clearance solve
+            tk = _path_targets(path, torch.full((K,), k, dtype=torch.long))
+            res = solve(robot, tk, q0=torch.from_numpy(q), num_seeds=0, restarts=False,
+                        max_iterations=12, **kw)
+            q, good = res.q.numpy().copy(), res.success.numpy()
+        C[k], ok[k] = q, good
         # tracks that failed, or that met another one, start again
-        dup = torch.zeros(K, dtype=torch.bool)
+        dup = np.zeros(K, dtype=bool)
         if K > 1:
-            dist = (q[:, None] - q[None]).abs().amax(-1)
-            dist = dist + torch.triu(torch.full((K, K), math.inf, dtype=torch.float64))
+            dist = np.abs(q[:, None] - q[None]).max(-1) + np.triu(np.full((K, K), np.inf))
             dup = (dist < 1e-3).any(-1)
-        fresh = ~res.success | dup
+        fresh = ~good | dup
         if K > 1:  # track 0, the one from q0, lags rather than jumps while another track holds
-            fresh[0] = fresh[0] & bool((~res.success[1:]).all())
-    return C, ok
+            fresh[0] = fresh[0] and not good[1:].any()
+    return torch.from_numpy(C), torch.from_numpy(ok)
 
 
 def _dp(path, C, ok, q0):
