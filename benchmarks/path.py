@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import difik  # noqa: E402
 from difik import ik  # noqa: E402
-from tracking import Pink, joint_sines, panda_start, run_difik  # noqa: E402
+from tracking import Pink, panda_start, replay, run_difik  # noqa: E402
 
 TOL = (1e-5, 1e-4)
 
@@ -123,9 +123,7 @@ def section_replays(use_pink, seeds=range(5), steps=300, dt=0.04):
     robot = difik.load("panda")
     out = {}
     for s in seeds:
-        q_traj = joint_sines(robot, steps, s)
-        T = robot.fk(q_traj)
-        jump0 = float((q_traj[1:] - q_traj[:-1]).abs().max())
+        q_traj, T, jump0 = replay(robot, steps, s)
         rows = run_all(robot, T, q_traj[0], dt, use_pink, jump0)
         out[s] = rows
         print(f"  replay {s} (original: largest step {jump0:.4f} rad):")

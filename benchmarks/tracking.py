@@ -72,6 +72,13 @@ def joint_sines(robot, steps: int, seed: int, amplitude: float = 0.6):
     return robot.clamp(mid + amplitude * half * torch.sin(2 * math.pi * f * t + ph))
 
 
+def replay(robot, steps: int, seed: int):
+    """A replay: the joint path (:func:`joint_sines`), its end effector's poses and its largest
+    joint step [rad]."""
+    q_traj = joint_sines(robot, steps, seed)
+    return q_traj, robot.fk(q_traj), float((q_traj[1:] - q_traj[:-1]).abs().max())
+
+
 # ------------------------------------------------------------------------------------------------
 # Runs
 # ------------------------------------------------------------------------------------------------
@@ -209,9 +216,7 @@ def section_replays(use_pink, seeds=range(5), steps=300, dt=0.04):
     robot = difik.load("panda")
     rows = {}
     for s in seeds:
-        q_traj = joint_sines(robot, steps, s)
-        T = robot.fk(q_traj)
-        jump0 = float((q_traj[1:] - q_traj[:-1]).abs().max())
+        q_traj, T, jump0 = replay(robot, steps, s)
         targets = {robot.ee: T}
         q_prev, Qs, times = q_traj[0], [], []
         ik.solve(robot, T[0], q0=q_prev, q_ref=q_prev)  # warm-up

@@ -96,20 +96,26 @@ def distances(robot, q, world: World | None = None, self_collision=True,
         raise InputTypeError(f"world must be a difik.World or None, got {type(world).__name__}")
     check_request(robot, world, self_collision, include_fixed_links=include_fixed_links,
                   model=model)
+    X = model.sphere_positions(q)
+    return _pair_values(robot, model, q, X, X, world, self_collision, include_fixed_links)
+
+
+def _pair_values(robot, model, q, X, Xw, world, self_collision, include_fixed_links):
+    """The :class:`Distances` of sphere centres ``X (*batch, S, 3)`` (the self pairs') and
+    ``Xw`` (the same centres in the world's frame, for the world pairs)."""
     if self_collision is True:
         self_p = tuple(self_pairs(robot, model=model).pairs)
     elif self_collision is False or self_collision is None:
         self_p = ()
     else:
         self_p = tuple(_check_pairs(model, self_collision))
-    X = model.sphere_positions(q)
     values, names = [], []
     if self_p:
         values.append(model._self_values(X, self_p))
         names += list(self_p)
     n_self = len(names)
     if world is not None and len(world):
-        v, wn = model._world_values(X, world, include_fixed_links)
+        v, wn = model._world_values(Xw, world, include_fixed_links)
         values.append(v)
         names += wn
     if values:
@@ -139,29 +145,9 @@ def _floating_distances(robot, q, world, self_collision, model):
     check_request(fixed, world, self_collision, include_fixed_links=True, model=model)
     p, R, qj = robot.split(q)
     X = model.sphere_positions(qj)  # (*batch, S, 3) in the base frame
-    if self_collision is True:
-        self_p = tuple(self_pairs(fixed, model=model).pairs)
-    elif self_collision is False or self_collision is None:
-        self_p = ()
-    else:
-        self_p = tuple(_check_pairs(model, self_collision))
-    values, names = [], []
-    if self_p:
-        values.append(model._self_values(X, self_p))
-        names += list(self_p)
-    n_self = len(names)
-    if world is not None and len(world):
-        Xw = p[..., None, :] + (R[..., None, :, :] @ X[..., None])[..., 0]
-        v, wn = model._world_values(Xw, world, True)
-        values.append(v)
-        names += wn
-    if values:
-        vals = torch.cat(values, -1) if len(values) > 1 else values[0]
-    else:
-        vals = q.new_zeros(*q.shape[:-1], 0)
-    is_world = torch.zeros(len(names), dtype=torch.bool, device=q.device)
-    is_world[n_self:] = True
-    return Distances(vals, names, is_world)
+    Xw = X if world is None or not len(world) else (
+        p[..., None, :] + (R[..., None, :, :] @ X[..., None])[..., 0])  # posed by the base
+    return _pair_values(fixed, model, q, X, Xw, world, self_collision, True)
 
 
 def min_distance(robot, q, world: World | None = None, self_collision=True,

@@ -360,7 +360,7 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
     if held is not None:  # _hold_unused's rule: the first seeds (q0, else q_ref), else neutral
         mask, neutral = held
         q[:, mask] = (seeds[:, 0] if q0_np is not None else neutral)[..., mask]
-    judged = [k == "pose" and not b for k, b in zip(kinds, best)]
+    judged = lay.judged
     if N == 1:  # one target
         q, pos, rot_e, it = q[0], pos[0, ...], rot_e[0, ...], it[0, ...].copy()
         extra["seeds_used"] = torch.from_numpy(extra["seeds_used"][0, ...].copy())
@@ -614,9 +614,8 @@ def _solve(robot, problem, opt, generator):
     extra["path"] = "lean"
     if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK
         lo, hi = _limits_np(robot)[:2]
-        judged = [k == "pose" and not b for k, b in zip(problem.kinds, problem.best)]
-        extra["_errors"] = (pos, rot, judge(q, pos, rot, lo, hi, judged, opt.pos_tol,
-                                            opt.rot_tol))
+        extra["_errors"] = (pos, rot, judge(q, pos, rot, lo, hi, problem.layout.judged,
+                                            opt.pos_tol, opt.rot_tol))
     return (torch.as_tensor(q, dtype=robot.dtype, device=robot.device),
             torch.as_tensor(it, device=robot.device), extra)
 

@@ -180,6 +180,7 @@ class _Path:
         self.vmax = robot.velocity_limits.double()
         self.vdt = self.vmax[None, :] * dt[:, None]  # (N, n)
         self.soft = torch.zeros(self.N, dtype=torch.bool)  # out of reach: least squares
+        self._packed = None
 
     def steps(self, Q):
         """``(N, n)``: ``q_k - q_{k-1}`` (the first: from ``q0``, zero without it)."""
@@ -187,7 +188,10 @@ class _Path:
         return torch.cat([first, Q[1:] - Q[:-1]])
 
     def packed(self) -> np.ndarray:
-        return pack_targets([t.numpy() for t in self.targets])
+        """The targets in the packed layout (:func:`pack_targets`), packed once."""
+        if self._packed is None:
+            self._packed = pack_targets([t.numpy() for t in self.targets])
+        return self._packed
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,7 +247,7 @@ class _TrackStep:
             errs.append(frame_errors(ca, p, R, t[12 * i:12 * i + 12], k == "pose"))
         out = ca.vertcat(q, *[e[0] for e in errs], *[e[1] for e in errs])
         self.F, self.n = F, n
-        self.judged = [k == "pose" and not b for k, b in zip(layout.kinds, layout.best)]
+        self.judged = layout.judged
         self.lo, self.hi = lo, hi
         self.fn = Mapped(ca.Function("difik_path_track", [q0, t], [ca.densify(out)]),
                          "path_track")

@@ -171,10 +171,9 @@ class IKProblem:
 _ROTATIONS = ("full", "best_effort")
 
 
-def check_frames(robot, frames, com_ok: bool = True) -> None:
+def check_frames(robot, frames) -> None:
     """Refuse a frame name the robot does not have (a :class:`difik.errors.UnknownLinkError`
-    naming the ones it has; the centre of mass's names where ``com_ok``) or a key that is not
-    a string."""
+    naming the ones it has and the centre of mass's) or a key that is not a string."""
     for f in frames:
         if not isinstance(f, str):
             raise InputTypeError(f"dict target keys must be frame names, got {f!r}")
@@ -184,11 +183,10 @@ def check_frames(robot, frames, com_ok: bool = True) -> None:
                                    "(robot.frames); this one has only its end effector")
     from . import com
 
-    missing = [f for f in frames if f not in known and not (com_ok and com.is_com(robot, f))]
+    missing = [f for f in frames if f not in known and not com.is_com(robot, f)]
     if missing:
         from ..errors import UnknownLinkError
-        raise UnknownLinkError(missing[0], list(known) + ([com.COM, com.COM_XY] if com_ok
-                                                          else []))
+        raise UnknownLinkError(missing[0], list(known) + [com.COM, com.COM_XY])
 
 
 def layout_of(frames, kinds, rotation, weights):
