@@ -7,3 +7,4 @@ from .problem import IKOptions
 from .solve import solve
 from .tracker import Tracker, TrackerOptions
 from .path import PathOptions, PathResult, solve_path
+from .support import Support

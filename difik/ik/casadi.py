@@ -103,7 +103,7 @@ import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import as_target, nearest_turn
-from . import implicit
+from . import implicit, support
 from .casadi_nlp import (CasadiOptions, build_casadi_clearance_ik, build_casadi_frames_ik,
                          build_casadi_ik, _errors_np)
 from .result import IKResult, evaluate
@@ -236,6 +236,8 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
     if clear or margin != 0.0:
         margin = _check_clearance(robot, target, q_ref, rotation, world, self_collision, margin)
     options = _seeded(options, generator)
+    if isinstance(target, dict) and support.COM_SUPPORT in target:
+        support.split(target)  # (refuses a region without other targets, bad points)
     if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
         from . import floating
 
@@ -616,18 +618,24 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start,
         raise InvalidArgumentError("solve_casadi with several frames minimises the pose error: "
                                    "q_ref and rotation='best_effort' are single-frame options "
                                    "there (difik.ik.solve takes both with several frames)")
+    target, sup, sup_index = support.split(target)
     problem = build_problem(robot, target, q0, kind=kind, weights=weights)
     batch, n, dof = problem.batch, problem.n, robot.dof
     frames, kinds = problem.frames, problem.kinds
     rows = [[problem.target[f].reshape(n, *((4, 4) if k == "pose" else (3,)))[b]
              .detach().cpu().double().numpy() for f, k in zip(frames, kinds)] for b in range(n)]
-    prob = build_casadi_frames_ik(robot, frames, kinds, opt, problem.weights)
+    edges = 0 if sup is None else sup.normals.shape[1]
+    prob = build_casadi_frames_ik(robot, frames, kinds, opt, problem.weights, edges)
+    if sup is not None:  # the half-planes as parameters, the margin taken off b
+        A, b_ = sup._rows(n)
+        extra = [np.concatenate([A[b].reshape(-1), b_[b] - sup.margin]) for b in range(n)]
     lower = robot.lower.detach().cpu().double().numpy()
     upper = robot.upper.detach().cpu().double().numpy()
     cont = robot.continuous.cpu().numpy()
     gen = torch.Generator().manual_seed(int(opt.seed))
     u = torch.rand(n, opt.num_seeds, dof, generator=gen, dtype=torch.float64).numpy()
-    starts_all = lower + u * (upper - lower)
+    bounded = np.isfinite(lower) & np.isfinite(upper)  # a floating base's chart: starts at 0
+    starts_all = np.where(bounded, lower, 0.0) + u * np.where(bounded, upper - lower, 0.0)
     seeds = problem.seeds.detach().cpu().double().numpy()
     q_out = np.zeros((n, dof))
     status, iterations = [], np.zeros(n, dtype=np.int64)
@@ -638,16 +646,20 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start,
 
     for b in range(n):
         p = prob.params(rows[b])
+        if sup is not None:
+            p = np.concatenate([p, extra[b]])
         starts = list(seeds[b]) + list(starts_all[b, :opt.num_seeds - seeds.shape[1]])
         best = None
         for k, x0 in enumerate(starts):
             q, st, it = prob.solve(x0, p)
             q = project(q)
             pe, re = prob.errors(q, rows[b])
-            cost = pe * pe + re * re
+            out = max(prob.support_violation(q, p), 0.0)  # outside the support region
+            cost = (pe * pe + re * re, out) if out > opt.pos_tol else (0.0, pe * pe + re * re)
+            cost = (out > opt.pos_tol,) + cost
             if best is None or cost < best[0]:
                 best = (cost, q, st, it)
-            if pe <= opt.pos_tol and re <= opt.rot_tol:
+            if pe <= opt.pos_tol and re <= opt.rot_tol and out <= opt.pos_tol:
                 break
         q_out[b], status_b, iterations[b] = best[1], best[2], best[3]
         status.append(status_b)
@@ -661,7 +673,10 @@ def _solve_casadi_frames(robot, target, q0, q_ref, opt, kind, rotation, t_start,
              for f, k, w in zip(frames, kinds, problem.weights)]
     if torch.is_grad_enabled() and any(t[2].requires_grad for t in terms):  # implicit.py
         q = implicit.attach(robot, q, terms, success, residual="chordal")
-    return IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
-                    iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
-                    rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
-                    extra={"starts": torch.as_tensor(n_used).reshape(batch)})
+    res = IKResult(q=q, success=success, pos_err=pos_err, rot_err=rot_err,
+                   iterations=torch.as_tensor(iterations).reshape(batch), pos_tol=opt.pos_tol,
+                   rot_tol=opt.rot_tol, status=status, time_s=time.perf_counter() - t_start,
+                   extra={"starts": torch.as_tensor(n_used).reshape(batch)})
+    if sup is not None:
+        res = support.finish(robot, res, sup, sup_index, opt.pos_tol)
+    return res

@@ -447,8 +447,9 @@ class CasadiFramesIK:
     the robot's constants), fed with ``scale * q[coord] + offset`` (mimic joints follow their
     masters); joints shared by several frames are one variable."""
 
-    def __init__(self, robot, frames, kinds, options: CasadiOptions, weights=None):
+    def __init__(self, robot, frames, kinds, options: CasadiOptions, weights=None, edges=0):
         from ..casadi_kinematics import symbolic_kinematics as sym_fk
+        from . import com
 
         ca = import_casadi()
         self._ca = ca
@@ -461,8 +462,10 @@ class CasadiFramesIK:
         cost, params, outs = 0, [], []
         weights = [1.0] * len(frames) if weights is None else [float(w) for w in weights]
         for i, (f, k, w) in enumerate(zip(frames, kinds, weights)):
-            ch = robot.chain(f)
-            if ch.spec is None or len(ch.coord) == 0:
+            ch = None if com.is_com(robot, f) else robot.chain(f)
+            if ch is None:  # the centre of mass (its horizontal projection: z = 0)
+                p_f, R_f = com.symbolic(robot, f)(q)[0], ca.DM.eye(3)
+            elif ch.spec is None or len(ch.coord) == 0:
                 T0 = robot.fk(torch.zeros(dof, dtype=torch.float64), frame=f).cpu().numpy()
                 p_f, R_f = ca.DM(T0[:3, 3]), ca.DM(T0[:3, :3])
             else:
@@ -482,9 +485,17 @@ class CasadiFramesIK:
                     R_f - ca.reshape(r_t, 3, 3))
             outs += [p_f, R_f]
         self._fk = ca.Function("difik_fk_frames", [q], outs)
-        self._solver = ca.nlpsol("difik_ik_frames", "ipopt",
-                                 {"x": q, "p": ca.vertcat(*params), "f": cost},
-                                 _ipopt_options(options))
+        nlp = {"x": q, "p": ca.vertcat(*params), "f": cost}
+        self.edges = int(edges)
+        if edges:  # the support region's half-planes a_k . c_xy <= b_k (b_k less the margin)
+            a = ca.SX.sym("support_a", 2 * edges)
+            b = ca.SX.sym("support_b", edges)
+            c = com.symbolic(robot, com.COM)(q)[0]
+            nlp["p"] = ca.vertcat(nlp["p"], a, b)
+            nlp["g"] = ca.vertcat(*[a[2 * k] * c[0] + a[2 * k + 1] * c[1] - b[k]
+                                    for k in range(edges)])
+            self._g = ca.Function("difik_support", [q, a, b], [ca.mmax(nlp["g"])])
+        self._solver = ca.nlpsol("difik_ik_frames", "ipopt", nlp, _ipopt_options(options))
 
     def params(self, rows) -> np.ndarray:
         """Parameters of one target: ``rows`` the per-frame ``(4, 4)`` / ``(3,)`` arrays."""
@@ -508,8 +519,16 @@ class CasadiFramesIK:
             pe, re = max(pe, p), max(re, r)
         return pe, re
 
+    def support_violation(self, q, p) -> float:
+        """The largest ``a_k . c_xy - b_k`` at ``q`` (<= 0: inside), 0 without a region."""
+        if not self.edges:
+            return 0.0
+        e = self.edges
+        return float(self._g(q, p[-3 * e:-e], p[-e:]))
+
     def solve(self, x0, p):
-        sol = self._solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx)
+        kw = dict(lbg=-np.inf, ubg=0.0) if self.edges else {}
+        sol = self._solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, **kw)
         stats = self._solver.stats()
         return (np.asarray(sol["x"], dtype=np.float64).reshape(-1),
                 str(stats.get("return_status", "unknown")), int(stats.get("iter_count", 0)))
@@ -529,13 +548,15 @@ def _ipopt_options(o: CasadiOptions) -> dict:
 
 
 def build_casadi_frames_ik(robot, frames, kinds, options: CasadiOptions,
-                           weights=None) -> "CasadiFramesIK":
-    """The cached :class:`CasadiFramesIK` of ``robot`` for these frames, kinds and weights."""
+                           weights=None, edges=0) -> "CasadiFramesIK":
+    """The cached :class:`CasadiFramesIK` of ``robot`` for these frames, kinds and weights
+    (and ``edges`` half-planes of a support region for the centre of mass, 0: none)."""
     weights = tuple(1.0 for _ in frames) if weights is None else tuple(float(w) for w in weights)
-    key = (robot.fingerprint, tuple(frames), tuple(kinds), options._nlp_key(), "frames", weights)
+    key = (robot.fingerprint, tuple(frames), tuple(kinds), options._nlp_key(), "frames", weights,
+           int(edges))
     prob = _CACHE.get(key)
     if prob is None:
-        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, options, weights)
+        prob = _CACHE[key] = CasadiFramesIK(robot, frames, kinds, options, weights, edges)
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
     return prob

@@ -24,6 +24,7 @@ import torch
 
 from ..errors import InvalidArgumentError, ShapeError
 from ..floating import from_chart, lifted, quat_to_matrix, to_chart
+from .support import COM_SUPPORT, as_support
 
 def _target_in_chart(value, p0, R0, kind_hint):
     """A pose ``(*b, 4, 4)`` or a position ``(*b, 3)`` in the chart's frame (the base pose's
@@ -69,7 +70,9 @@ def _map_targets(target, p0, R0, kind):
         kinds = kind if isinstance(kind, dict) else {}
         out = {}
         for f, v in target.items():
-            if f == "com_xy":  # a horizontal point: the chart turns about z only (see solve)
+            if f == COM_SUPPORT:  # a region on the ground: the chart turns about z only
+                out[f] = as_support(v).in_frame(p0, R0)
+            elif f == "com_xy":  # a horizontal point: the chart turns about z only (see solve)
                 t = v if isinstance(v, torch.Tensor) else torch.as_tensor(
                     np.asarray(v, dtype=np.float64))
                 t = t.to(dtype=p0.dtype, device=p0.device)
@@ -93,7 +96,8 @@ def _yaw_only(R0):
 
 
 def _batch_of(target):
-    v = next(iter(target.values())) if isinstance(target, dict) else target
+    v = next(v for f, v in target.items() if f != COM_SUPPORT) if isinstance(target, dict) \
+        else target
     t = v if isinstance(v, torch.Tensor) else np.asarray(v)
     return tuple(t.shape[:-2]) if tuple(t.shape[-2:]) == (4, 4) else tuple(t.shape[:-1])
 
@@ -105,7 +109,7 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
     L = lifted(robot)
     batch = _batch_of(target)
     p0, R0, quat0 = _chart(robot, q0, q_ref, batch)
-    if isinstance(target, dict) and "com_xy" in target:
+    if isinstance(target, dict) and ("com_xy" in target or COM_SUPPORT in target):
         # The horizontal projection stays horizontal in a chart that turns about z alone.
         R0 = _yaw_only(R0)
     collide = {}

@@ -444,6 +444,10 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
                              f"{type(robot).__name__}")
     if robot.floating:
         raise InvalidArgumentError("solve_path does not support floating-base robots yet")
+    if isinstance(targets, dict) and "com_support" in targets:
+        raise InvalidArgumentError(
+            "solve_path does not take a 'com_support' region yet (difik.ik.solve, the Tracker "
+            "and solve_casadi do); hold the centre of mass with 'com_xy' along the path instead")
     opt = resolve_options(options, PathOptions(), overrides, "path")
     if generator is None:  # the same path gives the same answer
         generator = torch.Generator().manual_seed(0)

@@ -186,7 +186,7 @@ def check_frames(robot, frames) -> None:
     missing = [f for f in frames if f not in known and not com.is_com(robot, f)]
     if missing:
         from ..errors import UnknownLinkError
-        raise UnknownLinkError(missing[0], list(known) + [com.COM, com.COM_XY])
+        raise UnknownLinkError(missing[0], list(known) + [com.COM, com.COM_XY, "com_support"])
 
 
 def layout_of(frames, kinds, rotation, weights):

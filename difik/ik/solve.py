@@ -9,7 +9,7 @@ import time
 
 import torch
 
-from . import clearance, floating, numerical
+from . import clearance, floating, numerical, support
 from .problem import IKOptions
 from .result import IKResult
 
@@ -83,10 +83,18 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     (``difik.load`` again, ``robot.to(...)``) or new tolerances, damping or target layout
     compile again: warm up with one call before timing or before a control loop starts.
     """
+    if isinstance(target, dict) and support.COM_SUPPORT in target:
+        support.split(target)  # (refuses a region without other targets, bad points)
     if getattr(robot, "floating", False):  # the solvers see a fixed-base lifted robot
         return floating.solve(solve, robot, target, q0, q_ref, options, generator, kind=kind,
                               rotation=rotation, weights=weights, world=world,
                               self_collision=self_collision, margin=margin, **overrides)
+    if isinstance(target, dict) and support.COM_SUPPORT in target:
+        pos_tol = overrides.get("pos_tol", (options or IKOptions()).pos_tol)
+        return support.solve(solve, robot, target, q0, q_ref, pos_tol, options=options,
+                             generator=generator, kind=kind, rotation=rotation, weights=weights,
+                             world=world, self_collision=self_collision, margin=margin,
+                             **overrides)
     if world is None and not self_collision:
         return numerical.solve(robot, target, q0, q_ref, options, generator, kind=kind,
                                rotation=rotation, weights=weights, margin=margin, **overrides)

@@ -73,7 +73,7 @@ from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..geometry import ORTHONORMAL_TOL, as_target, pose_errors
 from ..robot import Robot
 from .. import jit
-from . import com
+from . import com, support
 from .tracker_floating import FloatingState
 from .problem import check_frames, judge, layout_of, pack_targets
 from .result import IKResult
@@ -769,6 +769,11 @@ class Tracker:
         state."""
         if self._floating is not None:
             return self._floating.step(target)
+        if isinstance(target, dict) and support.COM_SUPPORT in target:
+            return support.track(self, target)
+        return self._tick(target)
+
+    def _tick(self, target) -> IKResult:
         t0 = time.perf_counter()
         prog = self._program(target)
         n, F = self.robot.dof, prog.F

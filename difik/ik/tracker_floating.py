@@ -29,6 +29,7 @@ import torch
 
 from ..errors import InvalidArgumentError, ShapeError
 from ..floating import lifted
+from .support import COM_SUPPORT, as_support, split
 
 # The chart's arithmetic on one configuration, in numpy (torch's per-op overhead on 3-vectors
 # was most of a tick): difik.floating's quat_to_matrix, matrix_to_quat, euler_xyz,
@@ -147,9 +148,12 @@ class FloatingState:
         p, quat = q[:3], q[3:7]
         R = _quat_matrix(*quat)
         if isinstance(target, dict):
-            if "com_xy" in target:  # a horizontal projection stays horizontal in the chart
+            if COM_SUPPORT in target:
+                split(target)  # (refuses a region without other targets, bad points)
+            if "com_xy" in target or COM_SUPPORT in target:  # the ground stays horizontal
                 R = _yaw(R)
-            tgt = {f: _in_chart(v, f, p, R) for f, v in target.items()}
+            tgt = {f: as_support(v).in_frame(p, R) if f == COM_SUPPORT else
+                   _in_chart(v, f, p, R) for f, v in target.items()}
         else:
             tgt = _in_chart(target, None, p, R)
         inner = self.inner
