@@ -369,6 +369,54 @@ def humanoid_judge(robot, Q, feet_T, hand, hand_p, com_xy, q0, dt, times):
             "velocity_ratio": float(vj), "ms_median": 1e3 * float(np.median(times))}
 
 
+def section_support(dt=0.01, ticks=200):
+    """The G1 standing, the left hand reaching 30 cm forward and 10 cm out and up over 2 s (a
+    cosine ramp), the feet held: the Tracker with the CoM in the feet's support region
+    (``com_support``, margin 2 cm) beside the Tracker without a CoM target; then ``solve`` and
+    ``solve_casadi`` at the reach's end."""
+    robot = difik.load("g1", floating=True)
+    q0 = robot.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hand = "left_rubber_hand"
+    P = robot.fk(q0, frame=feet + [hand])
+    feet_T = {f: P[i] for i, f in enumerate(feet)}
+    sup = ik.Support.feet(robot, q0, feet, margin=0.02)
+    s = 0.5 * (1 - torch.cos(math.pi * torch.arange(ticks, dtype=torch.float64) / (ticks - 1)))
+    hand_p = P[2, :3, 3] + s[:, None] * torch.tensor([0.3, 0.1, 0.1], dtype=torch.float64)
+    rows = {}
+    for name, extra in (("difik Tracker, com_support", {"com_support": sup}),
+                        ("difik Tracker, no CoM target", {})):
+        tr = ik.Tracker(robot, q0=q0, dt=dt)
+        tr.step({**feet_T, hand: hand_p[0], **extra})  # the programs, compiled once
+        tr.step({**feet_T, hand: hand_p[0], "com_xy": robot.com(q0)[:2]})
+        tr.reset(q0)
+        Q, times, ok, active = [], [], [], 0
+        for p in hand_p:
+            t0 = time.perf_counter()
+            res = tr.step({**feet_T, hand: p, **extra})
+            times.append(time.perf_counter() - t0)
+            Q.append(res.q)
+            ok.append(bool(res.success))
+            active += res.extra.get("support_resolved", 0)
+        Q = torch.stack(Q)
+        margin = sup.inside(robot.com(Q)[:, :2].numpy())
+        prev = torch.cat([q0[None], Q[:-1]])
+        vj = ((Q[:, 7:] - prev[:, 7:]).abs() / dt / robot.velocity_limits[6:]).max()
+        rows[name] = {"ok": float(np.mean(ok)), "min_margin": float(margin.min()),
+                      "active": active, "velocity_ratio": float(vj),
+                      "ms_median": 1e3 * float(np.median(times))}
+    end = {**feet_T, hand: hand_p[-1], "com_support": sup}
+    for name, fn in (("solve", ik.solve), ("solve_casadi", ik.solve_casadi)):
+        kw = dict(q0=q0, q_ref=q0) if fn is ik.solve else dict(q0=q0)
+        fn(robot, end, **kw)
+        t0 = time.perf_counter()
+        r = fn(robot, end, **kw)
+        rows[f"_{name}"] = {"success": bool(r.success), "ms": 1e3 * (time.perf_counter() - t0),
+                            "margin": float(sup.inside(robot.com(r.q)[None, :2].numpy())[0]),
+                            "pos_err": float(r.pos_err.max())}
+    return rows
+
+
 def section_humanoid(use_pink, laps=2, ticks_per_lap=200, dt=0.01):
     """The G1 standing: both feet held (poses), the CoM's projection held, the left hand on a
     5 cm circle; the Tracker beside pink; then a whole-body single call beside a Panda call."""
@@ -508,6 +556,28 @@ def main(argv=None):
               f"first call (its kernel compiled, or loaded from the disk cache) "
               f"{wb['first_call_s']:.2f} s, later calls with other values compile nothing")
         goals.append((f"whole-body call <= 20x a Panda call ({ratio:.1f}x)", ratio <= 20))
+        for g, ok in goals:
+            print(f"    [{'met' if ok else 'NOT met'}] {g}")
+        rows = report["humanoid_support"] = section_support()
+        print("\n  the CoM in the feet's support region (com_support, margin 2 cm): the left hand "
+              "reaching 30 cm forward, 10 cm out and up over 2 s, the feet held")
+        print(f"  {'':30s} {'ticks ok':>9s} {'least CoM margin':>17s} {'edge ticks':>11s} "
+              f"{'v / v_max':>10s} {'ms/tick':>8s}")
+        for name, r in rows.items():
+            if not name.startswith("_"):
+                print(f"  {name:30s} {100 * r['ok']:8.2f}% {1e3 * r['min_margin']:14.2f} mm "
+                      f"{r['active']:11d} {r['velocity_ratio']:10.3f} {r['ms_median']:8.3f}")
+        for name in ("solve", "solve_casadi"):
+            r = rows[f"_{name}"]
+            print(f"  {name} at the reach's end: success {r['success']}, CoM margin "
+                  f"{1e3 * r['margin']:.2f} mm, largest error {r['pos_err']:.1e} m, "
+                  f"{r['ms']:.1f} ms")
+        d = rows["difik Tracker, com_support"]
+        goals = [("every tick exact with the CoM >= 2 cm inside (to 1e-5 m)",
+                  d["ok"] == 1.0 and d["min_margin"] >= 0.02 - TOL[0]),
+                 ("solve and solve_casadi keep it too", all(
+                     rows[f"_{n}"]["success"] and rows[f"_{n}"]["margin"] >= 0.02 - TOL[0]
+                     for n in ("solve", "solve_casadi")))]
         for g, ok in goals:
             print(f"    [{'met' if ok else 'NOT met'}] {g}")
         print()

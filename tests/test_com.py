@@ -373,3 +373,28 @@ def test_subtree_jacobian_equals_the_sum_of_point_jacobians(robots, name):
         c, Jc = other.com_and_jacobian(q)
         torch.testing.assert_close(c, robot.com(q), rtol=0, atol=1e-15)
         torch.testing.assert_close(Jc, robot.com_jacobian(q), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", CHAINS + TREES + ["held", "held_tree", "g1_lifted"])
+def test_symbolic_com_is_the_torch_com(robots, name):
+    """The SX loop's centre of mass (one pass down the tree, the Jacobian from the subtree
+    sums) against Robot.com_and_jacobian (itself against Pinocchio above), com and com_xy."""
+    from difik.floating import lifted
+    from difik.ik import com
+
+    robot = {"held": lambda: difik.load(HELD_URDF, ee="tip"),
+             "held_tree": lambda: difik.load(HELD_URDF, ee=None),
+             "g1_lifted": lambda: lifted(difik.load("g1", floating=True))}.get(
+        name, lambda: robots(name))()
+    q = robot.sample(4, generator=torch.Generator().manual_seed(2))
+    c, Jc = robot.com_and_jacobian(q)
+    for frame in ("com", "com_xy"):
+        fn = com.symbolic(robot, frame)
+        for i in range(len(q)):
+            p, R, J = (np.asarray(v) for v in fn(q[i].numpy()))
+            want_c, want_J = c[i].numpy().copy(), Jc[i].numpy().copy()
+            if frame == "com_xy":
+                want_c[2], want_J[2] = 0.0, 0.0
+            np.testing.assert_allclose(p.ravel(), want_c, atol=1e-14, rtol=0)
+            np.testing.assert_allclose(J[:3], want_J, atol=1e-14, rtol=0)
+            assert (J[3:] == 0).all() and (R == np.eye(3)).all()

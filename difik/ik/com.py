@@ -91,24 +91,82 @@ def as_target(value, frame, dtype, device):
 
 
 def symbolic(robot, frame):
-    """``casadi.Function q -> (p, R, J)`` of the centre of mass (``R = I``), for the SX loop:
-    ``(c_fixed + sum_k m_k (p_k + R_k c_k)) / M`` over the frames with mass, each frame's
-    symbolic chain from :func:`difik.casadi_kinematics.symbolic_kinematics`."""
-    from ..casadi_kinematics import import_casadi, symbolic_kinematics
+    """``casadi.Function q -> (p, R, J)`` of the centre of mass (``R = I``), for the SX loop.
+
+    One pass down the tree poses every joint once (``T_j = T_parent(j) P_j Z_j(theta_j)``,
+    shared by every link below it), with each joint's links' masses lumped in its frame
+    (``m_j``, ``sum m c`` in joint coordinates); the centre of mass is ``(c_fixed + sum_j m_j p_j
+    + R_j mc_j) / M``. One pass up sums each joint's subtree (``S_k``, ``M_k``), and the
+    Jacobian's column of joint ``k`` is ``z_k x (S_k - M_k o_k) / M`` (revolute) or
+    ``M_k z_k / M`` (prismatic), times its scale (mimic joints add to their master's column):
+    the analytic subtree form of ``robot.com_jacobian``, a few thousand SX operations for a
+    humanoid where one chain per link and automatic differentiation took ten times more."""
+    from ..casadi_kinematics import _apply_const, import_casadi
 
     ca = import_casadi()
     robot.com(robot.neutral())  # raises the clear error of a robot without masses
     tab = robot._mass_table()
-    q = ca.SX.sym("q", robot.dof)
-    acc = ca.DM(tab["c_fixed"])
-    names = robot.tree.frame_names
+    t = robot.tree
+    nj = len(t.joint_names)
+    m_j, mc_j = np.zeros(nj), np.zeros((nj, 3))  # each joint's lumped links, joint coordinates
     for fi, m, c in zip(tab["frames"], tab["m"], tab["c"]):
-        sk = symbolic_kinematics(robot, frame=names[fi])
-        p = ca.substitute(sk.p, sk.q, q)
-        R = ca.substitute(sk.R, sk.q, q)
-        acc = acc + float(m) * (p + ca.mtimes(R, ca.DM(c)))
-    p = acc / float(tab["total"])
+        j, O = int(t.frame_joint[fi]), t.frame_offset[fi]
+        m_j[j] += float(m)
+        mc_j[j] += float(m) * (O[:3, :3] @ np.asarray(c, dtype=np.float64) + O[:3, 3])
+    M_sub = m_j.copy()  # subtree masses (joints come parents first: sum them backwards)
+    for j in range(nj - 1, -1, -1):
+        if t.joint_parent[j] >= 0:
+            M_sub[t.joint_parent[j]] += M_sub[j]
+    q = ca.SX.sym("q", robot.dof)
+    eye = [[1.0 if r == c else 0.0 for c in range(3)] for r in range(3)]
+    pose, axis, origin = {}, {}, {}
+    for j in range(nj):
+        if M_sub[j] == 0.0:
+            continue  # nothing with mass below: no row needs this joint
+        par = int(t.joint_parent[j])
+        R, p = pose[par] if par >= 0 else (eye, [0.0, 0.0, 0.0])
+        R, p = _apply_const(R, p, t.joint_P[j])
+        axis[j], origin[j] = [R[r][2] for r in range(3)], list(p)
+        a, b = float(t.joint_scale[j]), float(t.joint_offset[j])
+        th = q[int(t.joint_coord[j])]
+        th = th if (a, b) == (1.0, 0.0) else th * a + b
+        if t.joint_types[j] == "prismatic":
+            p = [p[r] + th * R[r][2] for r in range(3)]
+        else:  # revolute or continuous: R <- R Rz(theta)
+            cs, sn = ca.cos(th), ca.sin(th)
+            R = [[R[r][0] * cs + R[r][1] * sn, R[r][1] * cs - R[r][0] * sn, R[r][2]]
+                 for r in range(3)]
+        pose[j] = (R, p)
+    S = {}  # each joint's subtree: sum of m (its links' centres of mass), base frame
+    for j in range(nj - 1, -1, -1):
+        if j not in pose:
+            continue
+        R, p = pose[j]
+        w = ca.vertcat(*[m_j[j] * p[r] + sum(R[r][k] * mc_j[j, k] for k in range(3))
+                         for r in range(3)]) if m_j[j] else ca.SX.zeros(3)
+        S[j] = w + S[j] if j in S else w
+        par = int(t.joint_parent[j])
+        if par >= 0:
+            S[par] = S[j] + S[par] if par in S else S[j]
+    total = float(tab["total"])
+    roots = [j for j in pose if t.joint_parent[j] < 0]
+    acc = ca.DM(tab["c_fixed"])
+    for j in roots:
+        acc = acc + S[j]
+    p_com = acc / total
+    cols = [ca.SX.zeros(3) for _ in range(robot.dof)]
+    for j in pose:
+        z = ca.vertcat(*axis[j])
+        if t.joint_types[j] == "prismatic":
+            col = (M_sub[j] / total) * z
+        else:
+            col = ca.cross(z, S[j] - M_sub[j] * ca.vertcat(*origin[j])) / total
+        k = int(t.joint_coord[j])
+        a = float(t.joint_scale[j])
+        cols[k] = cols[k] + (col if a == 1.0 else a * col)
+    Jc = ca.horzcat(*cols)
     if frame == COM_XY:
-        p = ca.vertcat(p[0], p[1], 0)
-    J = ca.vertcat(ca.jacobian(p, q), ca.SX.zeros(3, robot.dof))
-    return ca.Function("fkj_com", [q], [p, ca.SX.eye(3), J])
+        p_com = ca.vertcat(p_com[0], p_com[1], 0)
+        Jc = ca.vertcat(Jc[0:2, :], ca.SX.zeros(1, robot.dof))
+    J = ca.vertcat(Jc, ca.SX.zeros(3, robot.dof))
+    return ca.Function("fkj_com", [q], [p_com, ca.SX.eye(3), J])
