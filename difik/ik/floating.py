@@ -102,11 +102,87 @@ def _batch_of(target):
     return tuple(t.shape[:-2]) if tuple(t.shape[-2:]) == (4, 4) else tuple(t.shape[:-1])
 
 
+def _plain(v) -> np.ndarray | None:
+    """``v`` as float64 numpy where it is a plain value (no gradient asked), else None."""
+    if isinstance(v, torch.Tensor):
+        return None if v.requires_grad or v.device.type != "cpu" else v.detach().double().numpy()
+    if isinstance(v, np.ndarray) and v.dtype in (np.float64, np.float32):
+        return v.astype(np.float64, copy=False)
+    return None
+
+
+def _single(robot, target, q0, q_ref, kind):
+    """One target, one start, no gradient asked, a float64 CPU robot: the chart's arithmetic in
+    numpy (:mod:`difik.ik.tracker_floating`'s copies of the formulas below, which the Tracker
+    runs every tick), not torch's per-op cost on 3-vectors (most of a single call's front end).
+    ``(targets in the chart, qL0, qLr, (p0, R0, quat0))``, or None where it does not apply."""
+    from .tracker_floating import _in_chart, _quat_matrix, _to_chart, _yaw
+
+    if robot.dtype != torch.float64 or robot.device.type != "cpu" or not isinstance(target, dict):
+        return None
+    if isinstance(kind, str) or (isinstance(kind, dict) and kind):
+        return None
+    starts = [None if x is None else _plain(x) for x in (q0, q_ref)]
+    if any(x is not None and (s is None or s.shape != (robot.nq,))
+           for x, s in zip((q0, q_ref), starts)):
+        return None
+    values = {}
+    for f, v in target.items():
+        if f == COM_SUPPORT:
+            values[f] = v
+            continue
+        a = _plain(v)
+        if a is None or a.shape not in ((4, 4), (3,), (2,)) or (a.shape == (2,) and
+                                                                f != "com_xy"):
+            return None
+        values[f] = a
+    for name, x in zip(("q0", "q_ref"), (q0, q_ref)):
+        if x is not None:
+            robot.as_q(x, name)  # the clear errors (NaN, a zero quaternion)
+    start = next((s for s in starts if s is not None), None)
+    if start is None:
+        start = robot.neutral().numpy()
+    p0, quat0 = start[:3], start[3:7] / np.linalg.norm(start[3:7])
+    R0 = _quat_matrix(*quat0)
+    if "com_xy" in values or COM_SUPPORT in values:
+        R0 = _yaw(R0)
+    tgt = {}
+    for f, a in values.items():
+        if f == COM_SUPPORT:
+            tgt[f] = as_support(a).in_frame(p0, R0)
+        elif a.shape == (4, 4) and not np.array_equal(a[3], [0.0, 0.0, 0.0, 1.0]):
+            return None  # (the torch path names the bad bottom row)
+        else:
+            tgt[f] = _in_chart(a, f, p0, R0)
+    if starts[0] is not None:
+        qL0 = torch.from_numpy(_to_chart(p0, R0, starts[0]))
+    elif starts[1] is None:
+        qL0 = torch.from_numpy(np.concatenate([np.zeros(6), robot.neutral().numpy()[7:]]))
+    else:
+        qL0 = None
+    qLr = None if starts[1] is None else torch.from_numpy(_to_chart(p0, R0, starts[1]))
+    return tgt, qL0, qLr, (p0, R0, quat0)
+
+
 def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=None,
           self_collision=False, **kwargs):
     """``solver(lifted, ...)`` for the floating ``robot`` (``solver`` is
     :func:`difik.ik.solve` or :func:`difik.ik.solve_casadi`), its answers on the free flyer."""
     L = lifted(robot)
+    fast = None if (world is not None or self_collision) else _single(robot, target, q0, q_ref,
+                                                                      kind)
+    if fast is not None:
+        from .tracker_floating import _from_chart
+
+        tgt, qL0, qLr, (p0, R0, quat0) = fast
+        res = solver(L, tgt, qL0, qLr, *args, kind=kind, **kwargs)
+        q = torch.from_numpy(_from_chart(p0, R0, quat0, res.q.detach().numpy()))
+        if not bool(res.success) and abs(float(res.q[4])) > 1.2 and not torch.is_grad_enabled():
+            return solve(solver, robot, target, q, None, *args, kind=kind, **kwargs)
+        res.q = q
+        if res.extra is not None:
+            res.extra["chart"] = "lifted base: translations and x-y-z angles about q0's base pose"
+        return res
     batch = _batch_of(target)
     p0, R0, quat0 = _chart(robot, q0, q_ref, batch)
     if isinstance(target, dict) and ("com_xy" in target or COM_SUPPORT in target):

@@ -65,6 +65,7 @@ from ..geometry import ORTHONORMAL_TOL, nearest_turn
 from ..robot import Robot
 from ..threads import torch_threads
 from . import implicit, lm, sx, sx_solve
+from .com import COM_XY, is_com
 from .lm import MU_MAX as _MU_MAX
 from .lm import MU_MIN as _MU_MIN
 from .lm import PATIENCE as _PATIENCE
@@ -272,6 +273,22 @@ def _plain_targets(x, kind):
     return t, True
 
 
+def _plain_com(x, frame):
+    """A centre-of-mass target as ``(positions (N, 3), batched)`` (``"com_xy"``'s ``(2,)`` /
+    ``(N, 2)`` padded with a zero height, as :func:`difik.ik.com.as_target` does); None where
+    anything differs."""
+    a = _plain_array(x)
+    want = 2 if frame == COM_XY else 3
+    if a is None or a.ndim not in (1, 2) or a.shape[-1] != want or not len(a) or \
+            not np.isfinite(a).all():
+        return None
+    batched = a.ndim == 2
+    a = a.reshape(-1, want)
+    if want == 2:
+        a = np.concatenate([a, np.zeros((len(a), 1))], 1)
+    return a, batched
+
+
 def _plain_q(x, n, N, batched):
     """``q0``/``q_ref`` as float64 numpy ``(N, n)``: ``(n,)`` (every target's), ``(N, n)`` of
     a batch (``(1, n)`` of a batch of one); None for anything else (the general path
@@ -303,10 +320,11 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
             return None
         frames = list(target)
         known = robot._frame_index
-        if not all(isinstance(f, str) and f in known for f in frames):
+        if not all(isinstance(f, str) and (f in known or is_com(robot, f)) for f in frames):
             return None
         kinds_in = kind if isinstance(kind, dict) else {}
-        ts = [_plain_targets(target[f], kinds_in.get(f)) for f in frames]
+        ts = [_plain_com(target[f], f) if is_com(robot, f) else
+              _plain_targets(target[f], kinds_in.get(f)) for f in frames]
         if any(t is None for t in ts) or len({(len(t), b) for t, b in ts}) != 1:
             return None
         batched = ts[0][1]
