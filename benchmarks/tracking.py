@@ -23,7 +23,11 @@ benchmark-only dependency: ``pip install pin-pink daqp``), one control tick at a
   projection held, the left hand on a 5 cm circle; the Tracker beside pink (``PinkHumanoid``: a
   free-flyer model, frame tasks, a CoM task on x and y, a posture task, configuration and
   velocity limits); then a whole-body ``solve`` (feet poses, both hands' positions, ``com_xy``,
-  ``q0 = q_ref`` = standing) beside a Panda pose call.
+  ``q0 = q_ref`` = standing) beside a Panda pose call; floating FK against the fixed tree
+  (``benchmarks/kinematics.py --section floating``: every frame and four Jacobians, batch 10k,
+  float32); and the centre of mass kept in the feet's support region (``com_support``) while
+  the left hand reaches 30 cm forward, the Tracker beside the Tracker without a CoM target,
+  then ``solve`` and ``solve_casadi`` at the reach's end.
 
 Times are wall-clock medians on this machine (shared: run twice when a figure matters).
 """
@@ -558,6 +562,10 @@ def main(argv=None):
         goals.append((f"whole-body call <= 20x a Panda call ({ratio:.1f}x)", ratio <= 20))
         for g, ok in goals:
             print(f"    [{'met' if ok else 'NOT met'}] {g}")
+        from kinematics import floating_section  # (benchmarks/kinematics.py, beside this file)
+
+        print()
+        floating_section([10000])  # floating FK against the fixed tree, one thread
         rows = report["humanoid_support"] = section_support()
         print("\n  the CoM in the feet's support region (com_support, margin 2 cm): the left hand "
               "reaching 30 cm forward, 10 cm out and up over 2 s, the feet held")

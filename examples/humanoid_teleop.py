@@ -1,5 +1,5 @@
-"""Teleoperating a standing humanoid: the G1's hands follow two paths, its feet and centre of
-mass held, one difik.ik.Tracker tick at a time, beside pink.
+"""Teleoperating a standing humanoid: the G1's hands follow two paths, its feet held and its
+centre of mass kept inside the support polygon, one difik.ik.Tracker tick at a time, beside pink.
 
     python examples/humanoid_teleop.py [--laps 2] [--quick] [--no-pink] [--out examples/out]
                                        [--view [--port 8080]]
@@ -7,21 +7,26 @@ mass held, one difik.ik.Tracker tick at a time, beside pink.
 The G1 stands on a free flyer (``difik.load("g1", floating=True)``, the neutral stance). Every
 tick at 100 Hz sends one target dict to the Tracker::
 
+    sup = difik.ik.Support.feet(g1, g1.neutral(), FEET, margin=0.02)
     tr = difik.ik.Tracker(g1, q0=g1.neutral(), dt=0.01)
     res = tr.step({"left_ankle_roll_link": T_left_foot, "right_ankle_roll_link": T_right_foot,
-                   "left_rubber_hand": p_left, "right_rubber_hand": p_right, "com_xy": c_xy})
+                   "left_rubber_hand": p_left, "right_rubber_hand": p_right,
+                   "com_support": sup})
 
-the feet held as poses where they stand, the left hand on a 6 cm circle (2 s a lap), the right
-hand on a recorded path (a smooth random motion of a few centimetres, from a seeded
-generator), the centre of mass's horizontal projection held inside the support
-polygon where it stands (the polygon: the convex hull of the eight contact points under the
-soles, the feet's collision spheres). The same targets go to pink (a free-flyer model, frame tasks, a CoM task on x and y,
-configuration and velocity limits, daqp; ``pip install pin-pink daqp``) when it is installed.
+the feet held as poses where they stand; the left hand reaching 25 cm forward over the first
+lap while it runs a 6 cm circle (2 s a lap); the right hand on a recorded path (a smooth
+random motion of a few centimetres, from a seeded generator); the centre of mass's horizontal
+projection kept at least 2 cm inside the support polygon (the convex hull of the contact
+points under the soles, the feet's collision spheres): an inequality, so the CoM moves freely
+inside and stops at the margin when the reach would carry it out. pink (a free-flyer model,
+frame tasks, configuration and velocity limits, daqp; ``pip install pin-pink daqp``) has no
+support-region inequality, so it gets a CoM task holding the projection where it stands.
 
-It prints the ticks within 1e-5 m on every target, the largest hand error, the least CoM margin
-(its distance inside the support polygon) and the median tick time, and writes
-``humanoid_teleop.png`` to ``--out``: both hands' errors, the CoM margin and the tick times
-over time, difik beside pink. ``--view`` plays the Tracker's answer in the browser viewer.
+It prints the ticks within 1e-5 m on every target (and the CoM at least the margin inside), the
+largest hand error, the least CoM margin (its distance inside the support polygon) and the
+median tick time, and writes ``humanoid_teleop.png`` to ``--out``: both hands' errors, the CoM
+margin and the tick times over time, difik beside pink. ``--view`` plays the Tracker's answer
+in the browser viewer.
 """
 
 from __future__ import annotations
@@ -43,46 +48,20 @@ HANDS = ["left_rubber_hand", "right_rubber_hand"]
 TOL = 1e-5
 
 
-def support_polygon(robot, q):
-    """``(K, 2)`` the support polygon's corners (counter-clockwise): the convex hull of the
-    feet's contact points (their collision spheres' centres) projected on the ground."""
-    model = robot.fixed.collision
-    p, R, qj = robot.split(q)
-    X = p + (R @ model.sphere_positions(qj).T).T
-    pts = np.concatenate([X[(model.sphere_link == model.link_index(f))].numpy()[:, :2]
-                          for f in FEET])
-    pts = sorted(map(tuple, pts))
-    hull = []  # Andrew's monotone chain
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    for part in (pts, pts[::-1]):
-        start = len(hull)
-        for x in part:
-            while len(hull) >= start + 2 and cross(hull[-2], hull[-1], x) <= 0:
-                hull.pop()
-            hull.append(x)
-        hull.pop()
-    return np.array(hull)
-
-
-def margin(poly, c):
-    """``(T,)`` the signed distance [m] of points ``c (T, 2)`` inside the convex polygon
-    (positive inside)."""
-    a, b = poly, np.roll(poly, -1, 0)
-    edge = b - a
-    inward = np.stack([-edge[:, 1], edge[:, 0]], -1) / np.linalg.norm(edge, axis=-1)[:, None]
-    return ((c[:, None, :] - a[None]) * inward[None]).sum(-1).min(-1)
+MARGIN = 0.02  # how far inside the support polygon the CoM stays [m]
+REACH = (0.25, 0.0, 0.05)  # the left hand's reach over the first lap [m]
 
 
 def hand_paths(P0, ticks, laps):
-    """``(T, 3)`` each: the left hand on a circle (6 cm, in the y-z plane), the right hand on a
-    smooth recorded motion (a sum of sines from a seeded generator)."""
+    """``(T, 3)`` each: the left hand on a circle (6 cm, in the y-z plane) whose centre reaches
+    :data:`REACH` forward over the first lap (a cosine ramp), the right hand on a smooth recorded
+    motion (a sum of sines from a seeded generator)."""
     t = torch.arange(ticks * laps, dtype=torch.float64) / ticks  # [laps]
     a = 2 * math.pi * t
+    ramp = 0.5 * (1 - torch.cos(math.pi * t.clamp(max=1.0)))
     left = P0[0] + torch.stack([torch.zeros_like(a), 0.06 * torch.sin(a),
-                                0.06 * (1 - torch.cos(a))], -1)
+                                0.06 * (1 - torch.cos(a))], -1) \
+        + ramp[:, None] * torch.tensor(REACH, dtype=torch.float64)
     g = torch.Generator().manual_seed(7)
     f = 0.5 + torch.rand(3, 3, generator=g, dtype=torch.float64)
     ph = 2 * math.pi * torch.rand(3, 3, generator=g, dtype=torch.float64)
@@ -92,19 +71,22 @@ def hand_paths(P0, ticks, laps):
     return left, right
 
 
-def run_difik(robot, feet_T, left, right, c):
+def run_difik(robot, feet_T, left, right, sup):
     tr = difik.ik.Tracker(robot, q0=robot.neutral(), dt=1.0 / HZ)
-    first = {**feet_T, HANDS[0]: left[0], HANDS[1]: right[0], "com_xy": c}
+    first = {**feet_T, HANDS[0]: left[0], HANDS[1]: right[0]}
     t0 = time.perf_counter()
-    tr.step(first)  # the layout's program, compiled once
+    tr.step({**first, "com_support": sup})  # the layouts' programs, compiled once: the tick,
+    tr.step({**first, "com_xy": robot.com(robot.neutral())[:2]})  # and the one at the edge
     compile_s = time.perf_counter() - t0
     tr.reset(robot.neutral())
-    Q, times = [], []
+    Q, times, edge = [], [], 0
     for pl, pr in zip(left, right):
         t0 = time.perf_counter()
-        Q.append(tr.step({**feet_T, HANDS[0]: pl, HANDS[1]: pr, "com_xy": c}).q)
+        res = tr.step({**feet_T, HANDS[0]: pl, HANDS[1]: pr, "com_support": sup})
         times.append(time.perf_counter() - t0)
-    return torch.stack(Q), np.array(times), compile_s
+        Q.append(res.q)
+        edge += res.extra.get("support_resolved", 0)
+    return torch.stack(Q), np.array(times), compile_s, edge
 
 
 def run_pink(robot, feet_T, left, right, c):
@@ -148,17 +130,17 @@ def run_pink(robot, feet_T, left, right, c):
     return torch.stack(Q), np.array(times)
 
 
-def figures(robot, Q, feet_T, left, right, c, poly):
+def figures(robot, Q, feet_T, left, right, sup):
+    """Every tick judged by FK of its answer: both hands, the feet, the CoM's margin inside
+    the support polygon (:meth:`difik.ik.Support.inside`)."""
     err_l = (robot.fk(Q, frame=HANDS[0])[:, :3, 3] - left).norm(dim=-1).numpy()
     err_r = (robot.fk(Q, frame=HANDS[1])[:, :3, 3] - right).norm(dim=-1).numpy()
     feet = torch.stack([difik.geometry.pose_errors(feet_T[f].expand(len(Q), 4, 4),
                                                    robot.fk(Q, frame=f))[0]
                         for f in FEET]).amax(0).numpy()
-    com = robot.com(Q)[:, :2]
-    com_err = (com - c).norm(dim=-1).numpy()
-    ok = (err_l <= TOL) & (err_r <= TOL) & (com_err <= TOL) & (feet <= TOL)
-    return {"err_l": err_l, "err_r": err_r, "feet": feet, "com_err": com_err,
-            "margin": margin(poly, com.numpy()), "ok": ok}
+    margin = sup.inside(robot.com(Q)[:, :2].numpy())
+    ok = (err_l <= TOL) & (err_r <= TOL) & (feet <= TOL) & (margin >= MARGIN - TOL)
+    return {"err_l": err_l, "err_r": err_r, "feet": feet, "margin": margin, "ok": ok}
 
 
 def plot(rows, out_dir):
@@ -184,10 +166,12 @@ def plot(rows, out_dir):
     for ax in axes[:2]:
         ax.axhline(TOL, color="C3", lw=0.8, ls="--", label="1e-5 m")
     axes[0].set_ylabel("left hand error [m]")
-    axes[0].set_title("the left hand on a 6 cm circle", fontsize=9)
+    axes[0].set_title("the left hand on a 6 cm circle, reaching 25 cm forward over the first "
+                      "lap", fontsize=9)
     axes[1].set_ylabel("right hand error [m]")
     axes[1].set_title("the right hand on a recorded path", fontsize=9)
     axes[2].axhline(0.0, color="C3", lw=0.8, ls="--", label="the polygon's edge")
+    axes[2].axhline(1e3 * MARGIN, color="C3", lw=0.8, ls=":", label="the margin (2 cm)")
     axes[2].set_ylabel("CoM margin [mm]")
     axes[2].set_title("the centre of mass inside the support polygon (its distance to the "
                       "nearest edge)", fontsize=9)
@@ -195,8 +179,8 @@ def plot(rows, out_dir):
     axes[3].set_xlabel("time [s]")
     for ax in axes:
         ax.legend(fontsize=7, loc="upper right")
-    fig.suptitle("G1 teleoperation: feet and centre of mass held, both hands following",
-                 fontsize=10)
+    fig.suptitle("G1 teleoperation: feet held, the centre of mass kept 2 cm inside the support "
+                 "polygon (pink: held at a point), both hands following", fontsize=10)
     fig.tight_layout()
     path = os.path.join(out_dir, "humanoid_teleop.png")
     fig.savefig(path, dpi=110)
@@ -218,22 +202,21 @@ def main(argv=None) -> int:
     q0 = robot.neutral()
     P = robot.fk(q0, frame=FEET + HANDS)
     feet_T = {f: P[i] for i, f in enumerate(FEET)}
-    poly = support_polygon(robot, q0)
-    c = robot.com(q0)[:2]  # where it stands, inside the polygon
+    sup = difik.ik.Support.feet(robot, q0, FEET, margin=MARGIN)
+    c = robot.com(q0)[:2]  # where it stands, inside the polygon: pink's CoM target
     ticks = 100 if args.quick else 2 * HZ
     left, right = hand_paths(P[2:, :3, 3], ticks, 1 if args.quick else args.laps)
-    print(f"G1 standing, {len(left)} ticks at {HZ} Hz; support polygon {len(poly)} corners, "
-          f"the CoM held where it stands, {1e3 * float(margin(poly, c.numpy()[None])[0]):.0f} "
-          f"mm inside it")
+    print(f"G1 standing, {len(left)} ticks at {HZ} Hz; support polygon {len(sup.vertices[0])} "
+          f"corners, the CoM {1e3 * float(sup.inside(c.numpy()[None])[0]):.0f} mm inside it at "
+          f"the start, kept >= {1e3 * MARGIN:.0f} mm inside")
     rows = {}
-    Q, times, compile_s = run_difik(robot, feet_T, left, right, c)
-    rows["difik Tracker"] = {**figures(robot, Q, feet_T, left, right, c, poly), "times": times}
+    Q, times, compile_s, edge = run_difik(robot, feet_T, left, right, sup)
+    rows["difik Tracker"] = {**figures(robot, Q, feet_T, left, right, sup), "times": times}
     use_pink = not args.no_pink
     if use_pink:
         try:
             Qp, tp = run_pink(robot, feet_T, left, right, c)
-            rows["pink (daqp)"] = {**figures(robot, Qp, feet_T, left, right, c, poly),
-                                   "times": tp}
+            rows["pink (daqp)"] = {**figures(robot, Qp, feet_T, left, right, sup), "times": tp}
         except ImportError:
             print("(pink or daqp is not installed: pip install pin-pink daqp; difik alone)")
     print(f"  {'':16s} {'ticks ok':>9s} {'left hand':>10s} {'right hand':>11s} {'feet':>9s} "
@@ -242,7 +225,8 @@ def main(argv=None) -> int:
         print(f"  {name:16s} {100 * r['ok'].mean():8.2f}% {r['err_l'].max():10.2e} "
               f"{r['err_r'].max():11.2e} {r['feet'].max():9.1e} {1e3 * r['margin'].min():9.1f} mm "
               f"{1e3 * np.median(r['times']):8.3f}")
-    print(f"  (the Tracker's first tick, its program compiled: {compile_s:.2f} s)")
+    print(f"  (the Tracker's CoM at the margin on {edge} of {len(Q)} ticks; its first ticks, "
+          f"the programs compiled: {compile_s:.2f} s)")
     path = plot(rows, args.out)
     if path:
         print(f"  wrote {path}")
@@ -254,7 +238,7 @@ def main(argv=None) -> int:
               flush=True)
         viewer.wait()
     d = rows["difik Tracker"]
-    return 0 if d["ok"].mean() >= 0.999 and d["margin"].min() > 0 else 1
+    return 0 if d["ok"].mean() >= 0.999 and d["margin"].min() >= MARGIN - TOL else 1
 
 
 if __name__ == "__main__":
