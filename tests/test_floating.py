@@ -371,8 +371,8 @@ def test_the_tracker_on_a_floating_robot_holds_feet_and_com_while_a_hand_moves(g
     assert bool(check.success)
     tr.reset(q0)
     assert torch.equal(tr.q, q0)
-    with pytest.raises(difik.InvalidArgumentError, match="world"):
-        difik.ik.Tracker(g1, q0, world=difik.World().add_halfspace("floor", (0, 0, 1), 0.0))
+    with pytest.raises(difik.InputTypeError, match="World"):
+        difik.ik.Tracker(g1, q0, world="floor")
     with pytest.raises(difik.ShapeError, match="nv|twist"):
         difik.ik.Tracker(g1, q0, velocity_limits=torch.ones(g1.nq))
 
@@ -498,3 +498,50 @@ def test_the_trackers_numpy_chart_is_difiks_chart():
         np.testing.assert_allclose(tf._from_chart(p0.numpy(), R0.numpy(), q[3:7].numpy(),
                                                   qL.numpy()),
                                    from_chart(p0, R0, q[3:7], qL).numpy(), atol=1e-13)
+
+
+def test_the_floating_tracker_keeps_a_world_clear(g1):
+    # The left hand driven 30 cm forward into a box, the feet held: the Tracker on the floating
+    # G1 stops at the margin (the hulls' distance by coal, as solve judges it), flags the ticks
+    # it cannot reach as failures, and every tick it calls a success is exact and clear.
+    q0 = g1.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hand = "left_rubber_hand"
+    P = g1.fk(q0, frame=feet + [hand])
+    p0 = P[2, :3, 3]
+    world = difik.World().add_box("box", center=(float(p0[0]) + 0.25, float(p0[1]),
+                                                 float(p0[2])), size=(0.1, 0.3, 0.3))
+    tr = difik.ik.Tracker(g1, q0=q0, dt=0.01, world=world, margin=0.01)
+    succeeded = failed = 0
+    for k in range(60):
+        p = p0 + torch.tensor([0.3 * k / 59, 0.0, 0.0], dtype=torch.float64)
+        res = tr.step({feet[0]: P[0], feet[1]: P[1], hand: p})
+        d = float(difik.collision.min_distance(g1, res.q, world=world, self_collision=False,
+                                               hulls_below=0.01))
+        assert d >= 0.01 - 1e-9, k  # never into the box
+        assert float(res.min_distance) == pytest.approx(d, abs=1e-9)
+        if bool(res.success):
+            succeeded += 1
+            assert float((g1.fk(res.q, frame=hand)[:3, 3] - p).norm()) <= 1e-5
+        else:
+            failed += 1
+    assert succeeded > 20 and failed > 10  # reached the box's face, then held off it
+    assert "fixed chart" in res.extra["chart"]
+    # a base turned past the chart's reach: the chart is made again, the answers stay exact
+    tr = difik.ik.Tracker(g1, q0=q0, dt=0.01, world=world)
+    T = g1.fk(q0, frame="pelvis")
+    for k in range(1, 41):
+        a = 1.4 * k / 40
+        R = torch.tensor([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]],
+                         dtype=torch.float64)
+        Tk = T.clone()
+        Tk[:3, :3] = R
+        res = tr.step({"pelvis": Tk})
+        assert bool(res.success), k
+        p_err, r_err = difik.geometry.pose_errors(Tk, g1.fk(res.q, frame="pelvis"))
+        assert float(p_err) <= 1e-5 and float(r_err) <= 1e-4
+    assert not tr._floating._level  # the chart turned with the base
+    assert abs(float(tr._floating._chart[1][0, 2])) > 0.5
+    # the distances in the new chart: the world's, by the floating robot's own query
+    assert float(res.min_distance) == pytest.approx(float(difik.collision.min_distance(
+        g1, res.q, world=world, self_collision=False, hulls_below=0.0)), abs=1e-9)

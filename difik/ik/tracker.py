@@ -600,21 +600,27 @@ class Tracker:
         self._programs = {}
         self._dist_fn = None
         if world is not None or self_collision:
-            from ..collision import check_request, cpu
-            from ..collision.distances import distance_function
+            from ..collision import cpu
 
             self._margin = cpu._check_margin(margin)
-            check_request(robot, world, self_collision, self._margin)
             self._robot64 = robot.to(torch.float64, "cpu") if (
                 robot.dtype != torch.float64 or robot.device.type != "cpu") else robot
-            self._dist_fn = distance_function(self._robot64, world, self_collision)
-            # success judged as solve judges it: the spheres, the hulls below the margin
-            self._measure = cpu.measure_function(self._robot64, world, self_collision,
-                                                 self._margin)
+            self._set_world(world, self_collision)
         elif margin != 0.0:
             raise InvalidArgumentError("margin= needs world= or self_collision=True")
         self._mu0 = float(opt.damping)
         self._box_wait = 0  # ticks before the box step is tried again after it failed
+
+    def _set_world(self, world, self_collision):
+        """The distances the ticks keep ``margin`` clear (and the verdict that judges them: the
+        spheres, the hulls below the margin, as solve judges it) for ``world``; the floating
+        Tracker calls it again when it moves its chart."""
+        from ..collision import check_request, cpu
+        from ..collision.distances import distance_function
+
+        check_request(self.robot, world, self_collision, self._margin)
+        self._dist_fn = distance_function(self._robot64, world, self_collision)
+        self._measure = cpu.measure_function(self._robot64, world, self_collision, self._margin)
 
     # ------------------------------------------------------------------ state
 
@@ -935,11 +941,33 @@ class Tracker:
             self._robot64, frames, tgts, prog.weights, rows, lo, hi, self._dist_fn,
             margin=self._margin, pos_tol=opt.pos_tol, rot_tol=opt.rot_tol,
             rot_weight=opt.rot_weight, iterations=12, max_step=float(np.max(self._vdt_np)))
-        rank = torch.where(ok_rows, -1.0 / (1.0 + resid), resid)
-        qn = q_rows[int(rank.argmin())]
+        # the candidates: both penalty answers, and the previous configuration (inside the
+        # box by construction): one that meets everything first, else one that keeps the
+        # margin (the least task error: a target inside an obstacle is approached, never
+        # entered), else the least violation
+        cands = [q_rows[0], q_rows[1], torch.from_numpy(self._q.copy())]
+        best = None
+        for qn in cands:
+            pe, re, ok_task = self._errors_at(prog, qn)
+            with torch.no_grad():
+                d = self._dist_fn(qn[None])
+            dmin = float(d.amin()) if d.numel() else math.inf
+            if not dmin >= self._margin:
+                dmin = float(self._measure(qn.numpy()[None])[0])
+            clear = dmin >= self._margin
+            key = (not (ok_task and clear), not clear,
+                   float(pe.sum()) if clear else -dmin)
+            if best is None or key < best[0]:
+                best = (key, qn, pe, re, ok_task and clear, dmin)
+        _, qn, pe, re, ok, dmin = best
+        return qn.numpy().copy(), pe, re, ok, dmin
+
+    def _errors_at(self, prog, q):
+        """``(pos_err (F,), rot_err (F,), within the tolerances)`` of the tick's targets at
+        ``q`` (a tensor), by FK."""
+        opt = self.options
         with torch.no_grad():
-            d = self._dist_fn(qn[None])
-            Ts = self._robot64.fk(qn, frame=list(prog.frames))
+            Ts = self._robot64.fk(q, frame=list(prog.frames))
         pe = np.empty(len(prog.frames))
         re = np.empty(len(prog.frames))
         ok = True
@@ -947,10 +975,7 @@ class Tracker:
             p_err, r_err = pose_errors(_unpacked(prog.tgt[12 * i:12 * i + 12]), Ts[i])
             pe[i], re[i] = float(p_err), float(r_err) if k == "pose" else 0.0
             ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
-        dmin = float(d.amin()) if d.numel() else math.inf
-        if not dmin >= self._margin:
-            dmin = float(self._measure(qn.numpy()[None])[0])
-        return qn.numpy().copy(), pe, re, ok and dmin >= self._margin, dmin
+        return pe, re, ok
 
     @staticmethod
     def _within(prog, out):

@@ -16,7 +16,10 @@ Every tick:
    hemisphere.
 
 The chart is centred on the current pose every tick, so its x-y-z angles stay near zero, far
-from their singularity at 90 degrees of pitch. The program compiled for a target layout is the
+from their singularity at 90 degrees of pitch. With ``world=`` the obstacles must be expressed
+in the chart, so the chart stays put instead: level with the ground at the start's base pose,
+made again (the world moved into it, the lifted Tracker's distances rebuilt, its programs kept)
+only when the base tilts past :data:`RECHART` in it. The program compiled for a target layout is the
 lifted Tracker's, built once; a new tick sets values only.
 """
 
@@ -27,8 +30,9 @@ import math
 import numpy as np
 import torch
 
-from ..errors import InvalidArgumentError, ShapeError
+from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..floating import lifted
+from ..world import World
 from .support import COM_SUPPORT, as_support, split
 
 # The chart's arithmetic on one configuration, in numpy (torch's per-op overhead on 3-vectors
@@ -110,16 +114,22 @@ def _in_chart(value, frame, p0, R0):
                      "one target per step: a pose (4, 4) or a position (3,)")
 
 
+#: With ``world=`` the chart stays where it was made (level: turned about z alone; the
+#: obstacles are expressed in it once); it is made again at the current base pose, with its
+#: whole rotation, once the base's roll or pitch in it passes this [rad] (well short of the
+#: x-y-z angles' singularity at 90 degrees of pitch) on a tick without a centre-of-mass target,
+#: and level again for a tick with one.
+RECHART = 1.0
+
+
 class FloatingState:
     """The floating side of a :class:`difik.ik.Tracker` (module docs)."""
 
     def __init__(self, make, robot, q0, dt, q_ref, velocity_limits, world, kwargs):
-        if world is not None:
-            raise InvalidArgumentError(
-                "the Tracker on a floating robot takes self_collision= but not yet world= (the "
-                "obstacles would move with each tick's chart): use difik.ik.solve(robot, T, "
-                "q0=q_prev, world=world) per tick")
-        self.robot = robot
+        if world is not None and not isinstance(world, World):
+            raise InputTypeError(f"world must be a difik.World, got {type(world).__name__}")
+        self.robot, self.world, self._make, self._dt = robot, world, make, dt
+        self._kwargs = kwargs
         self.L = lifted(robot)
         self.q = self._q(q0, "q0")
         self.q_ref = self.q.clone() if q_ref is None else self._q(q_ref, "q_ref")
@@ -129,10 +139,35 @@ class FloatingState:
             if v.shape != (robot.nv,):
                 raise ShapeError("velocity_limits", tuple(v.shape),
                                  f"({robot.nv},): the base's twist (6), then the joints")
+        self._v = v
         q, q_ref = self.q.numpy(), self.q_ref.numpy()
-        p, R = q[:3], _quat_matrix(*q[3:7])
-        self.inner = make(self.L, _to_chart(p, R, q), dt, _to_chart(p, R, q_ref), v, kwargs)
         self._qn, self._q_ref_n = q, q_ref
+        self._chart = None  # with a world: the fixed chart (p, R) the obstacles are in
+        self.inner = None
+        p, R = q[:3], _quat_matrix(*q[3:7])
+        if world is not None:
+            self._rechart(q)
+        else:
+            self.inner = make(self.L, _to_chart(p, R, q), dt, _to_chart(p, R, q_ref), v,
+                              kwargs)
+
+    def _rechart(self, q, level=True):
+        """The chart at ``q``'s base (``level``: turned about z alone, so the ground stays
+        horizontal in it, as a centre-of-mass target needs; else the base's whole rotation),
+        the world expressed in it, and the lifted Tracker's distances on it (made once, its
+        compiled programs kept)."""
+        p, R = q[:3].copy(), _quat_matrix(*q[3:7])
+        if level:
+            R = _yaw(R)
+        self._chart, self._level = (p, R), level
+        world = self.world.in_frame(p, R)
+        if getattr(self, "inner", None) is None:
+            self.inner = self._make(self.L, _to_chart(p, R, q), self._dt,
+                                    _to_chart(p, R, self._q_ref_n), self._v,
+                                    {**self._kwargs, "world": world})
+        else:
+            self.inner._set_world(world, self._kwargs.get("self_collision", False))
+            self.inner._box_wait = 0
 
     def _q(self, x, name):
         q = self.robot.as_q(torch.as_tensor(x), name).detach().to(torch.float64).cpu()
@@ -146,12 +181,18 @@ class FloatingState:
     def step(self, target):
         q = self._qn
         p, quat = q[:3], q[3:7]
-        R = _quat_matrix(*quat)
+        level = isinstance(target, dict) and ("com_xy" in target or COM_SUPPORT in target)
+        if self._chart is not None:  # the world's chart: kept while it serves
+            if level and not self._level:
+                self._rechart(q, level=True)  # the ground horizontal for the CoM's target
+            p, R = self._chart
+        else:
+            R = _quat_matrix(*quat)
         if isinstance(target, dict):
             if COM_SUPPORT in target:
                 split(target)  # (refuses a region without other targets, bad points)
-            if "com_xy" in target or COM_SUPPORT in target:  # the ground stays horizontal
-                R = _yaw(R)
+            if self._chart is None and level:
+                R = _yaw(R)  # the ground stays horizontal
             tgt = {f: as_support(v).in_frame(p, R) if f == COM_SUPPORT else
                    _in_chart(v, f, p, R) for f, v in target.items()}
         else:
@@ -160,11 +201,16 @@ class FloatingState:
         inner._q = _to_chart(p, R, q)
         inner.q_ref = _to_chart(p, R, self._q_ref_n)
         res = inner.step(tgt)
-        qn = _from_chart(p, R, quat, res.q.detach().cpu().double().numpy())
+        qL = res.q.detach().cpu().double().numpy()
+        qn = _from_chart(p, R, quat, qL)
         self._qn = qn
         self.q = torch.from_numpy(qn)
         res.q = self.q.to(dtype=self.robot.dtype, device=self.robot.device)
-        res.extra["chart"] = "lifted base about the last tick's base pose"
+        res.extra["chart"] = ("the lifted base about a fixed chart (the world's)"
+                              if self._chart is not None else
+                              "lifted base about the last tick's base pose")
+        if self._chart is not None and max(abs(qL[3]), abs(qL[4])) > RECHART and not level:
+            self._rechart(qn, level=False)  # (a level chart cannot take the tilt out)
         return res
 
     def reset(self, q0, q_ref=None):
@@ -172,6 +218,8 @@ class FloatingState:
         self._qn = self.q.numpy()
         if q_ref is not None:
             self.set_q_ref(q_ref)
+        if self._chart is not None:
+            self._rechart(self._qn)
         self.inner._box_wait = 0
 
     def set_q_ref(self, q_ref):
