@@ -545,3 +545,29 @@ def test_the_floating_tracker_keeps_a_world_clear(g1):
     # the distances in the new chart: the world's, by the floating robot's own query
     assert float(res.min_distance) == pytest.approx(float(difik.collision.min_distance(
         g1, res.q, world=world, self_collision=False, hulls_below=0.0)), abs=1e-9)
+
+
+def test_a_layout_that_differs_only_in_values_compiles_nothing_again(g1):
+    # The whole-body call (feet poses, hand positions, com_xy, q0 = q_ref): its kernel is built
+    # once; other values (and the support region's second call, com_xy) reuse it.
+    from difik.ik.sx import kernels
+
+    q0 = g1.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hands = ["left_rubber_hand", "right_rubber_hand"]
+    P = g1.fk(q0, frame=feet + hands)
+    base = {feet[0]: P[0], feet[1]: P[1], hands[0]: P[2, :3, 3], hands[1]: P[3, :3, 3],
+            "com_xy": g1.com(q0)[:2]}
+    assert bool(difik.ik.solve(g1, base, q0=q0, q_ref=q0).success)
+    built = {id(k) for k in kernels(g1)}
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        off = 0.05 * (torch.rand(2, 3, generator=g, dtype=torch.float64) - 0.5)
+        tgt = {**base, hands[0]: P[2, :3, 3] + off[0], hands[1]: P[3, :3, 3] + off[1],
+               "com_xy": g1.com(q0)[:2] + 0.005 * off[0, :2]}
+        assert bool(difik.ik.solve(g1, tgt, q0=q0, q_ref=q0).success)
+    assert {id(k) for k in kernels(g1)} == built
+    # another layout (a frame more) is a kernel more
+    difik.ik.solve(g1, {**base, "head_link": g1.fk(q0, frame="head_link")[:3, 3]}, q0=q0,
+                   q_ref=q0)
+    assert len({id(k) for k in kernels(g1)} - built) == 1
