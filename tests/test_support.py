@@ -170,10 +170,14 @@ def test_on_the_edge_and_infeasible(g1, stance):
     res = difik.ik.solve(g1, {**feet, HAND: p_hand, "com_support": Support(sq, margin=0.25)},
                          q0=q0)
     assert not bool(res.success) and math.isinf(float(res.pos_err[-1]))
-    # a region the CoM cannot reach with the feet held: flagged, its distance reported
+    # a region the CoM cannot reach with the feet held: flagged (the region is the constraint,
+    # so the answer moves the CoM towards it and the feet give way)
     far = c + np.array([[2.0, 2.0], [2.2, 2.0], [2.2, 2.2], [2.0, 2.2]])
     res = difik.ik.solve(g1, {**feet, HAND: p_hand, "com_support": far}, q0=q0, max_iterations=20)
-    assert not bool(res.success) and float(res.pos_err[-1]) > 1.0
+    assert not bool(res.success) and float(res.pos_err.max()) > 0.5
+    dist = float(res.pos_err[-1])
+    assert dist == pytest.approx(Support(far).distance(g1.com(res.q)[None, :2].numpy())[0],
+                                 abs=1e-12)
     with pytest.raises(InvalidArgumentError, match="at least one other target"):
         difik.ik.solve(g1, {"com_support": far}, q0=q0)
     with pytest.raises(InvalidArgumentError, match="solve_path does not take"):
@@ -217,3 +221,27 @@ def test_solve_casadi_holds_the_region_as_a_hard_constraint(g1, stance):
     c = g1.com(q0)[:2]
     res = difik.ik.solve_casadi(g1, {**feet, HAND: p_hand, "com_xy": c}, q0=q0)
     assert bool(res.success) and torch.dist(g1.com(res.q)[:2], c) < 1e-6
+
+
+def test_where_targets_and_region_conflict_the_region_wins():
+    # A Panda hand sent 25 cm forward with its CoM bounded close to the base: solve, the Tracker
+    # and solve_casadi all keep the CoM in the region (to ~pos_tol) and leave the hand short,
+    # flagged; the plain answer reaches the hand with the CoM outside.
+    pa = difik.load("panda")
+    q0 = pa.clamp(torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64))
+    T = pa.fk(q0)
+    T[0, 3] += 0.25
+    sup = Support([[-0.2, -0.2], [0.16, -0.2], [0.16, 0.2], [-0.2, 0.2]], margin=0.01)
+    plain = difik.ik.solve(pa, T, q0=q0, q_ref=q0)
+    assert bool(plain.success) and sup.distance(pa.com(plain.q)[None, :2].numpy())[0] > 0.05
+    for res in (difik.ik.solve(pa, {"panda_hand": T, "com_support": sup}, q0=q0, q_ref=q0),
+                difik.ik.solve_casadi(pa, {"panda_hand": T, "com_support": sup}, q0=q0)):
+        assert not bool(res.success)
+        assert float(res.pos_err[1]) < 1e-4 and float(res.pos_err[0]) > 0.05
+    tr = difik.ik.Tracker(pa, q0=q0, dt=0.01)
+    for k in range(40):
+        Tk = pa.fk(q0)
+        Tk[0, 3] += 0.25 * min(1.0, k / 25)
+        res = tr.step({"panda_hand": Tk, "com_support": sup})
+        assert float(res.pos_err[1]) < 1e-4, k
+    assert not bool(res.success) and float(res.pos_err[0]) > 0.05

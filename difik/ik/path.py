@@ -279,8 +279,9 @@ def _tracks(robot, path, q_start, generator, K):
     """``(N, K, n)`` candidate configurations per waypoint and ``(N, K)`` whether each is an
     answer (exact, inside the limits): ``K`` tracks along the path, each waypoint's answer a few
     damped Gauss-Newton steps from the track's previous one (:class:`_TrackStep`, all tracks in
-    one compiled call: a track stays on its stretch of the self-motion). Track 0 starts from
-    ``q_start``; the others from random seeds. A track that fails or runs into another starts
+    one compiled call: a track stays on its stretch of the self-motion), every other track from
+    its previous answer plus its last step (the self-motion's velocity kept). Track 0 starts
+    from ``q_start``; the others from random seeds. A track that fails or runs into another starts
     again from a plain solve (random seeds; the DP decides whether a jump to it is allowed)."""
     from .solve import solve
 
@@ -295,14 +296,25 @@ def _tracks(robot, path, q_start, generator, K):
     q = np.repeat(q_start.numpy()[None], K, 0)
     fresh = np.ones(K, dtype=bool)
     fresh[0] = False
+    # every other track continues its last step (a smooth path keeps its self-motion's
+    # velocity; a least-norm step from the last answer stops it): two continuations of each
+    # stretch of the self-motion for the programme to choose between
+    keep = np.zeros(K, dtype=bool)
+    keep[1::2] = True
+    vel = np.zeros((K, n))
+    lo, hi = path.lo.numpy(), path.hi.numpy()
     for k in range(N):
         if fresh.any():
             idx = np.flatnonzero(fresh)
             r = solve(robot, _path_targets(path, torch.full((len(idx),), k, dtype=torch.long)),
                       generator=generator, num_seeds=2, **kw)
             q[idx] = r.q.numpy()
+            vel[idx] = 0.0
         if step is not None:
-            q, good = step(q, np.repeat(tgt_all[k:k + 1], K, 0), opt.pos_tol, opt.rot_tol)
+            q_prev = q.copy()
+            guess = np.where(keep[:, None], np.clip(q + vel, lo, hi), q)
+            q, good = step(guess, np.repeat(tgt_all[k:k + 1], K, 0), opt.pos_tol, opt.rot_tol)
+            vel = q - q_prev
         else:  # collision-aware candidates: the clearance solve
             tk = _path_targets(path, torch.full((K,), k, dtype=torch.long))
             res = solve(robot, tk, q0=torch.from_numpy(q), num_seeds=0, restarts=False,

@@ -13,8 +13,10 @@ shrunk by the margin: ``a_k . c <= b_k - margin``. How each solver keeps it:
 - :func:`difik.ik.solve` and :class:`difik.ik.Tracker` (an active set of one step): the call
   (or tick) runs with the other targets; where its centre of mass ends outside the shrunk
   region, the same call runs again from that answer with ``"com_xy"`` held at the nearest
-  point of the region (``pos_tol / 2`` inside it), so the centre of mass stops where the
-  region's edge crosses its way. The second solve holds the point, not only the edge, so its
+  point of the region (``pos_tol / 2`` inside it, its rows weighted :data:`SUPPORT_WEIGHT`),
+  so the centre of mass stops where the region's edge crosses its way. The region is the
+  constraint and the other targets the task: where they cannot all be met, the answer whose
+  centre of mass is nearer the region is kept (the other targets short, flagged). The second solve holds the point, not only the edge, so its
   posture (``q_ref``) is the best one with the centre of mass at that point, a little short
   of the best one with it anywhere on the edge; ``solve_casadi`` gives that optimum.
 - :func:`difik.ik.solve_casadi`: hard constraints of the NLP, one per edge.
@@ -39,6 +41,10 @@ from .. import jit
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 
 COM_SUPPORT = "com_support"
+#: The weight of the second solve's ``"com_xy"`` rows against the other frames' (1 by default):
+#: where the targets cannot all be met with the centre of mass inside, the region wins and the
+#: other targets come as close as they can (as ``solve_casadi``'s hard constraint decides).
+SUPPORT_WEIGHT = 100.0
 
 
 class Support:
@@ -328,6 +334,44 @@ def _q_rows(q, batch, idx, width):
     return t.expand(*batch, width).reshape(math.prod(batch), width)[idx]
 
 
+def _pin_weights(weights, rest) -> dict:
+    """The second solve's weights: the caller's per frame, ``"com_xy"`` at
+    :data:`SUPPORT_WEIGHT`."""
+    w = dict(weights) if isinstance(weights, dict) else (
+        {} if weights is None else {f: weights for f in rest})
+    return {**w, "com_xy": SUPPORT_WEIGHT}
+
+
+def _better(ok2, d2, e2, d1, e1, tol) -> np.ndarray:
+    """``(R,)`` whether the second answer wins: it succeeds, or its centre of mass is nearer
+    the region (by more than ``tol``: the region is the constraint, the other targets the
+    task), or as near and it comes closer overall."""
+    d1, d2 = np.where(np.isfinite(d1), d1, 0.0), np.where(np.isfinite(d2), d2, 0.0)
+    return ok2 | (d2 < d1 - tol) | ((np.abs(d2 - d1) <= tol) & (e2 < e1))
+
+
+def _total(pos, rot, dist) -> np.ndarray:
+    """``(R,)`` a row's errors summed: the frames' position [m] and rotation [rad] errors and
+    the distance to the support region [m] (inf where the region is empty: rows compare by
+    their frames' errors alone then)."""
+    d = np.where(np.isfinite(dist), dist, 0.0)
+    return pos.detach().double().sum(-1).cpu().numpy() + rot.detach().double().sum(
+        -1).cpu().numpy() + d
+
+
+def _rows_result(res, rows):
+    """A result of ``res``'s batch rows ``rows`` (q, success, errors, iterations, distance)."""
+    import copy
+
+    out = copy.copy(res)
+    r = torch.as_tensor(rows)
+    out.q, out.success = res.q[r], res.success[r]
+    out.pos_err, out.rot_err, out.iterations = res.pos_err[r], res.rot_err[r], res.iterations[r]
+    if res.min_distance is not None:
+        out.min_distance = res.min_distance[r]
+    return out
+
+
 def _merge(res, res2, idx, batch):
     """``res``'s rows ``idx`` replaced by ``res2``'s (without its last, added frame)."""
     n = math.prod(batch)
@@ -368,42 +412,52 @@ def finish(robot, res, support, index, pos_tol, measured=None):
 def solve(solver, robot, target, q0, q_ref, pos_tol, **kwargs):
     """:func:`difik.ik.solve` of a dict ``target`` with a ``"com_support"`` entry (module
     docs): ``solver`` is ``difik.ik.solve``, called once with the other targets and again, for
-    the rows whose centre of mass left the region, with ``"com_xy"`` at its nearest point."""
+    the rows whose centre of mass left the region, with ``"com_xy"`` at its nearest point. A
+    second solve that fails keeps the first answer unless it comes closer overall (the
+    frames' errors and the distance to the region, summed)."""
     rest, support, index = split(target)
     res = solver(robot, rest, q0, q_ref, **kwargs)
-    t0 = res.time_s
-    if not _pinned(rest):
-        batch = tuple(res.success.shape)
-        n = math.prod(batch)
-        c = _com_xy(robot, res.q)
-        y, found = support.nearest(c, extra=0.5 * pos_tol)
-        redo = found & (support.distance(c) > 0.0)
-        idx = np.nonzero(redo)[0]
-        if len(idx):
-            width = res.q.shape[-1]
-            sel = torch.as_tensor(idx)
-            again = {f: _rows_of(v, f, batch, sel) for f, v in rest.items()} if batch else \
-                dict(rest)
-            xy = torch.as_tensor(y[idx] if batch else y[0], dtype=res.q.dtype)
-            again["com_xy"] = xy
-            start = res.q.detach().reshape(n, width)[sel] if batch else res.q.detach()
-            qr = _q_rows(q_ref, batch, sel, width) if batch else q_ref
-            kw = dict(kwargs)
-            if batch:  # a few rows of positions (3, 3) would read as ambiguous: say which
-                given = kw.get("kind")
-                kw["kind"] = {f: (given.get(f) if isinstance(given, dict) else given) or
-                              ("pose" if tuple(np.shape(v)[-2:]) == (4, 4) else "position")
-                              for f, v in rest.items()}
-            res2 = solver(robot, again, start, qr, **kw)
-            if batch:
-                _merge(res, res2, sel, batch)
-            else:
-                res2.pos_err, res2.rot_err = res2.pos_err[..., :-1], res2.rot_err[..., :-1]
-                res2.iterations = res2.iterations + res.iterations
-                res2.extra = {**res.extra, **res2.extra}
-                res = res2
-            res.extra["support_resolved"] = int(len(idx))
-            res.time_s = t0 + res2.time_s
+    if _pinned(rest):
+        return finish(robot, res, support, index, pos_tol)
+    batch = tuple(res.success.shape)
+    n, width = math.prod(batch), res.q.shape[-1]
+    c = _com_xy(robot, res.q)
+    d1 = support.distance(c)
+    y, found = support.nearest(c, extra=0.5 * pos_tol)
+    idx = np.flatnonzero(found & (d1 > 0.0))
+    if not len(idx):
+        return finish(robot, res, support, index, pos_tol)
+    sel = torch.as_tensor(idx)
+    kw = dict(kwargs)
+    if batch:
+        again = {f: _rows_of(v, f, batch, sel) for f, v in rest.items()}
+        given = kw.get("kind")  # a few rows of positions (3, 3) would read as ambiguous
+        kw["kind"] = {f: (given.get(f) if isinstance(given, dict) else given) or
+                      ("pose" if tuple(np.shape(v)[-2:]) == (4, 4) else "position")
+                      for f, v in rest.items()}
+        start, qr = res.q.detach().reshape(n, width)[sel], _q_rows(q_ref, batch, sel, width)
+    else:
+        again, start, qr = dict(rest), res.q.detach(), q_ref
+    again["com_xy"] = torch.as_tensor(y[idx] if batch else y[0], dtype=res.q.dtype)
+    kw["weights"] = _pin_weights(kw.get("weights"), rest)
+    res2 = solver(robot, again, start, qr, **kw)
+    c_new = c.copy()
+    c_new[idx] = _com_xy(robot, res2.q)
+    e1 = _total(res.pos_err.reshape(n, -1)[sel], res.rot_err.reshape(n, -1)[sel], d1[idx])
+    e2 = _total(res2.pos_err.reshape(len(idx), -1)[:, :-1],
+                res2.rot_err.reshape(len(idx), -1)[:, :-1], support.distance(c_new)[idx])
+    take = np.flatnonzero(_better(res2.success.reshape(-1).cpu().numpy(),
+                                  support.distance(c_new)[idx], e2, d1[idx], e1, pos_tol))
+    t_first = res.time_s
+    if batch and len(take):
+        _merge(res, _rows_result(res2, take), sel[torch.as_tensor(take)], batch)
+    elif len(take):  # one target: the second answer
+        res2.pos_err, res2.rot_err = res2.pos_err[..., :-1], res2.rot_err[..., :-1]
+        res2.iterations = res2.iterations + res.iterations
+        res2.extra = {**res.extra, **res2.extra}
+        res = res2
+    res.extra["support_resolved"] = int(len(take))
+    res.time_s = t_first + res2.time_s
     return finish(robot, res, support, index, pos_tol)
 
 
@@ -443,13 +497,20 @@ def track(tracker, target):
     if not _pinned(rest) and measured[0][0] > 0.0:
         y, found = support.nearest(fn(tracker._q[None]), extra=0.5 * tol)
         if found[0]:
+            first = (res, tracker._q.copy(), tracker._box_wait, measured)
             tracker._q, tracker._box_wait = state
-            its = res.iterations
-            res = tracker._tick({**rest, "com_xy": y[0]})
+            res = tracker._tick({**rest, "com_xy": y[0]},
+                                weights=_pin_weights(tracker._weights, rest))
             res.pos_err, res.rot_err = res.pos_err[:-1], res.rot_err[:-1]
-            res.iterations = res.iterations + its
-            res.extra["support_resolved"] = 1
+            res.iterations = res.iterations + first[0].iterations
             measured = support.measure(fn(tracker._q[None]))
+            if _better(np.array([bool(res.success)]), measured[0],
+                       _total(res.pos_err[None], res.rot_err[None], measured[0]),
+                       first[3][0], _total(first[0].pos_err[None], first[0].rot_err[None],
+                                           first[3][0]), tol)[0]:
+                res.extra["support_resolved"] = 1
+            else:
+                res, tracker._q, tracker._box_wait, measured = first  # the first was better
     res = finish(robot, res, support, index, tol, measured)
     res.time_s = time.perf_counter() - t0
     return res

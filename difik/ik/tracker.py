@@ -688,11 +688,12 @@ class Tracker:
 
     # ------------------------------------------------------------------ targets
 
-    def _program(self, target):
-        """(program, fill) for this target's layout; fill writes the target into its buffer."""
+    def _program(self, target, weights=None):
+        """The program of this target's layout (``weights``: the Tracker's own weights, or
+        these for this call), its buffer filled with the target."""
         robot = self.robot
         last = self._last
-        if last is not None and not isinstance(target, dict):
+        if last is not None and not isinstance(target, dict) and weights is None:
             a = self._target_array(target, None)
             if a.shape == last[1]:
                 prog = last[0]
@@ -715,13 +716,13 @@ class Tracker:
                   else self._target_array(t, f if isinstance(target, dict) else None)
                   for t, f in zip(items, frames)]
         kinds = tuple("pose" if a.shape == (4, 4) else "position" for a in arrays)
-        key = (frames, kinds)
+        key = (frames, kinds) if weights is None else (frames, kinds, tuple(weights.items()))
         prog = self._programs.get(key)
         if prog is None:
             if isinstance(target, dict):
                 check_frames(robot, frames)
             lay = layout_of(frames if isinstance(target, dict) else None, kinds, self._rotation,
-                            self._weights)
+                            self._weights if weights is None else weights)
             prog = self._programs[key] = _Program(self, list(frames), kinds, list(lay.best),
                                                   list(lay.weights))
         if not isinstance(target, dict):
@@ -779,9 +780,9 @@ class Tracker:
             return support.track(self, target)
         return self._tick(target)
 
-    def _tick(self, target) -> IKResult:
+    def _tick(self, target, weights=None) -> IKResult:
         t0 = time.perf_counter()
-        prog = self._program(target)
+        prog = self._program(target, weights)
         n, F = self.robot.dof, prog.F
         prog.q_prev[:] = self._q
         prog.X[:n] = self._q
