@@ -116,7 +116,10 @@ def test_several_frames(robots):
     assert float(res.pos_err.max()) <= 1e-5 and float(res.step_ratio.max()) <= 1.0
 
 
-def test_implicit_gradient_matches_central_differences(panda):
+@pytest.mark.parametrize("newton", [True, False])
+def test_implicit_gradient_matches_central_differences(panda, newton):
+    # the same KKT point from Newton's method on the block structure and from IPOPT: each's
+    # multipliers give the implicit gradient
     q0 = start(panda)
     N = 10
     base = panda.fk(q0).repeat(N, 1, 1)
@@ -126,12 +129,14 @@ def test_implicit_gradient_matches_central_differences(panda):
 
     def loss(T, q0v):
         with torch.no_grad():
-            return float((ik.solve_path(panda, T, q0=q0v, dt=0.1, tol=1e-13).q * w).sum())
+            return float((ik.solve_path(panda, T, q0=q0v, dt=0.1, tol=1e-13,
+                                        newton=newton).q * w).sum())
 
     T = base.clone().requires_grad_(True)
     q0g = q0.clone().requires_grad_(True)
-    res = ik.solve_path(panda, T, q0=q0g, dt=0.1, tol=1e-13)
+    res = ik.solve_path(panda, T, q0=q0g, dt=0.1, tol=1e-13, newton=newton)
     assert res.q.requires_grad and bool(res.success.all())
+    assert (res.extra["status"] == "Newton_Converged") == newton
     (res.q * w).sum().backward()
     eps = 1e-6
 
@@ -219,3 +224,22 @@ def test_bad_input_is_refused(panda):
         ik.solve_path(panda, T, q0=q0, dt=0.1, tracks=0)
     with pytest.raises(InvalidArgumentError, match="unknown path option"):
         ik.solve_path(panda, T, q0=q0, dt=0.1, step=3)
+
+
+def test_newton_and_ipopt_reach_the_same_path(panda):
+    # A smooth replay whose optimum leaves every inequality inactive: Newton's method on the
+    # block structure (the default) and IPOPT give the same joint path (IPOPT's tolerance);
+    # a path whose optimum meets a joint limit goes to IPOPT.
+    q0 = start(panda)
+    t = torch.linspace(0, 1, 60, dtype=torch.float64)[:, None]
+    Q = q0 + 0.3 * torch.sin(2 * math.pi * t * torch.tensor([0.5, 0.7, 0.3, 0.6, 0.9, 0.4, 0.8],
+                                                             dtype=torch.float64))
+    Q = panda.clamp(Q)
+    T = panda.fk(Q)
+    a = ik.solve_path(panda, T, q0=Q[0], dt=0.05)
+    b = ik.solve_path(panda, T, q0=Q[0], dt=0.05, newton=False)
+    assert a.extra["status"] == "Newton_Converged" and b.extra["status"] == "Solve_Succeeded"
+    assert bool(a.success.all()) and bool(b.success.all())
+    assert float((a.q - b.q).abs().max()) < 1e-7
+    with pytest.raises(difik.InvalidArgumentError, match="newton"):
+        ik.solve_path(panda, T, q0=Q[0], dt=0.05, newton=1)

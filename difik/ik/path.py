@@ -57,8 +57,13 @@ import torch
 
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..robot import Robot
-from . import path_nlp
+from . import path_newton, path_nlp
 from .problem import build_problem, pack_targets, resolve_options
+
+
+#: ``PathResult.extra["status"]`` where Newton's method (:mod:`difik.ik.path_newton`) gave the
+#: answer (IPOPT's ``return_status`` otherwise).
+NEWTON_STATUS = "Newton_Converged"
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,9 @@ class PathOptions:
         rotation_weight: weight of a best-effort rotation's ``1/2 |R - R_t|_F^2`` against
             the path's squared motion [rad^2 per unit]: large, so the rotation comes as close
             as the exact positions and the limits allow.
+        newton: refine by Newton's method on the path's block structure first
+            (:mod:`difik.ik.path_newton`: the same KKT point where every inequality is inactive,
+            a fraction of IPOPT's time); False: IPOPT always.
     """
 
     pos_tol: float = 1e-5
@@ -85,6 +93,7 @@ class PathOptions:
     max_iterations: int = 300
     ref_weight: float = 1e-3
     rotation_weight: float = 1e2
+    newton: bool = True
 
     def __post_init__(self):
         for name in ("pos_tol", "rot_tol", "tol", "rotation_weight"):
@@ -98,6 +107,8 @@ class PathOptions:
                 v >= 0 and math.isfinite(v)):
             raise InvalidArgumentError(f"PathOptions.ref_weight must be a finite number >= 0, "
                                        f"got {v!r}")
+        if not isinstance(self.newton, bool):
+            raise InvalidArgumentError(f"PathOptions.newton must be a bool, got {self.newton!r}")
         for name, least in (("tracks", 1), ("max_iterations", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < least:
@@ -520,7 +531,7 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
                                                     (lam_g, lam_x))
     res.extra.update(status=status, start=Q_dp)
     if torch.is_grad_enabled() and path.soft_used is not None and status.startswith(
-            ("Solve_Succeeded", "Solved_To_Acceptable")):
+            ("Solve_Succeeded", "Solved_To_Acceptable", NEWTON_STATUS)):
         info = (run.nlp, Q.numpy().reshape(-1).copy(), run.params(path.soft_used), lam_g,
                 lam_x, path.soft_used.numpy())
         res.q = _attach(path, res.q, info)
@@ -537,6 +548,7 @@ class _Run:
         self.nlp = path_nlp.build(r64, path.layout, path.N, q0 is not None, opt.tol,
                                   opt.max_iterations)
         self.c = ((float(dt.mean()) / dt) ** 2).numpy()
+        self.newton = opt.newton
 
     def _args(self, soft):
         opt = self.opt
@@ -547,6 +559,20 @@ class _Run:
 
     def __call__(self, X0, soft):
         path = self.path
+        if not bool(soft.any()) and not self.nlp.mc and self.newton:
+            # Newton on the block structure first (difik.ik.path_newton): IPOPT's KKT point
+            # where every inequality is inactive, else None and IPOPT decides
+            opt = self.opt
+            X0 = np.clip(X0, path.lo.numpy(), path.hi.numpy())
+            out = path_newton.refine(
+                self.r64, path.layout, X0, path.packed(), self.c,
+                None if self.q0 is None else self.q0.numpy(),
+                None if self.q_ref is None else self.q_ref.numpy(),
+                opt.ref_weight if self.q_ref is not None else 0.0, path.lo.numpy(),
+                path.hi.numpy(), path.vdt.numpy(), opt.tol)
+            if out is not None:
+                Q, its, lam_g, lam_x = out
+                return Q, NEWTON_STATUS, its, lam_g, lam_x
         return self.nlp.solve(X0, *self._args(soft), path.lo.numpy(), path.hi.numpy(),
                               path.vdt.numpy(), path.margin)
 

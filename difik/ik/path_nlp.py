@@ -39,13 +39,38 @@ VELOCITY_SLACK = 1e-6
 CLEARANCE_SLACK = 1e-6
 
 
+def waypoint_rows(ca, robot, frames, kinds, best, weights, q1, t1):
+    """One waypoint's rows at ``q1`` for the packed targets ``t1``: ``(eq, ineq, soft, be)``,
+    lists of SX: the equality rows (``p - p_t``; ``vee(R_t^T R) / 2`` for a full pose), the
+    inequality rows (``trace(R_t^T R)``, kept >= 1), the weighted least-squares residuals of an
+    out-of-reach waypoint, and the best-effort rotations' ``|R - R_t|_F^2``. The one definition
+    of the path's constraints (IPOPT's NLP and the Newton refinement,
+    :mod:`difik.ik.path_newton`)."""
+    from .sx import frame_kinematics
+
+    eq, ineq, soft, be = [], [], [], []
+    for i, (f, k, b, w) in enumerate(zip(frames, kinds, best, weights)):
+        p, R, _ = frame_kinematics(robot, robot.ee if f is None else f)(q1)
+        p_t, R_t = unpack_target(ca, t1[12 * i:12 * i + 12])
+        eq.append(p - p_t)
+        soft.append(w * (p - p_t))
+        if k == "pose":
+            if b:
+                be.append(ca.sumsqr(R - R_t))
+            else:
+                E = ca.mtimes(R_t.T, R)
+                eq.append(0.5 * ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0],
+                                           E[1, 0] - E[0, 1]))
+                ineq.append(E[0, 0] + E[1, 1] + E[2, 2])
+                soft.append(w * math.sqrt(0.5) * ca.vec(R - R_t))
+    return eq, ineq, soft, be
+
+
 class PathNLP:
     """The cached NLP of one layout (module docs)."""
 
     def __init__(self, robot, frames, kinds, best, weights, N: int, has_q0: bool,
                  tol: float, max_iter: int, world=None, clear_sel=None, tau: float = 1e-3):
-        from .sx import frame_kinematics
-
         ca = import_casadi()
         n = robot.dof
         F = len(frames)
@@ -53,21 +78,7 @@ class PathNLP:
         q1 = ca.SX.sym("q", n)
         t1 = ca.SX.sym("t", 12 * F)
         s1 = ca.SX.sym("s")
-        eq, ineq, soft, be = [], [], [], []
-        for i, (f, k, b, w) in enumerate(zip(frames, kinds, best, weights)):
-            p, R, _ = frame_kinematics(robot, robot.ee if f is None else f)(q1)
-            p_t, R_t = unpack_target(ca, t1[12 * i:12 * i + 12])
-            eq.append(p - p_t)
-            soft.append(w * (p - p_t))
-            if k == "pose":
-                if b:
-                    be.append(ca.sumsqr(R - R_t))
-                else:
-                    E = ca.mtimes(R_t.T, R)
-                    eq.append(0.5 * ca.vertcat(E[2, 1] - E[1, 2], E[0, 2] - E[2, 0],
-                                               E[1, 0] - E[0, 1]))
-                    ineq.append(E[0, 0] + E[1, 1] + E[2, 2])
-                    soft.append(w * math.sqrt(0.5) * ca.vec(R - R_t))
+        eq, ineq, soft, be = waypoint_rows(ca, robot, frames, kinds, best, weights, q1, t1)
         self.m = int(sum(e.shape[0] for e in eq))
         self.mi = len(ineq)
         local = ca.Function("path_waypoint", [q1, t1, s1], [

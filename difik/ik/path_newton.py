@@ -1,0 +1,243 @@
+"""Newton's method on the path problem's optimality conditions, by its block structure: the
+refinement :func:`difik.ik.solve_path` runs before IPOPT, for the paths whose optimum leaves
+every inequality inactive (the common case: a reachable path inside the limits).
+
+The problem is :mod:`difik.ik.path_nlp`'s: ``min f(Q) = 1/2 sum_k c_k |q_k - q_{k-1}|^2 + 1/2
+w_ref sum_k |q_k - q_ref|^2`` subject to every waypoint's equality rows ``h_k(q_k) = 0`` (the
+same rows, :func:`difik.ik.path_nlp.waypoint_rows`). Its Lagrangian's Hessian is
+block-tridiagonal (``f``'s: ``(c_k + c_{k+1} + w_ref) I`` on the diagonal, ``-c_{k+1} I`` beside
+it, plus each waypoint's ``sum_i lambda_ki d2 h_ki``), its constraint Jacobian block-diagonal
+(``A_k = dh_k/dq_k``). Each Newton step, from the dynamic programme's path (already exact):
+
+1. per waypoint, ``A_k^T = [Y_k Z_k] [R_k; 0]`` (a QR): ``dq_k = Y_k a_k + Z_k b_k`` with
+   ``a_k = -R_k^-T h_k`` meeting the rows to first order, ``Z_k`` the self-motion;
+2. the reduced system ``Z^T W Z b = -Z^T (g + W Y a)`` is block-tridiagonal with blocks of the
+   self-motion's size (one for a 7-joint arm's pose): one pass down and one up (block Thomas),
+   refused where a pivot is not positive definite (not a minimum there);
+3. the multipliers ``lambda_k = -R_k^-1 Y_k^T (g + W dq)_k``.
+
+The first multipliers are the least-squares ones at the start. A step longer than
+:data:`MAX_STEP` is shortened, and where the reduced system is not positive definite its
+diagonal is raised until it is (a damped step); near the answer the steps are full Newton
+steps (quadratic convergence), and it stops when a full undamped step and the rows' residual
+are below ``tol``. Its answer is returned only when it converged and meets every
+inequality of the NLP strictly (the velocity rows, the joint limits, ``trace(R_t^T R) >= 1``):
+then it is the NLP's KKT point with those inactive, the one IPOPT reaches from the same start
+(``tests/test_path.py`` compares them), with multipliers laid out as IPOPT's for the implicit
+gradient. Anything else (no convergence, an indefinite pivot, an inequality met or broken, out
+of reach waypoints, best-effort rotations, clearance rows, more rows than joints) is IPOPT's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import jit
+from ..casadi_kinematics import import_casadi
+from .path_nlp import VELOCITY_SLACK, waypoint_rows
+
+#: Newton steps before the refinement gives the path to IPOPT.
+MAX_STEPS = 30
+#: The largest change of one joint in one step [rad or m]: a longer step is shortened (the
+#: next step's first part returns to the rows), so a first step from far cannot leave the
+#: region where the Hessian describes the problem.
+MAX_STEP = 0.2
+
+
+class PathNewton:
+    """The per-waypoint rows, their Jacobian and the Hessian of ``lambda . h`` of one layout
+    (one compiled map over the waypoints: :class:`difik.jit.Mapped`)."""
+
+    def __init__(self, robot, frames, kinds, best):
+        ca = import_casadi()
+        n, F = robot.dof, len(frames)
+        q = ca.SX.sym("q", n)
+        t = ca.SX.sym("t", 12 * F)
+        eq, ineq, _, _ = waypoint_rows(ca, robot, frames, kinds, best, [1.0] * F, q, t)
+        h = ca.vertcat(*eq)
+        self.n, self.m, self.mi = n, int(h.shape[0]), len(ineq)
+        lam = ca.SX.sym("lam", self.m)
+        A = ca.jacobian(h, q)
+        H = ca.hessian(ca.dot(lam, h), q)[0]
+        gi = ca.vertcat(*ineq) if ineq else ca.SX(0, 1)
+        # one output: h (m) | A row-major (m n) | H (n n) | the inequality rows (mi)
+        out = ca.densify(ca.vertcat(h, ca.vec(A.T), ca.vec(H), gi))
+        self.fn = jit.Mapped(ca.Function("path_newton", [q, t, lam], [out]), "path_newton")
+
+    def evaluate(self, Q, T, L):
+        """``(h (N, m), A (N, m, n), H (N, n, n), ineq (N, mi))`` at ``Q (N, n)``."""
+        N, n, m = len(Q), self.n, self.m
+        out = self.fn(Q, T, L)
+        h = out[:, :m]
+        A = out[:, m:m + m * n].reshape(N, m, n)
+        H = out[:, m + m * n:m + m * n + n * n].reshape(N, n, n)
+        return h, A, H, out[:, m + m * n + n * n:]
+
+
+def _newton(robot, frames, kinds, best):
+    cache = robot.data.ik.setdefault("path_newton", {})
+    key = (tuple(frames), tuple(kinds), tuple(best))
+    nw = cache.get(key)
+    if nw is None:
+        nw = cache[key] = PathNewton(robot, frames, kinds, best)
+    return nw
+
+
+def _damped_thomas(Dg, Off, rhs):
+    """:func:`_thomas`, the diagonal blocks raised by ``mu I`` (``mu`` from 0, then 1e-6 of
+    their scale, times 100) until every pivot is positive definite: ``(b, mu)``, or None."""
+    scale = float(np.abs(Dg).max()) or 1.0
+    eye = np.eye(Dg.shape[-1])
+    for mu in (0.0, 1e-6, 1e-4, 1e-2, 1.0):
+        b = _thomas(Dg + (mu * scale) * eye, Off, rhs)
+        if b is not None:
+            return b, mu
+    return None
+
+
+def _thomas(Dg, Off, rhs):
+    """Solve the symmetric block-tridiagonal ``S b = rhs`` (``Dg (N, r, r)`` diagonal blocks,
+    ``Off (N-1, r, r)`` the blocks ``S_{k, k+1}``): a Cholesky pass down and one up; None where
+    a pivot is not positive definite."""
+    N, r = rhs.shape
+    if r == 1:  # a scalar tridiagonal system (a 7-joint arm's pose): plain floats
+        return _thomas_scalar(Dg[:, 0, 0].tolist(), Off[:, 0, 0].tolist(),
+                              rhs[:, 0].tolist())
+    Lc = np.empty_like(Dg)
+    G = np.empty_like(Off)  # L_{k+1, k}^T
+    y = np.empty_like(rhs)
+    prev_G = None
+    for k in range(N):
+        P = Dg[k] if prev_G is None else Dg[k] - prev_G.T @ prev_G
+        try:
+            Lk = np.linalg.cholesky(P)
+        except np.linalg.LinAlgError:
+            return None
+        Lc[k] = Lk
+        v = rhs[k] if prev_G is None else rhs[k] - prev_G.T @ y[k - 1]
+        y[k] = np.linalg.solve(Lk, v)
+        if k < N - 1:
+            G[k] = np.linalg.solve(Lk, Off[k])  # L_k^-1 S_{k,k+1}: the next one's coupling
+            prev_G = G[k]
+    b = np.empty_like(rhs)
+    for k in range(N - 1, -1, -1):
+        v = y[k] if k == N - 1 else y[k] - G[k] @ b[k + 1]
+        b[k] = np.linalg.solve(Lc[k].T, v)
+    return b
+
+
+def _thomas_scalar(d, e, f):
+    """:func:`_thomas` for 1 x 1 blocks: ``d`` the diagonal, ``e`` beside it, ``f`` the right
+    side (lists); ``(N, 1)`` or None."""
+    N = len(d)
+    lk, y, g = [0.0] * N, [0.0] * N, [0.0] * max(N - 1, 0)
+    gp = None
+    for k in range(N):
+        piv = d[k] if gp is None else d[k] - gp * gp
+        if not piv > 0.0:
+            return None
+        lk[k] = piv ** 0.5
+        y[k] = (f[k] if gp is None else f[k] - gp * y[k - 1]) / lk[k]
+        if k < N - 1:
+            gp = g[k] = e[k] / lk[k]
+    b = [0.0] * N
+    for k in range(N - 1, -1, -1):
+        b[k] = (y[k] if k == N - 1 else y[k] - g[k] * b[k + 1]) / lk[k]
+    return np.array(b)[:, None]
+
+
+def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
+    """Newton's method from ``X0 (N, n)`` (module docs): ``(Q, iterations, lam_g, lam_x)`` in
+    IPOPT's layout for :class:`difik.ik.path_nlp.PathNLP` (its inequality rows' multipliers
+    zero), or None where the answer must come from IPOPT."""
+    frames = [None] if layout.frames is None else list(layout.frames)
+    if any(layout.best):
+        return None
+    nw = _newton(robot, frames, list(layout.kinds), list(layout.best))
+    N, n = X0.shape
+    m, r = nw.m, n - nw.m
+    if r < 0:
+        return None
+    has_q0 = q0 is not None
+    cs = np.asarray(c, dtype=np.float64).copy()
+    if not has_q0:
+        cs[0] = 0.0  # no step into the first waypoint
+    up = np.append(cs[1:], 0.0)  # the weight of the step out of each waypoint
+    diag = cs + up + w_ref  # f's Hessian: diag(...) I, -c_{k+1} I beside it
+    X = X0.copy()
+    T = np.ascontiguousarray(tgt)
+    L = np.zeros((N, m))
+
+    def grad(X):
+        D = np.diff(X, axis=0, prepend=(q0[None] if has_q0 else X[:1]))
+        g = cs[:, None] * D
+        g[:-1] -= cs[1:, None] * D[1:]
+        if w_ref:
+            g += w_ref * (X - q_ref[None])
+        return g
+
+    def times_W(H, V):  # (grad^2 f + blockdiag(H)) V
+        out = diag[:, None] * V + np.einsum("kij,kj->ki", H, V)
+        out[1:] -= cs[1:, None] * V[:-1]
+        out[:-1] -= cs[1:, None] * V[1:]
+        return out
+
+    def factor(A):  # A^T = [Y Z] [R1; 0]; None where the rows lose rank (a singularity)
+        Qf, Rf = np.linalg.qr(np.transpose(A, (0, 2, 1)), mode="complete")
+        R1 = Rf[:, :m, :]
+        if np.abs(np.diagonal(R1, axis1=1, axis2=2)).min() < 1e-10:
+            return None
+        return Qf[:, :, :m], Qf[:, :, m:], R1
+
+    def multipliers(Y, R1, v):  # A^T lam = -v, in the least-squares sense
+        return -np.linalg.solve(R1, np.einsum("kji,kj->ki", Y, v)[..., None])[..., 0]
+
+    # the first multipliers: least squares at the start, so the first step's Hessian already
+    # holds the rows' curvature
+    _, A, _, _ = nw.evaluate(X, T, L)
+    f0 = factor(A)
+    if f0 is None:
+        return None
+    L = multipliers(f0[0], f0[2], grad(X))
+    converged = False
+    for it in range(1, MAX_STEPS + 1):
+        h, A, H, gi = nw.evaluate(X, T, L)
+        fac = factor(A)
+        if fac is None:
+            return None
+        Y, Z, R1 = fac
+        a = -np.linalg.solve(np.transpose(R1, (0, 2, 1)), h[..., None])[..., 0]
+        Ya = np.einsum("kij,kj->ki", Y, a)
+        g = grad(X)
+        rhs_full = g + times_W(H, Ya)
+        if r:
+            rhs = -np.einsum("kji,kj->ki", Z, rhs_full)
+            WZ_d = np.einsum("kji,kjl,klm->kim", Z, diag[:, None, None] * np.eye(n) + H, Z)
+            off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
+            sol = _damped_thomas(WZ_d, off, rhs)
+            if sol is None:
+                return None
+            b, mu = sol
+            dX = Ya + np.einsum("kij,kj->ki", Z, b)
+        else:
+            dX, mu = Ya, 0.0
+        L = multipliers(Y, R1, g + times_W(H, dX))
+        big = float(np.abs(dX).max())
+        X = X + (dX if big <= MAX_STEP else (MAX_STEP / big) * dX)
+        if big <= tol and mu == 0.0 and np.abs(h).max() <= tol:
+            converged = True
+            break
+    if not converged:
+        return None
+    h, _, _, gi = nw.evaluate(X, T, L)
+    if np.abs(h).max() > tol:
+        return None
+    # every inequality of the NLP strictly met: inactive at this KKT point
+    v = vdt * (1 - VELOCITY_SLACK)
+    D = np.diff(X, axis=0, prepend=(q0[None] if has_q0 else X[:1]))
+    if (np.abs(D) >= v).any() or (X <= lower).any() or (X >= upper).any() or (
+            gi.size and (gi <= 1.0).any()):
+        return None
+    n_vel = N * n if has_q0 else (N - 1) * n
+    lam_g = np.concatenate([L.reshape(-1), np.zeros(nw.mi * N), np.zeros(n_vel)])
+    return X, it, lam_g, np.zeros((N, n))
