@@ -21,8 +21,10 @@ The answer is the optimum of one stated problem over the joint path ``Q = (q_0 .
 2. *A dynamic programme* (:func:`_dp`) picks one candidate per waypoint: the least total squared
    motion among the sequences whose steps stay inside the velocity limits. This is where a
    choice of self-motion that dooms a causal solver many waypoints later is avoided.
-3. *IPOPT on the whole path* from the programme's path: one sparse NLP whose Jacobian is
-   block-diagonal and Hessian block-tridiagonal, cached per layout (frames, kinds, ``N``).
+3. *The whole path at once* from the programme's path: Newton's method on the problem's block
+   structure (:mod:`difik.ik.path_newton`), kept where it converges with every inequality
+   inactive; else IPOPT on one sparse NLP whose Jacobian is block-diagonal and Hessian
+   block-tridiagonal, cached per layout (frames, kinds, ``N``).
 4. *Collisions*: clearance constraints on the (waypoint, pair)s the spheres put within
    :data:`CLEARANCE_BAND` of the margin, added until the answer is clear.
 5. *Honest*: where the path cannot be followed, the waypoints from the first failure on become
