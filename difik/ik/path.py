@@ -43,8 +43,9 @@ along this path), "collision" (held off the target by the clearance). Every wayp
 is a failure too.
 
 **The gradient**: the answer is a KKT point of the problem above, so autograd through
-``PathResult.q`` applies the implicit function theorem to its optimality conditions at IPOPT's
-answer (:meth:`difik.ik.path_nlp.PathNLP.adjoint`: IPOPT's multipliers and active set, CasADi's
+``PathResult.q`` applies the implicit function theorem to its optimality conditions at the
+answer (:meth:`difik.ik.path_nlp.PathNLP.adjoint`: Newton's or IPOPT's multipliers and active
+set, CasADi's
 Hessian of the Lagrangian, constraint Jacobian and parameter derivatives, one sparse solve).
 """
 
