@@ -298,3 +298,32 @@ def test_gymnasium_pusher_arm():
     d = collision.min_distance(robot, q, world=w)
     assert torch.isfinite(d).all()
     assert math.isfinite(float(collision.min_distance(robot, q[0], world=w, hulls_below=0.0)))
+
+
+def test_floating_mjcf_robot_solves_and_tracks_with_a_world():
+    # gymnasium's humanoid on its free joint: the lifted robot the solvers see takes its fixed
+    # robot's geoms (every body moved by the six base coordinates), so solve(world=) and the
+    # Tracker(world=) work, and their clearance is the floating robot's own min_distance.
+    import os
+
+    gym = pytest.importorskip("gymnasium")
+    path = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "humanoid.xml")
+    h = difik.load(path)
+    assert h.floating
+    q0 = h.neutral()
+    frames = ["right_foot", "left_foot", "left_lower_arm"]
+    P = h.fk(q0, frame=frames)
+    floor = difik.World().add_halfspace("floor", (0, 0, 1), float(P[:2, 2, 3].min()) - 0.2)
+    tgt = {frames[0]: P[0], frames[1]: P[1],
+           frames[2]: P[2, :3, 3] + torch.tensor([0.05, 0.0, -0.1], dtype=torch.float64)}
+    res = difik.ik.solve(h, tgt, q0=q0, world=floor, margin=0.01)
+    assert bool(res.success)
+    d = collision.min_distance(h, res.q, world=floor, self_collision=False, hulls_below=0.01)
+    assert float(res.min_distance) == pytest.approx(float(d), abs=1e-9) and float(d) >= 0.01
+    tr = difik.ik.Tracker(h, q0=q0, dt=0.01, world=floor, margin=0.01)
+    for k in range(10):
+        r = tr.step({**tgt, frames[2]: P[2, :3, 3] + 0.01 * k * torch.tensor(
+            [0.05, 0.0, -0.1], dtype=torch.float64)})
+        assert bool(r.success), k
+    assert float(r.min_distance) == pytest.approx(float(collision.min_distance(
+        h, r.q, world=floor, self_collision=False, hulls_below=0.01)), abs=1e-9)
