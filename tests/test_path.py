@@ -243,3 +243,30 @@ def test_newton_and_ipopt_reach_the_same_path(panda):
     assert float((a.q - b.q).abs().max()) < 1e-7
     with pytest.raises(difik.InvalidArgumentError, match="newton"):
         ik.solve_path(panda, T, q0=Q[0], dt=0.05, newton=1)
+
+
+def test_a_floating_robot_follows_a_path_with_its_feet_held():
+    # The G1 on its free flyer: both feet held, the CoM's projection held, the left hand along
+    # a short arc; the path is the lifted robot's in one chart, the answers on the free flyer
+    # (unit quaternions), every waypoint exact by FK of the returned configurations.
+    g1 = difik.load("g1", floating=True)
+    q0 = g1.neutral()
+    feet = ["left_ankle_roll_link", "right_ankle_roll_link"]
+    hand = "left_rubber_hand"
+    P = g1.fk(q0, frame=feet + [hand])
+    N = 8
+    s = torch.linspace(0, 1, N, dtype=torch.float64)[:, None]
+    hp = P[2, :3, 3] + s * torch.tensor([0.1, 0.03, 0.08], dtype=torch.float64)
+    c = g1.com(q0)[:2]
+    tg = {feet[0]: P[0].expand(N, 4, 4), feet[1]: P[1].expand(N, 4, 4), hand: hp,
+          "com_xy": c.expand(N, 2)}
+    res = ik.solve_path(g1, tg, q0=q0, dt=0.05)
+    assert res.q.shape == (N, g1.nq) and bool(res.success.all()) and res.fraction == 1.0
+    assert float((g1.fk(res.q, frame=hand)[:, :3, 3] - hp).norm(dim=-1).max()) <= 1e-5
+    for i, f in enumerate(feet):
+        pe, re = difik.geometry.pose_errors(P[i].expand(N, 4, 4), g1.fk(res.q, frame=f))
+        assert float(pe.max()) <= 1e-5 and float(re.max()) <= 1e-4
+    assert float((g1.com(res.q)[:, :2] - c).norm(dim=-1).max()) <= 1e-5
+    assert float((res.q[:, 3:7].norm(dim=-1) - 1).abs().max()) < 1e-12
+    vj = (res.q[:, 7:] - torch.cat([q0[None, 7:], res.q[:-1, 7:]])).abs() / 0.05
+    assert bool((vj <= g1.velocity_limits[6:] * (1 + 1e-9)).all())

@@ -226,3 +226,31 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
     if res.extra is not None:
         res.extra["chart"] = "lifted base: translations and x-y-z angles about q0's base pose"
     return res
+
+
+def solve_path(path_solver, robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None,
+               world=None, self_collision=False, **kwargs):
+    """``path_solver(lifted, ...)`` (:func:`difik.ik.solve_path`) for the floating ``robot``:
+    the whole path in one chart at the start's base pose (turned about z alone where a
+    centre-of-mass target asks for a level one), the answer's configurations back on the free
+    flyer (unit quaternions in the start's hemisphere)."""
+    L = lifted(robot)
+    for name, x in (("q0", q0), ("q_ref", q_ref)):
+        if x is not None and robot.as_q(x, name).dim() != 1:
+            raise ShapeError(name, tuple(robot.as_q(x, name).shape),
+                             f"({robot.nq},): one configuration [x y z qx qy qz qw, joints]")
+    p0, R0, quat0 = _chart(robot, q0, q_ref, ())
+    if isinstance(targets, dict) and ("com_xy" in targets or COM_SUPPORT in targets):
+        R0 = _yaw_only(R0)
+    collide = {}
+    if world is not None or self_collision:
+        collide = dict(world=None if world is None else world.in_frame(
+            p0.detach().cpu().double().numpy(), R0.detach().cpu().double().numpy()),
+            self_collision=self_collision)
+    tgt = _map_targets(targets, p0, R0, kind)
+    qL0 = None if q0 is None else to_chart(p0, R0, robot.as_q(q0, "q0"))
+    qLr = None if q_ref is None else to_chart(p0, R0, robot.as_q(q_ref, "q_ref"))
+    res = path_solver(L, tgt, qL0, dt, q_ref=qLr, kind=kind, **collide, **kwargs)
+    res.q = from_chart(p0, R0, quat0, res.q)
+    res.extra["chart"] = "lifted base: translations and x-y-z angles about the start's base pose"
+    return res

@@ -373,7 +373,7 @@ def _solve_plain(robot, target, q0, q_ref, opt, generator, kind, rotation, weigh
         robot, opt, frames, kinds, wts, best, tgt, seeds,
         None if q_ref_np is None else np.ascontiguousarray(q_ref_np),
         sampler(None, generator, bounds=bounds),
-        opt.seed_table and q_ref_np is None and q0_np is None)
+        opt.seed_table and q_ref_np is None and q0_np is None and _bounded(robot))
     held = _unused_np(robot, frames)
     if held is not None:  # _hold_unused's rule: the first seeds (q0, else q_ref), else neutral
         mask, neutral = held
@@ -445,6 +445,14 @@ def _limits_np(robot):
         v = robot.data.memo["limits_np"] = (lo, hi, cont, bool(cont.any()),
                                                   draw_bounds(lo, hi))
     return v
+
+
+def _bounded(robot) -> bool:
+    """Every coordinate has finite limits: the seed table samples inside them (a lifted
+    floating robot's base coordinates have none: its cold starts take random seeds, which
+    hold unbounded coordinates at 0)."""
+    lo, hi = _limits_np(robot)[:2]
+    return bool(np.isfinite(lo).all() and np.isfinite(hi).all())
 
 
 def _turns(robot):
@@ -627,7 +635,8 @@ def _solve(robot, problem, opt, generator):
     kinds = [problem.kind] if problem.frames is None else list(problem.kinds)
     q, it, extra, pos, rot = _lean(
         robot, opt, problem.frames, kinds, problem.weights, problem.best, tgt, seeds, q_ref,
-        sampler(robot, generator), opt.seed_table and q_ref is None and not seeds.shape[1])
+        sampler(robot, generator), opt.seed_table and q_ref is None and not seeds.shape[1]
+        and _bounded(robot))
     extra["seeds_used"] = torch.as_tensor(extra["seeds_used"], device=robot.device)
     extra["path"] = "lean"
     if robot.dtype == torch.float64:  # judged here, from the returned q, by the same FK

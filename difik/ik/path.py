@@ -61,6 +61,7 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..robot import Robot
 from . import path_newton, path_nlp
+from .com import COM_XY
 from .problem import build_problem, pack_targets, resolve_options
 
 
@@ -420,15 +421,16 @@ def _rotation(path):
 
 
 def _waypoint(path, k):
-    if path.frames == [None]:
-        return path.targets[0][k]
-    return {f: t[k] for f, t in zip(path.frames, path.targets)}
+    return _path_targets(path, k)
 
 
 def _path_targets(path, idx):
+    """The targets of waypoints ``idx`` as ``solve`` takes them (``"com_xy"``: its two
+    coordinates, the problem's third a padded zero)."""
     if path.frames == [None]:
         return path.targets[0][idx]
-    return {f: t[idx] for f, t in zip(path.frames, path.targets)}
+    return {f: t[idx][..., :2] if f == COM_XY else t[idx]
+            for f, t in zip(path.frames, path.targets)}
 
 
 def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotation="full",
@@ -439,8 +441,12 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
     velocity limits, no jumps, the optimum of the problem in the module docs.
 
     Args:
-        robot: a fixed-base :class:`difik.Robot` (float64 or float32, any device: solved in
-            float64 on the CPU).
+        robot: a :class:`difik.Robot` (float64 or float32, any device: solved in float64 on
+            the CPU). A floating robot's path is its lifted robot's (:mod:`difik.ik.floating`)
+            in one chart at the start's base pose (``q0``'s, else ``q_ref``'s, else the
+            neutral pose; level with the ground where a centre-of-mass target asks for it):
+            ``q (N, nq)`` on the free flyer, the steps and ``step_ratio`` in the chart's
+            coordinates (the base's six, unbounded unless ``velocity_limits`` bound them).
         targets: ``(N, 4, 4)`` poses, ``(N, 3)`` positions, or a dict ``{frame: (N, ...)}`` as
             in :func:`difik.ik.solve`.
         q0: ``(dof,)`` the configuration the robot starts in: the first waypoint's step is
@@ -462,18 +468,23 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
 
     Raises:
         ShapeError: targets without one batch axis, ``q0``/``q_ref``/``dt`` of the wrong shape.
-        InvalidArgumentError: a floating robot, a non-positive ``dt``, bad options.
+        InvalidArgumentError: a non-positive ``dt``, bad options, a ``"com_support"`` target.
     """
     t_start = time.perf_counter()
     if not isinstance(robot, Robot):
         raise InputTypeError(f"robot must be a difik.Robot (see difik.load), got "
                              f"{type(robot).__name__}")
-    if robot.floating:
-        raise InvalidArgumentError("solve_path does not support floating-base robots yet")
     if isinstance(targets, dict) and "com_support" in targets:
         raise InvalidArgumentError(
             "solve_path does not take a 'com_support' region yet (difik.ik.solve, the Tracker "
             "and solve_casadi do); hold the centre of mass with 'com_xy' along the path instead")
+    if robot.floating:  # the lifted robot's path, in one chart at the start's base pose
+        from . import floating
+
+        return floating.solve_path(
+            solve_path, robot, targets, q0, dt, q_ref=q_ref, kind=kind, rotation=rotation,
+            weights=weights, world=world, self_collision=self_collision, margin=margin,
+            options=options, generator=generator, **overrides)
     opt = resolve_options(options, PathOptions(), overrides, "path")
     if generator is None:  # the same path gives the same answer
         generator = torch.Generator().manual_seed(0)

@@ -26,6 +26,7 @@ from collections import OrderedDict
 import numpy as np
 
 from ..casadi_kinematics import import_casadi
+from .com import COM_XY
 from .sx_math import unpack_target
 
 _CACHE: "OrderedDict[tuple, PathNLP]" = OrderedDict()
@@ -52,8 +53,9 @@ def waypoint_rows(ca, robot, frames, kinds, best, weights, q1, t1):
     for i, (f, k, b, w) in enumerate(zip(frames, kinds, best, weights)):
         p, R, _ = frame_kinematics(robot, robot.ee if f is None else f)(q1)
         p_t, R_t = unpack_target(ca, t1[12 * i:12 * i + 12])
-        eq.append(p - p_t)
-        soft.append(w * (p - p_t))
+        e = (p - p_t)[0:2] if f == COM_XY else p - p_t  # (com_xy's height row is 0 = 0)
+        eq.append(e)
+        soft.append(w * e)
         if k == "pose":
             if b:
                 be.append(ca.sumsqr(R - R_t))
