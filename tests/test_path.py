@@ -243,6 +243,31 @@ def test_newton_and_ipopt_reach_the_same_path(panda):
     assert float((a.q - b.q).abs().max()) < 1e-7
     with pytest.raises(difik.InvalidArgumentError, match="newton"):
         ik.solve_path(panda, T, q0=Q[0], dt=0.05, newton=1)
+    # a path whose optimum holds a joint on its limit (the wrist pushed against its upper
+    # limit for a stretch): Newton's active set holds it there, as IPOPT does, and the
+    # implicit gradient through the held limit matches central differences
+    Q[:, 5] = q0[5] + 2.0 * torch.sin(math.pi * t[:, 0])
+    Q = panda.clamp(Q)
+    T = panda.fk(Q)
+    a = ik.solve_path(panda, T, q0=Q[0], dt=0.05)
+    b = ik.solve_path(panda, T, q0=Q[0], dt=0.05, newton=False)
+    assert a.extra["status"] == "Newton_Converged" and bool(a.success.all())
+    assert int((a.q[:, 5] == panda.upper[5]).sum()) >= 1  # held on the limit exactly
+    assert float((a.q - b.q).abs().max()) < 1e-6  # (IPOPT nears a bound to its tolerance)
+    w = torch.randn(len(T), panda.dof, dtype=torch.float64, generator=gen(1))
+    Tg = T.clone().requires_grad_(True)
+    res = ik.solve_path(panda, Tg, q0=Q[0], dt=0.05, tol=1e-13)
+    (res.q * w).sum().backward()
+    eps, k = 1e-6, 30
+    dT = torch.zeros_like(T)
+    dT[k, 2, 3] = 1.0
+
+    def loss(X):
+        with torch.no_grad():
+            return float((ik.solve_path(panda, X, q0=Q[0], dt=0.05, tol=1e-13).q * w).sum())
+
+    fd = (loss(T + eps * dT) - loss(T - eps * dT)) / (2 * eps)
+    assert float(Tg.grad[k, 2, 3]) == pytest.approx(fd, rel=1e-5, abs=1e-7)
 
 
 def test_a_floating_robot_follows_a_path_with_its_feet_held():

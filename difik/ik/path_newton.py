@@ -1,6 +1,7 @@
 """Newton's method on the path problem's optimality conditions, by its block structure: the
 refinement :func:`difik.ik.solve_path` runs before IPOPT, for the paths whose optimum leaves
-every inequality inactive (the common case: a reachable path inside the limits).
+the velocity rows inactive (the common case: a reachable path inside the limits), joint limits
+held where the optimum needs them.
 
 The problem is :mod:`difik.ik.path_nlp`'s: ``min f(Q) = 1/2 sum_k c_k |q_k - q_{k-1}|^2 + 1/2
 w_ref sum_k |q_k - q_ref|^2`` subject to every waypoint's equality rows ``h_k(q_k) = 0`` (the
@@ -16,16 +17,22 @@ it, plus each waypoint's ``sum_i lambda_ki d2 h_ki``), its constraint Jacobian b
    refused where a pivot is not positive definite (not a minimum there);
 3. the multipliers ``lambda_k = -R_k^-1 Y_k^T (g + W dq)_k``.
 
+**Joint limits** are an active set updated every step (a primal-dual active set): a joint a
+step carries past its limit is held there from the next step on (a row ``e_j`` of its
+waypoint's Jacobian: its QR is that waypoint's own, its self-motion smaller, a lost direction's
+block an identity), and a held joint whose multiplier pulls inwards is released.
+
 The first multipliers are the least-squares ones at the start. A step longer than
 :data:`MAX_STEP` is shortened, and where the reduced system is not positive definite its
 diagonal is raised until it is (a damped step); near the answer the steps are full Newton
 steps (quadratic convergence), and it stops when a full undamped step and the rows' residual
-are below ``tol``. Its answer is returned only when it converged and meets every
-inequality of the NLP strictly (the velocity rows, the joint limits, ``trace(R_t^T R) >= 1``):
-then it is the NLP's KKT point with those inactive, the one IPOPT reaches from the same start
-(``tests/test_path.py`` compares them), with multipliers laid out as IPOPT's for the implicit
-gradient. Anything else (no convergence, an indefinite pivot, an inequality met or broken, out
-of reach waypoints, best-effort rotations, clearance rows, more rows than joints) is IPOPT's.
+are below ``tol``. Its answer is returned only when it converged with a settled active set, every held
+limit's multiplier pushing outwards and every other inequality of the NLP strictly met (the
+velocity rows, the other joint limits, ``trace(R_t^T R) >= 1``): then it is the NLP's KKT point,
+the one IPOPT reaches from the same start (``tests/test_path.py`` compares them), with
+multipliers laid out as IPOPT's (``lam_x`` for the held limits) for the implicit gradient.
+Anything else (no convergence, an indefinite pivot, a velocity row met or broken, out of reach
+waypoints, best-effort rotations, clearance rows, more rows than joints) is IPOPT's.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ from ..casadi_kinematics import import_casadi
 from .path_nlp import VELOCITY_SLACK, waypoint_rows
 
 #: Newton steps before the refinement gives the path to IPOPT.
-MAX_STEPS = 30
+MAX_STEPS = 40
 #: The largest change of one joint in one step [rad or m]: a longer step is shortened (the
 #: next step's first part returns to the rows), so a first step from far cannot leave the
 #: region where the Hessian describes the problem.
@@ -192,6 +199,62 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
     def multipliers(Y, R1, v):  # A^T lam = -v, in the least-squares sense
         return -np.linalg.solve(R1, np.einsum("kji,kj->ki", Y, v)[..., None])[..., 0]
 
+    lo_b, hi_b = np.broadcast_to(lower, (N, n)), np.broadcast_to(upper, (N, n))
+    held: dict = {}  # waypoint -> {joint: its bound}: the joint limits held (an active set)
+
+    def step(h, A, H, X):
+        """The Newton step with the held limits as rows of their waypoints: ``(dX, mu, L,
+        nu)`` (``nu``: per waypoint with held joints, those joints and their multipliers), or
+        None."""
+        fac = factor(A)
+        if fac is None:
+            return None
+        Y, Z, R1 = fac
+        a = -np.linalg.solve(np.transpose(R1, (0, 2, 1)), h[..., None])[..., 0]
+        Ya = np.einsum("kij,kj->ki", Y, a)
+        Z = Z.copy()
+        own = {}  # the waypoints with held joints: their own factor of [A_k; E_k]
+        for k, hk in held.items():
+            js = sorted(hk)
+            Ab = np.vstack([A[k], np.eye(n)[js]])
+            if len(Ab) > n:
+                return None
+            Qk, Rk = np.linalg.qr(Ab.T, mode="complete")
+            Rk = Rk[:len(Ab)]
+            if np.abs(np.diag(Rk)).min() < 1e-10:
+                return None
+            ak = -np.linalg.solve(Rk.T, np.concatenate([h[k], X[k, js] - [hk[j] for j in js]]))
+            Ya[k] = Qk[:, :len(Ab)] @ ak
+            Z[k] = 0.0
+            Z[k, :, :n - len(Ab)] = Qk[:, len(Ab):]
+            own[k] = (js, Qk[:, :len(Ab)], Rk)
+        g = grad(X)
+        mu = 0.0
+        if r:
+            rhs = -np.einsum("kji,kj->ki", Z, g + times_W(H, Ya))
+            WZ_d = np.einsum("kji,kjl,klm->kim", Z, diag[:, None, None] * np.eye(n) + H, Z)
+            for k in own:  # a self-motion the held joints took away: its b is 0
+                for c_ in range(r):
+                    if not np.any(Z[k, :, c_]):
+                        WZ_d[k, c_, :] = 0.0
+                        WZ_d[k, :, c_] = 0.0
+                        WZ_d[k, c_, c_] = 1.0
+            off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
+            sol = _damped_thomas(WZ_d, off, rhs)
+            if sol is None:
+                return None
+            bb, mu = sol
+            dX = Ya + np.einsum("kij,kj->ki", Z, bb)
+        else:
+            dX = Ya
+        v = g + times_W(H, dX)
+        L = multipliers(Y, R1, v)
+        nu = {}
+        for k, (js, Qk, Rk) in own.items():
+            both = -np.linalg.solve(Rk, Qk.T @ v[k])
+            L[k], nu[k] = both[:m], (js, both[m:])
+        return dX, mu, L, nu
+
     # the first multipliers: least squares at the start, so the first step's Hessian already
     # holds the rows' curvature
     _, A, _, _ = nw.evaluate(X, T, L)
@@ -200,31 +263,32 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
         return None
     L = multipliers(f0[0], f0[2], grad(X))
     converged = False
+    nu = {}
     for it in range(1, MAX_STEPS + 1):
         h, A, H, gi = nw.evaluate(X, T, L)
-        fac = factor(A)
-        if fac is None:
+        out = step(h, A, H, X)
+        if out is None:
             return None
-        Y, Z, R1 = fac
-        a = -np.linalg.solve(np.transpose(R1, (0, 2, 1)), h[..., None])[..., 0]
-        Ya = np.einsum("kij,kj->ki", Y, a)
-        g = grad(X)
-        rhs_full = g + times_W(H, Ya)
-        if r:
-            rhs = -np.einsum("kji,kj->ki", Z, rhs_full)
-            WZ_d = np.einsum("kji,kjl,klm->kim", Z, diag[:, None, None] * np.eye(n) + H, Z)
-            off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
-            sol = _damped_thomas(WZ_d, off, rhs)
-            if sol is None:
-                return None
-            b, mu = sol
-            dX = Ya + np.einsum("kij,kj->ki", Z, b)
-        else:
-            dX, mu = Ya, 0.0
-        L = multipliers(Y, R1, g + times_W(H, dX))
+        dX, mu, L, nu = out
         big = float(np.abs(dX).max())
         X = X + (dX if big <= MAX_STEP else (MAX_STEP / big) * dX)
-        if big <= tol and mu == 0.0 and np.abs(h).max() <= tol:
+        # the active set, updated every step (a primal-dual active set): a joint the step
+        # carried past its limit is held there; a held one whose multiplier pulls inwards is
+        # released
+        changed = False
+        for k, (js, vals) in nu.items():
+            for j, val in zip(js, vals):
+                if (-val if held[k][j] == hi_b[k, j] else val) > 1e-9:
+                    del held[k][j]
+                    changed = True
+            if not held[k]:
+                del held[k]
+        for k, j in np.argwhere((X < lo_b) | (X > hi_b)).tolist():
+            if j not in held.get(k, {}):
+                held.setdefault(k, {})[j] = float(lo_b[k, j] if X[k, j] < lo_b[k, j] else
+                                                  hi_b[k, j])
+                changed = True
+        if big <= tol and mu == 0.0 and np.abs(h).max() <= tol and not changed:
             converged = True
             break
     if not converged:
@@ -232,12 +296,18 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
     h, _, _, gi = nw.evaluate(X, T, L)
     if np.abs(h).max() > tol:
         return None
-    # every inequality of the NLP strictly met: inactive at this KKT point
+    # every other inequality of the NLP strictly met: inactive at this KKT point
     v = vdt * (1 - VELOCITY_SLACK)
     D = np.diff(X, axis=0, prepend=(q0[None] if has_q0 else X[:1]))
-    if (np.abs(D) >= v).any() or (X <= lower).any() or (X >= upper).any() or (
-            gi.size and (gi <= 1.0).any()):
+    free = np.ones((N, n), dtype=bool)
+    for k, hk in held.items():
+        free[k, list(hk)] = False
+    if (np.abs(D) >= v).any() or (X[free] <= lo_b[free]).any() or (
+            X[free] >= hi_b[free]).any() or (gi.size and (gi <= 1.0).any()):
         return None
+    lam_x = np.zeros((N, n))
+    for k, (js, vals) in nu.items():
+        lam_x[k, js] = vals
     n_vel = N * n if has_q0 else (N - 1) * n
     lam_g = np.concatenate([L.reshape(-1), np.zeros(nw.mi * N), np.zeros(n_vel)])
-    return X, it, lam_g, np.zeros((N, n))
+    return X, it, lam_g, lam_x
