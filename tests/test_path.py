@@ -295,3 +295,23 @@ def test_a_floating_robot_follows_a_path_with_its_feet_held():
     assert float((res.q[:, 3:7].norm(dim=-1) - 1).abs().max()) < 1e-12
     vj = (res.q[:, 7:] - torch.cat([q0[None, 7:], res.q[:-1, 7:]])).abs() / 0.05
     assert bool((vj <= g1.velocity_limits[6:] * (1 + 1e-9)).all())
+
+
+def test_newton_holds_a_velocity_row_where_the_optimum_needs_it(panda):
+    # A fast joint-space replay (every joint a sine of 0.6 of its half range, 300 waypoints at
+    # dt = 0.04 s): its optimum moves one joint at its velocity limit for a step. Newton's
+    # active set holds that row on its bound; IPOPT gives the same path, and both keep every
+    # step inside the limits.
+    g = torch.Generator().manual_seed(3)
+    mid, half = (panda.lower + panda.upper) / 2, (panda.upper - panda.lower) / 2
+    f = 0.5 + 1.5 * torch.rand(panda.dof, generator=g, dtype=torch.float64)
+    ph = 2 * math.pi * torch.rand(panda.dof, generator=g, dtype=torch.float64)
+    t = torch.linspace(0, 1, 300, dtype=torch.float64)[:, None]
+    Q = panda.clamp(mid + 0.6 * half * torch.sin(2 * math.pi * f * t + ph))
+    T = panda.fk(Q)
+    a = ik.solve_path(panda, T, q0=Q[0], dt=0.04)
+    b = ik.solve_path(panda, T, q0=Q[0], dt=0.04, newton=False)
+    assert a.extra["status"] == "Newton_Converged" and bool(a.success.all())
+    assert float(a.step_ratio.max()) > 1 - 1e-5  # a velocity row on its bound
+    assert float(a.step_ratio.max()) <= 1.0
+    assert float((a.q - b.q).abs().max()) < 1e-6

@@ -49,6 +49,8 @@ MAX_STEPS = 40
 #: next step's first part returns to the rows), so a first step from far cannot leave the
 #: region where the Hessian describes the problem.
 MAX_STEP = 0.2
+#: A broken velocity row is held on its bound only once the steps are this short [rad or m].
+NEAR = 1e-2
 
 
 class PathNewton:
@@ -106,10 +108,11 @@ def _thomas(Dg, Off, rhs):
     """Solve the symmetric block-tridiagonal ``S b = rhs`` (``Dg (N, r, r)`` diagonal blocks,
     ``Off (N-1, r, r)`` the blocks ``S_{k, k+1}``): a Cholesky pass down and one up; None where
     a pivot is not positive definite."""
-    N, r = rhs.shape
+    N, r = rhs.shape[:2]
     if r == 1:  # a scalar tridiagonal system (a 7-joint arm's pose): plain floats
-        return _thomas_scalar(Dg[:, 0, 0].tolist(), Off[:, 0, 0].tolist(),
-                              rhs[:, 0].tolist())
+        f = rhs[:, 0].tolist() if rhs.ndim == 2 else rhs[:, 0]
+        b = _thomas_scalar(Dg[:, 0, 0].tolist(), Off[:, 0, 0].tolist(), f)
+        return None if b is None else (b if rhs.ndim == 2 else b[:, None, :])
     Lc = np.empty_like(Dg)
     G = np.empty_like(Off)  # L_{k+1, k}^T
     y = np.empty_like(rhs)
@@ -135,8 +138,25 @@ def _thomas(Dg, Off, rhs):
 
 def _thomas_scalar(d, e, f):
     """:func:`_thomas` for 1 x 1 blocks: ``d`` the diagonal, ``e`` beside it, ``f`` the right
-    side (lists); ``(N, 1)`` or None."""
+    side (a list: ``(N, 1)``; or ``(N, p)`` columns: ``(N, p)``), or None."""
     N = len(d)
+    if not isinstance(f, list):  # several right sides: the same passes on rows
+        lk, g = [0.0] * N, [0.0] * max(N - 1, 0)
+        gp = None
+        for k in range(N):
+            piv = d[k] if gp is None else d[k] - gp * gp
+            if not piv > 0.0:
+                return None
+            lk[k] = piv ** 0.5
+            if k < N - 1:
+                gp = g[k] = e[k] / lk[k]
+        y = np.empty_like(f)
+        for k in range(N):
+            y[k] = (f[k] if k == 0 else f[k] - g[k - 1] * y[k - 1]) / lk[k]
+        b = np.empty_like(f)
+        for k in range(N - 1, -1, -1):
+            b[k] = (y[k] if k == N - 1 else y[k] - g[k] * b[k + 1]) / lk[k]
+        return b
     lk, y, g = [0.0] * N, [0.0] * N, [0.0] * max(N - 1, 0)
     gp = None
     for k in range(N):
@@ -201,6 +221,12 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
 
     lo_b, hi_b = np.broadcast_to(lower, (N, n)), np.broadcast_to(upper, (N, n))
     held: dict = {}  # waypoint -> {joint: its bound}: the joint limits held (an active set)
+    vel: list = []  # (k, j, side): the velocity rows held on their bound (side +1 / -1)
+    vlim = vdt * (1 - VELOCITY_SLACK)
+
+    def lim_rows(X):  # (x, x_k - x_{k-1}: the velocity rows, x_0 - q0 first, 0 without q0)
+        prev = np.concatenate([q0[None] if has_q0 else X[:1], X[:-1]])
+        return X, X - prev
 
     def step(h, A, H, X):
         """The Newton step with the held limits as rows of their waypoints: ``(dX, mu, L,
@@ -240,20 +266,50 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
                         WZ_d[k, :, c_] = 0.0
                         WZ_d[k, c_, c_] = 1.0
             off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
-            sol = _damped_thomas(WZ_d, off, rhs)
+            # the held velocity rows (x_kj - x_{k-1,j} on its bound): rows on the
+            # self-motion's b, the system bordered by them (its Schur complement)
+            nv = len(vel)
+            Cz = np.zeros((nv, N, r))
+            dd = np.zeros(nv)
+            _, D = lim_rows(X)
+            for i, (k, j, sgn) in enumerate(vel):
+                Cz[i, k] = Z[k, j]
+                rY = Ya[k, j]
+                if k > 0:
+                    Cz[i, k - 1] -= Z[k - 1, j]
+                    rY -= Ya[k - 1, j]
+                dd[i] = sgn * vlim[k, j] - D[k, j] - rY
+            cols = np.concatenate([rhs[:, :, None], np.transpose(Cz, (1, 2, 0))], 2)
+            sol = _damped_thomas(WZ_d, off, cols if nv else rhs)
             if sol is None:
                 return None
             bb, mu = sol
+            if nv:
+                b0, B = bb[:, :, 0], bb[:, :, 1:]
+                try:
+                    nuv = np.linalg.solve(np.einsum("aki,kib->ab", Cz, B),
+                                          np.einsum("aki,ki->a", Cz, b0) - dd)
+                except np.linalg.LinAlgError:
+                    return None
+                bb = b0 - np.einsum("kia,a->ki", B, nuv)
+            else:
+                nuv = np.zeros(0)
             dX = Ya + np.einsum("kij,kj->ki", Z, bb)
         else:
-            dX = Ya
+            if vel:
+                return None
+            dX, nuv = Ya, np.zeros(0)
         v = g + times_W(H, dX)
+        for (k, j, _), val in zip(vel, nuv):  # the velocity rows' share of the gradient
+            v[k, j] += val
+            if k > 0:
+                v[k - 1, j] -= val
         L = multipliers(Y, R1, v)
         nu = {}
         for k, (js, Qk, Rk) in own.items():
             both = -np.linalg.solve(Rk, Qk.T @ v[k])
             L[k], nu[k] = both[:m], (js, both[m:])
-        return dX, mu, L, nu
+        return dX, mu, L, nu, nuv
 
     # the first multipliers: least squares at the start, so the first step's Hessian already
     # holds the rows' curvature
@@ -269,7 +325,7 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
         out = step(h, A, H, X)
         if out is None:
             return None
-        dX, mu, L, nu = out
+        dX, mu, L, nu, nuv = out
         big = float(np.abs(dX).max())
         X = X + (dX if big <= MAX_STEP else (MAX_STEP / big) * dX)
         # the active set, updated every step (a primal-dual active set): a joint the step
@@ -288,6 +344,17 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
                 held.setdefault(k, {})[j] = float(lo_b[k, j] if X[k, j] < lo_b[k, j] else
                                                   hi_b[k, j])
                 changed = True
+        keep = [row for row, val in zip(vel, nuv) if row[2] * val >= -1e-9]
+        changed = changed or len(keep) != len(vel)
+        _, D = lim_rows(X)
+        on = {(k, j) for k, j, _ in keep}
+        for k, j in (np.argwhere(np.abs(D) > vlim).tolist() if big <= NEAR else ()):
+            # (only once the steps are short: the programme's start may break a row that
+            # the first, long steps mend)
+            if (k, j) not in on and (has_q0 or k > 0):
+                keep.append((k, j, 1 if D[k, j] > 0 else -1))
+                changed = True
+        vel = keep
         if big <= tol and mu == 0.0 and np.abs(h).max() <= tol and not changed:
             converged = True
             break
@@ -297,17 +364,25 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
     if np.abs(h).max() > tol:
         return None
     # every other inequality of the NLP strictly met: inactive at this KKT point
-    v = vdt * (1 - VELOCITY_SLACK)
-    D = np.diff(X, axis=0, prepend=(q0[None] if has_q0 else X[:1]))
+    _, D = lim_rows(X)
+    vfree = np.ones((N, n), dtype=bool)
+    for k, j, _ in vel:
+        vfree[k, j] = False
+    if not has_q0:
+        vfree[0] = False
     free = np.ones((N, n), dtype=bool)
     for k, hk in held.items():
         free[k, list(hk)] = False
-    if (np.abs(D) >= v).any() or (X[free] <= lo_b[free]).any() or (
+    if (np.abs(D[vfree]) >= vlim[vfree]).any() or (np.abs(D) > vlim * (1 + 1e-9)).any() or \
+            (X[free] <= lo_b[free]).any() or (
             X[free] >= hi_b[free]).any() or (gi.size and (gi <= 1.0).any()):
         return None
     lam_x = np.zeros((N, n))
     for k, (js, vals) in nu.items():
         lam_x[k, js] = vals
-    n_vel = N * n if has_q0 else (N - 1) * n
-    lam_g = np.concatenate([L.reshape(-1), np.zeros(nw.mi * N), np.zeros(n_vel)])
+    lam_v = np.zeros((N, n))
+    for (k, j, _), val in zip(vel, nuv):
+        lam_v[k, j] = val
+    lam_v = lam_v.reshape(-1) if has_q0 else lam_v[1:].reshape(-1)
+    lam_g = np.concatenate([L.reshape(-1), np.zeros(nw.mi * N), lam_v])
     return X, it, lam_g, lam_x
