@@ -1,7 +1,7 @@
 """Path benchmark: difik.ik.solve_path beside the Tracker, pink and a greedy solve, one run.
 
     python benchmarks/path.py [--sections replays line reach enclosure] [--no-pink]
-                              [--json out.json]
+                              [--jit eager|off|lazy] [--json out.json]
 
 Every section feeds the same pose path to each method:
 
@@ -211,7 +211,13 @@ def main(argv=None):
                     choices=["replays", "line", "reach", "enclosure"])
     ap.add_argument("--no-pink", action="store_true")
     ap.add_argument("--json")
+    ap.add_argument("--jit", choices=["eager", "off", "lazy"], default="eager",
+                    help="DIFIK_SX_JIT for the run: eager (the compiled C every kernel reaches "
+                         "after its first calls, or from the disk cache: the steady state), off "
+                         "(CasADi's VM alone), lazy (difik's default: compiled in the background "
+                         "once a kernel has spent 0.5 s in the VM)")
     args = ap.parse_args(argv)
+    os.environ["DIFIK_SX_JIT"] = "1" if args.jit == "lazy" else args.jit
     torch.set_num_threads(1)
     use_pink = not args.no_pink
     if use_pink:
@@ -223,8 +229,8 @@ def main(argv=None):
             use_pink = False
     report = {}
     t0 = time.perf_counter()
-    print(f"difik path benchmark: torch {torch.__version__}, 1 thread; load "
-          f"{os.getloadavg()[0]:.2f} at the start\n")
+    print(f"difik path benchmark: torch {torch.__version__}, 1 thread, DIFIK_SX_JIT={args.jit}; "
+          f"load {os.getloadavg()[0]:.2f} at the start\n")
     goals = {}
     if "replays" in args.sections:
         rows = report["replays"] = section_replays(use_pink)
