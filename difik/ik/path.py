@@ -554,15 +554,24 @@ def solve_path(robot, targets, q0=None, dt=0.05, *, q_ref=None, kind=None, rotat
 
 
 class _Run:
-    """IPOPT on the path's NLP (:mod:`difik.ik.path_nlp`) from a start, with a set of
-    waypoints relaxed to least squares."""
+    """The path problem from a start, with a set of waypoints relaxed to least squares:
+    Newton's method on its block structure (:mod:`difik.ik.path_newton`), else IPOPT on its NLP
+    (:mod:`difik.ik.path_nlp`, built on first use: a path Newton answers without a gradient
+    asked never builds it)."""
 
     def __init__(self, r64, path, opt, q0, q_ref, dt):
         self.r64, self.path, self.opt, self.q0, self.q_ref = r64, path, opt, q0, q_ref
-        self.nlp = path_nlp.build(r64, path.layout, path.N, q0 is not None, opt.tol,
-                                  opt.max_iterations)
+        self._nlp, self._clear = None, False
         self.c = ((float(dt.mean()) / dt) ** 2).numpy()
         self.newton = opt.newton
+
+    @property
+    def nlp(self):
+        if self._nlp is None:
+            opt, path = self.opt, self.path
+            self._nlp = path_nlp.build(self.r64, path.layout, path.N, self.q0 is not None,
+                                       opt.tol, opt.max_iterations)
+        return self._nlp
 
     def _args(self, soft):
         opt = self.opt
@@ -573,7 +582,7 @@ class _Run:
 
     def __call__(self, X0, soft):
         path = self.path
-        if not bool(soft.any()) and not self.nlp.mc and self.newton:
+        if not bool(soft.any()) and not self._clear and self.newton:
             # Newton on the block structure first (difik.ik.path_newton): IPOPT's KKT point
             # where every inequality is inactive, else None and IPOPT decides
             opt = self.opt
@@ -595,7 +604,8 @@ class _Run:
 
     def with_clearance(self, world, sel):
         opt = self.opt
-        self.nlp = path_nlp.build(self.r64, self.path.layout, self.path.N, self.q0 is not None,
+        self._clear = bool(sel)
+        self._nlp = path_nlp.build(self.r64, self.path.layout, self.path.N, self.q0 is not None,
                                   opt.tol, opt.max_iterations, world=world, clear_sel=[
                                       (k, sorted(sp), sorted(wp))
                                       for k, (sp, wp) in sorted(sel.items())])
