@@ -173,74 +173,66 @@ def _thomas_scalar(d, e, f):
     return np.array(b)[:, None]
 
 
-def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
-    """Newton's method from ``X0 (N, n)`` (module docs): ``(Q, iterations, lam_g, lam_x)`` in
-    IPOPT's layout for :class:`difik.ik.path_nlp.PathNLP` (its inequality rows' multipliers
-    zero), or None where the answer must come from IPOPT."""
-    frames = [None] if layout.frames is None else list(layout.frames)
-    if any(layout.best):
-        return None
-    nw = _newton(robot, frames, list(layout.kinds), list(layout.best))
-    N, n = X0.shape
-    m, r = nw.m, n - nw.m
-    if r < 0:
-        return None
-    has_q0 = q0 is not None
-    cs = np.asarray(c, dtype=np.float64).copy()
-    if not has_q0:
-        cs[0] = 0.0  # no step into the first waypoint
-    up = np.append(cs[1:], 0.0)  # the weight of the step out of each waypoint
-    diag = cs + up + w_ref  # f's Hessian: diag(...) I, -c_{k+1} I beside it
-    X = X0.copy()
-    T = np.ascontiguousarray(tgt)
-    L = np.zeros((N, m))
+class _Refine:
+    """One run of :func:`refine`: the problem's data, the active set, the step."""
 
-    def grad(X):
-        D = np.diff(X, axis=0, prepend=(q0[None] if has_q0 else X[:1]))
-        g = cs[:, None] * D
-        g[:-1] -= cs[1:, None] * D[1:]
-        if w_ref:
-            g += w_ref * (X - q_ref[None])
+    def __init__(self, nw, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt):
+        self.nw = nw
+        self.N, self.n = N, n = X0.shape
+        self.m, self.r = nw.m, n - nw.m
+        self.q0, self.q_ref, self.w_ref = q0, q_ref, w_ref
+        self.has_q0 = q0 is not None
+        cs = np.asarray(c, dtype=np.float64).copy()
+        if not self.has_q0:
+            cs[0] = 0.0  # no step into the first waypoint
+        self.cs = cs
+        up = np.append(cs[1:], 0.0)  # the weight of the step out of each waypoint
+        self.diag = cs + up + w_ref  # f's Hessian: diag(...) I, -c_{k+1} I beside it
+        self.T = np.ascontiguousarray(tgt)
+        self.lo_b, self.hi_b = np.broadcast_to(lower, (N, n)), np.broadcast_to(upper, (N, n))
+        self.held: dict = {}  # waypoint -> {joint: its bound}: the joint limits held
+        self.vel: list = []  # (k, j, side): the velocity rows held on their bound (+1 / -1)
+        self.vlim = vdt * (1 - VELOCITY_SLACK)
+
+    def grad(self, X):
+        D = np.diff(X, axis=0, prepend=(self.q0[None] if self.has_q0 else X[:1]))
+        g = self.cs[:, None] * D
+        g[:-1] -= self.cs[1:, None] * D[1:]
+        if self.w_ref:
+            g += self.w_ref * (X - self.q_ref[None])
         return g
 
-    def times_W(H, V):  # (grad^2 f + blockdiag(H)) V
-        out = diag[:, None] * V + np.einsum("kij,kj->ki", H, V)
+    def times_W(self, H, V):
+        """``(grad^2 f + blockdiag(H)) V``."""
+        cs = self.cs
+        out = self.diag[:, None] * V + np.einsum("kij,kj->ki", H, V)
         out[1:] -= cs[1:, None] * V[:-1]
         out[:-1] -= cs[1:, None] * V[1:]
         return out
 
-    def factor(A):  # A^T = [Y Z] [R1; 0]; None where the rows lose rank (a singularity)
+    def factor(self, A):
+        """``A^T = [Y Z] [R1; 0]``; None where the rows lose rank (a singularity)."""
+        m = self.m
         Qf, Rf = np.linalg.qr(np.transpose(A, (0, 2, 1)), mode="complete")
         R1 = Rf[:, :m, :]
         if np.abs(np.diagonal(R1, axis1=1, axis2=2)).min() < 1e-10:
             return None
         return Qf[:, :, :m], Qf[:, :, m:], R1
 
-    def multipliers(Y, R1, v):  # A^T lam = -v, in the least-squares sense
+    @staticmethod
+    def multipliers(Y, R1, v):
+        """``A^T lam = -v`` in the least-squares sense."""
         return -np.linalg.solve(R1, np.einsum("kji,kj->ki", Y, v)[..., None])[..., 0]
 
-    lo_b, hi_b = np.broadcast_to(lower, (N, n)), np.broadcast_to(upper, (N, n))
-    held: dict = {}  # waypoint -> {joint: its bound}: the joint limits held (an active set)
-    vel: list = []  # (k, j, side): the velocity rows held on their bound (side +1 / -1)
-    vlim = vdt * (1 - VELOCITY_SLACK)
+    def rows(self, X):
+        """The velocity rows ``x_k - x_{k-1}`` (``x_0 - q0`` first, 0 without ``q0``)."""
+        return X - np.concatenate([self.q0[None] if self.has_q0 else X[:1], X[:-1]])
 
-    def lim_rows(X):  # (x, x_k - x_{k-1}: the velocity rows, x_0 - q0 first, 0 without q0)
-        prev = np.concatenate([q0[None] if has_q0 else X[:1], X[:-1]])
-        return X, X - prev
-
-    def step(h, A, H, X):
-        """The Newton step with the held limits as rows of their waypoints: ``(dX, mu, L,
-        nu)`` (``nu``: per waypoint with held joints, those joints and their multipliers), or
-        None."""
-        fac = factor(A)
-        if fac is None:
-            return None
-        Y, Z, R1 = fac
-        a = -np.linalg.solve(np.transpose(R1, (0, 2, 1)), h[..., None])[..., 0]
-        Ya = np.einsum("kij,kj->ki", Y, a)
-        Z = Z.copy()
-        own = {}  # the waypoints with held joints: their own factor of [A_k; E_k]
-        for k, hk in held.items():
+    def _held_waypoints(self, h, A, X, Ya, Z):
+        """The waypoints with held joints: their own factor of ``[A_k; E_k]`` (written into
+        ``Ya``, ``Z``): ``{k: (joints, Y_k, R_k)}``, or None."""
+        n, own = self.n, {}
+        for k, hk in self.held.items():
             js = sorted(hk)
             Ab = np.vstack([A[k], np.eye(n)[js]])
             if len(Ab) > n:
@@ -254,83 +246,92 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
             Z[k] = 0.0
             Z[k, :, :n - len(Ab)] = Qk[:, len(Ab):]
             own[k] = (js, Qk[:, :len(Ab)], Rk)
-        g = grad(X)
-        mu = 0.0
-        if r:
-            rhs = -np.einsum("kji,kj->ki", Z, g + times_W(H, Ya))
-            WZ_d = np.einsum("kji,kjl,klm->kim", Z, diag[:, None, None] * np.eye(n) + H, Z)
-            for k in own:  # a self-motion the held joints took away: its b is 0
-                for c_ in range(r):
-                    if not np.any(Z[k, :, c_]):
-                        WZ_d[k, c_, :] = 0.0
-                        WZ_d[k, :, c_] = 0.0
-                        WZ_d[k, c_, c_] = 1.0
-            off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
-            # the held velocity rows (x_kj - x_{k-1,j} on its bound): rows on the
-            # self-motion's b, the system bordered by them (its Schur complement)
-            nv = len(vel)
-            Cz = np.zeros((nv, N, r))
-            dd = np.zeros(nv)
-            _, D = lim_rows(X)
-            for i, (k, j, sgn) in enumerate(vel):
-                Cz[i, k] = Z[k, j]
-                rY = Ya[k, j]
-                if k > 0:
-                    Cz[i, k - 1] -= Z[k - 1, j]
-                    rY -= Ya[k - 1, j]
-                dd[i] = sgn * vlim[k, j] - D[k, j] - rY
-            cols = np.concatenate([rhs[:, :, None], np.transpose(Cz, (1, 2, 0))], 2)
-            sol = _damped_thomas(WZ_d, off, cols if nv else rhs)
-            if sol is None:
+        return own
+
+    def _reduced(self, H, X, Ya, Z, g, own):
+        """The self-motion's step ``b`` (the held velocity rows bordering the reduced system):
+        ``(b, mu, nu_v)``, or None."""
+        N, n, r, cs, vel = self.N, self.n, self.r, self.cs, self.vel
+        rhs = -np.einsum("kji,kj->ki", Z, g + self.times_W(H, Ya))
+        WZ_d = np.einsum("kji,kjl,klm->kim", Z, self.diag[:, None, None] * np.eye(n) + H, Z)
+        for k in own:  # a self-motion the held joints took away: its b is 0
+            for c_ in range(r):
+                if not np.any(Z[k, :, c_]):
+                    WZ_d[k, c_, :] = 0.0
+                    WZ_d[k, :, c_] = 0.0
+                    WZ_d[k, c_, c_] = 1.0
+        off = -cs[1:, None, None] * np.einsum("kji,kjl->kil", Z[:-1], Z[1:])
+        # the held velocity rows (x_kj - x_{k-1,j} on its bound): rows on the self-motion's b,
+        # the system bordered by them (its Schur complement)
+        nv = len(vel)
+        Cz = np.zeros((nv, N, r))
+        dd = np.zeros(nv)
+        D = self.rows(X)
+        for i, (k, j, sgn) in enumerate(vel):
+            Cz[i, k] = Z[k, j]
+            rY = Ya[k, j]
+            if k > 0:
+                Cz[i, k - 1] -= Z[k - 1, j]
+                rY -= Ya[k - 1, j]
+            dd[i] = sgn * self.vlim[k, j] - D[k, j] - rY
+        cols = np.concatenate([rhs[:, :, None], np.transpose(Cz, (1, 2, 0))], 2)
+        sol = _damped_thomas(WZ_d, off, cols if nv else rhs)
+        if sol is None:
+            return None
+        bb, mu = sol
+        if not nv:
+            return bb, mu, np.zeros(0)
+        b0, B = bb[:, :, 0], bb[:, :, 1:]
+        try:
+            nuv = np.linalg.solve(np.einsum("aki,kib->ab", Cz, B),
+                                  np.einsum("aki,ki->a", Cz, b0) - dd)
+        except np.linalg.LinAlgError:
+            return None
+        return b0 - np.einsum("kia,a->ki", B, nuv), mu, nuv
+
+    def step(self, h, A, H, X):
+        """The Newton step with the held limits: ``(dX, mu, L, nu, nu_v)`` (``nu``: per
+        waypoint with held joints, those joints and their multipliers; ``nu_v``: the held
+        velocity rows'), or None."""
+        fac = self.factor(A)
+        if fac is None:
+            return None
+        Y, Z, R1 = fac
+        a = -np.linalg.solve(np.transpose(R1, (0, 2, 1)), h[..., None])[..., 0]
+        Ya = np.einsum("kij,kj->ki", Y, a)
+        Z = Z.copy()
+        own = self._held_waypoints(h, A, X, Ya, Z)
+        if own is None:
+            return None
+        g = self.grad(X)
+        if self.r:
+            red = self._reduced(H, X, Ya, Z, g, own)
+            if red is None:
                 return None
-            bb, mu = sol
-            if nv:
-                b0, B = bb[:, :, 0], bb[:, :, 1:]
-                try:
-                    nuv = np.linalg.solve(np.einsum("aki,kib->ab", Cz, B),
-                                          np.einsum("aki,ki->a", Cz, b0) - dd)
-                except np.linalg.LinAlgError:
-                    return None
-                bb = b0 - np.einsum("kia,a->ki", B, nuv)
-            else:
-                nuv = np.zeros(0)
+            bb, mu, nuv = red
             dX = Ya + np.einsum("kij,kj->ki", Z, bb)
         else:
-            if vel:
+            if self.vel:
                 return None
-            dX, nuv = Ya, np.zeros(0)
-        v = g + times_W(H, dX)
-        for (k, j, _), val in zip(vel, nuv):  # the velocity rows' share of the gradient
+            dX, mu, nuv = Ya, 0.0, np.zeros(0)
+        v = g + self.times_W(H, dX)
+        for (k, j, _), val in zip(self.vel, nuv):  # the velocity rows' share of the gradient
             v[k, j] += val
             if k > 0:
                 v[k - 1, j] -= val
-        L = multipliers(Y, R1, v)
+        L = self.multipliers(Y, R1, v)
         nu = {}
         for k, (js, Qk, Rk) in own.items():
             both = -np.linalg.solve(Rk, Qk.T @ v[k])
-            L[k], nu[k] = both[:m], (js, both[m:])
+            L[k], nu[k] = both[:self.m], (js, both[self.m:])
         return dX, mu, L, nu, nuv
 
-    # the first multipliers: least squares at the start, so the first step's Hessian already
-    # holds the rows' curvature
-    _, A, _, _ = nw.evaluate(X, T, L)
-    f0 = factor(A)
-    if f0 is None:
-        return None
-    L = multipliers(f0[0], f0[2], grad(X))
-    converged = False
-    nu = {}
-    for it in range(1, MAX_STEPS + 1):
-        h, A, H, gi = nw.evaluate(X, T, L)
-        out = step(h, A, H, X)
-        if out is None:
-            return None
-        dX, mu, L, nu, nuv = out
-        big = float(np.abs(dX).max())
-        X = X + (dX if big <= MAX_STEP else (MAX_STEP / big) * dX)
-        # the active set, updated every step (a primal-dual active set): a joint the step
-        # carried past its limit is held there; a held one whose multiplier pulls inwards is
-        # released
+    def update(self, X, nu, nuv, big) -> bool:
+        """The active set after a step (a primal-dual active set): a joint the step carried
+        past its limit is held there, a velocity row broken once the steps are short is held
+        on its bound, a held one whose multiplier pulls inwards is released. Whether it
+        changed."""
+        held, lo_b, hi_b = self.held, self.lo_b, self.hi_b
         changed = False
         for k, (js, vals) in nu.items():
             for j, val in zip(js, vals):
@@ -344,45 +345,84 @@ def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
                 held.setdefault(k, {})[j] = float(lo_b[k, j] if X[k, j] < lo_b[k, j] else
                                                   hi_b[k, j])
                 changed = True
-        keep = [row for row, val in zip(vel, nuv) if row[2] * val >= -1e-9]
-        changed = changed or len(keep) != len(vel)
-        _, D = lim_rows(X)
+        keep = [row for row, val in zip(self.vel, nuv) if row[2] * val >= -1e-9]
+        changed = changed or len(keep) != len(self.vel)
+        D = self.rows(X)
         on = {(k, j) for k, j, _ in keep}
-        for k, j in (np.argwhere(np.abs(D) > vlim).tolist() if big <= NEAR else ()):
-            # (only once the steps are short: the programme's start may break a row that
-            # the first, long steps mend)
-            if (k, j) not in on and (has_q0 or k > 0):
+        for k, j in (np.argwhere(np.abs(D) > self.vlim).tolist() if big <= NEAR else ()):
+            # (only once the steps are short: the programme's start may break a row that the
+            # first, long steps mend)
+            if (k, j) not in on and (self.has_q0 or k > 0):
                 keep.append((k, j, 1 if D[k, j] > 0 else -1))
                 changed = True
-        vel = keep
+        self.vel = keep
+        return changed
+
+    def inside(self, X, gi) -> bool:
+        """Every inequality not held strictly met (then the held set is IPOPT's active set)."""
+        N, n, vlim = self.N, self.n, self.vlim
+        D = self.rows(X)
+        vfree = np.ones((N, n), dtype=bool)
+        for k, j, _ in self.vel:
+            vfree[k, j] = False
+        if not self.has_q0:
+            vfree[0] = False
+        free = np.ones((N, n), dtype=bool)
+        for k, hk in self.held.items():
+            free[k, list(hk)] = False
+        return not ((np.abs(D[vfree]) >= vlim[vfree]).any() or
+                    (np.abs(D) > vlim * (1 + 1e-9)).any() or
+                    (X[free] <= self.lo_b[free]).any() or (X[free] >= self.hi_b[free]).any()
+                    or (gi.size and (gi <= 1.0).any()))
+
+    def layout(self, L, nu, nuv):
+        """``(lam_g, lam_x)`` in IPOPT's layout of :class:`difik.ik.path_nlp.PathNLP`."""
+        N, n = self.N, self.n
+        lam_x = np.zeros((N, n))
+        for k, (js, vals) in nu.items():
+            lam_x[k, js] = vals
+        lam_v = np.zeros((N, n))
+        for (k, j, _), val in zip(self.vel, nuv):
+            lam_v[k, j] = val
+        lam_v = lam_v.reshape(-1) if self.has_q0 else lam_v[1:].reshape(-1)
+        return np.concatenate([L.reshape(-1), np.zeros(self.nw.mi * N), lam_v]), lam_x
+
+
+def refine(robot, layout, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt, tol):
+    """Newton's method from ``X0 (N, n)`` (module docs): ``(Q, iterations, lam_g, lam_x)`` in
+    IPOPT's layout for :class:`difik.ik.path_nlp.PathNLP`, or None where the answer must come
+    from IPOPT."""
+    frames = [None] if layout.frames is None else list(layout.frames)
+    if any(layout.best):
+        return None
+    nw = _newton(robot, frames, list(layout.kinds), list(layout.best))
+    if nw.m > X0.shape[1]:
+        return None
+    run = _Refine(nw, X0, tgt, c, q0, q_ref, w_ref, lower, upper, vdt)
+    X, T = X0.copy(), run.T
+    L = np.zeros((run.N, run.m))
+    # the first multipliers: least squares at the start, so the first step's Hessian already
+    # holds the rows' curvature
+    _, A, _, _ = nw.evaluate(X, T, L)
+    f0 = run.factor(A)
+    if f0 is None:
+        return None
+    L = run.multipliers(f0[0], f0[2], run.grad(X))
+    for it in range(1, MAX_STEPS + 1):
+        h, A, H, gi = nw.evaluate(X, T, L)
+        out = run.step(h, A, H, X)
+        if out is None:
+            return None
+        dX, mu, L, nu, nuv = out
+        big = float(np.abs(dX).max())
+        X = X + (dX if big <= MAX_STEP else (MAX_STEP / big) * dX)
+        changed = run.update(X, nu, nuv, big)
         if big <= tol and mu == 0.0 and np.abs(h).max() <= tol and not changed:
-            converged = True
             break
-    if not converged:
+    else:
         return None
     h, _, _, gi = nw.evaluate(X, T, L)
-    if np.abs(h).max() > tol:
+    if np.abs(h).max() > tol or not run.inside(X, gi):
         return None
-    # every other inequality of the NLP strictly met: inactive at this KKT point
-    _, D = lim_rows(X)
-    vfree = np.ones((N, n), dtype=bool)
-    for k, j, _ in vel:
-        vfree[k, j] = False
-    if not has_q0:
-        vfree[0] = False
-    free = np.ones((N, n), dtype=bool)
-    for k, hk in held.items():
-        free[k, list(hk)] = False
-    if (np.abs(D[vfree]) >= vlim[vfree]).any() or (np.abs(D) > vlim * (1 + 1e-9)).any() or \
-            (X[free] <= lo_b[free]).any() or (
-            X[free] >= hi_b[free]).any() or (gi.size and (gi <= 1.0).any()):
-        return None
-    lam_x = np.zeros((N, n))
-    for k, (js, vals) in nu.items():
-        lam_x[k, js] = vals
-    lam_v = np.zeros((N, n))
-    for (k, j, _), val in zip(vel, nuv):
-        lam_v[k, j] = val
-    lam_v = lam_v.reshape(-1) if has_q0 else lam_v[1:].reshape(-1)
-    lam_g = np.concatenate([L.reshape(-1), np.zeros(nw.mi * N), lam_v])
+    lam_g, lam_x = run.layout(L, nu, nuv)
     return X, it, lam_g, lam_x
