@@ -547,7 +547,6 @@ def lifted(robot):
                   dtype=robot.dtype, device=robot.device, urdf_path=robot.urdf_path,
                   source_format=robot.source_format)
         robot.data.memo["lifted"] = L
-        L.data.memo["lifted_from"] = robot.fixed  # (its MJCF geoms: the fixed robot's bodies)
     return L
 
 

@@ -61,6 +61,7 @@ Typical use::
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import difflib
 import math
 import os
@@ -813,6 +814,17 @@ def _model_and_tree(robot, model=None):
             raise InvalidArgumentError(
                 f"robot {robot.name!r} came from a compiled mujoco.MjModel: pass it as model=")
     t = robot.tree
+    from .floating import WORLD_FRAME, lifted_tree
+
+    if t.base == WORLD_FRAME:  # a floating robot's lifted robot (difik.floating.lifted): the
+        # floating model's tree on the six base coordinates, the base frame a frame of none
+        mt = build_tree(model, floating=True)
+        lt = lifted_tree(mt.tree)
+        if lt.frame_names == t.frame_names and lt.joint_names == t.joint_names:
+            return model, dataclasses.replace(
+                mt, tree=lt, frame_kind=("world",) + tuple(mt.frame_kind),
+                frame_id=np.concatenate([[-1], np.asarray(mt.frame_id)]).astype(
+                    np.asarray(mt.frame_id).dtype))
     names = model_names(model)
     body_index = {n: i for i, n in enumerate(names.body)}
     fl = bool(getattr(robot, "floating", False)) or type(robot).__name__ == "FloatingRobot"

@@ -48,7 +48,6 @@ settings and are not read.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 from dataclasses import dataclass, field
 
@@ -123,16 +122,6 @@ def _bodies(robot) -> _Bodies:
     hit = robot.data.memo.get("mjcf_bodies")
     if hit is not None:
         return hit
-    src = robot.data.memo.get("lifted_from")
-    if src is not None:  # a floating robot's lifted robot: its fixed robot's bodies, and every
-        # one moved (the six base coordinates move them all)
-        b0 = _bodies(src)
-        t = robot.tree
-        index = {f: i for i, f in enumerate(t.frame_names)}
-        out = dataclasses.replace(b0, moving={b: int(t.frame_joint[index[b0.anchor[b]]]) >= 0
-                                              for b in b0.included})
-        robot.data.memo["mjcf_bodies"] = out
-        return out
     mujoco = mujoco_module()
     model, mt = _compiled(robot)
     names = model_names(model)

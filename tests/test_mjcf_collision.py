@@ -327,3 +327,22 @@ def test_floating_mjcf_robot_solves_and_tracks_with_a_world():
         assert bool(r.success), k
     assert float(r.min_distance) == pytest.approx(float(collision.min_distance(
         h, r.q, world=floor, self_collision=False, hulls_below=0.01)), abs=1e-9)
+
+
+def test_a_float32_floating_mjcf_robot_collides_through_its_copies():
+    # robot.to() copies of the lifted robot (the solvers' float64 copy of a float32 robot) still
+    # find their MuJoCo bodies: the lifted tree is recognised from the model itself
+    import os
+
+    gym = pytest.importorskip("gymnasium")
+    path = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets", "humanoid.xml")
+    h = difik.load(path, dtype=torch.float32)
+    q0 = h.neutral()
+    P = h.fk(q0, frame=["right_foot", "left_foot", "left_lower_arm"])
+    floor = difik.World().add_halfspace("floor", (0, 0, 1), float(P[:2, 2, 3].min()) - 0.2)
+    res = difik.ik.solve(h, {"right_foot": P[0], "left_foot": P[1],
+                             "left_lower_arm": P[2, :3, 3]}, q0=q0, world=floor, margin=0.01)
+    assert bool(res.success) and res.q.dtype == torch.float32
+    d = collision.min_distance(h.to(torch.float64), res.q.double(), world=floor,
+                               self_collision=False, hulls_below=0.01)
+    assert float(res.min_distance) == pytest.approx(float(d), abs=1e-5)
