@@ -136,41 +136,38 @@ def _thomas(Dg, Off, rhs):
     return b
 
 
-def _thomas_scalar(d, e, f):
-    """:func:`_thomas` for 1 x 1 blocks: ``d`` the diagonal, ``e`` beside it, ``f`` the right
-    side (a list: ``(N, 1)``; or ``(N, p)`` columns: ``(N, p)``), or None."""
+def _scalar_factor(d, e):
+    """The Cholesky factor of the tridiagonal ``S`` (``d`` its diagonal, ``e`` beside it, lists):
+    ``(l_kk, l_{k+1,k})`` lists, or None where a pivot is not positive."""
     N = len(d)
-    if not isinstance(f, list):  # several right sides: the same passes on rows
-        lk, g = [0.0] * N, [0.0] * max(N - 1, 0)
-        gp = None
-        for k in range(N):
-            piv = d[k] if gp is None else d[k] - gp * gp
-            if not piv > 0.0:
-                return None
-            lk[k] = piv ** 0.5
-            if k < N - 1:
-                gp = g[k] = e[k] / lk[k]
-        y = np.empty_like(f)
-        for k in range(N):
-            y[k] = (f[k] if k == 0 else f[k] - g[k - 1] * y[k - 1]) / lk[k]
-        b = np.empty_like(f)
-        for k in range(N - 1, -1, -1):
-            b[k] = (y[k] if k == N - 1 else y[k] - g[k] * b[k + 1]) / lk[k]
-        return b
-    lk, y, g = [0.0] * N, [0.0] * N, [0.0] * max(N - 1, 0)
+    lk, g = [0.0] * N, [0.0] * max(N - 1, 0)
     gp = None
     for k in range(N):
         piv = d[k] if gp is None else d[k] - gp * gp
         if not piv > 0.0:
             return None
         lk[k] = piv ** 0.5
-        y[k] = (f[k] if gp is None else f[k] - gp * y[k - 1]) / lk[k]
         if k < N - 1:
             gp = g[k] = e[k] / lk[k]
-    b = [0.0] * N
+    return lk, g
+
+
+def _thomas_scalar(d, e, f):
+    """:func:`_thomas` for 1 x 1 blocks: ``d`` the diagonal, ``e`` beside it, ``f`` the right
+    side (a list: ``(N, 1)``; or ``(N, p)`` columns: ``(N, p)``), or None."""
+    fac = _scalar_factor(d, e)
+    if fac is None:
+        return None
+    lk, g = fac
+    N = len(d)
+    rows = not isinstance(f, list)  # several right sides: the same passes on rows
+    y = np.empty_like(f) if rows else [0.0] * N
+    for k in range(N):
+        y[k] = (f[k] if k == 0 else f[k] - g[k - 1] * y[k - 1]) / lk[k]
+    b = np.empty_like(f) if rows else [0.0] * N
     for k in range(N - 1, -1, -1):
         b[k] = (y[k] if k == N - 1 else y[k] - g[k] * b[k + 1]) / lk[k]
-    return np.array(b)[:, None]
+    return b if rows else np.array(b)[:, None]
 
 
 class _Refine:
