@@ -918,13 +918,7 @@ class Tracker:
         velocity box. Returns ``q, pos_err, rot_err, within tolerances, min distance``."""
         from . import clearance_torch
 
-        qt = torch.from_numpy(q)[None]
-        with torch.no_grad():
-            d = self._dist_fn(qt)
-        dmin = float(d.amin()) if d.numel() else math.inf
-        if dmin >= self._margin:
-            return q, pe, re, ok, dmin
-        dmin = float(self._measure(q[None])[0])  # the hulls where the spheres touch
+        dmin = self._clearance(torch.from_numpy(q))
         if dmin >= self._margin:
             return q, pe, re, ok, dmin
         n = len(q)
@@ -938,7 +932,7 @@ class Tracker:
             tgts.append(T.expand(2, 4, 4) if k == "pose" and not b else T[:3, 3].expand(2, 3))
             frames.append(f)
         opt = self.options
-        q_rows, ok_rows, resid = clearance_torch.solve_rows(
+        q_rows, _, _ = clearance_torch.solve_rows(
             self._robot64, frames, tgts, prog.weights, rows, lo, hi, self._dist_fn,
             margin=self._margin, pos_tol=opt.pos_tol, rot_tol=opt.rot_tol,
             rot_weight=opt.rot_weight, iterations=12, max_step=float(np.max(self._vdt_np)))
@@ -950,11 +944,7 @@ class Tracker:
         best = None
         for qn in cands:
             pe, re, ok_task = self._errors_at(prog, qn)
-            with torch.no_grad():
-                d = self._dist_fn(qn[None])
-            dmin = float(d.amin()) if d.numel() else math.inf
-            if not dmin >= self._margin:
-                dmin = float(self._measure(qn.numpy()[None])[0])
+            dmin = self._clearance(qn)
             clear = dmin >= self._margin
             key = (not (ok_task and clear), not clear,
                    float(pe.sum()) if clear else -dmin)
@@ -963,19 +953,33 @@ class Tracker:
         _, qn, pe, re, ok, dmin = best
         return qn.numpy().copy(), pe, re, ok, dmin
 
+    def _clearance(self, q) -> float:
+        """The least clearance of ``q`` (a tensor) as every solver judges it: the spheres, the
+        hulls where the spheres come below the margin (:func:`difik.collision.cpu.
+        measure_function`)."""
+        with torch.no_grad():
+            d = self._dist_fn(q[None])
+        dmin = float(d.amin()) if d.numel() else math.inf
+        if dmin >= self._margin:
+            return dmin
+        return float(self._measure(q.numpy()[None])[0])
+
     def _errors_at(self, prog, q):
-        """``(pos_err (F,), rot_err (F,), within the tolerances)`` of the tick's targets at
-        ``q`` (a tensor), by FK."""
+        """``(pos_err (F,), rot_err (F,), within the tolerances and the limits)`` of the
+        tick's targets at ``q`` (a tensor), by FK, judged by :func:`difik.ik.problem.judge`."""
         opt = self.options
         with torch.no_grad():
             Ts = self._robot64.fk(q, frame=list(prog.frames))
         pe = np.empty(len(prog.frames))
         re = np.empty(len(prog.frames))
-        ok = True
-        for i, (k, b) in enumerate(zip(prog.kinds, prog.best)):
+        for i, k in enumerate(prog.kinds):
             p_err, r_err = pose_errors(_unpacked(prog.tgt[12 * i:12 * i + 12]), Ts[i])
             pe[i], re[i] = float(p_err), float(r_err) if k == "pose" else 0.0
-            ok = ok and pe[i] <= opt.pos_tol and (k != "pose" or b or re[i] <= opt.rot_tol)
+        qa = q.numpy()
+        if self._any_cont:  # (wrapped as the tick's answer is, before its verdict)
+            qa = np.where(self._cont_np, np.remainder(qa + math.pi, 2 * math.pi) - math.pi, qa)
+        ok = bool(judge(qa, pe, re, self._lower, self._upper, prog.judged, opt.pos_tol,
+                        opt.rot_tol))
         return pe, re, ok
 
     @staticmethod
