@@ -237,7 +237,7 @@ def solve_casadi(robot, target, q0=None, q_ref=None,
         margin = _check_clearance(robot, target, q_ref, rotation, world, self_collision, margin)
     options = _seeded(options, generator)
     if isinstance(target, dict) and support.COM_SUPPORT in target:
-        support.split(target)  # (refuses a region without other targets, bad points)
+        target = support.checked(target)
     if robot.floating:  # IPOPT on the lifted robot (difik.ik.floating)
         from . import floating
 

@@ -84,7 +84,7 @@ def solve(robot, target, q0=None, q_ref=None, options: IKOptions | None = None,
     compile again: warm up with one call before timing or before a control loop starts.
     """
     if isinstance(target, dict) and support.COM_SUPPORT in target:
-        support.split(target)  # (refuses a region without other targets, bad points)
+        target = support.checked(target)
     if getattr(robot, "floating", False):  # the solvers see a fixed-base lifted robot
         return floating.solve(solve, robot, target, q0, q_ref, options, generator, kind=kind,
                               rotation=rotation, weights=weights, world=world,

@@ -296,6 +296,13 @@ def split(target):
     return rest, as_support(target[COM_SUPPORT]), keys.index(COM_SUPPORT)
 
 
+def checked(target):
+    """``target`` with its ``"com_support"`` entry a :class:`Support` (refused, naming what is
+    right, where it cannot be one): the entry points check it once, before the floating
+    robots' charts, and every later reader takes the region as it is."""
+    return {**target, COM_SUPPORT: split(target)[1]}
+
+
 def _com_xy(robot, q) -> np.ndarray:
     """``(N, 2)`` the centre of mass's horizontal projection at ``q (..., nq)``."""
     with torch.no_grad():
@@ -443,11 +450,12 @@ def solve(solver, robot, target, q0, q_ref, pos_tol, **kwargs):
     res2 = solver(robot, again, start, qr, **kw)
     c_new = c.copy()
     c_new[idx] = _com_xy(robot, res2.q)
+    d2 = support.distance(c_new)[idx]
     e1 = _total(res.pos_err.reshape(n, -1)[sel], res.rot_err.reshape(n, -1)[sel], d1[idx])
     e2 = _total(res2.pos_err.reshape(len(idx), -1)[:, :-1],
-                res2.rot_err.reshape(len(idx), -1)[:, :-1], support.distance(c_new)[idx])
-    take = np.flatnonzero(_better(res2.success.reshape(-1).cpu().numpy(),
-                                  support.distance(c_new)[idx], e2, d1[idx], e1, pos_tol))
+                res2.rot_err.reshape(len(idx), -1)[:, :-1], d2)
+    take = np.flatnonzero(_better(res2.success.reshape(-1).cpu().numpy(), d2, e2, d1[idx], e1,
+                                  pos_tol))
     t_first = res.time_s
     if batch and len(take):
         _merge(res, _rows_result(res2, take), sel[torch.as_tensor(take)], batch)
@@ -493,9 +501,10 @@ def track(tracker, target):
     fn = _com_xy_function(robot)
     state = (tracker._q.copy(), tracker._box_wait)
     res = tracker._tick(rest)
-    measured = support.measure(fn(tracker._q[None]))
+    c = fn(tracker._q[None])
+    measured = support.measure(c)
     if not _pinned(rest) and measured[0][0] > 0.0:
-        y, found = support.nearest(fn(tracker._q[None]), extra=0.5 * tol)
+        y, found = support.nearest(c, extra=0.5 * tol)
         if found[0]:
             first = (res, tracker._q.copy(), tracker._box_wait, measured)
             tracker._q, tracker._box_wait = state

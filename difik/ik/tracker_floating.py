@@ -33,7 +33,7 @@ import torch
 from ..errors import InputTypeError, InvalidArgumentError, ShapeError
 from ..floating import lifted
 from ..world import World
-from .support import COM_SUPPORT, as_support, split
+from .support import COM_SUPPORT, as_support, checked
 
 # The chart's arithmetic on one configuration, in numpy (torch's per-op overhead on 3-vectors
 # was most of a tick): difik.floating's quat_to_matrix, matrix_to_quat, euler_xyz,
@@ -190,7 +190,7 @@ class FloatingState:
             R = _quat_matrix(*quat)
         if isinstance(target, dict):
             if COM_SUPPORT in target:
-                split(target)  # (refuses a region without other targets, bad points)
+                target = checked(target)
             if self._chart is None and level:
                 R = _yaw(R)  # the ground stays horizontal
             tgt = {f: as_support(v).in_frame(p, R) if f == COM_SUPPORT else
