@@ -87,6 +87,14 @@ def _map_targets(target, p0, R0, kind):
     return _target_in_chart(target, p0, R0, kind)
 
 
+def _collide(world, self_collision, p0, R0) -> dict:
+    """The collision arguments of the lifted robot's solve: the obstacles in the chart's frame
+    (``p0 (3,)``, ``R0 (3, 3)``)."""
+    return dict(world=None if world is None else world.in_frame(
+        p0.detach().cpu().double().numpy(), R0.detach().cpu().double().numpy()),
+        self_collision=self_collision)
+
+
 def _yaw_only(R0):
     """The rotation about z closest to ``R0``'s heading: ``Rz(atan2(R[1, 0], R[0, 0]))``."""
     yaw = torch.atan2(R0[..., 1, 0], R0[..., 0, 0])
@@ -194,9 +202,7 @@ def solve(solver, robot, target, q0=None, q_ref=None, *args, kind=None, world=No
         if p0.dim() > 1:
             p0, R0, quat0 = (p0.reshape(-1, 3)[0], R0.reshape(-1, 3, 3)[0],
                              quat0.reshape(-1, 4)[0])
-        collide = dict(world=None if world is None else world.in_frame(
-            p0.detach().cpu().double().numpy(), R0.detach().cpu().double().numpy()),
-            self_collision=self_collision)
+        collide = _collide(world, self_collision, p0, R0)
     tgt = _map_targets(target, p0, R0, kind)
     if q0 is not None:
         q0_ = robot.as_q(q0, "q0")
@@ -235,21 +241,20 @@ def solve_path(path_solver, robot, targets, q0=None, dt=0.05, *, q_ref=None, kin
     centre-of-mass target asks for a level one), the answer's configurations back on the free
     flyer (unit quaternions in the start's hemisphere)."""
     L = lifted(robot)
+    qs = {}
     for name, x in (("q0", q0), ("q_ref", q_ref)):
-        if x is not None and robot.as_q(x, name).dim() != 1:
-            raise ShapeError(name, tuple(robot.as_q(x, name).shape),
+        qs[name] = None if x is None else robot.as_q(x, name)
+        if qs[name] is not None and qs[name].dim() != 1:
+            raise ShapeError(name, tuple(qs[name].shape),
                              f"({robot.nq},): one configuration [x y z qx qy qz qw, joints]")
     p0, R0, quat0 = _chart(robot, q0, q_ref, ())
     if isinstance(targets, dict) and ("com_xy" in targets or COM_SUPPORT in targets):
         R0 = _yaw_only(R0)
-    collide = {}
-    if world is not None or self_collision:
-        collide = dict(world=None if world is None else world.in_frame(
-            p0.detach().cpu().double().numpy(), R0.detach().cpu().double().numpy()),
-            self_collision=self_collision)
+    collide = _collide(world, self_collision, p0, R0) if (
+        world is not None or self_collision) else {}
     tgt = _map_targets(targets, p0, R0, kind)
-    qL0 = None if q0 is None else to_chart(p0, R0, robot.as_q(q0, "q0"))
-    qLr = None if q_ref is None else to_chart(p0, R0, robot.as_q(q_ref, "q_ref"))
+    qL0 = None if q0 is None else to_chart(p0, R0, qs["q0"])
+    qLr = None if q_ref is None else to_chart(p0, R0, qs["q_ref"])
     res = path_solver(L, tgt, qL0, dt, q_ref=qLr, kind=kind, **collide, **kwargs)
     res.q = from_chart(p0, R0, quat0, res.q)
     res.extra["chart"] = "lifted base: translations and x-y-z angles about the start's base pose"
